@@ -1,0 +1,154 @@
+"""Export a DetarNet checkpoint to the ONNX contract of DESIGN.md section 5, with its card and golden file.
+
+The card is the single place where serving learns how the model expects its input (centring,
+thresholds) and how well it did on validation; the golden file pins the whole serving stack
+(network, weighted SVD, un-centring) to PyTorch's answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training.model import DetarNet, ModelConfig, centring_point, inlier_weights, weighted_rotation
+
+OPSET = 18
+GOLDEN_N = 512
+
+
+class OnnxContract(torch.nn.Module):
+    """correspondences [B, N, 6] -> (translation [B, 3], logits [B, N]); nothing else."""
+
+    def __init__(self, net: DetarNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, correspondences):
+        return self.net(correspondences)
+
+
+def export_onnx(net: DetarNet, path: Path) -> None:
+    net = net.eval()
+    dummy = torch.randn(2, 256, 6)
+    torch.onnx.export(
+        OnnxContract(net),
+        (dummy,),
+        str(path),
+        input_names=["correspondences"],
+        output_names=["translation", "logits"],
+        dynamic_shapes={"correspondences": {0: torch.export.Dim("B"), 1: torch.export.Dim("N", min=3)}},
+        opset_version=OPSET,
+        dynamo=True,
+        optimize=True,
+        external_data=False,
+    )
+
+
+def golden_pair(n: int, seed: int) -> np.ndarray:
+    """A synthetic pair far from the origin (so centring matters), 30% inliers with 1 cm noise."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    a, b, c, d = q
+    r = np.array(
+        [
+            [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+            [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+            [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
+        ]
+    )
+    x = rng.uniform(-1.5, 1.5, size=(n, 3)) + np.array([2.0, -1.0, 3.0])
+    y = x @ r.T + np.array([0.3, 0.1, -0.2]) + rng.normal(scale=0.01, size=(n, 3))
+    outliers = rng.random(n) > 0.3
+    y[outliers] = rng.uniform(-1.5, 1.5, size=(outliers.sum(), 3)) + y.mean(0)
+    return np.concatenate([x, y], 1).astype(np.float32)
+
+
+def solve(net: DetarNet, correspondences: np.ndarray) -> dict:
+    """The reference answer for one pair, computed exactly as serving must compute it."""
+    corr = torch.from_numpy(correspondences)[None]
+    c = centring_point(corr)
+    centred = corr - torch.cat([c, c], -1)[:, None]
+    with torch.no_grad():
+        t_net, logits = net.eval()(centred)
+    r = weighted_rotation(centred[..., :3], centred[..., 3:] - t_net[:, None], inlier_weights(logits))
+    t = t_net + c - torch.einsum("bij,bj->bi", r, c)
+    return {
+        "network_input": centred[0].tolist(),
+        "network_translation": t_net[0].tolist(),
+        "logits": logits[0].tolist(),
+        "rotation": r[0].tolist(),
+        "translation": t[0].tolist(),
+    }
+
+
+def write_golden(net: DetarNet, name: str, path: Path) -> None:
+    corr = golden_pair(GOLDEN_N, seed=7)
+    golden = {"model": name, "n": GOLDEN_N, "correspondences": corr.tolist(), **solve(net, corr), "tolerance": 1e-4}
+    path.write_text(json.dumps(golden))
+
+
+def load_checkpoint(path: Path) -> tuple[DetarNet, dict]:
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    net = DetarNet(ModelConfig(**ckpt["model_config"]))
+    net.load_state_dict(ckpt["model"])
+    return net, ckpt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path)
+    src.add_argument("--random-init", type=int, metavar="SEED", help="fixed random weights (for tests)")
+    ap.add_argument("--name", default="detarnet-indoor")
+    ap.add_argument("--version", default="0.1.0")
+    ap.add_argument("--model-dir", type=Path, default=Path("model"))
+    ap.add_argument("--golden-dir", type=Path, default=Path("tests/golden"))
+    ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
+    args = ap.parse_args()
+
+    if args.checkpoint:
+        net, ckpt = load_checkpoint(args.checkpoint)
+        training = {k: ckpt[k] for k in ("train_config", "step", "data") if k in ckpt}
+    else:
+        torch.manual_seed(args.random_init)
+        net, training = DetarNet(), {"note": f"untrained, random weights from seed {args.random_init}"}
+    net.eval()
+    args.model_dir.mkdir(parents=True, exist_ok=True)
+    args.golden_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = args.model_dir / f"{args.name}.onnx"
+    export_onnx(net, onnx_path)
+    golden_path = args.golden_dir / f"{args.name}.json"
+    write_golden(net, args.name, golden_path)
+
+    card = {
+        "name": args.name,
+        "version": args.version,
+        "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "onnx": onnx_path.name,
+        "onnx_sha256": hashlib.sha256(onnx_path.read_bytes()).hexdigest(),
+        "opset": OPSET,
+        "inputs": {"correspondences": "float32 [B, N, 6], x then y, metres"},
+        "outputs": {"translation": "float32 [B, 3]", "logits": "float32 [B, N]"},
+        "input_centering": "mean_of_both_clouds",
+        "inlier_threshold_m": 0.1,
+        "voxel_size_m": 0.05,
+        "correspondences_per_pair": 2560,
+        "parameters": sum(p.numel() for p in net.parameters()),
+        "model_config": net.cfg.to_dict(),
+        "training": training,
+        "validation": json.loads(args.metrics.read_text()) if args.metrics else None,
+        "golden": str(golden_path),
+    }
+    (args.model_dir / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
+    print(f"wrote {onnx_path}, {args.model_dir / (args.name + '.json')}, {golden_path}")
+
+
+if __name__ == "__main__":
+    main()
