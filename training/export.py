@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.model import DetarNet, ModelConfig, centring_point, inlier_weights, weighted_rotation
+from training.model import DetarNet, ModelConfig, register
 
 OPSET = 18
 GOLDEN_N = 512
@@ -37,7 +37,7 @@ def export_onnx(net: DetarNet, path: Path) -> None:
     net = net.eval()
     dummy = torch.randn(2, 256, 6)
     torch.onnx.export(
-        OnnxContract(net),
+        OnnxContract(net).eval(),
         (dummy,),
         str(path),
         input_names=["correspondences"],
@@ -50,8 +50,11 @@ def export_onnx(net: DetarNet, path: Path) -> None:
     )
 
 
-def golden_pair(n: int, seed: int) -> np.ndarray:
-    """A synthetic pair far from the origin (so centring matters), 30% inliers with 1 cm noise."""
+def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
+    """A pair far from the origin (so centring matters), inliers with 1 cm noise, uniform outliers.
+
+    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t), labels [N] uint8.
+    """
     rng = np.random.default_rng(seed)
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
@@ -64,33 +67,31 @@ def golden_pair(n: int, seed: int) -> np.ndarray:
         ]
     )
     x = rng.uniform(-1.5, 1.5, size=(n, 3)) + np.array([2.0, -1.0, 3.0])
-    y = x @ r.T + np.array([0.3, 0.1, -0.2]) + rng.normal(scale=0.01, size=(n, 3))
-    outliers = rng.random(n) > 0.3
+    t = rng.uniform(-0.5, 0.5, size=3)
+    y = x @ r.T + t + rng.normal(scale=0.01, size=(n, 3))
+    outliers = rng.random(n) >= inlier_ratio
     y[outliers] = rng.uniform(-1.5, 1.5, size=(outliers.sum(), 3)) + y.mean(0)
-    return np.concatenate([x, y], 1).astype(np.float32)
+    labels = (np.linalg.norm(x @ r.T + t - y, axis=1) < 0.1).astype(np.uint8)
+    return np.concatenate([x, y], 1).astype(np.float32), r, t, labels
 
 
 def solve(net: DetarNet, correspondences: np.ndarray) -> dict:
     """The reference answer for one pair, computed exactly as serving must compute it."""
-    corr = torch.from_numpy(correspondences)[None]
-    c = centring_point(corr)
-    centred = corr - torch.cat([c, c], -1)[:, None]
     with torch.no_grad():
-        t_net, logits = net.eval()(centred)
-    r = weighted_rotation(centred[..., :3], centred[..., 3:] - t_net[:, None], inlier_weights(logits))
-    t = t_net + c - torch.einsum("bij,bj->bi", r, c)
-    return {
-        "network_input": centred[0].tolist(),
-        "network_translation": t_net[0].tolist(),
-        "logits": logits[0].tolist(),
-        "rotation": r[0].tolist(),
-        "translation": t[0].tolist(),
-    }
+        out = register(net.eval(), torch.from_numpy(correspondences)[None])
+    keys = ("network_input", "network_translation", "logits", "rotation", "translation")
+    return {k: out[k][0].tolist() for k in keys}
 
 
 def write_golden(net: DetarNet, name: str, path: Path) -> None:
-    corr = golden_pair(GOLDEN_N, seed=7)
-    golden = {"model": name, "n": GOLDEN_N, "correspondences": corr.tolist(), **solve(net, corr), "tolerance": 1e-4}
+    corr = synthetic_pair(GOLDEN_N, seed=7)[0]
+    golden = {
+        "model": name,
+        "n": GOLDEN_N,
+        "correspondences": corr.tolist(),
+        **solve(net, corr),
+        "tolerance": 1e-4,
+    }
     path.write_text(json.dumps(golden))
 
 

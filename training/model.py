@@ -272,3 +272,23 @@ def total_loss(parts: dict[str, torch.Tensor], w: LossWeights, align_on: bool) -
     if align_on:
         loss = loss + w.align * parts["align"]
     return loss
+
+
+def register(net: DetarNet, correspondences: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The full pipeline serving runs: centre, network, weighted SVD, un-centre.
+
+    correspondences [B, N, 6] in the caller's frame -> rotation [B, 3, 3], translation [B, 3]
+    (y ≈ R x + t), logits [B, N], plus the centred network input and raw network translation.
+    """
+    c = centring_point(correspondences)
+    centred = correspondences - torch.cat([c, c], -1)[:, None]
+    t_net, logits = net(centred)
+    r = weighted_rotation(centred[..., :3], centred[..., 3:] - t_net[:, None], inlier_weights(logits))
+    t = t_net + c - torch.einsum("bij,bj->bi", r, c)
+    return {
+        "rotation": r,
+        "translation": t,
+        "logits": logits,
+        "network_input": centred,
+        "network_translation": t_net,
+    }

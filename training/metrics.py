@@ -1,0 +1,37 @@
+"""The paper's registration metrics, exactly as DESIGN.md section 4 (numpy, batch-first)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+RECALL_RE_DEG = 5.0
+RECALL_TE_M = 0.15
+
+
+def rotation_error_deg(r_gt: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """RE = arccos(clip((trace(R_gt^T R) - 1) / 2, -1, 1)) in degrees; [..., 3, 3] -> [...]."""
+    trace = np.einsum("...ji,...ji->...", r_gt, r)
+    return np.degrees(np.arccos(np.clip((trace - 1) / 2, -1, 1)))
+
+
+def translation_error(t_gt: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(np.asarray(t) - np.asarray(t_gt), axis=-1)
+
+
+def summarize(re: np.ndarray, te: np.ndarray) -> dict:
+    """Recall at (5 deg, 15 cm), MRE/MTE means and medians over all pairs, mAP (in percent)."""
+    re, te = np.asarray(re, dtype=np.float64), np.asarray(te, dtype=np.float64)
+    ok = (re < RECALL_RE_DEG) & (te < RECALL_TE_M)
+    # A failed solve (NaN) counts as a miss and as a 180 deg / huge error, never silently dropped.
+    re_f = np.where(np.isfinite(re), re, 180.0)
+    te_f = np.where(np.isfinite(te), te, 1e3)
+    ap = [np.mean((re_f < 0.1 * i) & (te_f < 0.003 * i)) for i in range(50)]
+    return {
+        "pairs": int(re.size),
+        "recall": float(ok.mean()),
+        "mre_deg": float(re_f.mean()),
+        "mte_m": float(te_f.mean()),
+        "median_re_deg": float(np.median(re_f)),
+        "median_te_m": float(np.median(te_f)),
+        "map": float(100 * np.mean(ap)),
+    }

@@ -1,0 +1,26 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from training.metrics import rotation_error_deg, summarize, translation_error
+from training.train import random_rotations
+
+
+def test_rotation_error_of_a_known_angle():
+    r = random_rotations(np.random.default_rng(0), 1, 0.0)[0]
+    assert rotation_error_deg(r, r) == pytest.approx(0.0, abs=1e-5)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    assert rotation_error_deg(np.eye(3), rz) == pytest.approx(30.0)
+
+
+def test_summary_recall_and_map():
+    re = np.array([0.0, 1.0, 6.0, np.nan])
+    te = np.array([0.0, 0.10, 0.01, 0.0])
+    s = summarize(re, te)
+    assert s["recall"] == 0.5  # (6 deg) and (NaN) miss
+    assert s["mre_deg"] == pytest.approx((0 + 1 + 6 + 180) / 4)
+    # pair 0 counts for every i >= 1, pair 1 needs 0.1 i > 1 and 0.003 i > 0.1, i.e. i >= 34
+    assert s["map"] == pytest.approx(100 * (49 + 16) / (4 * 50))
+    assert translation_error([0, 0, 0], [3, 4, 0]) == 5.0

@@ -1,0 +1,62 @@
+"""A few training steps lower the loss; the ONNX export matches PyTorch under onnxruntime."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from training import export
+from training.model import DetarNet, ModelConfig
+from training.train import TrainConfig, train
+
+SMALL = {"channels": 32, "cfd_layers": 2, "sca_blocks": 1}
+
+
+def test_training_steps_lower_the_loss(synthetic_cache):
+    cfg = TrainConfig(
+        batch_size=8, n_train=128, steps=60, eval_every=30, align_warmup=0, val_pairs=16, model=SMALL, lr=3e-3
+    )
+    records = train(cfg, synthetic_cache / "runs" / "smoke")
+    assert records[-1]["loss_loss"] < records[0]["loss_loss"]
+    assert (synthetic_cache / "runs" / "smoke" / "best.pt").exists()
+    # Resuming continues from the checkpoint instead of starting again.
+    cfg.steps = 90
+    assert [r["step"] for r in train(cfg, synthetic_cache / "runs" / "smoke")] == [90]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    net = DetarNet().eval()
+    path = tmp_path_factory.mktemp("onnx") / "m.onnx"
+    export.export_onnx(net, path)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 2
+    return net, ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize("b,n", [(1, 16), (2, 333), (1, 2560), (4, 1000)])
+def test_onnx_matches_pytorch(exported, b, n):
+    net, session = exported
+    x = np.random.default_rng(n).normal(size=(b, n, 6)).astype(np.float32)
+    t, logits = session.run(["translation", "logits"], {"correspondences": x})
+    with torch.no_grad():
+        t_ref, logits_ref = net(torch.from_numpy(x))
+    assert np.abs(t - t_ref.numpy()).max() < 1e-4
+    assert np.abs(logits - logits_ref.numpy()).max() < 1e-4
+
+
+def test_shipped_model_card_and_golden_agree():
+    """The committed model reproduces its own golden file under onnxruntime."""
+    card = json.loads(open("model/detarnet-indoor.json").read())
+    golden = json.loads(open(card["golden"]).read())
+    session = ort.InferenceSession("model/" + card["onnx"], providers=["CPUExecutionProvider"])
+    t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
+    assert np.abs(t[0] - golden["network_translation"]).max() < golden["tolerance"]
+    assert np.abs(logits[0] - golden["logits"]).max() < golden["tolerance"]
+    assert card["input_centering"] == "mean_of_both_clouds"
+    assert ModelConfig(**card["model_config"])  # the card's config builds a network

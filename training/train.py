@@ -1,0 +1,238 @@
+"""Train DetarNet on correspondence shards: python -m training.train training/configs/indoor.json
+
+One loop, no framework. Resumable: every evaluation writes `last.pt` (model, optimiser, step,
+elapsed time, RNG state), and a restart with the same config continues from it. The best
+checkpoint by validation recall (then mAP) is `best.pt`; selection never looks at training data.
+Shards may still be arriving from a running generator: the training set is rescanned at each
+evaluation, so training can start on the first shards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training import metrics
+from training.model import DetarNet, LossWeights, ModelConfig, centring_point, losses, register, total_loss
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet"))
+
+
+@dataclass
+class TrainConfig:
+    name: str = "indoor"
+    train_sets: list[str] = field(default_factory=lambda: ["train"])
+    val_set: str = "val"
+    model: dict = field(default_factory=dict)
+    batch_size: int = 8
+    n_train: int = 1024  # correspondences sampled per pair per step (all 2560 at validation)
+    lr: float = 1e-3
+    lr_final_fraction: float = 0.05  # cosine decay to lr * this
+    steps: int = 6000
+    align_warmup: int = 1000  # steps before l_align joins the loss
+    eval_every: int = 250
+    val_pairs: int = 512
+    # Augmentation: the source cloud is rotated by a random rotation of angle up to this many
+    # degrees with probability `rotate_prob`; real clients send clouds in arbitrary frames.
+    rotate_max_deg: float = 60.0
+    rotate_prob: float = 0.5
+    time_limit_min: float = 110.0
+    threads: int = 2
+    seed: int = 0
+    loss_weights: dict = field(default_factory=dict)
+
+
+def load_sets(names: list[str], limit: int | None = None) -> dict[str, np.ndarray]:
+    keys = ("correspondences", "labels", "rotation", "translation")
+    parts = {k: [] for k in keys}
+    count = 0
+    for name in names:
+        for shard in sorted((cache_dir() / "data" / name).glob("shard-*.npz")):
+            with np.load(shard) as z:
+                for k in keys:
+                    parts[k].append(z[k])
+                count += len(z["labels"])
+            if limit and count >= limit:
+                break
+    if not parts["labels"]:
+        raise FileNotFoundError(f"no shards for {names} under {cache_dir() / 'data'}")
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    return {k: v[:limit] for k, v in out.items()} if limit else out
+
+
+def random_rotations(rng: np.random.Generator, n: int, max_deg: float) -> np.ndarray:
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.radians(rng.uniform(0, max_deg, size=n))
+    k = np.zeros((n, 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k = k - k.transpose(0, 2, 1)
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + s * k + (1 - c) * (k @ k)
+
+
+def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """A training batch in the network's centred frame, with the GT mapped into that frame."""
+    idx = rng.integers(len(data["labels"]), size=cfg.batch_size)
+    n_all = data["labels"].shape[1]
+    cols = np.stack([rng.choice(n_all, cfg.n_train, replace=False) for _ in idx])
+    corr = data["correspondences"][idx[:, None], cols].astype(np.float64)
+    labels = data["labels"][idx[:, None], cols]
+    r = data["rotation"][idx].astype(np.float64)
+    t = data["translation"][idx].astype(np.float64)
+
+    q = random_rotations(rng, len(idx), cfg.rotate_max_deg)
+    q[rng.random(len(idx)) >= cfg.rotate_prob] = np.eye(3)
+    corr[..., :3] = np.einsum("bij,bnj->bni", q, corr[..., :3])
+    r = r @ q.transpose(0, 2, 1)  # y = R x = (R Q^T)(Q x)
+
+    corr_t = torch.from_numpy(corr)
+    c = centring_point(corr_t).numpy()
+    corr -= np.concatenate([c, c], -1)[:, None]
+    t_centred = np.einsum("bij,bj->bi", r, c) + t - c
+    to = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
+    return {
+        "corr": to(corr),
+        "labels": torch.from_numpy(labels.astype(np.float32)),
+        "r": to(r),
+        "t": to(t_centred),
+    }
+
+
+@torch.no_grad()
+def evaluate(net: DetarNet, data: dict, device: str, batch: int = 16) -> dict:
+    net.eval()
+    re, te, precision, recall_inl = [], [], [], []
+    for s in range(0, len(data["labels"]), batch):
+        corr = torch.from_numpy(data["correspondences"][s : s + batch]).float().to(device)
+        out = register(net, corr)
+        r, t = out["rotation"].cpu().numpy(), out["translation"].cpu().numpy()
+        re.append(metrics.rotation_error_deg(data["rotation"][s : s + batch], r))
+        te.append(metrics.translation_error(data["translation"][s : s + batch], t))
+        pred = out["logits"].cpu().numpy() > 0
+        gt = data["labels"][s : s + batch] > 0
+        precision.append((pred & gt).sum(1) / np.maximum(pred.sum(1), 1))
+        recall_inl.append((pred & gt).sum(1) / np.maximum(gt.sum(1), 1))
+    net.train()
+    summary = metrics.summarize(np.concatenate(re), np.concatenate(te))
+    summary["inlier_precision"] = float(np.concatenate(precision).mean())
+    summary["inlier_recall"] = float(np.concatenate(recall_inl).mean())
+    return summary
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    warm = min(1.0, (step + 1) / 100)
+    progress = min(1.0, step / max(cfg.steps, 1))
+    cosine = cfg.lr_final_fraction + (1 - cfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * progress))
+    return cfg.lr * warm * cosine
+
+
+def shard_count(names: list[str]) -> int:
+    return sum(len(list((cache_dir() / "data" / n).glob("shard-*.npz"))) for n in names)
+
+
+def train(cfg: TrainConfig, out: Path) -> list[dict]:
+    """Runs (or resumes) training into `out`; returns the validation records of this call."""
+    out.mkdir(parents=True, exist_ok=True)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+    net = DetarNet(ModelConfig(**cfg.model)).to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    weights = LossWeights(**cfg.loss_weights)
+    rng = np.random.default_rng(cfg.seed)
+    step, elapsed, best = 0, 0.0, (-1.0, -1.0)
+    last = out / "last.pt"
+    if last.exists():
+        ckpt = torch.load(last, map_location=device, weights_only=False)
+        net.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step, elapsed, best = ckpt["step"], ckpt["elapsed_s"], tuple(ckpt["best"])
+        rng.bit_generator.state = ckpt["rng"]
+        print(f"resumed from {last} at step {step}")
+
+    val = load_sets([cfg.val_set], limit=cfg.val_pairs)
+    train_data, shards = load_sets(cfg.train_sets), shard_count(cfg.train_sets)
+    log = (out / "log.jsonl").open("a")
+    records = []
+    started = time.time() - elapsed
+    running: dict[str, float] = {}
+    while step < cfg.steps and time.time() - started < cfg.time_limit_min * 60:
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        b = {k: v.to(device) for k, v in sample_batch(train_data, cfg, rng).items()}
+        translation, logits, drift = net(b["corr"], with_drift=True)
+        parts = losses(b["corr"], b["labels"], b["r"], b["t"], translation, logits, drift)
+        loss = total_loss(parts, weights, align_on=step >= cfg.align_warmup)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None):
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+            opt.step()
+        for k in ("trans", "cls", "align", "drift"):
+            running[k] = running.get(k, 0.0) + parts[k].item()
+        running["loss"] = running.get("loss", 0.0) + loss.item()
+        step += 1
+
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            summary = evaluate(net, val, device)
+            record = {
+                "step": step,
+                "elapsed_s": round(time.time() - started, 1),
+                "lr": lr_at(step, cfg),
+                "train_pairs": len(train_data["labels"]),
+                **{f"loss_{k}": v / cfg.eval_every for k, v in running.items()},
+                **{f"val_{k}": v for k, v in summary.items()},
+            }
+            running = {}
+            records.append(record)
+            print(json.dumps(record), flush=True)
+            log.write(json.dumps(record) + "\n")
+            log.flush()
+            state = {
+                "model": net.state_dict(),
+                "model_config": net.cfg.to_dict(),
+                "train_config": asdict(cfg),
+                "step": step,
+                "data": {"train": cfg.train_sets, "val": cfg.val_set},
+                "validation": summary,
+            }
+            score = (summary["recall"], summary["map"])
+            if score > best:
+                best = score
+                torch.save(state, out / "best.pt")
+            state.update(optimizer=opt.state_dict(), elapsed_s=time.time() - started, best=list(best))
+            state["rng"] = rng.bit_generator.state
+            torch.save(state, out / "last.tmp")
+            os.replace(out / "last.tmp", last)
+            if shard_count(cfg.train_sets) != shards:  # a running generator has added shards
+                train_data, shards = load_sets(cfg.train_sets), shard_count(cfg.train_sets)
+    print(f"done at step {step}; best val recall {best[0]:.3f}, mAP {best[1]:.1f}; checkpoints in {out}")
+    return records
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("config", type=Path)
+    ap.add_argument("--out", type=Path, help="run folder (default: $DETARNET_CACHE/runs/<name>)")
+    ap.add_argument("--steps", type=int, help="override the config's step count")
+    args = ap.parse_args()
+    cfg = TrainConfig(**json.loads(args.config.read_text()))
+    if args.steps is not None:
+        cfg.steps = args.steps
+    train(cfg, args.out or cache_dir() / "runs" / cfg.name)
+
+
+if __name__ == "__main__":
+    main()
