@@ -100,7 +100,10 @@ def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict
     c = centring_point(corr_t).numpy()
     corr -= np.concatenate([c, c], -1)[:, None]
     t_centred = np.einsum("bij,bj->bi", r, c) + t - c
-    to = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
+
+    def to(a):
+        return torch.from_numpy(np.ascontiguousarray(a)).float()
+
     return {
         "corr": to(corr),
         "labels": torch.from_numpy(labels.astype(np.float32)),

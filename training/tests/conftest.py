@@ -14,7 +14,7 @@ def write_synthetic_set(root, name: str, pairs: int, n: int, seed: int) -> None:
         synthetic_pair(n, int(s), inlier_ratio=rng.uniform(0.1, 0.5))
         for s in rng.integers(1 << 30, size=pairs)
     ]
-    corr, r, t, labels = (np.stack(a) for a in zip(*made))
+    corr, r, t, labels = (np.stack(a) for a in zip(*made, strict=True))
     folder = root / "data" / name
     folder.mkdir(parents=True)
     np.savez(

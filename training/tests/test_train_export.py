@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
@@ -52,8 +53,8 @@ def test_onnx_matches_pytorch(exported, b, n):
 
 def test_shipped_model_card_and_golden_agree():
     """The committed model reproduces its own golden file under onnxruntime."""
-    card = json.loads(open("model/detarnet-indoor.json").read())
-    golden = json.loads(open(card["golden"]).read())
+    card = json.loads(Path("model/detarnet-indoor.json").read_text())
+    golden = json.loads(Path(card["golden"]).read_text())
     session = ort.InferenceSession("model/" + card["onnx"], providers=["CPUExecutionProvider"])
     t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
     assert np.abs(t[0] - golden["network_translation"]).max() < golden["tolerance"]
