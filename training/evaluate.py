@@ -1,0 +1,184 @@
+"""DetarNet vs Open3D RANSAC vs FGR on the same pairs, with the paper's metrics and time per pair.
+
+    python -m training.evaluate --set val --onnx model/detarnet-indoor.onnx --out eval.json --plot r.png
+
+The network is run the way serving runs it (the shipped ONNX file under onnxruntime, then the
+weighted SVD), or from a training checkpoint. RANSAC is the expensive baseline (up to 50000
+iterations a pair), so `--baseline-pairs` bounds how many pairs the baselines see; the model is
+always scored on those same pairs too, so the comparison is like for like.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training import metrics
+from training.model import register
+from training.train import load_sets
+
+INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
+
+
+class OnnxNetwork:
+    """Callable like DetarNet (centred [B, N, 6] -> translation, logits) over an onnxruntime session."""
+
+    def __init__(self, path: Path, threads: int):
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def __call__(self, centred: torch.Tensor):
+        t, logits = self.session.run(["translation", "logits"], {"correspondences": centred.numpy()})
+        return torch.from_numpy(t), torch.from_numpy(logits)
+
+
+def run_network(net, corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """One pair at a time, as a client would send them: rotation, translation, seconds per pair."""
+    rs, ts, times = [], [], []
+    with torch.no_grad():
+        for pair in corr:
+            start = time.perf_counter()
+            out = register(net, torch.from_numpy(pair)[None])
+            times.append(time.perf_counter() - start)
+            rs.append(out["rotation"][0].numpy())
+            ts.append(out["translation"][0].numpy())
+    return np.array(rs), np.array(ts), float(np.median(times))
+
+
+def run_open3d(method: str, corr: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, float]:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    rs, ts, times = [], [], []
+    index = o3d.utility.Vector2iVector(np.repeat(np.arange(corr.shape[1])[:, None], 2, 1))
+    for pair in corr.astype(np.float64):
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, :3]))
+        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, 3:]))
+        start = time.perf_counter()
+        if method == "ransac":
+            result = reg.registration_ransac_based_on_correspondence(
+                src,
+                dst,
+                index,
+                threshold,
+                reg.TransformationEstimationPointToPoint(False),
+                3,
+                [],
+                reg.RANSACConvergenceCriteria(50000, 0.999),
+            )
+        else:
+            option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=threshold)
+            result = reg.registration_fgr_based_on_correspondence(src, dst, index, option)
+        times.append(time.perf_counter() - start)
+        rs.append(result.transformation[:3, :3])
+        ts.append(result.transformation[:3, 3])
+    return np.array(rs), np.array(ts), float(np.median(times))
+
+
+def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    centres = np.arange(len(INLIER_BINS) - 1)
+    labels = [f"{100 * a:g}-{100 * b:g}%" for a, b in itertools.pairwise(INLIER_BINS)]
+    which = np.digitize(inlier_ratio, INLIER_BINS) - 1
+    for name, res in results.items():
+        re, te = np.asarray(res["re"]), np.asarray(res["te"])
+        med_re = [np.median(re[which == b]) if (which == b).any() else np.nan for b in centres]
+        med_te = [np.median(te[which == b]) if (which == b).any() else np.nan for b in centres]
+        rec = [
+            np.mean((re[which == b] < 5) & (te[which == b] < 0.15)) if (which == b).any() else np.nan
+            for b in centres
+        ]
+        for ax, v in zip(axes, (med_re, med_te, rec), strict=True):
+            ax.plot(centres, v, marker="o", label=name)
+    for ax, title in zip(axes, ("median RE (deg)", "median TE (m)", "recall (5 deg, 15 cm)"), strict=True):
+        ax.set_xticks(centres, labels, rotation=30)
+        ax.set_xlabel("ground-truth inlier ratio")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].set_yscale("log")
+    axes[1].set_yscale("log")
+    counts = np.bincount(which, minlength=len(centres))[: len(centres)]
+    axes[2].legend(title="pairs per bin: " + ", ".join(map(str, counts)), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--set", default="val", help="shard set under $DETARNET_CACHE/data")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--onnx", type=Path)
+    src.add_argument("--checkpoint", type=Path)
+    ap.add_argument("--pairs", type=int, default=512)
+    ap.add_argument("--baseline-pairs", type=int, default=100, help="pairs given to RANSAC and FGR (0: none)")
+    ap.add_argument("--threshold", type=float, default=0.1, help="RANSAC/FGR inlier distance (m)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, help="metrics JSON")
+    ap.add_argument("--plot", type=Path, help="robustness PNG")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    data = load_sets([args.set], limit=args.pairs)
+    if args.onnx:
+        net = OnnxNetwork(args.onnx, args.threads)
+    else:
+        from training.export import load_checkpoint
+
+        net = load_checkpoint(args.checkpoint)[0].eval()
+    corr = data["correspondences"]
+    inlier_ratio = data["labels"].mean(1)
+
+    def score(r, t, seconds, idx):
+        re = metrics.rotation_error_deg(data["rotation"][idx], r)
+        te = metrics.translation_error(data["translation"][idx], t)
+        return {
+            **metrics.summarize(re, te),
+            "seconds_per_pair": seconds,
+            "re": re.tolist(),
+            "te": te.tolist(),
+        }
+
+    everything = np.arange(len(corr))
+    results = {"detarnet": score(*run_network(net, corr), everything)}
+    subset = everything[: args.baseline_pairs]
+    if len(subset):
+        results["detarnet (baseline pairs)"] = score(*run_network(net, corr[subset]), subset)
+        for method in ("ransac", "fgr"):
+            results[method] = score(*run_open3d(method, corr[subset], args.threshold), subset)
+
+    header = f"{'method':28s} {'pairs':>5s} {'recall':>7s} {'MRE':>7s} {'MTE':>7s} {'medRE':>7s} {'medTE':>7s} {'mAP':>6s} {'s/pair':>8s}"
+    print(header)
+    for name, r in results.items():
+        print(
+            f"{name:28s} {r['pairs']:5d} {r['recall']:7.3f} {r['mre_deg']:7.2f} {r['mte_m']:7.3f} "
+            f"{r['median_re_deg']:7.2f} {r['median_te_m']:7.3f} {r['map']:6.1f} {r['seconds_per_pair']:8.4f}"
+        )
+    if args.plot:
+        # Like for like: with baselines, every curve is over the baseline pairs.
+        shown = {k: v for k, v in results.items() if k != "detarnet"} if len(subset) else results
+        robustness_plot(shown, inlier_ratio[subset] if len(subset) else inlier_ratio, args.plot)
+    if args.out:
+        summary = {
+            "set": args.set,
+            "inlier_ratio_median": float(np.median(inlier_ratio)),
+            "methods": {k: {m: v for m, v in r.items() if m not in ("re", "te")} for k, r in results.items()},
+        }
+        args.out.write_text(json.dumps(summary, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
