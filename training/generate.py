@@ -1,0 +1,251 @@
+"""Generate training shards: synthetic rooms by default, or real data in standard formats.
+
+    python -m training.generate --set train --seed 0 --pairs 20000 --workers 2
+    python -m training.generate --set val --seed 1000 --pairs 512
+    python -m training.generate --set 3dm --from-3dmatch DIR     (also --from-frames, --from-kitti)
+    python -m training.generate --set train --stats
+
+Each shard is one room and one hand-held trajectory, generated from (seed, shard index)
+alone, so runs are deterministic, resumable (existing shards are skipped) and parallel.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # one core per worker; the other core trains
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import datasets as D
+from . import features as F
+from . import synth as S
+
+
+@dataclass
+class GenConfig:
+    """Knobs of the synthetic generator (DATA.md explains each)."""
+
+    pairs_per_shard: int = 256
+    fragment_fraction: float = 0.35  # share of fragment pairs per shard
+    n_frames: int = 420  # trajectory length at 30 Hz
+    render_every: int = 3  # frames rendered (10 Hz); gaps and fragment windows in 30 Hz frames
+    frame_gap: tuple[int, int] = (10, 100)
+    frame_min_overlap: float = 0.3
+    fragment_frames: tuple[int, int] = (30, 50)  # frames fused into one fragment
+    fragment_stride: int = 15
+    fragment_min_overlap: float = 0.15
+    fusion_voxel: float = 0.02
+    voxel: float = 0.05
+    inlier: float = 0.1
+    noise: tuple[float, float] = (0.8, 1.3)  # sensor noise scale per sequence
+    clutter: tuple[float, float] = (0.8, 1.6)
+    min_points: int = 400  # frames / fragments with fewer voxels are not used
+
+
+def _frame_points(depth: np.ndarray, cam: S.Camera) -> np.ndarray:
+    return cam.backproject(depth)
+
+
+def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:
+    """One shard: a room, a trajectory, frame pairs and fragment pairs from it."""
+    rng = np.random.default_rng([seed, index])
+    scene = S.make_scene(rng, clutter=rng.uniform(*cfg.clutter))
+    poses = S.make_trajectory(scene, rng, cfg.n_frames)
+    cam = S.Camera()
+    sensor = S.Sensor(cam, rng, noise=rng.uniform(*cfg.noise))
+    frames = np.arange(0, cfg.n_frames, cfg.render_every)
+    feats: dict[int, F.CloudFeatures] = {}
+    fine: dict[int, np.ndarray] = {}
+    for f in frames:
+        depth, _ = sensor.render(scene, poses[f])
+        pts = _frame_points(depth, cam)
+        fine[int(f)], _ = S.voxel_average(pts, cfg.fusion_voxel)
+        feats[int(f)] = F.compute_features(pts, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
+    good = [f for f in feats if len(feats[f]) >= cfg.min_points]
+
+    n_frag = round(cfg.pairs_per_shard * cfg.fragment_fraction)
+    pairs: list[F.Pair] = []
+
+    # fragment pairs: sliding windows fused in their first frame's coordinates
+    win = int(rng.integers(cfg.fragment_frames[0], cfg.fragment_frames[1] + 1))
+    starts = list(range(0, cfg.n_frames - win + 1, cfg.fragment_stride))
+    frags: dict[int, F.CloudFeatures] = {}
+    for s0 in starts:
+        fs = [int(f) for f in frames if s0 <= f < s0 + win]
+        cl = S.fuse([fine[f] for f in fs], [poses[f] for f in fs], cfg.fusion_voxel)
+        ff = F.compute_features(cl, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
+        if len(ff) >= cfg.min_points:
+            frags[s0] = ff
+    cand = [(a, b) for a in frags for b in frags if b >= a + win]
+    rng.shuffle(cand)
+    for a, b in cand:
+        if len(pairs) >= n_frag:
+            break
+        if rng.random() < 0.5:
+            a, b = b, a
+        t = F.relative_pose(poses[a], poses[b])
+        ov = F.overlap_ratio(frags[a], frags[b], t[:3, :3], t[:3, 3], 2 * cfg.voxel)
+        if ov < cfg.fragment_min_overlap:
+            continue
+        pairs.append(
+            F.make_pair(frags[a], frags[b], t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=1, overlap=ov)
+        )
+
+    # frame pairs fill the rest
+    tries = 0
+    step = cfg.render_every
+    while len(pairs) < cfg.pairs_per_shard and tries < 50 * cfg.pairs_per_shard:
+        tries += 1
+        a = good[int(rng.integers(len(good)))]
+        gap = int(rng.integers(cfg.frame_gap[0], cfg.frame_gap[1] + 1))
+        gap = max(step, round(gap / step) * step)
+        b = a + gap if rng.random() < 0.5 else a - gap
+        if b not in feats or len(feats[b]) < cfg.min_points:
+            continue
+        t = F.relative_pose(poses[a], poses[b])
+        ov = F.overlap_ratio(feats[a], feats[b], t[:3, :3], t[:3, 3], 2 * cfg.voxel)
+        if ov < cfg.frame_min_overlap:
+            continue
+        pairs.append(
+            F.make_pair(feats[a], feats[b], t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=0, overlap=ov)
+        )
+    if len(pairs) < cfg.pairs_per_shard:  # a degenerate room: repeat what we have
+        if not pairs:
+            raise RuntimeError(f"shard {index}: no usable pair")
+        pairs += [pairs[i % len(pairs)] for i in range(cfg.pairs_per_shard - len(pairs))]
+    return D.stack_pairs(pairs)
+
+
+def _work(args: tuple[int, int, str, dict]) -> tuple[int, float]:
+    seed, index, out, cfgd = args
+    path = D.shard_path(out, index)
+    if path.exists():
+        return index, 0.0
+    t0 = time.time()
+    cfg = GenConfig(**cfgd)
+    arrays = generate_shard(seed, index, cfg)
+    D.write_shard(path, arrays)
+    return index, time.time() - t0
+
+
+def run_synthetic(out: Path, seed: int, n_pairs: int, workers: int, cfg: GenConfig) -> None:
+    n_shards = -(-n_pairs // cfg.pairs_per_shard)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"seed": seed, "pairs": n_pairs, "shards": n_shards, "config": asdict(cfg)}
+    (out / "meta.json").write_text(json.dumps(meta, indent=1))
+    todo = [(seed, i, str(out), asdict(cfg)) for i in range(n_shards)]
+    todo = [t for t in todo if not D.shard_path(out, t[1]).exists()]
+    print(f"{out}: {n_shards} shards, {len(todo)} to do, {workers} worker(s)", flush=True)
+    t0 = time.time()
+    if workers <= 1:
+        it = map(_work, todo)
+    else:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(workers)
+        it = pool.imap_unordered(_work, todo)
+    for done, (index, dt) in enumerate(it, start=1):
+        el = time.time() - t0
+        rate = done * cfg.pairs_per_shard / max(el, 1e-9)
+        print(
+            f"shard {index:05d} {dt:6.1f}s  [{done}/{len(todo)}]  {rate:.2f} pairs/s overall",
+            flush=True,
+        )
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def _pct(x: np.ndarray) -> str:
+    if len(x) == 0:
+        return "n=0"
+    q = np.percentile(x, [5, 25, 50, 75, 95])
+    return f"n={len(x):6d} mean={x.mean():.3f} p5={q[0]:.3f} p25={q[1]:.3f} " + (
+        f"p50={q[2]:.3f} p75={q[3]:.3f} p95={q[4]:.3f}"
+    )
+
+
+def print_stats(directory: Path) -> dict:
+    ds = D.ShardDataset(directory)
+    ir, ov, kind = ds.arrays("inlier_ratio"), ds.arrays("overlap"), ds.arrays("kind")
+    out = {}
+    print(f"{directory}: {len(ds.paths)} shards, {len(kind)} pairs")
+    for k, name in ((0, "frame pairs"), (1, "fragment pairs")):
+        m = kind == k
+        print(f"{name:15s} {m.mean() * 100:5.1f}%")
+        print(f"  inlier ratio  {_pct(ir[m])}")
+        print(f"  overlap       {_pct(ov[m])}")
+        out[name] = {"inlier_ratio": ir[m].tolist(), "overlap": ov[m].tolist()}
+    edges = [0, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 1.0]
+    print("inlier-ratio histogram (frame / fragment pairs):")
+    for lo, hi in itertools.pairwise(edges):
+        a = np.mean((ir[kind == 0] >= lo) & (ir[kind == 0] < hi)) if (kind == 0).any() else 0
+        b = np.mean((ir[kind == 1] >= lo) & (ir[kind == 1] < hi)) if (kind == 1).any() else 0
+        print(f"  [{lo:.2f},{hi:.2f})  {a * 100:5.1f}%  {b * 100:5.1f}%  " + "#" * int(a * 60))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--set", required=True, help="set name: $DETARNET_CACHE/data/<set>")
+    ap.add_argument("--out-root", default=None, help="instead of $DETARNET_CACHE/data")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pairs", type=int, default=20000)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--pairs-per-shard", type=int, default=256)
+    ap.add_argument("--config", default=None, help="JSON file overriding GenConfig fields")
+    ap.add_argument("--stats", action="store_true", help="print distributions of an existing set")
+    ap.add_argument("--from-3dmatch", default=None, metavar="DIR")
+    ap.add_argument("--from-frames", default=None, metavar="DIR")
+    ap.add_argument("--from-kitti", default=None, metavar="DIR")
+    ap.add_argument("--fx", type=float, default=585.0)
+    ap.add_argument("--fy", type=float, default=585.0)
+    ap.add_argument("--cx", type=float, default=320.0)
+    ap.add_argument("--cy", type=float, default=240.0)
+    ap.add_argument("--depth-scale", type=float, default=1000.0, help="depth PNG units per metre")
+    a = ap.parse_args(argv)
+    out = D.set_dir(a.set, a.out_root)
+    if a.stats:
+        print_stats(out)
+        return 0
+    if a.from_3dmatch or a.from_frames or a.from_kitti:
+        t0 = time.time()
+        if a.from_3dmatch:
+            n = D.convert_3dmatch(a.from_3dmatch, out, seed=a.seed, per_shard=a.pairs_per_shard)
+        elif a.from_frames:
+            intr = (a.fx, a.fy, a.cx, a.cy)
+            n = D.convert_frames(
+                a.from_frames,
+                out,
+                intrinsics=intr,
+                depth_scale=a.depth_scale,
+                seed=a.seed,
+                n_pairs=a.pairs,
+                per_shard=a.pairs_per_shard,
+            )
+        else:
+            n = D.convert_kitti(a.from_kitti, out, seed=a.seed, per_shard=a.pairs_per_shard)
+        print(f"wrote {n} pairs to {out} in {time.time() - t0:.0f}s")
+        print_stats(out)
+        return 0
+    cfg = GenConfig(pairs_per_shard=a.pairs_per_shard)
+    if a.config:
+        over = json.loads(Path(a.config).read_text())
+        cfg = GenConfig(**{**asdict(cfg), **over})
+    run_synthetic(out, a.seed, a.pairs, a.workers, cfg)
+    print_stats(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
