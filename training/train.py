@@ -48,6 +48,7 @@ class TrainConfig:
     rotate_prob: float = 0.5
     time_limit_min: float = 110.0
     threads: int = 2
+    compile: bool = False  # torch.compile the training forward (about 1.3x faster on CPU here)
     seed: int = 0
     loss_weights: dict = field(default_factory=dict)
 
@@ -152,6 +153,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
     torch.manual_seed(cfg.seed)
 
     net = DetarNet(ModelConfig(**cfg.model)).to(device)
+    forward = torch.compile(net) if cfg.compile else net  # shares net's parameters
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     weights = LossWeights(**cfg.loss_weights)
     rng = np.random.default_rng(cfg.seed)
@@ -175,7 +177,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         b = {k: v.to(device) for k, v in sample_batch(train_data, cfg, rng).items()}
-        translation, logits, drift = net(b["corr"], with_drift=True)
+        translation, logits, drift = forward(b["corr"], with_drift=True)
         parts = losses(b["corr"], b["labels"], b["r"], b["t"], translation, logits, drift)
         loss = total_loss(parts, weights, align_on=step >= cfg.align_warmup)
         opt.zero_grad(set_to_none=True)
