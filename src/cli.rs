@@ -1,0 +1,166 @@
+//! Command line, and where the model directory and the onnxruntime library are looked for.
+//!
+//! Every flag also reads an environment variable, and every default works in the repository
+//! after `scripts/setup.sh serve` and in the container, so `detarnet serve` needs neither.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::error::{Error, Result};
+
+/// File name of the onnxruntime build this binary is made for (`ort` 2.0.0-rc.15, API 31).
+pub const ONNXRUNTIME_LIBRARY: &str = "libonnxruntime.so.1.31.1";
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "detarnet",
+    version,
+    about = "DetarNet point-cloud registration service"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve registration over HTTP and gRPC until SIGTERM or Ctrl-C.
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// HTTP listen address.
+    #[arg(long, env = "DETARNET_HTTP", default_value = "0.0.0.0:8080")]
+    pub http: SocketAddr,
+    /// gRPC listen address.
+    #[arg(long, env = "DETARNET_GRPC", default_value = "0.0.0.0:50051")]
+    pub grpc: SocketAddr,
+    /// Directory of `<name>.onnx` + `<name>.json`. Default: the first of `./model`,
+    /// `<executable>/../../model`, `/opt/detarnet/model` that exists.
+    #[arg(long, env = "DETARNET_MODEL_DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// Model used when a request names none.
+    #[arg(
+        long,
+        env = "DETARNET_DEFAULT_MODEL",
+        default_value = "detarnet-indoor"
+    )]
+    pub default_model: String,
+    /// The onnxruntime shared library. Default: the first of
+    /// `$DETARNET_CACHE/lib/`, `$HOME/.cache/detarnet/lib/`, the executable's directory,
+    /// `/usr/local/lib/` that holds `libonnxruntime.so.1.31.1`.
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    pub onnxruntime_lib: Option<PathBuf>,
+    /// Inference threads, each with its own onnxruntime session per model.
+    #[arg(long, env = "DETARNET_WORKERS", default_value_t = 2)]
+    pub workers: usize,
+    /// onnxruntime intra-op threads per session.
+    #[arg(long, env = "DETARNET_INTRA_OP_THREADS", default_value_t = 1)]
+    pub intra_op_threads: usize,
+    /// Most same-N pairs run through the network as one batch (1: no batching).
+    #[arg(long, env = "DETARNET_MAX_BATCH", default_value_t = 1)]
+    pub max_batch: usize,
+    /// How long the oldest waiting pair waits for others to join its batch, in microseconds.
+    #[arg(long, env = "DETARNET_BATCH_WINDOW_US", default_value_t = 0)]
+    pub batch_window_us: u64,
+    /// Most pairs waiting for inference; beyond it requests are shed (503 / RESOURCE_EXHAUSTED).
+    #[arg(long, env = "DETARNET_MAX_QUEUE", default_value_t = 32)]
+    pub max_queue: usize,
+    /// Most correspondences in one pair.
+    #[arg(long, env = "DETARNET_MAX_CORRESPONDENCES", default_value_t = 20_000)]
+    pub max_correspondences: usize,
+    /// Most pairs in one RegisterBatch call.
+    #[arg(long, env = "DETARNET_MAX_PAIRS", default_value_t = 32)]
+    pub max_pairs: usize,
+    /// Most bytes in a request body or gRPC message.
+    #[arg(long, env = "DETARNET_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Per-request deadline in milliseconds, queueing included.
+    #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
+    pub request_timeout_ms: u64,
+    /// Log format: `text` or `json`. Levels come from `RUST_LOG` (default `info`).
+    #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
+    pub log_format: String,
+}
+
+fn executable_dir() -> Option<PathBuf> {
+    std::env::current_exe()
+        .ok()?
+        .parent()
+        .map(Path::to_path_buf)
+}
+
+/// The explicit path if given (it must exist), else the first candidate that does.
+fn first_existing(
+    what: &str,
+    explicit: Option<&Path>,
+    candidates: Vec<PathBuf>,
+    exists: fn(&Path) -> bool,
+) -> Result<PathBuf> {
+    if let Some(path) = explicit {
+        return if exists(path) {
+            Ok(path.to_owned())
+        } else {
+            Err(Error::Config(format!(
+                "{what} {} does not exist",
+                path.display()
+            )))
+        };
+    }
+    candidates
+        .iter()
+        .find(|p| exists(p))
+        .cloned()
+        .ok_or_else(|| {
+            let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+            Error::Config(format!("no {what} found; tried {}", tried.join(", ")))
+        })
+}
+
+/// Where models are looked for; see [`ServeArgs::model_dir`].
+pub fn find_model_dir(explicit: Option<&Path>) -> Result<PathBuf> {
+    let mut candidates = vec![PathBuf::from("model")];
+    candidates.extend(executable_dir().map(|d| d.join("../../model")));
+    candidates.push(PathBuf::from("/opt/detarnet/model"));
+    first_existing("model directory", explicit, candidates, Path::is_dir)
+}
+
+/// Where the onnxruntime library is looked for; see [`ServeArgs::onnxruntime_lib`].
+pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
+    let caches = [
+        std::env::var_os("DETARNET_CACHE").map(PathBuf::from),
+        std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/detarnet")),
+    ];
+    let dirs = caches
+        .into_iter()
+        .flatten()
+        .map(|c| c.join("lib"))
+        .chain(executable_dir())
+        .chain([PathBuf::from("/usr/local/lib")]);
+    let candidates = dirs.map(|d| d.join(ONNXRUNTIME_LIBRARY)).collect();
+    first_existing("onnxruntime library", explicit, candidates, Path::is_file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_flag_has_a_default() {
+        let Command::Serve(args) = Cli::try_parse_from(["detarnet", "serve"]).unwrap().command;
+        assert_eq!(args.default_model, "detarnet-indoor");
+        assert!(args.max_queue > 0 && args.workers > 0);
+    }
+
+    #[test]
+    fn explicit_paths_must_exist() {
+        let missing = Path::new("/nonexistent/detarnet");
+        assert!(find_model_dir(Some(missing)).is_err());
+        assert!(find_onnxruntime(Some(missing)).is_err());
+        let dir = std::env::temp_dir();
+        assert_eq!(find_model_dir(Some(&dir)).unwrap(), dir);
+    }
+}

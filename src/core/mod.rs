@@ -1,0 +1,88 @@
+//! The registration itself, free of any transport or scheduling: centring, the ONNX network,
+//! the weighted SVD. Everything here is synchronous and owns no threads, so the service layer
+//! decides where it runs and benches call it directly.
+
+pub mod model;
+pub mod pair;
+pub mod solver;
+
+use std::time::{Duration, Instant};
+
+use nalgebra::Vector3;
+
+use crate::error::Result;
+use model::Network;
+use pair::Correspondences;
+use solver::{Solution, SolveOptions};
+
+/// One pair to register, with its solver options.
+#[derive(Debug, Clone)]
+pub struct PairRequest {
+    pub pair: Correspondences,
+    pub options: SolveOptions,
+}
+
+/// The answer for one pair, before any wire format.
+#[derive(Debug, Clone)]
+pub struct PairResult {
+    pub solution: Solution,
+    pub logits: Vec<f32>,
+    /// `sigmoid(logit)` per correspondence.
+    pub inlier_probability: Vec<f32>,
+    pub solve_time: Duration,
+}
+
+/// Runs pairs of one common `N` through `network` as one batch, then solves each.
+/// Returns the per-pair results and the time the network took for the whole batch.
+pub fn register_batch(
+    network: &mut Network,
+    requests: &[&PairRequest],
+) -> Result<(Vec<PairResult>, Duration)> {
+    let n = requests.first().map_or(0, |r| r.pair.len());
+    debug_assert!(requests.iter().all(|r| r.pair.len() == n));
+    let centering = network.card().centering;
+    // Refinement without a threshold in the request uses the one the model was trained with.
+    let trained_threshold = network.card().inlier_threshold;
+    let options = |request: &PairRequest| SolveOptions {
+        inlier_threshold: request
+            .options
+            .inlier_threshold
+            .or(trained_threshold.filter(|_| request.options.refine)),
+        ..request.options
+    };
+    let centres: Vec<Vector3<f64>> = requests.iter().map(|r| r.pair.centre(centering)).collect();
+    let mut input = Vec::with_capacity(requests.len() * n * 6);
+    for (request, c) in requests.iter().zip(&centres) {
+        request.pair.write_centred(c, &mut input);
+    }
+    let started = Instant::now();
+    let output = network.run(&input, requests.len(), n)?;
+    let inference_time = started.elapsed();
+
+    let results = requests
+        .iter()
+        .zip(&centres)
+        .enumerate()
+        .map(|(b, (request, c))| {
+            let started = Instant::now();
+            let t = &output.translation[3 * b..3 * b + 3];
+            let net_translation = Vector3::new(t[0].into(), t[1].into(), t[2].into());
+            let logits = output.logits[b * n..(b + 1) * n].to_vec();
+            let solution = solver::solve(
+                &request.pair,
+                c,
+                &net_translation,
+                &logits,
+                &options(request),
+            );
+            let inlier_probability = logits.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect();
+            PairResult {
+                solution,
+                logits,
+                inlier_probability,
+                solve_time: started.elapsed(),
+            }
+        })
+        .collect();
+    Ok((results, inference_time))
+}

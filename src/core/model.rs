@@ -1,0 +1,250 @@
+//! ONNX models and their cards.
+//!
+//! A model is `<dir>/<name>.onnx` with its card `<dir>/<name>.json` beside it. The card, not
+//! this code, says how inputs are centred, so a retrained model with another convention needs
+//! no code change. The whole card is kept verbatim for `/info`.
+//!
+//! onnxruntime is loaded from a shared library at run time; it allows one environment per
+//! process, so the environment lives in a process-wide slot and later servers in the same
+//! process (tests) reuse it.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use ndarray::ArrayView3;
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::value::TensorRef;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Name of the graph input and outputs fixed by the ONNX contract (DESIGN.md section 5).
+const INPUT: &str = "correspondences";
+const OUTPUT_TRANSLATION: &str = "translation";
+const OUTPUT_LOGITS: &str = "logits";
+
+/// How the caller must shift coordinates before the graph (ARCHITECTURE.md, "Network input
+/// preprocessing").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Centering {
+    /// Subtract `c = (mean x + mean y) / 2` from both clouds.
+    MeanOfBothClouds,
+    /// Feed coordinates as given.
+    None,
+}
+
+/// The fields of a model card the service acts on, plus the card itself.
+#[derive(Debug, Clone)]
+pub struct ModelCard {
+    pub name: String,
+    pub version: String,
+    pub centering: Centering,
+    pub opset: Option<u64>,
+    /// The inlier label distance the model was trained with, in metres.
+    pub inlier_threshold: Option<f32>,
+    /// The card as written, passed through to `/info`.
+    pub raw: serde_json::Value,
+}
+
+#[derive(Deserialize)]
+struct CardFields {
+    name: String,
+    version: String,
+    input_centering: Centering,
+    opset: Option<u64>,
+    inlier_threshold_m: Option<f32>,
+}
+
+impl ModelCard {
+    pub fn from_json(raw: serde_json::Value) -> std::result::Result<Self, serde_json::Error> {
+        let fields = CardFields::deserialize(&raw)?;
+        Ok(ModelCard {
+            name: fields.name,
+            version: fields.version,
+            centering: fields.input_centering,
+            opset: fields.opset,
+            inlier_threshold: fields.inlier_threshold_m,
+            raw,
+        })
+    }
+}
+
+/// A model found on disk: its graph file and its card.
+#[derive(Debug, Clone)]
+pub struct ModelFile {
+    pub onnx: PathBuf,
+    pub card: Arc<ModelCard>,
+}
+
+/// Finds every `<name>.onnx` in `dir` that has a `<name>.json` card, sorted by name.
+pub fn discover(dir: &Path) -> Result<Vec<ModelFile>> {
+    let load_err = |path: &Path, message: String| Error::ModelLoad {
+        path: path.to_owned(),
+        message,
+    };
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| load_err(dir, e.to_string()))? {
+        let onnx = entry?.path();
+        if onnx.extension().and_then(|e| e.to_str()) != Some("onnx") {
+            continue;
+        }
+        let card_path = onnx.with_extension("json");
+        if !card_path.is_file() {
+            tracing::warn!(model = %onnx.display(), "skipping model without a card");
+            continue;
+        }
+        let text =
+            std::fs::read_to_string(&card_path).map_err(|e| load_err(&card_path, e.to_string()))?;
+        let raw = serde_json::from_str(&text).map_err(|e| load_err(&card_path, e.to_string()))?;
+        let card = ModelCard::from_json(raw).map_err(|e| load_err(&card_path, e.to_string()))?;
+        found.push(ModelFile {
+            onnx,
+            card: Arc::new(card),
+        });
+    }
+    found.sort_by(|a, b| a.card.name.cmp(&b.card.name));
+    if found.is_empty() {
+        return Err(load_err(
+            dir,
+            "no <name>.onnx with a <name>.json card".into(),
+        ));
+    }
+    Ok(found)
+}
+
+static ENVIRONMENT: Mutex<Option<Environment>> = Mutex::new(None);
+
+/// Loads the onnxruntime shared library and creates the process's environment, once; later
+/// calls return the same environment whatever `library` they name.
+pub fn init_runtime(library: &Path) -> Result<Environment> {
+    let mut slot = ENVIRONMENT.lock().unwrap_or_else(|p| p.into_inner());
+    if slot.is_none() {
+        let builder = ort::init_from(library)
+            .map_err(|e| Error::Runtime(format!("{}: {e}", library.display())))?;
+        let env = builder
+            .with_name("detarnet")
+            .build()
+            .map_err(|e| Error::Runtime(e.to_string()))?;
+        *slot = Some(env);
+    }
+    Ok(slot.clone().expect("set above"))
+}
+
+/// Thread settings of one session; set explicitly so that the sessions of a worker pool share
+/// the machine's cores rather than each assuming all of them.
+#[derive(Debug, Clone, Copy)]
+pub struct SessionThreads {
+    pub intra_op: usize,
+}
+
+/// Raw graph outputs for a batch of `batch` pairs of `n` correspondences.
+#[derive(Debug, Clone)]
+pub struct NetworkOutput {
+    /// `[batch][3]`, flattened.
+    pub translation: Vec<f32>,
+    /// `[batch][n]`, flattened.
+    pub logits: Vec<f32>,
+}
+
+/// One onnxruntime session of one model. Not shared: `run` needs `&mut`, so each inference
+/// thread owns its sessions and no lock sits on the request path.
+pub struct Network {
+    session: Session,
+    card: Arc<ModelCard>,
+}
+
+impl Network {
+    pub fn load(
+        environment: &Environment,
+        file: &ModelFile,
+        threads: SessionThreads,
+    ) -> Result<Self> {
+        let err = |message: String| Error::ModelLoad {
+            path: file.onnx.clone(),
+            message,
+        };
+        let step = |e: ort::Error<ort::session::builder::SessionBuilder>| err(e.to_string());
+        let session = Session::builder(environment)
+            .map_err(|e| err(e.to_string()))?
+            .with_intra_threads(threads.intra_op)
+            .map_err(step)?
+            .with_inter_threads(1)
+            .map_err(step)?
+            .with_intra_op_spinning(false)
+            .map_err(step)?
+            .with_inter_op_spinning(false)
+            .map_err(step)?
+            .commit_from_file(&file.onnx)
+            .map_err(|e| err(e.to_string()))?;
+        let has_input = session.inputs().iter().any(|o| o.name() == INPUT);
+        let has_outputs = [OUTPUT_TRANSLATION, OUTPUT_LOGITS]
+            .iter()
+            .all(|name| session.outputs().iter().any(|o| o.name() == *name));
+        if !has_input || !has_outputs {
+            return Err(err(format!(
+                "graph must take `{INPUT}` and give `{OUTPUT_TRANSLATION}` and `{OUTPUT_LOGITS}`"
+            )));
+        }
+        Ok(Network {
+            session,
+            card: file.card.clone(),
+        })
+    }
+
+    pub fn card(&self) -> &Arc<ModelCard> {
+        &self.card
+    }
+
+    /// Runs the graph on `input`, `[batch][n][6]` flattened, already centred.
+    pub fn run(&mut self, input: &[f32], batch: usize, n: usize) -> Result<NetworkOutput> {
+        let fail = |e: String| Error::Inference(e);
+        let view = ArrayView3::from_shape((batch, n, 6), input).map_err(|e| fail(e.to_string()))?;
+        let tensor = TensorRef::from_array_view(view).map_err(|e| fail(e.to_string()))?;
+        let outputs = self
+            .session
+            .run(ort::inputs![INPUT => tensor])
+            .map_err(|e| fail(e.to_string()))?;
+        let extract = |name: &str, len: usize| -> Result<Vec<f32>> {
+            let (_, data) = outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| fail(e.to_string()))?;
+            if data.len() != len {
+                return Err(fail(format!(
+                    "output `{name}` has {} values, expected {len}",
+                    data.len()
+                )));
+            }
+            Ok(data.to_vec())
+        };
+        Ok(NetworkOutput {
+            translation: extract(OUTPUT_TRANSLATION, batch * 3)?,
+            logits: extract(OUTPUT_LOGITS, batch * n)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn card_keeps_unknown_fields_and_reads_centering() {
+        let raw = serde_json::json!({
+            "name": "m", "version": "1", "input_centering": "mean_of_both_clouds",
+            "opset": 17, "inlier_threshold_m": 0.1, "validation": {"recall": 0.9}
+        });
+        let card = ModelCard::from_json(raw.clone()).unwrap();
+        assert_eq!(card.centering, Centering::MeanOfBothClouds);
+        assert_eq!(card.opset, Some(17));
+        assert_eq!(card.inlier_threshold, Some(0.1));
+        assert_eq!(card.raw, raw);
+    }
+
+    #[test]
+    fn card_without_centering_is_rejected() {
+        let raw = serde_json::json!({"name": "m", "version": "1"});
+        assert!(ModelCard::from_json(raw).is_err());
+    }
+}

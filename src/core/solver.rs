@@ -1,0 +1,480 @@
+//! Rotation from the network's logits by weighted SVD (DESIGN.md section 1), inlier labels,
+//! and the optional refinement.
+//!
+//! The network gives the translation and per-correspondence logits; the rotation is solved
+//! here, in f64, on the centred coordinates the network saw, then the translation is mapped
+//! back to the caller's frame (`t = t' + c - R c`). An answer the data cannot determine is
+//! reported as `valid = false` with a reason instead of as noise, and never contains NaN.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::Serialize;
+
+use crate::core::pair::Correspondences;
+
+/// Refinement needs a residual threshold; without one in the request or the model card it
+/// uses the indoor inlier label distance (DESIGN.md section 3).
+pub const DEFAULT_REFINE_THRESHOLD: f32 = 0.1;
+const REFINE_ITERATIONS: usize = 10;
+const MIN_INLIERS: usize = 3;
+/// Below this total weight no correspondence is trusted and R is undetermined.
+const MIN_WEIGHT_SUM: f64 = 1e-6;
+/// Second singular value below this fraction of the first: rank < 2, R undetermined.
+const RANK_TOLERANCE: f64 = 1e-6;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SolveOptions {
+    /// Label inliers by residual below this many metres instead of by `logit > 0`.
+    pub inlier_threshold: Option<f32>,
+    /// Re-estimate R and t by reweighted Kabsch on the residual inliers.
+    pub refine: bool,
+}
+
+/// Why an answer is not valid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Invalid {
+    TooFewCorrespondences,
+    /// All weights `tanh(ReLU(L))` are (nearly) zero: the network trusts no correspondence.
+    ZeroWeight,
+    /// The weighted source points are collinear or coincident: rotation about their line is
+    /// not observable.
+    DegenerateGeometry,
+    /// `H` has rank < 2.
+    RankDeficient,
+    TooFewInliers,
+    NonFinite,
+}
+
+impl Invalid {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Invalid::TooFewCorrespondences => "too_few_correspondences",
+            Invalid::ZeroWeight => "zero_weight",
+            Invalid::DegenerateGeometry => "degenerate_geometry",
+            Invalid::RankDeficient => "rank_deficient",
+            Invalid::TooFewInliers => "too_few_inliers",
+            Invalid::NonFinite => "non_finite",
+        }
+    }
+}
+
+/// The rigid transform `y ≈ R x + t` and the labels that come with it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+    /// Indices of the inliers, ascending.
+    pub inliers: Vec<u32>,
+    /// RMS of `|R x + t - y|` over the inliers; `None` without inliers.
+    pub rmse: Option<f64>,
+    /// `None` when the answer is valid.
+    pub invalid: Option<Invalid>,
+}
+
+/// Solves the rotation for one pair.
+///
+/// `centre` is the `c` the network input was shifted by, `net_translation` the network's `t'`
+/// in that shifted frame, `logits` one per correspondence.
+pub fn solve(
+    pair: &Correspondences,
+    centre: &Vector3<f64>,
+    net_translation: &Vector3<f64>,
+    logits: &[f32],
+    options: &SolveOptions,
+) -> Solution {
+    debug_assert_eq!(pair.len(), logits.len());
+    let weights: Vec<f64> = logits
+        .iter()
+        .map(|l| f64::from(l.max(0.0)).tanh())
+        .collect();
+    let source = |i: usize| pair.source(i) - centre;
+    let target = |i: usize| pair.target(i) - centre - net_translation;
+
+    let (mut rotation, mut invalid) = if pair.len() < MIN_INLIERS {
+        (Matrix3::identity(), Some(Invalid::TooFewCorrespondences))
+    } else {
+        match weighted_rotation((0..pair.len()).map(|i| (weights[i], source(i), target(i)))) {
+            Ok(r) => (r, None),
+            Err(reason) => (Matrix3::identity(), Some(reason)),
+        }
+    };
+    let mut translation = net_translation + centre - rotation * centre;
+
+    // Refinement labels by residual, so it needs a threshold even when the request gave none.
+    let threshold = options
+        .inlier_threshold
+        .or(options.refine.then_some(DEFAULT_REFINE_THRESHOLD))
+        .map(f64::from);
+    if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
+        (rotation, translation) = refine(pair, rotation, translation, threshold);
+    }
+    let inliers: Vec<u32> = (0..pair.len())
+        .filter(|&i| match threshold {
+            None => logits[i] > 0.0,
+            Some(threshold) => residual(pair, &rotation, &translation, i) < threshold,
+        })
+        .map(|i| i as u32)
+        .collect();
+
+    let rmse = (!inliers.is_empty()).then(|| {
+        let sum: f64 = inliers
+            .iter()
+            .map(|&i| residual(pair, &rotation, &translation, i as usize).powi(2))
+            .sum();
+        (sum / inliers.len() as f64).sqrt()
+    });
+    if invalid.is_none() && inliers.len() < MIN_INLIERS {
+        invalid = Some(Invalid::TooFewInliers);
+    }
+    let finite = rotation
+        .iter()
+        .chain(translation.iter())
+        .all(|v| v.is_finite())
+        && rmse.is_none_or(f64::is_finite);
+    if !finite {
+        return Solution {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+            inliers: Vec::new(),
+            rmse: None,
+            invalid: Some(Invalid::NonFinite),
+        };
+    }
+    Solution {
+        rotation,
+        translation,
+        inliers,
+        rmse,
+        invalid,
+    }
+}
+
+fn residual(pair: &Correspondences, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize) -> f64 {
+    (r * pair.source(i) + t - pair.target(i)).norm()
+}
+
+/// The rotation minimising `sum w |R x - y|^2`: `H = sum w y x^T = U S V^T`,
+/// `R = U diag(1, 1, sign det(U V^T)) V^T`.
+fn weighted_rotation(
+    terms: impl Iterator<Item = (f64, Vector3<f64>, Vector3<f64>)> + Clone,
+) -> Result<Matrix3<f64>, Invalid> {
+    let mut h = Matrix3::zeros();
+    let mut weight_sum = 0.0;
+    let mut source_sum = Vector3::zeros();
+    for (w, x, y) in terms.clone() {
+        h += w * y * x.transpose();
+        weight_sum += w;
+        source_sum += w * x;
+    }
+    if weight_sum.is_nan() || weight_sum < MIN_WEIGHT_SUM {
+        return Err(Invalid::ZeroWeight);
+    }
+    let mean = source_sum / weight_sum;
+    let scatter = terms.fold(Matrix3::zeros(), |acc, (w, x, _)| {
+        let d = x - mean;
+        acc + w * d * d.transpose()
+    });
+    if !has_rank_two(scatter.singular_values()) {
+        return Err(Invalid::DegenerateGeometry);
+    }
+    let svd = h.svd(true, true);
+    if !has_rank_two(svd.singular_values) {
+        return Err(Invalid::RankDeficient);
+    }
+    let (u, v_t) = (
+        svd.u.ok_or(Invalid::NonFinite)?,
+        svd.v_t.ok_or(Invalid::NonFinite)?,
+    );
+    let sign = (u * v_t).determinant().signum();
+    Ok(u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, sign)) * v_t)
+}
+
+fn has_rank_two(singular: Vector3<f64>) -> bool {
+    let mut s = [singular[0], singular[1], singular[2]];
+    s.sort_by(|a, b| b.total_cmp(a));
+    s.iter().all(|v| v.is_finite()) && s[0] > 0.0 && s[1] > RANK_TOLERANCE * s[0]
+}
+
+/// Iteratively reweighted Kabsch on the correspondences within `threshold` of the current
+/// transform, with Tukey biweights, until the inlier set stops changing. Keeps the previous
+/// transform whenever a step would be undetermined.
+fn refine(
+    pair: &Correspondences,
+    mut rotation: Matrix3<f64>,
+    mut translation: Vector3<f64>,
+    threshold: f64,
+) -> (Matrix3<f64>, Vector3<f64>) {
+    let mut previous: Vec<usize> = Vec::new();
+    for _ in 0..REFINE_ITERATIONS {
+        let weighted: Vec<(usize, f64)> = (0..pair.len())
+            .filter_map(|i| {
+                let r = residual(pair, &rotation, &translation, i) / threshold;
+                (r < 1.0).then(|| (i, (1.0 - r * r).powi(2)))
+            })
+            .collect();
+        let inliers: Vec<usize> = weighted.iter().map(|(i, _)| *i).collect();
+        if inliers.len() < MIN_INLIERS || inliers == previous {
+            break;
+        }
+        let weight_sum: f64 = weighted.iter().map(|(_, w)| w).sum();
+        if weight_sum < MIN_WEIGHT_SUM {
+            break;
+        }
+        let (sx, sy) = weighted
+            .iter()
+            .fold((Vector3::zeros(), Vector3::zeros()), |(sx, sy), &(i, w)| {
+                (sx + w * pair.source(i), sy + w * pair.target(i))
+            });
+        let (mx, my) = (sx / weight_sum, sy / weight_sum);
+        let terms = weighted
+            .iter()
+            .map(|&(i, w)| (w, pair.source(i) - mx, pair.target(i) - my));
+        let Ok(r) = weighted_rotation(terms) else {
+            break;
+        };
+        rotation = r;
+        translation = my - r * mx;
+        previous = inliers;
+    }
+    (rotation, translation)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::model::Centering;
+    use nalgebra::{Rotation3, Unit};
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    struct Case {
+        pair: Correspondences,
+        logits: Vec<f32>,
+        rotation: Matrix3<f64>,
+        translation: Vector3<f64>,
+        inliers: Vec<u32>,
+    }
+
+    /// `n` correspondences, the first `n - outliers` exact under a random transform, the rest
+    /// random; logits +4 for inliers and -4 for outliers, as from a perfect classifier.
+    fn case(rng: &mut StdRng, n: usize, outliers: usize) -> Case {
+        let axis = Unit::new_normalize(Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ));
+        let rotation = *Rotation3::from_axis_angle(&axis, rng.random_range(-3.1..3.1)).matrix();
+        let translation = Vector3::new(
+            rng.random_range(-5.0..5.0),
+            rng.random_range(-5.0..5.0),
+            rng.random_range(-5.0..5.0),
+        );
+        let offset = Vector3::new(3.0, -2.0, 1.0);
+        let mut values = Vec::with_capacity(6 * n);
+        let mut logits = Vec::with_capacity(n);
+        for i in 0..n {
+            let x = offset
+                + Vector3::new(
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(-2.0..2.0),
+                );
+            let x = x.map(|v: f64| f64::from(v as f32));
+            let y = if i < n - outliers {
+                rotation * x + translation
+            } else {
+                offset.map(|v| v + rng.random_range(-8.0..8.0))
+            };
+            values.extend(x.iter().chain(y.iter()).map(|v| *v as f32));
+            logits.push(if i < n - outliers { 4.0 } else { -4.0 });
+        }
+        Case {
+            pair: Correspondences::new(values).unwrap(),
+            logits,
+            rotation,
+            translation,
+            inliers: (0..(n - outliers) as u32).collect(),
+        }
+    }
+
+    /// The network's `t'` for a perfect prediction: `t = t' + c - R c`.
+    fn perfect_net_translation(case: &Case, c: &Vector3<f64>) -> Vector3<f64> {
+        case.translation - c + case.rotation * c
+    }
+
+    fn assert_recovered(solution: &Solution, case: &Case, tol: f64) {
+        assert_eq!(solution.invalid, None);
+        let r_err = (solution.rotation - case.rotation).abs().max();
+        let t_err = (solution.translation - case.translation).abs().max();
+        assert!(r_err < tol, "rotation error {r_err}");
+        assert!(t_err < tol, "translation error {t_err}");
+        assert_eq!(solution.inliers, case.inliers);
+    }
+
+    #[test]
+    fn recovers_transform_from_0_to_90_percent_outliers() {
+        let mut rng = StdRng::seed_from_u64(7);
+        for percent in [0, 10, 30, 50, 70, 90] {
+            for _ in 0..5 {
+                let n = 400;
+                let case = case(&mut rng, n, n * percent / 100);
+                for centering in [Centering::MeanOfBothClouds, Centering::None] {
+                    let c = case.pair.centre(centering);
+                    let t = perfect_net_translation(&case, &c);
+                    let s = solve(&case.pair, &c, &t, &case.logits, &SolveOptions::default());
+                    assert_recovered(&s, &case, 1e-5);
+                    assert!(s.rmse.unwrap() < 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn threshold_labels_by_residual() {
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut case = case(&mut rng, 300, 150);
+        // Every outlier has a (barely) positive logit; residuals still separate them.
+        case.logits.iter_mut().for_each(|l| *l = l.max(1e-4));
+        let c = case.pair.centre(Centering::MeanOfBothClouds);
+        let t = perfect_net_translation(&case, &c);
+        let opts = SolveOptions {
+            inlier_threshold: Some(0.05),
+            refine: false,
+        };
+        let s = solve(&case.pair, &c, &t, &case.logits, &opts);
+        assert_eq!(s.inliers, case.inliers);
+    }
+
+    #[test]
+    fn refine_recovers_from_a_rough_network_translation() {
+        let mut rng = StdRng::seed_from_u64(11);
+        for percent in [0, 50, 80] {
+            let case = case(&mut rng, 500, 500 * percent / 100);
+            let c = case.pair.centre(Centering::MeanOfBothClouds);
+            let t = perfect_net_translation(&case, &c) + Vector3::new(0.03, -0.02, 0.01);
+            let plain = solve(&case.pair, &c, &t, &case.logits, &SolveOptions::default());
+            let plain_err = (plain.translation - case.translation).norm();
+            assert!(plain_err > 1e-3, "the rough start must be off: {plain_err}");
+            let opts = SolveOptions {
+                inlier_threshold: Some(0.2),
+                refine: true,
+            };
+            let s = solve(&case.pair, &c, &t, &case.logits, &opts);
+            assert_recovered(&s, &case, 1e-5);
+        }
+    }
+
+    fn assert_invalid(s: &Solution, reason: Invalid) {
+        assert_eq!(s.invalid, Some(reason));
+        assert!(
+            s.rotation
+                .iter()
+                .chain(s.translation.iter())
+                .all(|v| v.is_finite())
+        );
+        assert!(s.rmse.is_none_or(f64::is_finite));
+    }
+
+    #[test]
+    fn collinear_points_are_degenerate() {
+        let values: Vec<f32> = (0..50)
+            .flat_map(|k| {
+                let s = k as f32 * 0.25;
+                [s, 2.0 * s, -s, s + 1.0, 2.0 * s, -s]
+            })
+            .collect();
+        let pair = Correspondences::new(values).unwrap();
+        let c = pair.centre(Centering::MeanOfBothClouds);
+        let s = solve(
+            &pair,
+            &c,
+            &Vector3::new(1.0, 0.0, 0.0),
+            &[3.0; 50],
+            &SolveOptions::default(),
+        );
+        assert_invalid(&s, Invalid::DegenerateGeometry);
+        let opts = SolveOptions {
+            inlier_threshold: Some(0.1),
+            refine: true,
+        };
+        assert_invalid(
+            &solve(&pair, &c, &Vector3::zeros(), &[3.0; 50], &opts),
+            Invalid::DegenerateGeometry,
+        );
+    }
+
+    #[test]
+    fn all_weights_zero_is_invalid() {
+        let mut rng = StdRng::seed_from_u64(5);
+        let case = case(&mut rng, 100, 0);
+        let c = case.pair.centre(Centering::MeanOfBothClouds);
+        let s = solve(
+            &case.pair,
+            &c,
+            &Vector3::zeros(),
+            &[-1.0; 100],
+            &SolveOptions::default(),
+        );
+        assert_invalid(&s, Invalid::ZeroWeight);
+        assert!(s.inliers.is_empty());
+        assert_eq!(s.rmse, None);
+    }
+
+    #[test]
+    fn fewer_than_three_correspondences_is_invalid() {
+        let pair = Correspondences::new(vec![
+            0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 2.0, 1.0, 1.0,
+        ])
+        .unwrap();
+        let s = solve(
+            &pair,
+            &Vector3::zeros(),
+            &Vector3::zeros(),
+            &[5.0, 5.0],
+            &SolveOptions::default(),
+        );
+        assert_invalid(&s, Invalid::TooFewCorrespondences);
+    }
+
+    #[test]
+    fn too_few_inliers_is_invalid_even_when_solvable() {
+        let mut rng = StdRng::seed_from_u64(9);
+        let case = case(&mut rng, 50, 0);
+        let c = case.pair.centre(Centering::MeanOfBothClouds);
+        let t = perfect_net_translation(&case, &c);
+        // f32 coordinates leave residuals far above 1e-12 m: nothing passes the threshold.
+        let opts = SolveOptions {
+            inlier_threshold: Some(1e-12),
+            refine: false,
+        };
+        let s = solve(&case.pair, &c, &t, &case.logits, &opts);
+        assert!(s.inliers.is_empty());
+        assert_invalid(&s, Invalid::TooFewInliers);
+    }
+
+    #[test]
+    fn extreme_logits_and_coordinates_stay_finite() {
+        let mut rng = StdRng::seed_from_u64(13);
+        let mut case = case(&mut rng, 64, 10);
+        case.logits[0] = f32::MAX;
+        case.logits[1] = f32::MIN;
+        let c = case.pair.centre(Centering::MeanOfBothClouds);
+        let t = Vector3::new(1e30, -1e30, 0.0);
+        let s = solve(
+            &case.pair,
+            &c,
+            &t,
+            &case.logits,
+            &SolveOptions {
+                inlier_threshold: None,
+                refine: true,
+            },
+        );
+        assert!(
+            s.rotation
+                .iter()
+                .chain(s.translation.iter())
+                .all(|v| v.is_finite())
+        );
+    }
+}

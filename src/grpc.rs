@@ -1,0 +1,95 @@
+//! gRPC adapter: `detarnet.v1.Registration` over tonic. Decoding and encoding only; limits,
+//! scheduling and the error mapping are shared with HTTP.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tonic::{Request, Response, Status};
+
+use crate::api::{self, Decoded, TimingMs, pb};
+use crate::error::Result;
+use crate::service::Engine;
+use crate::service::metrics::Stage;
+
+pub struct GrpcService {
+    engine: Arc<Engine>,
+}
+
+/// The registration service with message limits matching the HTTP body limit.
+pub fn service(engine: Arc<Engine>) -> pb::registration_server::RegistrationServer<GrpcService> {
+    let limit = engine.limits().max_body_bytes;
+    pb::registration_server::RegistrationServer::new(GrpcService { engine })
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(usize::MAX)
+}
+
+impl GrpcService {
+    async fn run(
+        &self,
+        method: &str,
+        decode: impl FnOnce(&Engine) -> Result<Decoded>,
+    ) -> std::result::Result<Vec<pb::RegisterResponse>, Status> {
+        let started = Instant::now();
+        let outcome = async {
+            let decoded = decode(&self.engine)?;
+            let decode_time = started.elapsed();
+            let metrics = self.engine.metrics();
+            metrics.stage(Stage::Decode, decode_time);
+            let registered = self
+                .engine
+                .register(decoded.model.as_deref(), decoded.pairs)
+                .await?;
+            let total = started.elapsed();
+            metrics.stage(Stage::Total, total);
+            Ok(registered
+                .into_iter()
+                .map(|r| {
+                    let timing = TimingMs::new(&r, decode_time, total);
+                    api::to_pb(r, timing, decoded.return_logits)
+                })
+                .collect())
+        }
+        .await;
+        let status: std::result::Result<Vec<pb::RegisterResponse>, Status> =
+            outcome.map_err(|e: crate::error::Error| {
+                tracing::info!(method, error = %e, "request failed");
+                e.into()
+            });
+        let code = match &status {
+            Ok(_) => tonic::Code::Ok,
+            Err(s) => s.code(),
+        };
+        self.engine
+            .metrics()
+            .request("grpc", method, &format!("{code:?}"));
+        status
+    }
+}
+
+#[tonic::async_trait]
+impl pb::registration_server::Registration for GrpcService {
+    async fn register(
+        &self,
+        request: Request<pb::RegisterRequest>,
+    ) -> std::result::Result<Response<pb::RegisterResponse>, Status> {
+        let request = request.into_inner();
+        let mut results = self
+            .run("Register", |engine| api::decode_pb(request, engine))
+            .await?;
+        let result = results.pop().ok_or_else(|| Status::internal("no result"))?;
+        Ok(Response::new(result))
+    }
+
+    async fn register_batch(
+        &self,
+        request: Request<pb::RegisterBatchRequest>,
+    ) -> std::result::Result<Response<pb::RegisterBatchResponse>, Status> {
+        let request = request.into_inner();
+        let results = self
+            .run("RegisterBatch", |engine| {
+                api::decode_pb_batch(request, engine)
+            })
+            .await?;
+        Ok(Response::new(pb::RegisterBatchResponse { results }))
+    }
+}

@@ -1,0 +1,179 @@
+//! HTTP adapter (axum): content negotiation, the operational endpoints, and the one
+//! conversion of [`Error`] into a response. `/register` speaks JSON and, for clients that
+//! already have the gRPC messages, `application/x-protobuf`.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use prost::Message;
+use serde_json::json;
+
+use crate::api::{self, ErrorBody, TimingMs, pb};
+use crate::error::{Error, Result};
+use crate::service::Engine;
+use crate::service::metrics::Stage;
+
+const PROTOBUF: &str = "application/x-protobuf";
+/// The OpenAPI description of this router, checked against real responses by the tests.
+pub const OPENAPI: &str = include_str!("openapi.json");
+
+pub fn router(engine: Arc<Engine>) -> Router {
+    let body_limit = engine.limits().max_body_bytes;
+    Router::new()
+        .route("/register", post(register))
+        .route("/health", get(health))
+        .route("/ready", get(ready))
+        .route("/info", get(info))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .route_layer(middleware::from_fn_with_state(engine.clone(), count))
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(engine)
+}
+
+impl IntoResponse for Error {
+    fn into_response(self) -> Response {
+        let mut response = (self.http_status(), Json(ErrorBody::from(&self))).into_response();
+        if let Some(secs) = self.retry_after_secs() {
+            response
+                .headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(secs));
+        }
+        response
+    }
+}
+
+async fn count(
+    State(engine): State<Arc<Engine>>,
+    path: MatchedPath,
+    request: Request,
+    next: Next,
+) -> Response {
+    let response = next.run(request).await;
+    engine
+        .metrics()
+        .request("http", path.as_str(), response.status().as_str());
+    response
+}
+
+async fn not_found(uri: Uri) -> Error {
+    Error::RouteNotFound(uri.path().to_owned())
+}
+
+/// The media type of a header, without parameters, lower-cased.
+fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
+    let value = headers.get(name)?.to_str().ok()?;
+    Some(value.split(';').next()?.trim().to_ascii_lowercase())
+}
+
+async fn register(
+    State(engine): State<Arc<Engine>>,
+    headers: HeaderMap,
+    body: std::result::Result<Bytes, BytesRejection>,
+) -> Result<Response> {
+    let started = Instant::now();
+    let body = body.map_err(|rejection| match rejection.status() {
+        StatusCode::PAYLOAD_TOO_LARGE => Error::BodyTooLarge {
+            limit: engine.limits().max_body_bytes,
+        },
+        _ => Error::Malformed(rejection.body_text()),
+    })?;
+    let content_type = media_type(&headers, header::CONTENT_TYPE).unwrap_or_default();
+    let decoded = match content_type.as_str() {
+        "application/json" => api::decode_json(&body, &engine)?,
+        PROTOBUF | "application/protobuf" => {
+            let request =
+                pb::RegisterRequest::decode(body).map_err(|e| Error::Malformed(e.to_string()))?;
+            api::decode_pb(request, &engine)?
+        }
+        other => return Err(Error::UnsupportedMediaType(other.to_owned())),
+    };
+    let wants_protobuf = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.contains(PROTOBUF));
+    let decode_time = started.elapsed();
+    let metrics = engine.metrics();
+    metrics.stage(Stage::Decode, decode_time);
+
+    let registered = engine
+        .register(decoded.model.as_deref(), decoded.pairs)
+        .await?
+        .pop()
+        .ok_or_else(|| Error::Inference("no result".into()))?;
+    let total = started.elapsed();
+    metrics.stage(Stage::Total, total);
+    let timing = TimingMs::new(&registered, decode_time, total);
+    let server_timing = format!(
+        "decode;dur={:.3}, queue;dur={:.3}, inference;dur={:.3}, solve;dur={:.3}, total;dur={:.3}",
+        timing.decode, timing.queue, timing.inference, timing.solve, timing.total
+    );
+    let mut response = if wants_protobuf {
+        let message = api::to_pb(registered, timing, decoded.return_logits);
+        ([(header::CONTENT_TYPE, PROTOBUF)], message.encode_to_vec()).into_response()
+    } else {
+        Json(api::to_json(registered, timing, decoded.return_logits)).into_response()
+    };
+    if let Ok(value) = HeaderValue::from_str(&server_timing) {
+        response.headers_mut().insert("server-timing", value);
+    }
+    Ok(response)
+}
+
+async fn health() -> Json<serde_json::Value> {
+    Json(json!({"status": "ok"}))
+}
+
+async fn ready(State(engine): State<Arc<Engine>>) -> (StatusCode, Json<serde_json::Value>) {
+    let ready = engine.is_ready();
+    let status = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(json!({"ready": ready})))
+}
+
+async fn info(State(engine): State<Arc<Engine>>) -> Json<serde_json::Value> {
+    let models: Vec<_> = engine
+        .models()
+        .iter()
+        .map(|m| {
+            json!({
+                "name": m.name,
+                "version": m.version,
+                "input_centering": m.centering,
+                "opset": m.opset,
+                "card": m.raw,
+            })
+        })
+        .collect();
+    Json(json!({
+        "service": "detarnet",
+        "version": env!("CARGO_PKG_VERSION"),
+        "default_model": engine.default_model().name,
+        "models": models,
+        "limits": engine.limits(),
+    }))
+}
+
+async fn metrics(State(engine): State<Arc<Engine>>) -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        engine.metrics().render(),
+    )
+}
+
+async fn openapi() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI)
+}

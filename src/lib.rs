@@ -1,0 +1,15 @@
+//! detarnet: point-cloud registration served over HTTP and gRPC.
+//!
+//! A request flows `http` or `grpc` (decode, encode) -> `service` (limits, queue, batching,
+//! inference threads, metrics) -> `core` (centring, ONNX network, weighted SVD), and errors
+//! flow back as the one [`error::Error`]. `server` wires the parts together; `cli` is the
+//! command line and the search for the model and the onnxruntime library.
+
+pub mod api;
+pub mod cli;
+pub mod core;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod server;
+pub mod service;

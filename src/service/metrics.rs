@@ -1,0 +1,125 @@
+//! Prometheus metrics, in a registry of their own so that several servers in one process
+//! (tests) do not share counters.
+
+use std::time::Duration;
+
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry,
+    TextEncoder,
+};
+
+/// The stages a registration passes through, each with its own latency histogram.
+#[derive(Debug, Clone, Copy)]
+pub enum Stage {
+    Decode,
+    Queue,
+    Inference,
+    Solve,
+    Total,
+}
+
+impl Stage {
+    fn label(self) -> &'static str {
+        match self {
+            Stage::Decode => "decode",
+            Stage::Queue => "queue",
+            Stage::Inference => "inference",
+            Stage::Solve => "solve",
+            Stage::Total => "total",
+        }
+    }
+}
+
+pub struct Metrics {
+    registry: Registry,
+    requests: IntCounterVec,
+    stages: HistogramVec,
+    batch_size: Histogram,
+    queue_depth: IntGauge,
+}
+
+impl Metrics {
+    pub fn new() -> Self {
+        let requests = IntCounterVec::new(
+            Opts::new(
+                "detarnet_requests_total",
+                "Requests answered, by transport, route and status",
+            ),
+            &["transport", "route", "status"],
+        )
+        .expect("valid metric");
+        let stages = HistogramVec::new(
+            HistogramOpts::new("detarnet_stage_seconds", "Time spent per request stage").buckets(
+                vec![
+                    0.0001, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
+                    2.5, 5.0, 10.0,
+                ],
+            ),
+            &["stage"],
+        )
+        .expect("valid metric");
+        let batch_size = Histogram::with_opts(
+            HistogramOpts::new("detarnet_batch_size", "Pairs per network run")
+                .buckets(vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0]),
+        )
+        .expect("valid metric");
+        let queue_depth = IntGauge::new(
+            "detarnet_queue_depth",
+            "Pairs waiting for an inference thread",
+        )
+        .expect("valid metric");
+        let registry = Registry::new();
+        for collector in [
+            Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
+            Box::new(stages.clone()),
+            Box::new(batch_size.clone()),
+            Box::new(queue_depth.clone()),
+        ] {
+            registry
+                .register(collector)
+                .expect("metric names are unique");
+        }
+        Metrics {
+            registry,
+            requests,
+            stages,
+            batch_size,
+            queue_depth,
+        }
+    }
+
+    pub fn request(&self, transport: &str, route: &str, status: &str) {
+        self.requests
+            .with_label_values(&[transport, route, status])
+            .inc();
+    }
+
+    pub fn stage(&self, stage: Stage, elapsed: Duration) {
+        self.stages
+            .with_label_values(&[stage.label()])
+            .observe(elapsed.as_secs_f64());
+    }
+
+    pub fn batch(&self, size: usize) {
+        self.batch_size.observe(size as f64);
+    }
+
+    pub fn queue_depth(&self, depth: usize) {
+        self.queue_depth.set(depth as i64);
+    }
+
+    /// The Prometheus text exposition of every metric.
+    pub fn render(&self) -> String {
+        let mut out = Vec::new();
+        TextEncoder::new()
+            .encode(&self.registry.gather(), &mut out)
+            .expect("text encoding into a Vec cannot fail");
+        String::from_utf8(out).expect("the text format is UTF-8")
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}

@@ -1,0 +1,335 @@
+//! Scheduling around the core: admission limits, the bounded queue, inference threads that
+//! each own their sessions, batching of same-`N` work, deadlines, readiness and metrics.
+//!
+//! Inference runs on dedicated OS threads, never on the async executor: a network run takes
+//! tens of milliseconds of CPU. Each thread owns one session per model, so concurrent
+//! requests run in parallel without a lock around `Session::run` (which needs `&mut`).
+
+pub mod metrics;
+pub mod queue;
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use ort::environment::Environment;
+use serde::Serialize;
+use tokio::sync::{oneshot, watch};
+
+use crate::core::model::{ModelCard, ModelFile, Network, SessionThreads};
+use crate::core::pair::Correspondences;
+use crate::core::{PairRequest, PairResult, register_batch};
+use crate::error::{Error, Result};
+use metrics::{Metrics, Stage};
+use queue::{Batchable, Batching, JobQueue};
+
+/// Request limits, advertised by `/info`.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Limits {
+    /// Most correspondences in one pair.
+    pub max_correspondences: usize,
+    /// Most pairs in one `RegisterBatch` call.
+    pub max_pairs: usize,
+    /// Most bytes in one request body or gRPC message.
+    pub max_body_bytes: usize,
+    /// Most pairs waiting for inference before new ones are shed.
+    pub max_queue: usize,
+    pub request_timeout_ms: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct EngineConfig {
+    pub limits: Limits,
+    /// Inference threads, each with its own session per model.
+    pub workers: usize,
+    pub threads: SessionThreads,
+    pub batching: Batching,
+}
+
+/// A finished pair with the times spent on its way.
+#[derive(Debug)]
+pub struct Registered {
+    pub result: PairResult,
+    pub model: Arc<ModelCard>,
+    pub queue_time: Duration,
+    pub inference_time: Duration,
+    pub batch_size: usize,
+}
+
+struct Job {
+    model: usize,
+    request: PairRequest,
+    enqueued: Instant,
+    reply: oneshot::Sender<Result<Registered>>,
+}
+
+impl Batchable for Job {
+    type Key = (usize, usize);
+    fn key(&self) -> (usize, usize) {
+        (self.model, self.request.pair.len())
+    }
+    fn enqueued(&self) -> Instant {
+        self.enqueued
+    }
+}
+
+/// Warm-up input size: big enough to touch every kernel, small enough to start fast.
+const WARMUP_N: usize = 256;
+
+pub struct Engine {
+    models: Vec<Arc<ModelCard>>,
+    default_model: usize,
+    config: EngineConfig,
+    queue: Arc<JobQueue<Job>>,
+    metrics: Arc<Metrics>,
+    workers: Mutex<Vec<JoinHandle<()>>>,
+    warm: watch::Receiver<bool>,
+    draining: AtomicBool,
+}
+
+impl Engine {
+    /// Creates every session (so a broken model fails start-up, not the first request) and
+    /// starts the inference threads, which warm up before the engine reports ready.
+    pub fn start(
+        environment: &Environment,
+        files: &[ModelFile],
+        default_model: &str,
+        config: EngineConfig,
+        metrics: Arc<Metrics>,
+    ) -> Result<Arc<Engine>> {
+        let models: Vec<Arc<ModelCard>> = files.iter().map(|f| f.card.clone()).collect();
+        let default_model = models
+            .iter()
+            .position(|m| m.name == default_model)
+            .ok_or_else(|| {
+                let names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
+                Error::Config(format!(
+                    "default model {default_model:?} is not among {names:?}"
+                ))
+            })?;
+        let queue = Arc::new(JobQueue::new(config.limits.max_queue));
+        let (warm_tx, warm) = watch::channel(false);
+        let remaining = Arc::new(AtomicUsize::new(config.workers));
+        let warm_tx = Arc::new(warm_tx);
+        let mut workers = Vec::with_capacity(config.workers);
+        for index in 0..config.workers {
+            let networks = files
+                .iter()
+                .map(|f| Network::load(environment, f, config.threads))
+                .collect::<Result<Vec<_>>>()?;
+            let worker = Worker {
+                networks,
+                queue: queue.clone(),
+                metrics: metrics.clone(),
+                batching: config.batching,
+            };
+            let (remaining, warm_tx) = (remaining.clone(), warm_tx.clone());
+            let handle = std::thread::Builder::new()
+                .name(format!("inference-{index}"))
+                .spawn(move || {
+                    worker.run(move || {
+                        if remaining.fetch_sub(1, Ordering::AcqRel) == 1 {
+                            warm_tx.send_replace(true);
+                        }
+                    })
+                })?;
+            workers.push(handle);
+        }
+        Ok(Arc::new(Engine {
+            models,
+            default_model,
+            config,
+            queue,
+            metrics,
+            workers: Mutex::new(workers),
+            warm,
+            draining: AtomicBool::new(false),
+        }))
+    }
+
+    pub fn models(&self) -> &[Arc<ModelCard>] {
+        &self.models
+    }
+
+    pub fn default_model(&self) -> &Arc<ModelCard> {
+        &self.models[self.default_model]
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.config.limits
+    }
+
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+
+    /// Models loaded and warmed up, and not draining.
+    pub fn is_ready(&self) -> bool {
+        *self.warm.borrow() && !self.draining.load(Ordering::Acquire)
+    }
+
+    /// Resolves once every inference thread has warmed up.
+    pub async fn wait_warm(&self) {
+        let mut warm = self.warm.clone();
+        // Only fails if every worker is gone, and then there is nothing to wait for.
+        let _ = warm.wait_for(|w| *w).await;
+    }
+
+    /// Marks the engine not ready; in-flight and queued work still completes.
+    pub fn begin_drain(&self) {
+        self.draining.store(true, Ordering::Release);
+    }
+
+    /// Refuses new work, lets the inference threads finish the queue, and joins them.
+    pub fn shutdown(&self) {
+        self.begin_drain();
+        self.queue.close();
+        let workers = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
+        for worker in workers {
+            if worker.join().is_err() {
+                tracing::error!("an inference thread panicked");
+            }
+        }
+    }
+
+    /// Checks a decoded pair against the limits.
+    pub fn admit(&self, values: Vec<f32>) -> Result<Correspondences> {
+        let limit = self.config.limits.max_correspondences;
+        if values.len() / 6 > limit {
+            return Err(Error::TooLarge {
+                what: "number of correspondences",
+                got: values.len() / 6,
+                limit,
+            });
+        }
+        Correspondences::new(values)
+    }
+
+    /// Registers `requests` with the named model (or the default), all admitted or none, and
+    /// waits for every result within the request deadline.
+    pub async fn register(
+        &self,
+        model: Option<&str>,
+        requests: Vec<PairRequest>,
+    ) -> Result<Vec<Registered>> {
+        let model = match model.filter(|m| !m.is_empty()) {
+            None => self.default_model,
+            Some(name) => self
+                .models
+                .iter()
+                .position(|m| m.name == name)
+                .ok_or_else(|| Error::UnknownModel(name.to_owned()))?,
+        };
+        let limit = self.config.limits.max_pairs;
+        if requests.len() > limit {
+            return Err(Error::TooLarge {
+                what: "number of pairs",
+                got: requests.len(),
+                limit,
+            });
+        }
+        if self.draining.load(Ordering::Acquire) {
+            return Err(Error::ShuttingDown);
+        }
+        let timeout = Duration::from_millis(self.config.limits.request_timeout_ms);
+        let deadline = tokio::time::Instant::now() + timeout;
+        let enqueued = Instant::now();
+        let (jobs, replies): (Vec<Job>, Vec<_>) = requests
+            .into_iter()
+            .map(|request| {
+                let (reply, rx) = oneshot::channel();
+                let job = Job {
+                    model,
+                    request,
+                    enqueued,
+                    reply,
+                };
+                (job, rx)
+            })
+            .unzip();
+        let depth = self.queue.push_all(jobs)?;
+        self.metrics.queue_depth(depth);
+        let mut results = Vec::with_capacity(replies.len());
+        for reply in replies {
+            match tokio::time::timeout_at(deadline, reply).await {
+                Err(_) => return Err(Error::DeadlineExceeded(timeout.as_millis() as u64)),
+                Ok(Err(_)) => return Err(Error::Inference("inference thread stopped".into())),
+                Ok(Ok(result)) => results.push(result?),
+            }
+        }
+        Ok(results)
+    }
+}
+
+/// One inference thread: its own sessions, pulling batches from the shared queue.
+struct Worker {
+    networks: Vec<Network>,
+    queue: Arc<JobQueue<Job>>,
+    metrics: Arc<Metrics>,
+    batching: Batching,
+}
+
+impl Worker {
+    fn run(mut self, on_warm: impl FnOnce()) {
+        self.warm_up();
+        on_warm();
+        while let Some(batch) = self.queue.next_batch(self.batching) {
+            self.metrics.queue_depth(self.queue.depth());
+            // Callers that gave up (deadline, disconnect) dropped their receiver: skip them.
+            let batch: Vec<Job> = batch.into_iter().filter(|j| !j.reply.is_closed()).collect();
+            if let Some(first) = batch.first() {
+                let model = first.model;
+                self.run_batch(model, batch);
+            }
+        }
+    }
+
+    fn warm_up(&mut self) {
+        let values: Vec<f32> = (0..WARMUP_N * 6)
+            .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+            .collect();
+        let request = PairRequest {
+            pair: Correspondences::new(values).expect("warm-up input is finite"),
+            options: Default::default(),
+        };
+        for network in &mut self.networks {
+            if let Err(e) = register_batch(network, &[&request]) {
+                tracing::error!(model = %network.card().name, error = %e, "warm-up failed");
+            }
+        }
+    }
+
+    fn run_batch(&mut self, model: usize, batch: Vec<Job>) {
+        let started = Instant::now();
+        let batch_size = batch.len();
+        self.metrics.batch(batch_size);
+        let requests: Vec<&PairRequest> = batch.iter().map(|j| &j.request).collect();
+        let network = &mut self.networks[model];
+        let card = network.card().clone();
+        match register_batch(network, &requests) {
+            Ok((results, inference_time)) => {
+                self.metrics.stage(Stage::Inference, inference_time);
+                for (job, result) in batch.into_iter().zip(results) {
+                    let queue_time = started - job.enqueued;
+                    self.metrics.stage(Stage::Queue, queue_time);
+                    self.metrics.stage(Stage::Solve, result.solve_time);
+                    // The receiver may have gone meanwhile; nothing is owed to it then.
+                    let _ = job.reply.send(Ok(Registered {
+                        result,
+                        model: card.clone(),
+                        queue_time,
+                        inference_time,
+                        batch_size,
+                    }));
+                }
+            }
+            Err(e) => {
+                tracing::error!(model = %card.name, error = %e, batch_size, "inference failed");
+                for job in batch {
+                    let _ = job.reply.send(Err(Error::Inference(e.to_string())));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,196 @@
+//! The bounded hand-off between async request handlers and the inference threads.
+//!
+//! Bounded so that overload is answered at once (shed with 503 / RESOURCE_EXHAUSTED) rather
+//! than by a queue whose wait grows without limit. Batching lives here because only the queue
+//! sees which waiting jobs share a model and an `N` and can therefore run as one tensor.
+
+use std::collections::VecDeque;
+use std::sync::{Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use crate::error::{Error, Result};
+
+/// Jobs that may share one batch have equal keys.
+pub trait Batchable {
+    type Key: PartialEq;
+    fn key(&self) -> Self::Key;
+    fn enqueued(&self) -> Instant;
+}
+
+/// How a worker forms a batch: up to `max_size` jobs of one key, waiting at most `window`
+/// after the oldest job arrived for others to join. `max_size = 1` is a plain session pool.
+#[derive(Debug, Clone, Copy)]
+pub struct Batching {
+    pub max_size: usize,
+    pub window: Duration,
+}
+
+pub struct JobQueue<J> {
+    state: Mutex<State<J>>,
+    arrived: Condvar,
+    capacity: usize,
+}
+
+struct State<J> {
+    jobs: VecDeque<J>,
+    closed: bool,
+}
+
+impl<J: Batchable> JobQueue<J> {
+    pub fn new(capacity: usize) -> Self {
+        JobQueue {
+            state: Mutex::new(State {
+                jobs: VecDeque::new(),
+                closed: false,
+            }),
+            arrived: Condvar::new(),
+            capacity,
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State<J>> {
+        // A worker that panicked mid-operation leaves the deque itself consistent.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Enqueues all of `jobs` or none: a multi-pair request is never half admitted.
+    /// Returns the queue depth after the push.
+    pub fn push_all(&self, jobs: Vec<J>) -> Result<usize> {
+        let mut state = self.lock();
+        if state.closed {
+            return Err(Error::ShuttingDown);
+        }
+        if state.jobs.len() + jobs.len() > self.capacity {
+            return Err(Error::Overloaded);
+        }
+        state.jobs.extend(jobs);
+        let depth = state.jobs.len();
+        drop(state);
+        self.arrived.notify_all();
+        Ok(depth)
+    }
+
+    pub fn depth(&self) -> usize {
+        self.lock().jobs.len()
+    }
+
+    /// Stops admitting jobs; workers drain what is queued, then [`JobQueue::next_batch`] ends.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.arrived.notify_all();
+    }
+
+    /// Blocks for the next batch; `None` once the queue is closed and empty.
+    pub fn next_batch(&self, batching: Batching) -> Option<Vec<J>> {
+        let mut state = self.lock();
+        let first = loop {
+            if let Some(job) = state.jobs.pop_front() {
+                break job;
+            }
+            if state.closed {
+                return None;
+            }
+            state = self.arrived.wait(state).unwrap_or_else(|p| p.into_inner());
+        };
+        let key = first.key();
+        let until = first.enqueued() + batching.window;
+        let mut batch = vec![first];
+        loop {
+            let mut i = 0;
+            while i < state.jobs.len() && batch.len() < batching.max_size {
+                if state.jobs[i].key() == key {
+                    batch.extend(state.jobs.remove(i));
+                } else {
+                    i += 1;
+                }
+            }
+            let now = Instant::now();
+            if batch.len() >= batching.max_size || now >= until || state.closed {
+                return Some(batch);
+            }
+            state = self
+                .arrived
+                .wait_timeout(state, until - now)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    #[derive(Debug, PartialEq)]
+    struct J(u32, Instant);
+
+    impl Batchable for J {
+        type Key = u32;
+        fn key(&self) -> u32 {
+            self.0
+        }
+        fn enqueued(&self) -> Instant {
+            self.1
+        }
+    }
+
+    fn keys(batch: &[J]) -> Vec<u32> {
+        batch.iter().map(|j| j.0).collect()
+    }
+
+    #[test]
+    fn sheds_when_full_and_admits_all_or_nothing() {
+        let q = JobQueue::new(3);
+        let now = Instant::now();
+        assert_eq!(q.push_all(vec![J(1, now), J(1, now)]).unwrap(), 2);
+        assert!(matches!(
+            q.push_all(vec![J(1, now), J(1, now)]),
+            Err(Error::Overloaded)
+        ));
+        assert_eq!(q.depth(), 2);
+        q.push_all(vec![J(2, now)]).unwrap();
+        q.close();
+        assert!(matches!(
+            q.push_all(vec![J(1, now)]),
+            Err(Error::ShuttingDown)
+        ));
+    }
+
+    #[test]
+    fn batches_only_equal_keys_up_to_max_size() {
+        let q = JobQueue::new(10);
+        let now = Instant::now();
+        q.push_all([1, 2, 1, 1, 2, 1].map(|k| J(k, now)).into())
+            .unwrap();
+        let batching = Batching {
+            max_size: 3,
+            window: Duration::ZERO,
+        };
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [1, 1, 1]);
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [2, 2]);
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [1]);
+        q.close();
+        assert!(q.next_batch(batching).is_none());
+    }
+
+    #[test]
+    fn window_lets_a_later_job_join() {
+        let q = Arc::new(JobQueue::new(10));
+        q.push_all(vec![J(7, Instant::now())]).unwrap();
+        let pusher = {
+            let q = q.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(20));
+                q.push_all(vec![J(7, Instant::now())]).unwrap();
+            })
+        };
+        let batching = Batching {
+            max_size: 2,
+            window: Duration::from_secs(30),
+        };
+        // Returns as soon as the batch is full, long before the window ends.
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [7, 7]);
+        pusher.join().unwrap();
+    }
+}

@@ -1,0 +1,109 @@
+//! Shared by the integration tests: an in-process server on ephemeral ports with the shipped
+//! model, and the golden file.
+
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+use detarnet::cli::{Cli, Command};
+use detarnet::server::{self, Running};
+use serde::Deserialize;
+
+pub fn repo_path(relative: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(relative)
+}
+
+/// Starts a server on `127.0.0.1:0` for both transports with `extra` flags, and waits until
+/// it is ready.
+pub async fn start(extra: &[&str]) -> Running {
+    let model_dir = repo_path("model");
+    let mut argv = vec![
+        "detarnet",
+        "serve",
+        "--http",
+        "127.0.0.1:0",
+        "--grpc",
+        "127.0.0.1:0",
+        "--model-dir",
+        model_dir.to_str().unwrap(),
+    ];
+    argv.extend_from_slice(extra);
+    let Command::Serve(args) = Cli::parse_from(argv).command;
+    let running = server::start(&args).await.expect("server starts");
+    tokio::time::timeout(Duration::from_secs(60), running.engine().wait_warm())
+        .await
+        .expect("warm-up finishes");
+    running
+}
+
+pub fn base_url(running: &Running) -> String {
+    format!("http://{}", running.http_addr)
+}
+
+#[derive(Debug, Deserialize)]
+pub struct Golden {
+    pub model: String,
+    pub n: usize,
+    pub correspondences: Vec<[f32; 6]>,
+    pub logits: Vec<f32>,
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+    pub tolerance: f64,
+}
+
+pub fn golden() -> Golden {
+    let path = repo_path("tests/golden/detarnet-indoor.json");
+    let text = std::fs::read_to_string(&path).expect("golden file written by training/export.py");
+    serde_json::from_str(&text).expect("golden file format of ARCHITECTURE.md")
+}
+
+impl Golden {
+    pub fn flat(&self) -> Vec<f32> {
+        self.correspondences.iter().flatten().copied().collect()
+    }
+
+    /// Asserts rotation, translation and logits match within the file's tolerance.
+    pub fn check(&self, rotation: &[f64], translation: &[f64], logits: &[f32]) {
+        let tol = self.tolerance;
+        let expected_r: Vec<f64> = self.rotation.iter().flatten().copied().collect();
+        assert_eq!(rotation.len(), 9);
+        for (got, want) in rotation.iter().zip(&expected_r) {
+            assert!(
+                (got - want).abs() <= tol,
+                "rotation {rotation:?} vs {expected_r:?}"
+            );
+        }
+        for (got, want) in translation.iter().zip(&self.translation) {
+            assert!(
+                (got - want).abs() <= tol,
+                "translation {translation:?} vs {:?}",
+                self.translation
+            );
+        }
+        assert_eq!(logits.len(), self.n);
+        for (i, (got, want)) in logits.iter().zip(&self.logits).enumerate() {
+            assert!(
+                (got - want).abs() as f64 <= tol,
+                "logit {i}: {got} vs {want}"
+            );
+        }
+    }
+}
+
+/// A synthetic pair: `n` points of a box and their images under a fixed rigid motion.
+pub fn synthetic(n: usize) -> Vec<[f32; 6]> {
+    (0..n)
+        .map(|i| {
+            let f = i as f32;
+            let x = [
+                (f * 0.37).sin() * 2.0,
+                (f * 0.91).cos() * 1.5,
+                (f * 0.13).sin(),
+            ];
+            // 90 degrees about z, then a shift.
+            [x[0], x[1], x[2], -x[1] + 0.5, x[0] - 0.25, x[2] + 1.0]
+        })
+        .collect()
+}

@@ -1,0 +1,414 @@
+//! The HTTP API end to end: a real server on an ephemeral port, a real HTTP client.
+
+mod common;
+
+use detarnet::api::pb;
+use prost::Message;
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+
+const JSON: &str = "application/json";
+const PROTOBUF: &str = "application/x-protobuf";
+
+async fn post(url: &str, content_type: &str, body: impl Into<reqwest::Body>) -> reqwest::Response {
+    reqwest::Client::new()
+        .post(format!("{url}/register"))
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .unwrap()
+}
+
+/// The schema the OpenAPI document gives for `path`/`method` answering `status` with JSON.
+fn response_schema(doc: &Value, path: &str, method: &str, status: u16) -> Value {
+    let mut response = &doc["paths"][path][method]["responses"][status.to_string()];
+    if let Some(reference) = response["$ref"].as_str() {
+        let name = reference.rsplit('/').next().unwrap();
+        response = &doc["components"]["responses"][name];
+    }
+    let schema = &response["content"]["application/json"]["schema"];
+    assert!(
+        schema.is_object(),
+        "{method} {path} {status} is not documented"
+    );
+    // Resolve `#/components/...` references against the whole document.
+    let mut root = doc.clone();
+    root.as_object_mut()
+        .unwrap()
+        .insert("$ref".into(), json!("#/$defs/answer"));
+    root.as_object_mut()
+        .unwrap()
+        .insert("$defs".into(), json!({"answer": schema}));
+    root
+}
+
+/// Asserts `body` is what the OpenAPI document promises for this path, method and status.
+fn assert_conforms(doc: &Value, path: &str, method: &str, status: StatusCode, body: &Value) {
+    let schema = response_schema(doc, path, method, status.as_u16());
+    let validator = jsonschema::draft202012::new(&schema).expect("OpenAPI schema compiles");
+    let errors: Vec<String> = validator.iter_errors(body).map(|e| e.to_string()).collect();
+    assert!(
+        errors.is_empty(),
+        "{method} {path} {status}: {errors:?}\n{body}"
+    );
+}
+
+#[tokio::test]
+async fn golden_pair_through_json_and_protobuf_bodies() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let golden = common::golden();
+
+    let body = json!({"correspondences": golden.correspondences, "return_logits": true});
+    let response = post(&url, JSON, body.to_string()).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let timing = response.headers()["server-timing"]
+        .to_str()
+        .unwrap()
+        .to_owned();
+    assert!(
+        timing.contains("inference;dur=") && timing.contains("total;dur="),
+        "{timing}"
+    );
+    let answer: Value = response.json().await.unwrap();
+    let rotation: Vec<f64> = answer["rotation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    let translation: Vec<f64> = serde_json::from_value(answer["translation"].clone()).unwrap();
+    let logits: Vec<f32> = serde_json::from_value(answer["logits"].clone()).unwrap();
+    golden.check(&rotation, &translation, &logits);
+    let probability: Vec<f32> =
+        serde_json::from_value(answer["inlier_probability"].clone()).unwrap();
+    for (p, l) in probability.iter().zip(&golden.logits) {
+        assert!((p - 1.0 / (1.0 + (-l).exp())).abs() < 1e-5);
+    }
+    let positive: Vec<u64> = (0..golden.n as u64)
+        .filter(|&i| golden.logits[i as usize] > 0.0)
+        .collect();
+    let inliers: Vec<u64> = serde_json::from_value(answer["inliers"].clone()).unwrap();
+    // A logit within the tolerance of 0 may fall either way.
+    let borderline = golden
+        .logits
+        .iter()
+        .filter(|l| l.abs() as f64 <= golden.tolerance)
+        .count();
+    assert!(inliers.len().abs_diff(positive.len()) <= borderline);
+    assert_eq!(answer["num_inliers"], json!(inliers.len()));
+    assert_eq!(answer["model"]["name"], json!(golden.model));
+    let transform = &answer["transform"];
+    assert_eq!(transform[3], json!([0.0, 0.0, 0.0, 1.0]));
+    assert_eq!(transform[0][3], answer["translation"][0]);
+
+    let request = pb::RegisterRequest {
+        correspondences: golden.flat(),
+        return_logits: true,
+        ..Default::default()
+    };
+    let response = reqwest::Client::new()
+        .post(format!("{url}/register"))
+        .header("content-type", PROTOBUF)
+        .header("accept", PROTOBUF)
+        .body(request.encode_to_vec())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    assert_eq!(response.headers()["content-type"], PROTOBUF);
+    let answer = pb::RegisterResponse::decode(response.bytes().await.unwrap()).unwrap();
+    golden.check(&answer.rotation, &answer.translation, &answer.logits);
+
+    // A protobuf request answered in JSON when the client does not ask for protobuf.
+    let response = post(&url, PROTOBUF, request.encode_to_vec()).await;
+    assert_eq!(response.headers()["content-type"], JSON);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
+    let server =
+        common::start(&["--max-correspondences", "100", "--max-body-bytes", "65536"]).await;
+    let url = common::base_url(&server);
+    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
+    let row = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6];
+    let cases: Vec<(&str, &str, Vec<u8>, StatusCode, &str)> = vec![
+        (
+            "inf via overflow",
+            JSON,
+            br#"{"correspondences": [[1e999, 0, 0, 0, 0, 0]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "f32 overflow",
+            JSON,
+            br#"{"correspondences": [[1e39, 0, 0, 0, 0, 0]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "row of 5",
+            JSON,
+            br#"{"correspondences": [[1, 2, 3, 4, 5]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "row of 7",
+            JSON,
+            br#"{"correspondences": [[1, 2, 3, 4, 5, 6, 7]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "string coordinate",
+            JSON,
+            br#"{"correspondences": [["1", 2, 3, 4, 5, 6]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "empty",
+            JSON,
+            br#"{"correspondences": []}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "missing field",
+            JSON,
+            b"{}".to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "unknown field",
+            JSON,
+            json!({"correspondences": [row], "colour": 1})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "truncated json",
+            JSON,
+            br#"{"correspondences": [[1, 2"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "negative threshold",
+            JSON,
+            json!({"correspondences": [row], "inlier_threshold": -1})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "unknown model",
+            JSON,
+            json!({"correspondences": [row], "model": "nope"})
+                .to_string()
+                .into_bytes(),
+            StatusCode::NOT_FOUND,
+            "unknown_model",
+        ),
+        (
+            "N above limit",
+            JSON,
+            json!({"correspondences": vec![row; 101]})
+                .to_string()
+                .into_bytes(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "too_large",
+        ),
+        (
+            "body above limit",
+            JSON,
+            vec![b' '; 70_000],
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "body_too_large",
+        ),
+        (
+            "wrong content type",
+            "text/plain",
+            b"hello".to_vec(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        ),
+        (
+            "malformed protobuf",
+            PROTOBUF,
+            vec![0xff, 0xff, 0xff],
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "protobuf NaN",
+            PROTOBUF,
+            pb::RegisterRequest {
+                correspondences: vec![0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0],
+                ..Default::default()
+            }
+            .encode_to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "protobuf ragged",
+            PROTOBUF,
+            pb::RegisterRequest {
+                correspondences: vec![0.0; 7],
+                ..Default::default()
+            }
+            .encode_to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+    ];
+    for (name, content_type, body, status, error_type) in cases {
+        let response = post(&url, content_type, body).await;
+        assert_eq!(response.status(), status, "{name}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
+        assert_conforms(&doc, "/register", "post", status, &body);
+    }
+    let response = reqwest::get(format!("{url}/nowhere")).await.unwrap();
+    assert_eq!(response.status(), StatusCode::NOT_FOUND);
+    assert_eq!(
+        response.json::<Value>().await.unwrap()["error_type"],
+        json!("not_found")
+    );
+
+    // Degenerate but well-formed input is answered, not refused.
+    let response = post(
+        &url,
+        JSON,
+        json!({"correspondences": [row, row]}).to_string(),
+    )
+    .await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["valid"], json!(false));
+    assert_eq!(body["reason"], json!("too_few_correspondences"));
+    assert_conforms(&doc, "/register", "post", StatusCode::OK, &body);
+
+    let pair = common::synthetic(64);
+    let response = post(&url, JSON, json!({"correspondences": pair}).to_string()).await;
+    assert_eq!(response.status(), StatusCode::OK, "still serving");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn responses_conform_to_the_openapi_document() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let doc: Value = reqwest::get(format!("{url}/openapi.json"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(doc["openapi"], json!("3.1.0"));
+
+    for path in ["/health", "/ready", "/info"] {
+        let response = reqwest::get(format!("{url}{path}")).await.unwrap();
+        let status = response.status();
+        assert_eq!(status, StatusCode::OK, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert_conforms(&doc, path, "get", status, &body);
+    }
+    let info: Value = reqwest::get(format!("{url}/info"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(info["default_model"], json!("detarnet-indoor"));
+    assert_eq!(info["models"][0]["card"]["name"], json!("detarnet-indoor"));
+    assert!(info["limits"]["max_correspondences"].as_u64().unwrap() >= 10_000);
+
+    let options = [
+        json!({}),
+        json!({"inlier_threshold": 0.1}),
+        json!({"refine": true}),
+        json!({"refine": true, "inlier_threshold": 0.2, "return_logits": true, "model": "detarnet-indoor"}),
+    ];
+    for extra in options {
+        let mut body = json!({"correspondences": common::synthetic(300)});
+        body.as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        let response = post(&url, JSON, body.to_string()).await;
+        let status = response.status();
+        let answer: Value = response.json().await.unwrap();
+        assert_eq!(status, StatusCode::OK, "{answer}");
+        assert_conforms(&doc, "/register", "post", status, &answer);
+        assert_eq!(answer["inlier_probability"].as_array().unwrap().len(), 300);
+    }
+
+    let metrics = reqwest::get(format!("{url}/metrics")).await.unwrap();
+    assert!(
+        metrics.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/plain")
+    );
+    let text = metrics.text().await.unwrap();
+    for needle in [
+        r#"detarnet_requests_total{route="/register",status="200",transport="http"} 4"#,
+        r#"detarnet_stage_seconds_count{stage="inference"}"#,
+        r#"detarnet_stage_seconds_count{stage="decode"}"#,
+        r#"detarnet_stage_seconds_count{stage="queue"}"#,
+        r#"detarnet_stage_seconds_count{stage="solve"}"#,
+        r#"detarnet_stage_seconds_count{stage="total"} 4"#,
+        "detarnet_batch_size_count",
+        "detarnet_queue_depth",
+    ] {
+        assert!(text.contains(needle), "metrics lack {needle}:\n{text}");
+    }
+
+    server.engine().begin_drain();
+    let response = reqwest::get(format!("{url}/ready")).await.unwrap();
+    assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body, json!({"ready": false}));
+    assert_conforms(
+        &doc,
+        "/ready",
+        "get",
+        StatusCode::SERVICE_UNAVAILABLE,
+        &body,
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_full_queue_sheds_with_503_and_retry_after() {
+    let server = common::start(&["--max-queue", "0"]).await;
+    let url = common::base_url(&server);
+    let response = post(
+        &url,
+        JSON,
+        json!({"correspondences": common::synthetic(16)}).to_string(),
+    )
+    .await;
+    assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(response.headers()["retry-after"], "1");
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error_type"], json!("overloaded"));
+    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
+    assert_conforms(
+        &doc,
+        "/register",
+        "post",
+        StatusCode::SERVICE_UNAVAILABLE,
+        &body,
+    );
+    server.shutdown().await.unwrap();
+}
