@@ -134,9 +134,10 @@ def evaluate(net: DetarNet, data: dict, device: str, batch: int = 16) -> dict:
     return summary
 
 
-def lr_at(step: int, cfg: TrainConfig) -> float:
+def lr_at(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay over whichever budget runs out first: steps or time."""
     warm = min(1.0, (step + 1) / 100)
-    progress = min(1.0, step / max(cfg.steps, 1))
+    progress = min(1.0, max(step / max(cfg.steps, 1), elapsed_s / (60 * cfg.time_limit_min)))
     cosine = cfg.lr_final_fraction + (1 - cfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * progress))
     return cfg.lr * warm * cosine
 
@@ -175,7 +176,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
     running: dict[str, float] = {}
     while step < cfg.steps and time.time() - started < cfg.time_limit_min * 60:
         for group in opt.param_groups:
-            group["lr"] = lr_at(step, cfg)
+            group["lr"] = lr_at(step, time.time() - started, cfg)
         b = {k: v.to(device) for k, v in sample_batch(train_data, cfg, rng).items()}
         translation, logits, drift = forward(b["corr"], with_drift=True)
         parts = losses(b["corr"], b["labels"], b["r"], b["t"], translation, logits, drift)
@@ -189,13 +190,15 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
             running[k] = running.get(k, 0.0) + parts[k].item()
         running["loss"] = running.get("loss", 0.0) + loss.item()
         step += 1
+        if step % 50 == 0:
+            print(f"step {step} loss {loss.item():.3f} elapsed {time.time() - started:.0f}s", flush=True)
 
         if step % cfg.eval_every == 0 or step == cfg.steps:
             summary = evaluate(net, val, device)
             record = {
                 "step": step,
                 "elapsed_s": round(time.time() - started, 1),
-                "lr": lr_at(step, cfg),
+                "lr": opt.param_groups[0]["lr"],
                 "train_pairs": len(train_data["labels"]),
                 **{f"loss_{k}": v / cfg.eval_every for k, v in running.items()},
                 **{f"val_{k}": v for k, v in summary.items()},
