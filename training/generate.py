@@ -47,9 +47,11 @@ class GenConfig:
     fusion_voxel: float = 0.02
     voxel: float = 0.05
     inlier: float = 0.1
-    noise: tuple[float, float] = (0.8, 1.3)  # sensor noise scale per sequence
+    noise: tuple[float, float] = (0.5, 1.0)  # sensor noise scale per sequence
     clutter: tuple[float, float] = (0.8, 1.6)
     min_points: int = 400  # frames / fragments with fewer voxels are not used
+    image_scale: float = 1.0  # < 1 renders a smaller image (tests); intrinsics scale with it
+    look_at_objects: float = 0.7  # share of trajectory targets on furniture (vs anywhere)
 
 
 def _frame_points(depth: np.ndarray, cam: S.Camera) -> np.ndarray:
@@ -60,8 +62,10 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
     """One shard: a room, a trajectory, frame pairs and fragment pairs from it."""
     rng = np.random.default_rng([seed, index])
     scene = S.make_scene(rng, clutter=rng.uniform(*cfg.clutter))
-    poses = S.make_trajectory(scene, rng, cfg.n_frames)
-    cam = S.Camera()
+    poses = S.make_trajectory(scene, rng, cfg.n_frames, look_at_objects=cfg.look_at_objects)
+    k = cfg.image_scale
+    cam = S.Camera(width=round(640 * k), height=round(480 * k), fx=585.0 * k, fy=585.0 * k,
+                   cx=320.0 * k, cy=240.0 * k)  # fmt: skip
     sensor = S.Sensor(cam, rng, noise=rng.uniform(*cfg.noise))
     frames = np.arange(0, cfg.n_frames, cfg.render_every)
     feats: dict[int, F.CloudFeatures] = {}
@@ -195,9 +199,24 @@ def print_stats(directory: Path) -> dict:
     return out
 
 
+def real_check(directory: str | None = None) -> dict:
+    """Print the FPFH inlier ratios of the shared real scans (same pipeline as training)."""
+    res = D.real_scan_check(directory)
+    b = res["bunny"]
+    if b:
+        ir = np.array([x[2] for x in b])
+        ov = np.array([x[1] for x in b])
+        print(f"stanford bunny (voxel {D.BUNNY['voxel']} m, inlier {D.BUNNY['inlier']} m):")
+        for lo in (0.3, 0.1):
+            print(f"  pairs with GT overlap >= {lo}: inlier ratio {_pct(ir[ov >= lo])}")
+    for name, _, ir_, ov_ in res["lidar"]:
+        print(f"lidar pair {name} (voxel 0.3 m, inlier 0.6 m): inlier ratio {ir_:.3f}, overlap {ov_:.2f}")
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--set", required=True, help="set name: $DETARNET_CACHE/data/<set>")
+    ap.add_argument("--set", default="train", help="set name: $DETARNET_CACHE/data/<set>")
     ap.add_argument("--out-root", default=None, help="instead of $DETARNET_CACHE/data")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--pairs", type=int, default=20000)
@@ -205,6 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs-per-shard", type=int, default=256)
     ap.add_argument("--config", default=None, help="JSON file overriding GenConfig fields")
     ap.add_argument("--stats", action="store_true", help="print distributions of an existing set")
+    ap.add_argument(
+        "--real-check", nargs="?", const="", default=None, metavar="DIR",
+        help="FPFH inlier ratios of the shared real scans (default ../shared/data)",
+    )  # fmt: skip
     ap.add_argument("--from-3dmatch", default=None, metavar="DIR")
     ap.add_argument("--from-frames", default=None, metavar="DIR")
     ap.add_argument("--from-kitti", default=None, metavar="DIR")
@@ -214,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cy", type=float, default=240.0)
     ap.add_argument("--depth-scale", type=float, default=1000.0, help="depth PNG units per metre")
     a = ap.parse_args(argv)
+    if a.real_check is not None:
+        real_check(a.real_check or None)
+        return 0
     out = D.set_dir(a.set, a.out_root)
     if a.stats:
         print_stats(out)

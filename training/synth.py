@@ -34,10 +34,12 @@ class Camera:
     z_min: float = 0.4
     z_max: float = 4.0
     baseline: float = 0.075  # IR projector to IR camera, metres (projector shadows, disparity)
-    disp_sigma: float = 1.5e-3 * 585.0 * 0.075  # disparity noise (px): sigma_z = 1.5e-3 z^2
+    # disparity noise (px); with the 1/8 px quantisation the total is sigma_z ~ 1.5e-3 z^2 m
+    disp_sigma: float = 0.055
     disp_quant: float = 1.0 / 8.0  # Kinect v1 sub-pixel disparity step
     lateral_sigma: float = 0.5  # pixel jitter of the depth sample (px)
-    correlated: float = 0.5  # share of the disparity noise that is spatially correlated
+    correlated: float = 0.7  # share of disparity noise variance that is spatially correlated
+    corr_px: int = 8  # correlation length of that share (block matching window), pixels
     grazing_deg: tuple[float, float] = (70.0, 84.0)  # dropout ramps between these angles
     edge_jump: float = 0.05  # depth discontinuity threshold (m, plus 3% of z)
     edge_dilate: int = 2  # max pixels dropped on each side of a discontinuity
@@ -164,6 +166,7 @@ class Scene:
     size: tuple[float, float, float]  # width (x), depth (y), height (z)
     free: np.ndarray  # bool grid [nx, ny], camera may stand here
     cell: float
+    anchors: np.ndarray | None = None  # [K,3] centres of furniture the camera likes to look at
     raycaster: o3d.t.geometry.RaycastingScene = field(init=False, repr=False)
     absorb: np.ndarray = field(init=False, repr=False)
 
@@ -274,7 +277,7 @@ def _furniture(mb: MeshBuilder, rng, kind: str, cx, cy, w, d, h, yaw, height_roo
         if kind == "desk" and rng.random() < 0.7:  # drawer block
             mb.box(at(w / 2 - 0.25, 0, (h - t) / 2), [0.4, d * 0.9, h - t], yaw)
         mb.end_object(absorb=0.15 if rng.random() < 0.15 else 0.0)
-        _clutter_on(mb, rng, *at(0, 0, h)[:2], h, w, d, yaw, rng.integers(0, 6))
+        _clutter_on(mb, rng, *at(0, 0, h)[:2], h, w, d, yaw, rng.integers(1, 9))
         mb.end_object(absorb=0.5 if rng.random() < 0.2 else 0.0)
         # chairs around
         for _ in range(rng.integers(0, 3)):
@@ -318,7 +321,7 @@ def _furniture(mb: MeshBuilder, rng, kind: str, cx, cy, w, d, h, yaw, height_roo
             mb.box(at(lx + 0.15 * w / ndoor, -d / 2 - 0.03, h * 0.6), [0.02, 0.03, 0.12], yaw)
         mb.end_object(absorb=0.2 if rng.random() < 0.2 else 0.0)
         if h < 1.2:
-            _clutter_on(mb, rng, *at(0, 0, h)[:2], h, w, d, yaw, rng.integers(0, 5))
+            _clutter_on(mb, rng, *at(0, 0, h)[:2], h, w, d, yaw, rng.integers(1, 7))
             mb.end_object()
     elif kind == "bed":
         mb.box(at(0, 0, 0.15), [w, d, 0.3], yaw)
@@ -435,7 +438,7 @@ def _wall_items(mb: MeshBuilder, rng, occ: _Occupancy, w, d, h) -> None:
         if rng.random() < 0.6:  # skirting board
             c = st + dr * ln / 2 + nr * 0.01
             mb.box([*c, 0.05], [ln, 0.02, 0.1], yaw)
-        for _ in range(rng.poisson(1.5)):
+        for _ in range(rng.poisson(2.5)):
             s = rng.uniform(0.3, ln - 0.3) if ln > 0.8 else ln / 2
             k = rng.integers(4)
             c = st + dr * s
@@ -551,6 +554,7 @@ def make_scene(rng: np.random.Generator, clutter: float = 1.0) -> Scene:
     kinds = list(_FURN_P)
     prob = np.array([_FURN_P[k] for k in kinds])
     prob = prob / prob.sum()
+    anchors: list[list[float]] = []
     n_furn = int(clutter * rng.uniform(0.8, 1.4) * w * d / 1.5) + 3
     for _ in range(n_furn):
         kind = kinds[rng.choice(len(kinds), p=prob)]
@@ -571,6 +575,7 @@ def make_scene(rng: np.random.Generator, clutter: float = 1.0) -> Scene:
             pad = 0.45 if kind in ("table", "desk") else 0.05
             if occ.fits(cx, cy, fw, fd, yaw, pad=pad):
                 _furniture(mb, rng, kind, cx, cy, fw, fd, fh, yaw, h)
+                anchors.append([cx, cy, min(fh, 1.2) * 0.6])
                 mb.end_object()
                 grow = 0.8 if kind in ("table", "desk") else 0.0
                 occ.mark(cx, cy, fw + grow, fd + grow, yaw)
@@ -581,6 +586,7 @@ def make_scene(rng: np.random.Generator, clutter: float = 1.0) -> Scene:
         s = rng.uniform(0.1, 0.4)
         if occ.fits(cx, cy, s, s, 0.0, pad=0.0):
             _clutter_on(mb, rng, cx, cy, 0.0, s * 2, s * 2, rng.uniform(-3, 3), 1)
+            anchors.append([cx, cy, 0.1])
             mb.end_object(absorb=0.3 if rng.random() < 0.2 else 0.0)
             occ.mark(cx, cy, s, s, 0.0)
     # camera free space: away from obstacles and walls
@@ -592,7 +598,8 @@ def make_scene(rng: np.random.Generator, clutter: float = 1.0) -> Scene:
     free = (dist > 0.4) & (wall > 0.5)
     if not free.any():
         free = wall > 0.5
-    return Scene(mb.objects, (w, d, h), free, occ.cell)
+    anc = np.array(anchors) if anchors else None
+    return Scene(mb.objects, (w, d, h), free, occ.cell, anc)
 
 
 # ----------------------------------------------------------------------------- trajectory
@@ -632,6 +639,7 @@ def make_trajectory(
     rng: np.random.Generator,
     n_frames: int,
     speed: tuple[float, float] = (0.006, 0.02),
+    look_at_objects: float = 0.7,
 ) -> np.ndarray:
     """Hand-held-like camera-to-world poses [n_frames,4,4] at 30 Hz in the scene's free space.
 
@@ -655,12 +663,21 @@ def make_trajectory(
     pos_s = CubicSpline(u, np.column_stack([pts, z]), bc_type="natural")
     # targets: points in the room, a bit away from the camera
     tg = []
+    anc = scene.anchors
     for p in pts:
-        for _ in range(30):
-            q = np.array([rng.uniform(0, w), rng.uniform(0, d)])
-            if np.linalg.norm(q - p) > 1.5:
-                break
-        tg.append([*q, rng.uniform(0.2, 1.4)])
+        q = None
+        if anc is not None and rng.random() < look_at_objects:
+            dist = np.linalg.norm(anc[:, :2] - p, axis=1)
+            ok = np.flatnonzero((dist > 0.8) & (dist < 3.0))
+            if len(ok):
+                q = anc[ok[rng.integers(len(ok))]] + rng.normal(0, [0.2, 0.2, 0.1])
+        if q is None:
+            for _ in range(30):
+                q2 = np.array([rng.uniform(0, w), rng.uniform(0, d)])
+                if np.linalg.norm(q2 - p) > 1.5:
+                    break
+            q = np.array([*q2, rng.uniform(0.2, 1.4)])
+        tg.append(q)
     tg = np.array(tg)
     dxy = tg[:, :2] - pts
     yaw = np.unwrap(np.arctan2(dxy[:, 1], dxy[:, 0]))
@@ -693,6 +710,15 @@ def make_trajectory(
 # ----------------------------------------------------------------------------- rendering
 
 
+def _upsample(a: np.ndarray, shape: tuple[int, int], order: int = 1) -> np.ndarray:
+    """Interpolate a coarse random field to an image shape (exactly that shape)."""
+    out = ndimage.zoom(a, (shape[0] / a.shape[0], shape[1] / a.shape[1]), order=order)
+    out = out[: shape[0], : shape[1]]
+    if out.shape != tuple(shape):
+        out = np.pad(out, [(0, shape[0] - out.shape[0]), (0, shape[1] - out.shape[1])], "edge")
+    return out
+
+
 @dataclass
 class Sensor:
     """Per-sequence sensor state: intrinsics, noise model, fixed depth distortion."""
@@ -710,7 +736,7 @@ class Sensor:
         c = self.cam
         u, v = np.meshgrid((np.arange(c.width) - c.cx) / c.fx, (np.arange(c.height) - c.cy) / c.fy)
         a = self.rng.normal(0, 0.004) * self.noise
-        field_ = ndimage.zoom(smooth_noise(self.rng, (6, 8), 1.0), (c.height / 6, c.width / 8))
+        field_ = _upsample(smooth_noise(self.rng, (6, 8), 1.0), (c.height, c.width), 3)
         self._jitter = np.rint(
             self.rng.normal(0, c.lateral_sigma * self.noise, (4, 2, c.height, c.width))
         ).astype(np.int16)
@@ -753,13 +779,13 @@ class Sensor:
             keep &= ~shadow.reshape(z.shape)
         # dark / shiny objects: blobs of missing depth on them
         ab = scene.absorb[gid] * min(1.0, k)
-        blob = ndimage.zoom(smooth_noise(rng, (24, 32), 1.0), (c.height / 24, c.width / 32), order=1)
+        blob = _upsample(smooth_noise(rng, (24, 32), 1.0), z.shape)
         pblob = 0.5 + 0.5 * np.tanh(blob)  # in (0,1), spatially smooth
         keep &= pblob >= ab
         # random missing regions
         frac = rng.uniform(*c.blob_fraction) * k
         if frac > 0:
-            b2 = ndimage.zoom(smooth_noise(rng, (12, 16), 1.0), (c.height / 12, c.width / 16), order=1)
+            b2 = _upsample(smooth_noise(rng, (12, 16), 1.0), z.shape)
             keep &= b2 < np.quantile(b2, 1 - frac)
         keep &= np.roll(u01, int(rng.integers(1, z.size)), axis=None) >= c.speckle * k
         # lateral jitter of where depth is sampled
@@ -792,7 +818,8 @@ class Sensor:
         disp = fb / np.maximum(zz * self._distort, 1e-3)
         sig = c.disp_sigma * k
         white = rng.standard_normal(z.shape, dtype=np.float32) * (sig * np.sqrt(1 - c.correlated))
-        corr = ndimage.zoom(rng.normal(size=(c.height // 4, c.width // 4)), 4, order=1)
+        g = c.corr_px
+        corr = _upsample(rng.standard_normal((-(-c.height // g), -(-c.width // g))), z.shape)
         disp = disp + white + corr * sig * np.sqrt(c.correlated) / max(corr.std(), 1e-6)
         if c.disp_quant > 0 and k > 0:
             disp = np.rint(disp / c.disp_quant) * c.disp_quant
