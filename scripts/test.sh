@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Every test and check, from a fresh machine: set-up, Rust lint and tests, Python lint and tests.
+# DETARNET_DOCKER_TEST=1 also runs the container test (docker/test.sh).
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+bash scripts/setup.sh all
+venv=${DETARNET_CACHE:-$HOME/.cache/detarnet}/venv
+
+echo "== rust: fmt, clippy, tests"
+cargo fmt --all --check
+cargo clippy --release --locked --all-targets -- -D warnings
+cargo test --release --locked
+
+echo "== python: ruff, pytest"
+"$venv/bin/ruff" check .
+"$venv/bin/ruff" format --check .
+"$venv/bin/python" -m pytest -q training/tests
+
+if [ "${DETARNET_DOCKER_TEST:-0}" = 1 ]; then
+  echo "== container"
+  bash docker/test.sh
+fi
