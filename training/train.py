@@ -165,6 +165,8 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         step, elapsed, best = ckpt["step"], ckpt["elapsed_s"], tuple(ckpt["best"])
+        if ckpt["data"]["val"] != cfg.val_set:  # scores on another validation set do not compare
+            best = (-1.0, -1.0)
         rng.bit_generator.state = ckpt["rng"]
         print(f"resumed from {last} at step {step}")
 
