@@ -41,10 +41,17 @@ class GenConfig:
     render_every: int = 3  # frames rendered (10 Hz); gaps and fragment windows in 30 Hz frames
     frame_gap: tuple[int, int] = (10, 100)
     frame_min_overlap: float = 0.3
-    fragment_frames: tuple[int, int] = (30, 50)  # frames fused into one fragment
+    fragment_frames: tuple[int, int] = (40, 60)  # frames fused into one fragment (3DMatch: 50)
     fragment_stride: int = 15
     fragment_min_overlap: float = 0.15
     fusion_voxel: float = 0.02
+    # fusion uses drifting poses (random walk per fused frame), like a real reconstruction's
+    drift_t: float = 0.004  # metres per fused frame
+    drift_r: float = 0.15  # degrees per fused frame
+    # pairs above these overlaps are kept only with the given probability (real benchmarks
+    # are dominated by partial overlap; very easy near-duplicate pairs teach little)
+    frame_easy: tuple[float, float] = (0.8, 0.4)
+    fragment_easy: tuple[float, float] = (0.5, 0.3)
     voxel: float = 0.05
     inlier: float = 0.1
     noise: tuple[float, float] = (0.5, 1.0)  # sensor noise scale per sequence
@@ -56,6 +63,20 @@ class GenConfig:
 
 def _frame_points(depth: np.ndarray, cam: S.Camera) -> np.ndarray:
     return cam.backproject(depth)
+
+
+def _drift(poses: np.ndarray, frames: list[int], rng, cfg: GenConfig) -> list[np.ndarray]:
+    """Poses of the fused frames with accumulated odometry-like error (first one exact)."""
+    out, err = [], np.eye(4)
+    for k, f in enumerate(frames):
+        if k > 0:
+            step = np.eye(4)
+            ang = np.deg2rad(rng.normal(0, cfg.drift_r))
+            step[:3, :3] = S.axis_angle(rng.normal(size=3), ang)
+            step[:3, 3] = rng.normal(0, cfg.drift_t, 3)
+            err = err @ step
+        out.append(poses[f] @ err)
+    return out
 
 
 def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:
@@ -86,7 +107,7 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
     frags: dict[int, F.CloudFeatures] = {}
     for s0 in starts:
         fs = [int(f) for f in frames if s0 <= f < s0 + win]
-        cl = S.fuse([fine[f] for f in fs], [poses[f] for f in fs], cfg.fusion_voxel)
+        cl = S.fuse([fine[f] for f in fs], _drift(poses, fs, rng, cfg), cfg.fusion_voxel)
         ff = F.compute_features(cl, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
         if len(ff) >= cfg.min_points:
             frags[s0] = ff
@@ -100,6 +121,8 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
         t = F.relative_pose(poses[a], poses[b])
         ov = F.overlap_ratio(frags[a], frags[b], t[:3, :3], t[:3, 3], 2 * cfg.voxel)
         if ov < cfg.fragment_min_overlap:
+            continue
+        if ov > cfg.fragment_easy[0] and rng.random() > cfg.fragment_easy[1]:
             continue
         pairs.append(
             F.make_pair(frags[a], frags[b], t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=1, overlap=ov)
@@ -119,6 +142,8 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
         t = F.relative_pose(poses[a], poses[b])
         ov = F.overlap_ratio(feats[a], feats[b], t[:3, :3], t[:3, 3], 2 * cfg.voxel)
         if ov < cfg.frame_min_overlap:
+            continue
+        if ov > cfg.frame_easy[0] and rng.random() > cfg.frame_easy[1]:
             continue
         pairs.append(
             F.make_pair(feats[a], feats[b], t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=0, overlap=ov)

@@ -78,7 +78,8 @@ def _rotz(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues rotation matrix."""
     axis = np.asarray(axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis)
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
@@ -87,7 +88,7 @@ def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
 
 def random_rotation(rng: np.random.Generator, max_angle: float = np.pi) -> np.ndarray:
     """Uniform axis, angle uniform in [0, max_angle]."""
-    return _rot(rng.normal(size=3), rng.uniform(0, max_angle))
+    return axis_angle(rng.normal(size=3), rng.uniform(0, max_angle))
 
 
 class MeshBuilder:
@@ -251,7 +252,7 @@ def _clutter_on(mb: MeshBuilder, rng, cx, cy, z, w, d, yaw, n) -> None:
             mb.box(
                 p + ry @ [0, b / 2, b / 2],
                 [a, 0.02, b],
-                rot=ry @ _rot([1, 0, 0], rng.uniform(-0.3, 0.1)),
+                rot=ry @ axis_angle([1, 0, 0], rng.uniform(-0.3, 0.1)),
             )
         else:  # lamp
             h = rng.uniform(0.25, 0.5)
@@ -308,7 +309,7 @@ def _furniture(mb: MeshBuilder, rng, kind: str, cx, cy, w, d, h, yaw, height_roo
                 tilt = rng.uniform(-0.25, 0.0) if rng.random() < 0.1 else 0.0
                 mb.box(
                     at(x + bw / 2, 0, z0 + 0.01 + bh / 2), [bw, bd, bh],
-                    rot=r @ _rot([0, 1, 0], tilt),
+                    rot=r @ axis_angle([0, 1, 0], tilt),
                 )  # fmt: skip
                 x += bw + 0.002
         mb.end_object(absorb=0.1)
@@ -351,7 +352,7 @@ def _furniture(mb: MeshBuilder, rng, kind: str, cx, cy, w, d, h, yaw, height_roo
             mb.box(at(lx, -0.05, 0.45), [(w - 0.4) / nc - 0.02, d - 0.25, 0.12], yaw)
             if rng.random() < 0.5:
                 mb.ellipsoid(at(lx, d / 2 - 0.3, 0.65), [0.2, 0.08, 0.18],
-                             _rotz(yaw) @ _rot([1, 0, 0], 0.3))  # fmt: skip
+                             _rotz(yaw) @ axis_angle([1, 0, 0], 0.3))  # fmt: skip
         mb.end_object(absorb=0.3 if rng.random() < 0.3 else 0.0)
     elif kind == "bin":
         rad = min(w, d) / 2
@@ -401,7 +402,7 @@ def _chair(mb: MeshBuilder, rng, p, yaw) -> None:
             a = yaw + k * 2 * np.pi / 5
             mb.box(p + [0.15 * np.cos(a), 0.15 * np.sin(a), 0.05], [0.3, 0.04, 0.04], a)
     bh = rng.uniform(0.35, 0.55)
-    mb.box(at(0, s / 2 - 0.02, sh + bh / 2), [s, 0.04, bh], rot=r @ _rot([1, 0, 0], -0.1))
+    mb.box(at(0, s / 2 - 0.02, sh + bh / 2), [s, 0.04, bh], rot=r @ axis_angle([1, 0, 0], -0.1))
     mb.end_object(absorb=0.3 if rng.random() < 0.2 else 0.0)
 
 
@@ -615,7 +616,7 @@ def _look_at(pos: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
     r = r / np.linalg.norm(r)
     dn = np.cross(f, r)
     rot = np.stack([r, dn, f], axis=1)
-    return rot @ _rot([0, 0, 1], roll)
+    return rot @ axis_angle([0, 0, 1], roll)
 
 
 def _sample_free(scene: Scene, rng, n: int) -> np.ndarray:
