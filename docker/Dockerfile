@@ -69,8 +69,8 @@ RUN set -eux; \
         DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends curl ca-certificates; \
         rm -rf /var/lib/apt/lists/*; \
     fi; \
-    groupadd --system --gid 10001 detarnet; \
-    useradd --system --uid 10001 --gid 10001 --home-dir /opt/detarnet --no-create-home \
+    groupadd --gid 10001 detarnet; \
+    useradd --uid 10001 --gid 10001 --home-dir /opt/detarnet --no-create-home \
         --shell /usr/sbin/nologin detarnet
 # Configuration is by environment variable (each one mirrors a `detarnet serve` flag; see
 # docker/README.md). Listen on all interfaces inside the container.
@@ -98,7 +98,7 @@ FROM runtime-base AS runtime-prebuilt
 ARG ORT_VERSION
 COPY --chmod=0755 bin/detarnet /usr/local/bin/detarnet
 COPY --chmod=0644 lib/libonnxruntime.so.${ORT_VERSION} /usr/local/lib/
-COPY --chmod=0644 model/ /opt/detarnet/model/
+COPY --chmod=0644 model/*.onnx model/*.json /opt/detarnet/model/
 
 # ---------------------------------------------------------------------------------------------
 FROM runtime-base AS runtime

@@ -26,9 +26,11 @@ services:
       - "127.0.0.1:${DETARNET_GRPC_PORT:-50051}:50051"   # gRPC (h2c)
     environment:
       RUST_LOG: ${RUST_LOG:-info}
-      # Match the CPU limit below: inference threads x intra-op threads = cpus.
-      DETARNET_WORKERS: ${DETARNET_WORKERS:-2}
-      DETARNET_INTRA_OP_THREADS: ${DETARNET_INTRA_OP_THREADS:-1}
+      # Inference threads default to the CPUs the container may use (Rust's
+      # available_parallelism honours the cgroup quota set by `cpus` below): half of them as
+      # workers, the rest as onnxruntime intra-op threads. Override only with reason:
+      # DETARNET_WORKERS: "1"
+      # DETARNET_INTRA_OP_THREADS: "2"
       # Models from a mounted folder instead of the image's (see volumes).
       # DETARNET_MODEL_DIR: /models
     # volumes:

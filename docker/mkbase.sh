@@ -3,6 +3,10 @@
 # no container registry (this project's dev and CI machines). Prints the image name.
 #
 #   bash docker/mkbase.sh            -> localhost/detarnet-base:bookworm-slim
+#   bash docker/mkbase.sh rust       -> localhost/detarnet-rust-standin:bookworm, a stand-in for
+#       rust:1.95-bookworm: the base + gcc + the host's CA bundle, with PATH set to
+#       /usr/local/rustup/toolchains/host/bin, where the build bind-mounts the host's toolchain
+#       (`rustc --print sysroot`; podman build -v SYSROOT:/usr/local/rustup/toolchains/host:ro).
 #
 # debootstrap (minbase) + the same slimming debian:*-slim gets (no docs, man pages, locales,
 # apt lists), plus ca-certificates and curl (curl is what the runtime stage installs for its
@@ -17,10 +21,43 @@ recipe=v1                                   # bump when the recipe below changes
 image=${BASE_IMAGE_NAME:-localhost/detarnet-base:$suite-slim}
 tarball="$cache/debian-$suite-slim-$recipe.tar"
 log() { echo "mkbase: $*" >&2; }
+what=${1:-base}
+
+make_rust_standin() {
+  local rust_image=localhost/detarnet-rust-standin:$suite dir
+  if podman image exists "$rust_image" \
+     && [ "$(podman image inspect -f '{{index .Labels "detarnet.base.recipe"}}' "$rust_image")" = "$recipe" ]; then
+    log "$rust_image present"; echo "$rust_image"; return
+  fi
+  dir=$(mktemp -d)
+  # The host's CA bundle: where the registries are reached through a TLS-intercepting proxy
+  # that the host trusts, the build's pip and cargo trust it too.
+  cp /etc/ssl/certs/ca-certificates.crt "$dir/host-ca.crt"
+  cat > "$dir/Containerfile" <<'EOF'
+ARG BASE
+FROM ${BASE}
+ARG RECIPE
+LABEL detarnet.base.recipe=${RECIPE}
+COPY host-ca.crt /etc/ssl/host-ca.crt
+ENV SSL_CERT_FILE=/etc/ssl/host-ca.crt PIP_CERT=/etc/ssl/host-ca.crt CARGO_HTTP_CAINFO=/etc/ssl/host-ca.crt \
+    CARGO_HOME=/usr/local/cargo \
+    PATH=/usr/local/rustup/toolchains/host/bin:/usr/local/cargo/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+RUN apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/* && mkdir -p /usr/local/rustup/toolchains/host /usr/local/cargo
+EOF
+  podman build --runtime runc --ulimit nofile=1000:1000 --ulimit nproc=1000:1000 --pull=never \
+    --build-arg "BASE=$image" --build-arg "RECIPE=$recipe" -t "$rust_image" "$dir" > "$dir/log" 2>&1 \
+    || { tail -n 20 "$dir/log" >&2; rm -rf "$dir"; exit 1; }
+  rm -rf "$dir"
+  log "built $rust_image"
+  echo "$rust_image"
+}
 
 if podman image exists "$image" \
    && [ "$(podman image inspect -f '{{index .Labels "detarnet.base.recipe"}}' "$image" 2>/dev/null)" = "$recipe" ]; then
-  log "$image present"; echo "$image"; exit 0
+  log "$image present"
+  if [ "$what" = rust ]; then make_rust_standin; else echo "$image"; fi
+  exit 0
 fi
 
 if [ ! -s "$tarball" ]; then
@@ -76,4 +113,4 @@ podman import --quiet \
   --change "LABEL detarnet.base.recipe=$recipe" \
   "$tarball" "$image" >/dev/null
 log "imported $image"
-echo "$image"
+if [ "$what" = rust ]; then make_rust_standin; else echo "$image"; fi

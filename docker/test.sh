@@ -19,6 +19,11 @@
 #    complete and the container must exit 0.
 # 5. prints image size, start-to-ready time, memory, drain time; removes container and image
 #    (KEEP_IMAGE=1 keeps the image).
+#
+# DETARNET_TEST_TARGET=runtime builds the whole Dockerfile instead (build stage included: apt,
+# the onnxruntime wheel from PyPI and crates.io from inside the build, a full release build,
+# ~10 min on 2 cores), on a local stand-in for the rust image that borrows the host's
+# toolchain (docker/mkbase.sh rust), then runs the same checks on that image.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -45,7 +50,7 @@ mib() { python3 -c "import sys; print(f'{int(sys.argv[1]) / 2**20:.1f} MiB')" "$
 [ "$(id -u)" = 0 ] || { echo "docker/test.sh: run as root (rootful podman)" >&2; exit 1; }
 tmp=$(mktemp -d)
 cleanup() {
-  podman rm -f -t 0 "$name" >/dev/null 2>&1 || true
+  podman rm -f -t 0 "$name" "$name-x" >/dev/null 2>&1 || true
   [ "$keep_image" = 1 ] || podman rmi -f "$image" >/dev/null 2>&1 || true
   rm -rf "$tmp"
 }
@@ -63,9 +68,12 @@ if [ ${#need[@]} -gt 0 ]; then
 fi
 lib=${ORT_DYLIB_PATH:-$cache/lib/libonnxruntime.so.$ort_version}
 [ -f "$lib" ] || bash scripts/setup.sh serve
-cargo build --release --locked --bin detarnet 2>&1 | tail -n 1
+target=${DETARNET_TEST_TARGET:-runtime-prebuilt}
+case "$target" in runtime-prebuilt|runtime) ;; *) echo "DETARNET_TEST_TARGET: runtime-prebuilt or runtime" >&2; exit 1 ;; esac
+[ "$target" = runtime ] || cargo build --release --locked --bin detarnet 2>&1 | tail -n 1
 bin=target/release/detarnet
-[ -x "$bin" ] && [ -f "$lib" ] && [ -f "model/$model.onnx" ] && [ -f "$golden" ] || {
+[ "$target" = runtime ] && bin=/dev/null
+{ [ "$target" = runtime ] || [ -x "$bin" ]; } && [ -f "$lib" ] && [ -f "model/$model.onnx" ] && [ -f "$golden" ] || {
   echo "docker/test.sh: need $bin, $lib, model/$model.onnx and $golden" >&2; exit 1; }
 
 venv=$cache/docker-venv
@@ -84,20 +92,38 @@ mkdir -p "$tmp/stubs"
 say "base image"
 base=$(bash docker/mkbase.sh)
 
-say "image build (target runtime-prebuilt, base $base)"
-ctx=$tmp/context
-mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/model"
-cp "$bin" "$ctx/bin/detarnet"
-cp "$lib" "$ctx/lib/libonnxruntime.so.$ort_version"
-cp model/*.onnx model/*.json "$ctx/model/"
 t0=$(date +%s.%N)
-# --format docker: the OCI image format has no HEALTHCHECK. --network none: the build needs
-# nothing from outside (the base has curl). RUST_IMAGE points at the local base too, so that
-# nothing ever tries a registry for the unused build stage.
-podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --network none \
-  --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$base" \
-  -f docker/Dockerfile --target runtime-prebuilt -t "$image" "$ctx" > "$tmp/build.log" 2>&1 \
-  || { tail -n 30 "$tmp/build.log"; exit 1; }
+# --format docker: the OCI image format has no HEALTHCHECK.
+if [ "$target" = runtime-prebuilt ]; then
+  say "image build (target runtime-prebuilt, base $base)"
+  ctx=$tmp/context
+  mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/model"
+  cp "$bin" "$ctx/bin/detarnet"
+  cp "$lib" "$ctx/lib/libonnxruntime.so.$ort_version"
+  cp model/*.onnx model/*.json "$ctx/model/"
+  # --network none: this build needs nothing from outside (the base has curl). RUST_IMAGE
+  # points at the local base too, so that nothing ever asks a registry for the unused stage.
+  podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --network none \
+    --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$base" \
+    -f docker/Dockerfile --target runtime-prebuilt -t "$image" "$ctx" > "$tmp/build.log" 2>&1 \
+    || { tail -n 30 "$tmp/build.log"; exit 1; }
+else
+  # The whole Dockerfile, build stage included (apt, PyPI, crates.io from inside the build),
+  # with a local stand-in for rust:1.95-bookworm that borrows the host's toolchain.
+  rust_image=$(bash docker/mkbase.sh rust)
+  say "image build (target runtime, build stage on $rust_image, base $base)"
+  # --layers=false: keep no 470 MB build-stage image per run; the cargo registry and target
+  # cache mounts persist anyway, so a rerun compiles incrementally.
+  podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --layers=false \
+    -v "$(rustc --print sysroot):/usr/local/rustup/toolchains/host:ro" \
+    --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$rust_image" \
+    -f docker/Dockerfile --target runtime -t "$image" . > "$tmp/build.log" 2>&1 \
+    || { tail -n 30 "$tmp/build.log"; exit 1; }
+  podman create --name "$name-x" "$image" > /dev/null
+  podman cp "$name-x:/usr/local/bin/detarnet" "$tmp/detarnet"
+  podman rm "$name-x" > /dev/null 2>&1
+  bin=$tmp/detarnet
+fi
 build_s=$(since "$t0")
 size=$(podman image inspect -f '{{.Size}}' "$image")
 base_size=$(podman image inspect -f '{{.Size}}' "$base")
@@ -112,6 +138,11 @@ is "image: STOPSIGNAL SIGTERM" [ "$c_stop" = SIGTERM ]
 is "image: exec-form ENTRYPOINT (no shell)" [ "$c_entry" = '["/usr/local/bin/detarnet"]' ]
 is "image: HEALTHCHECK probes /ready" grep -q '/ready' <<< "$c_health"
 is "image: smaller than 250 MiB" [ "$size" -lt $((250 * 1024 * 1024)) ]
+slim() {
+  podman run --rm "${podman_opts[@]}" "${limits[@]}" --entrypoint sh "$image" -c \
+    '! command -v cargo && ! command -v rustc && ! command -v gcc && command -v curl' > /dev/null 2>&1
+}
+is "image: no build toolchain inside (cargo, rustc, gcc); curl there for the HEALTHCHECK" slim
 
 # ------------------------------------------------------------------------------ the container
 say "run"
@@ -168,8 +199,21 @@ count "$tmp/drain.log"
 code=$(timeout 60 podman wait "$name" 2>/dev/null || echo timeout)
 drain_s=$(sed -n 's/.*PID 1 gone \([0-9.]*\) s.*/\1/p' "$tmp/drain.log")
 is "container exited 0 after SIGTERM (exit code: $code)" [ "$code" = 0 ]
-echo "last log lines:"
-podman logs "$name" 2>&1 | tail -n 5 | cut -c1-300
+echo "server log, start-up and shutdown lines (JSON logs, the image's default):"
+podman logs "$name" 2>&1 | python3 -c '
+import json, sys
+keep = ("models loaded", "listening", "ready", "shutdown signal received, draining", "shut down")
+for line in sys.stdin:
+    try:
+        r = json.loads(line)
+    except ValueError:
+        print("     " + line.rstrip()[:200]); continue
+    f = dict(r.get("fields", {}))
+    msg = f.pop("message", "")
+    if msg in keep or r.get("level") in ("WARN", "ERROR"):
+        ts, level = r.get("timestamp", "")[11:23], r.get("level")
+        print(f"     {ts} {level} {msg} " + " ".join(f"{k}={v}" for k, v in f.items())[:160])
+'
 
 # ------------------------------------------------------------------------------------ summary
 say "summary"

@@ -65,15 +65,13 @@ spec:
           env:
             - name: RUST_LOG
               value: info
-            # Size the inference pool to the CPU limit: onnxruntime would otherwise size its
-            # thread pools from the node's cores, not the pod's quota, and get throttled.
-            - name: DETARNET_WORKERS
-              valueFrom:
-                resourceFieldRef:
-                  resource: limits.cpu
-                  divisor: "1"
-            - name: DETARNET_INTRA_OP_THREADS
-              value: "1"
+            # Worker and intra-op thread counts default to the CPUs the pod may use: Rust's
+            # available_parallelism reads the CFS quota that limits.cpu sets (rounded down,
+            # at least 1). Keep a CPU limit (or set DETARNET_WORKERS and
+            # DETARNET_INTRA_OP_THREADS here): without one the server sizes itself to the
+            # node's cores and gets throttled.
+            - name: DETARNET_LOG_FORMAT
+              value: json
           resources:
             requests:
               cpu: "1"
