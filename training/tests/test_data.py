@@ -100,8 +100,9 @@ def test_voxel_average_and_fuse():
     assert np.allclose(fused[0], [0.0025, 0, 0], atol=1e-6)
 
 
-def _room_cloud(seed: int = 0, n: int = 60000) -> np.ndarray:
-    """A dense cloud sampled (area-weighted, seeded) from a synthetic room's meshes."""
+def _room_cloud(seed: int = 0, n: int = 300000, half: float = 1.2) -> np.ndarray:
+    """A dense cloud sampled (area-weighted, seeded) from a synthetic room's meshes, cropped
+    to a 2*half wide column around the room centre."""
     rng = np.random.default_rng(seed)
     scene = S.make_scene(rng)
     tri = np.concatenate([v[f] for v, f, _ in scene.objects])  # [T,3,3]
@@ -111,7 +112,10 @@ def _room_cloud(seed: int = 0, n: int = 60000) -> np.ndarray:
     flip = a + b > 1
     a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
     t = tri[k]
-    return (t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])).astype(np.float32)
+    p = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+    c = np.array(scene.size[:2]) / 2
+    keep = (np.abs(p[:, :2] - c) < half).all(axis=1)
+    return p[keep].astype(np.float32)
 
 
 def _rigid(rng, max_angle=0.5, max_t=0.5) -> np.ndarray:
