@@ -62,7 +62,7 @@ pub fn decode_json(body: &[u8], engine: &Engine) -> Result<Decoded> {
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
     let values = request.correspondences.into_iter().flatten().collect();
     let pair = PairRequest {
-        pair: engine.admit(values)?,
+        pair: engine.check_pair(values)?,
         options: options(request.inlier_threshold, request.refine)?,
     };
     Ok(Decoded {
@@ -74,7 +74,7 @@ pub fn decode_json(body: &[u8], engine: &Engine) -> Result<Decoded> {
 
 fn pair_from_pb(request: pb::RegisterRequest, engine: &Engine) -> Result<PairRequest> {
     Ok(PairRequest {
-        pair: engine.admit(request.correspondences)?,
+        pair: engine.check_pair(request.correspondences)?,
         options: options(request.inlier_threshold, request.refine)?,
     })
 }

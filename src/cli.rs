@@ -55,20 +55,22 @@ pub struct ServeArgs {
     #[arg(long, env = "ORT_DYLIB_PATH")]
     pub onnxruntime_lib: Option<PathBuf>,
     /// Inference threads, each with its own onnxruntime session per model.
-    #[arg(long, env = "DETARNET_WORKERS", default_value_t = 2)]
-    pub workers: usize,
-    /// onnxruntime intra-op threads per session.
-    #[arg(long, env = "DETARNET_INTRA_OP_THREADS", default_value_t = 1)]
-    pub intra_op_threads: usize,
+    /// Default: half the cores (at least 1); see ARCHITECTURE.md "Service" for the measurements.
+    #[arg(long, env = "DETARNET_WORKERS")]
+    pub workers: Option<usize>,
+    /// onnxruntime intra-op threads per session. Default: the cores divided among the workers.
+    #[arg(long, env = "DETARNET_INTRA_OP_THREADS")]
+    pub intra_op_threads: Option<usize>,
     /// Most same-N pairs run through the network as one batch (1: no batching).
     #[arg(long, env = "DETARNET_MAX_BATCH", default_value_t = 1)]
     pub max_batch: usize,
     /// How long the oldest waiting pair waits for others to join its batch, in microseconds.
     #[arg(long, env = "DETARNET_BATCH_WINDOW_US", default_value_t = 0)]
     pub batch_window_us: u64,
-    /// Most pairs waiting for inference; beyond it requests are shed (503 / RESOURCE_EXHAUSTED).
-    #[arg(long, env = "DETARNET_MAX_QUEUE", default_value_t = 32)]
-    pub max_queue: usize,
+    /// Most pairs admitted at once, queued or running; beyond it requests are shed at once
+    /// (503 + Retry-After / RESOURCE_EXHAUSTED).
+    #[arg(long, env = "DETARNET_MAX_IN_FLIGHT", default_value_t = 8)]
+    pub max_in_flight: usize,
     /// Most correspondences in one pair.
     #[arg(long, env = "DETARNET_MAX_CORRESPONDENCES", default_value_t = 20_000)]
     pub max_correspondences: usize,
@@ -84,6 +86,18 @@ pub struct ServeArgs {
     /// Log format: `text` or `json`. Levels come from `RUST_LOG` (default `info`).
     #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
     pub log_format: String,
+}
+
+impl ServeArgs {
+    /// `(workers, intra-op threads per session)`: explicit values, else two threads per
+    /// session on half the cores, which measured best on a 2-core machine (one session using
+    /// both cores beat two single-threaded sessions in both latency and throughput).
+    pub fn inference_threads(&self) -> (usize, usize) {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let workers = self.workers.unwrap_or((cores / 2).max(1));
+        let intra_op = self.intra_op_threads.unwrap_or((cores / workers).max(1));
+        (workers, intra_op)
+    }
 }
 
 fn executable_dir() -> Option<PathBuf> {
@@ -152,7 +166,8 @@ mod tests {
     fn every_flag_has_a_default() {
         let Command::Serve(args) = Cli::try_parse_from(["detarnet", "serve"]).unwrap().command;
         assert_eq!(args.default_model, "detarnet-indoor");
-        assert!(args.max_queue > 0 && args.workers > 0);
+        let (workers, intra_op) = args.inference_threads();
+        assert!(args.max_in_flight > 0 && workers > 0 && intra_op > 0);
     }
 
     #[test]

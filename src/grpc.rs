@@ -24,20 +24,23 @@ pub fn service(engine: Arc<Engine>) -> pb::registration_server::RegistrationServ
 }
 
 impl GrpcService {
+    /// Admits `pairs`, validates them with `decode`, and registers them.
     async fn run(
         &self,
         method: &str,
+        pairs: usize,
         decode: impl FnOnce(&Engine) -> Result<Decoded>,
     ) -> std::result::Result<Vec<pb::RegisterResponse>, Status> {
         let started = Instant::now();
         let outcome = async {
+            let admission = self.engine.try_admit(pairs)?;
             let decoded = decode(&self.engine)?;
             let decode_time = started.elapsed();
             let metrics = self.engine.metrics();
             metrics.stage(Stage::Decode, decode_time);
             let registered = self
                 .engine
-                .register(decoded.model.as_deref(), decoded.pairs)
+                .register(admission, decoded.model.as_deref(), decoded.pairs)
                 .await?;
             let total = started.elapsed();
             metrics.stage(Stage::Total, total);
@@ -74,7 +77,7 @@ impl pb::registration_server::Registration for GrpcService {
     ) -> std::result::Result<Response<pb::RegisterResponse>, Status> {
         let request = request.into_inner();
         let mut results = self
-            .run("Register", |engine| api::decode_pb(request, engine))
+            .run("Register", 1, |engine| api::decode_pb(request, engine))
             .await?;
         let result = results.pop().ok_or_else(|| Status::internal("no result"))?;
         Ok(Response::new(result))
@@ -85,8 +88,9 @@ impl pb::registration_server::Registration for GrpcService {
         request: Request<pb::RegisterBatchRequest>,
     ) -> std::result::Result<Response<pb::RegisterBatchResponse>, Status> {
         let request = request.into_inner();
+        let pairs = request.pairs.len();
         let results = self
-            .run("RegisterBatch", |engine| {
+            .run("RegisterBatch", pairs, |engine| {
                 api::decode_pb_batch(request, engine)
             })
             .await?;

@@ -15,6 +15,8 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use prost::Message;
 use serde_json::json;
+use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
+use tracing::Level;
 
 use crate::api::{self, ErrorBody, TimingMs, pb};
 use crate::error::{Error, Result};
@@ -37,7 +39,11 @@ pub fn router(engine: Arc<Engine>) -> Router {
         .route_layer(middleware::from_fn_with_state(engine.clone(), count))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(body_limit))
-        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(DefaultMakeSpan::new().level(Level::INFO))
+                .on_response(DefaultOnResponse::new().level(Level::INFO)),
+        )
         .with_state(engine)
 }
 
@@ -88,6 +94,8 @@ async fn register(
         },
         _ => Error::Malformed(rejection.body_text()),
     })?;
+    // Before decoding: shedding must stay cheap for the server to recover from overload.
+    let admission = engine.try_admit(1)?;
     let content_type = media_type(&headers, header::CONTENT_TYPE).unwrap_or_default();
     let decoded = match content_type.as_str() {
         "application/json" => api::decode_json(&body, &engine)?,
@@ -107,7 +115,7 @@ async fn register(
     metrics.stage(Stage::Decode, decode_time);
 
     let registered = engine
-        .register(decoded.model.as_deref(), decoded.pairs)
+        .register(admission, decoded.model.as_deref(), decoded.pairs)
         .await?
         .pop()
         .ok_or_else(|| Error::Inference("no result".into()))?;

@@ -46,20 +46,19 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         max_correspondences: args.max_correspondences,
         max_pairs: args.max_pairs,
         max_body_bytes: args.max_body_bytes,
-        max_queue: args.max_queue,
+        max_in_flight: args.max_in_flight,
         request_timeout_ms: args.request_timeout_ms,
     };
-    if args.workers == 0 || args.intra_op_threads == 0 || args.max_batch == 0 {
+    let (workers, intra_op) = args.inference_threads();
+    if workers == 0 || intra_op == 0 || args.max_batch == 0 {
         return Err(Error::Config(
             "workers, intra-op threads and max batch must be >= 1".into(),
         ));
     }
     let config = EngineConfig {
         limits,
-        workers: args.workers,
-        threads: model::SessionThreads {
-            intra_op: args.intra_op_threads,
-        },
+        workers,
+        threads: model::SessionThreads { intra_op },
         batching: Batching {
             max_size: args.max_batch,
             window: Duration::from_micros(args.batch_window_us),
@@ -80,7 +79,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let models: Vec<&str> = engine.models().iter().map(|m| m.name.as_str()).collect();
     tracing::info!(
         library = %library.display(), model_dir = %model_dir.display(), ?models,
-        workers = args.workers, intra_op_threads = args.intra_op_threads,
+        workers, intra_op_threads = intra_op,
         max_batch = args.max_batch, "models loaded"
     );
 

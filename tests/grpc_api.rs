@@ -121,7 +121,7 @@ async fn errors_map_to_grpc_codes() {
 
 #[tokio::test]
 async fn overload_is_resource_exhausted() {
-    let server = common::start(&["--max-queue", "0"]).await;
+    let server = common::start(&["--max-in-flight", "0"]).await;
     let mut client = client(&server).await;
     let status = client
         .register(request(

@@ -390,7 +390,7 @@ async fn responses_conform_to_the_openapi_document() {
 
 #[tokio::test]
 async fn a_full_queue_sheds_with_503_and_retry_after() {
-    let server = common::start(&["--max-queue", "0"]).await;
+    let server = common::start(&["--max-in-flight", "0"]).await;
     let url = common::base_url(&server);
     let response = post(
         &url,

@@ -3,12 +3,30 @@
 mod common;
 
 use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::Duration;
 
 use detarnet::api::pb;
 use detarnet::api::pb::registration_client::RegistrationClient;
 use serde_json::Value;
+
+/// Kills the server if the test fails before it exits by itself.
+struct KillOnDrop(Child);
+
+impl KillOnDrop {
+    fn wait(mut self) -> ExitStatus {
+        self.0.wait().unwrap()
+    }
+}
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
 
 #[tokio::test]
 async fn sigterm_drains_in_flight_requests_and_exits_zero() {
@@ -24,11 +42,21 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
         ])
         .arg("--model-dir")
         .arg(common::repo_path("model"))
-        .args(["--workers", "1", "--max-pairs", "32"])
+        .args([
+            "--workers",
+            "1",
+            "--max-pairs",
+            "12",
+            "--max-in-flight",
+            "12",
+            "--request-timeout-ms",
+            "60000",
+        ])
         .stdout(Stdio::piped())
         .spawn()
         .expect("binary starts");
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let child = KillOnDrop(child);
     let (mut http, mut grpc) = (None, None);
     let mut ready = false;
     while !(ready && http.is_some()) {
@@ -45,13 +73,13 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
     // Keep reading logs so the child never blocks on a full pipe.
     std::thread::spawn(move || lines.for_each(drop));
 
-    // One worker and 32 pairs of N=4000: seconds of work in flight when the signal lands.
+    // One worker and 12 pairs of N=2000: about a second of work in flight when the signal lands.
     let pair = pb::RegisterRequest {
-        correspondences: common::synthetic(4000).into_iter().flatten().collect(),
+        correspondences: common::synthetic(2000).into_iter().flatten().collect(),
         ..Default::default()
     };
     let batch = pb::RegisterBatchRequest {
-        pairs: vec![pair; 32],
+        pairs: vec![pair; 12],
     };
     let mut client = RegistrationClient::connect(format!("http://{grpc}"))
         .await
@@ -65,7 +93,7 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
     );
 
     let killed = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
+        .args(["-TERM", &child.0.id().to_string()])
         .status()
         .unwrap();
     assert!(killed.success());
@@ -76,12 +104,11 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
         .expect("in-flight batch completes")
         .into_inner()
         .results;
-    assert_eq!(results.len(), 32);
-    assert!(results.iter().all(|r| r.inlier_probability.len() == 4000));
+    assert_eq!(results.len(), 12);
+    assert!(results.iter().all(|r| r.inlier_probability.len() == 2000));
 
     let status = tokio::task::spawn_blocking(move || child.wait())
         .await
-        .unwrap()
         .unwrap();
     assert!(status.success(), "exit status {status}");
     let refused = reqwest::get(format!("http://{http}/health")).await;

@@ -14,6 +14,7 @@ use std::sync::{Arc, Mutex};
 use ndarray::ArrayView3;
 use ort::environment::Environment;
 use ort::session::Session;
+use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
@@ -165,7 +166,7 @@ impl Network {
             path: file.onnx.clone(),
             message,
         };
-        let step = |e: ort::Error<ort::session::builder::SessionBuilder>| err(e.to_string());
+        let step = |e: ort::Error<SessionBuilder>| err(e.to_string());
         let session = Session::builder(environment)
             .map_err(|e| err(e.to_string()))?
             .with_intra_threads(threads.intra_op)
@@ -175,6 +176,8 @@ impl Network {
             .with_intra_op_spinning(false)
             .map_err(step)?
             .with_inter_op_spinning(false)
+            .map_err(step)?
+            .with_optimization_level(GraphOptimizationLevel::All)
             .map_err(step)?
             .commit_from_file(&file.onnx)
             .map_err(|e| err(e.to_string()))?;

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use ort::environment::Environment;
 use serde::Serialize;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot, watch};
 
 use crate::core::model::{ModelCard, ModelFile, Network, SessionThreads};
 use crate::core::pair::Correspondences;
@@ -33,8 +33,8 @@ pub struct Limits {
     pub max_pairs: usize,
     /// Most bytes in one request body or gRPC message.
     pub max_body_bytes: usize,
-    /// Most pairs waiting for inference before new ones are shed.
-    pub max_queue: usize,
+    /// Most pairs admitted at once, queued or running; beyond it requests are shed.
+    pub max_in_flight: usize,
     pub request_timeout_ms: u64,
 }
 
@@ -77,10 +77,17 @@ impl Batchable for Job {
 /// Warm-up input size: big enough to touch every kernel, small enough to start fast.
 const WARMUP_N: usize = 256;
 
+/// Room for some pairs in the engine, held from before decoding until the answer.
+pub struct Admission {
+    _permit: OwnedSemaphorePermit,
+    pairs: usize,
+}
+
 pub struct Engine {
     models: Vec<Arc<ModelCard>>,
     default_model: usize,
     config: EngineConfig,
+    in_flight: Arc<Semaphore>,
     queue: Arc<JobQueue<Job>>,
     metrics: Arc<Metrics>,
     workers: Mutex<Vec<JoinHandle<()>>>,
@@ -108,7 +115,8 @@ impl Engine {
                     "default model {default_model:?} is not among {names:?}"
                 ))
             })?;
-        let queue = Arc::new(JobQueue::new(config.limits.max_queue));
+        let queue = Arc::new(JobQueue::new());
+        let in_flight = Arc::new(Semaphore::new(config.limits.max_in_flight));
         let (warm_tx, warm) = watch::channel(false);
         let remaining = Arc::new(AtomicUsize::new(config.workers));
         let warm_tx = Arc::new(warm_tx);
@@ -140,6 +148,7 @@ impl Engine {
             models,
             default_model,
             config,
+            in_flight,
             queue,
             metrics,
             workers: Mutex::new(workers),
@@ -193,8 +202,32 @@ impl Engine {
         }
     }
 
+    /// Reserves room for `pairs`, or sheds the request at once. Called before decoding, so
+    /// that an overloaded server spends next to nothing on requests it refuses.
+    pub fn try_admit(&self, pairs: usize) -> Result<Admission> {
+        if self.draining.load(Ordering::Acquire) {
+            return Err(Error::ShuttingDown);
+        }
+        let limit = self.config.limits.max_pairs;
+        if pairs > limit {
+            return Err(Error::TooLarge {
+                what: "number of pairs",
+                got: pairs,
+                limit,
+            });
+        }
+        let permit = u32::try_from(pairs.max(1))
+            .ok()
+            .and_then(|n| self.in_flight.clone().try_acquire_many_owned(n).ok())
+            .ok_or(Error::Overloaded)?;
+        Ok(Admission {
+            _permit: permit,
+            pairs,
+        })
+    }
+
     /// Checks a decoded pair against the limits.
-    pub fn admit(&self, values: Vec<f32>) -> Result<Correspondences> {
+    pub fn check_pair(&self, values: Vec<f32>) -> Result<Correspondences> {
         let limit = self.config.limits.max_correspondences;
         if values.len() / 6 > limit {
             return Err(Error::TooLarge {
@@ -206,13 +239,15 @@ impl Engine {
         Correspondences::new(values)
     }
 
-    /// Registers `requests` with the named model (or the default), all admitted or none, and
-    /// waits for every result within the request deadline.
+    /// Registers `requests` with the named model (or the default) and waits for every result
+    /// within the request deadline.
     pub async fn register(
         &self,
+        admission: Admission,
         model: Option<&str>,
         requests: Vec<PairRequest>,
     ) -> Result<Vec<Registered>> {
+        debug_assert!(requests.len() <= admission.pairs);
         let model = match model.filter(|m| !m.is_empty()) {
             None => self.default_model,
             Some(name) => self
@@ -221,17 +256,6 @@ impl Engine {
                 .position(|m| m.name == name)
                 .ok_or_else(|| Error::UnknownModel(name.to_owned()))?,
         };
-        let limit = self.config.limits.max_pairs;
-        if requests.len() > limit {
-            return Err(Error::TooLarge {
-                what: "number of pairs",
-                got: requests.len(),
-                limit,
-            });
-        }
-        if self.draining.load(Ordering::Acquire) {
-            return Err(Error::ShuttingDown);
-        }
         let timeout = Duration::from_millis(self.config.limits.request_timeout_ms);
         let deadline = tokio::time::Instant::now() + timeout;
         let enqueued = Instant::now();

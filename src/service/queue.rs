@@ -1,8 +1,8 @@
-//! The bounded hand-off between async request handlers and the inference threads.
+//! The hand-off between async request handlers and the inference threads.
 //!
-//! Bounded so that overload is answered at once (shed with 503 / RESOURCE_EXHAUSTED) rather
-//! than by a queue whose wait grows without limit. Batching lives here because only the queue
-//! sees which waiting jobs share a model and an `N` and can therefore run as one tensor.
+//! Its length is bounded by admission ([`crate::service::Engine::try_admit`]), before any
+//! decoding, so that shedding stays cheap. Batching lives here because only the queue sees
+//! which waiting jobs share a model and an `N` and can therefore run as one tensor.
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex, MutexGuard};
@@ -28,7 +28,6 @@ pub struct Batching {
 pub struct JobQueue<J> {
     state: Mutex<State<J>>,
     arrived: Condvar,
-    capacity: usize,
 }
 
 struct State<J> {
@@ -36,15 +35,20 @@ struct State<J> {
     closed: bool,
 }
 
+impl<J: Batchable> Default for JobQueue<J> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl<J: Batchable> JobQueue<J> {
-    pub fn new(capacity: usize) -> Self {
+    pub fn new() -> Self {
         JobQueue {
             state: Mutex::new(State {
                 jobs: VecDeque::new(),
                 closed: false,
             }),
             arrived: Condvar::new(),
-            capacity,
         }
     }
 
@@ -53,15 +57,11 @@ impl<J: Batchable> JobQueue<J> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Enqueues all of `jobs` or none: a multi-pair request is never half admitted.
-    /// Returns the queue depth after the push.
+    /// Enqueues `jobs` together; returns the queue depth after the push.
     pub fn push_all(&self, jobs: Vec<J>) -> Result<usize> {
         let mut state = self.lock();
         if state.closed {
             return Err(Error::ShuttingDown);
-        }
-        if state.jobs.len() + jobs.len() > self.capacity {
-            return Err(Error::Overloaded);
         }
         state.jobs.extend(jobs);
         let depth = state.jobs.len();
@@ -140,26 +140,28 @@ mod tests {
     }
 
     #[test]
-    fn sheds_when_full_and_admits_all_or_nothing() {
-        let q = JobQueue::new(3);
+    fn a_closed_queue_refuses_jobs_but_drains_queued_ones() {
+        let q = JobQueue::new();
         let now = Instant::now();
         assert_eq!(q.push_all(vec![J(1, now), J(1, now)]).unwrap(), 2);
-        assert!(matches!(
-            q.push_all(vec![J(1, now), J(1, now)]),
-            Err(Error::Overloaded)
-        ));
-        assert_eq!(q.depth(), 2);
-        q.push_all(vec![J(2, now)]).unwrap();
         q.close();
         assert!(matches!(
             q.push_all(vec![J(1, now)]),
             Err(Error::ShuttingDown)
         ));
+        let batching = Batching {
+            max_size: 1,
+            window: Duration::ZERO,
+        };
+        assert_eq!(q.depth(), 2);
+        assert!(q.next_batch(batching).is_some());
+        assert!(q.next_batch(batching).is_some());
+        assert!(q.next_batch(batching).is_none());
     }
 
     #[test]
     fn batches_only_equal_keys_up_to_max_size() {
-        let q = JobQueue::new(10);
+        let q = JobQueue::new();
         let now = Instant::now();
         q.push_all([1, 2, 1, 1, 2, 1].map(|k| J(k, now)).into())
             .unwrap();
@@ -176,7 +178,7 @@ mod tests {
 
     #[test]
     fn window_lets_a_later_job_join() {
-        let q = Arc::new(JobQueue::new(10));
+        let q = Arc::new(JobQueue::new());
         q.push_all(vec![J(7, Instant::now())]).unwrap();
         let pusher = {
             let q = q.clone();
