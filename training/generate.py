@@ -176,6 +176,7 @@ def run_synthetic(out: Path, seed: int, n_pairs: int, workers: int, cfg: GenConf
     todo = [t for t in todo if not D.shard_path(out, t[1]).exists()]
     print(f"{out}: {n_shards} shards, {len(todo)} to do, {workers} worker(s)", flush=True)
     t0 = time.time()
+    pool = None
     if workers <= 1:
         it = map(_work, todo)
     else:
@@ -183,13 +184,18 @@ def run_synthetic(out: Path, seed: int, n_pairs: int, workers: int, cfg: GenConf
 
         pool = mp.get_context("spawn").Pool(workers)
         it = pool.imap_unordered(_work, todo)
-    for done, (index, dt) in enumerate(it, start=1):
-        el = time.time() - t0
-        rate = done * cfg.pairs_per_shard / max(el, 1e-9)
-        print(
-            f"shard {index:05d} {dt:6.1f}s  [{done}/{len(todo)}]  {rate:.2f} pairs/s overall",
-            flush=True,
-        )
+    try:
+        for done, (index, dt) in enumerate(it, start=1):
+            el = time.time() - t0
+            rate = done * cfg.pairs_per_shard / max(el, 1e-9)
+            print(
+                f"shard {index:05d} {dt:6.1f}s  [{done}/{len(todo)}]  {rate:.2f} pairs/s overall",
+                flush=True,
+            )
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
 
 
 # ----------------------------------------------------------------------------- statistics
