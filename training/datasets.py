@@ -56,6 +56,32 @@ def stack_pairs(pairs: list[F.Pair]) -> dict[str, np.ndarray]:
     }
 
 
+def augment_rigid(
+    pair: dict[str, np.ndarray],
+    rng: np.random.Generator,
+    max_angle: float = np.pi,
+    max_shift: float = 1.0,
+) -> dict[str, np.ndarray]:
+    """Move source and target by independent random rigid motions; labels stay valid.
+
+    x' = P x + p, y' = Q y + q  =>  R' = Q R P^T, t' = Q t + q - R' p. Angles are uniform in
+    [0, max_angle] about uniform axes, shifts uniform in [-max_shift, max_shift]^3."""
+    from .synth import random_rotation
+
+    out = dict(pair)
+    c = pair["correspondences"].astype(np.float64)
+    p_rot, q_rot = random_rotation(rng, max_angle), random_rotation(rng, max_angle)
+    p_t, q_t = rng.uniform(-max_shift, max_shift, (2, 3))
+    x = c[..., :3] @ p_rot.T + p_t
+    y = c[..., 3:] @ q_rot.T + q_t
+    r = q_rot @ pair["rotation"].astype(np.float64) @ p_rot.T
+    t = q_rot @ pair["translation"].astype(np.float64) + q_t - r @ p_t
+    out["correspondences"] = np.concatenate([x, y], axis=-1).astype(np.float32)
+    out["rotation"] = r.astype(np.float32)
+    out["translation"] = t.astype(np.float32)
+    return out
+
+
 def write_shard(path: Path | str, arrays: dict[str, np.ndarray]) -> Path:
     """Atomic write (temporary file + rename), so a killed run never leaves half a shard."""
     path = Path(path)

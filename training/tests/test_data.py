@@ -89,6 +89,14 @@ def test_shard_roundtrip_and_resume(tmp_path, tiny_shard):
     assert not list(d.glob(".*tmp*"))
 
 
+def test_augment_rigid_keeps_labels(tiny_shard):
+    one = {k: v[0] for k, v in tiny_shard.items()}
+    aug = D.augment_rigid(one, np.random.default_rng(0))
+    batch = {k: v[None] for k, v in aug.items()}
+    _check_labels(batch, TINY.inlier)
+    assert not np.allclose(aug["correspondences"], one["correspondences"])
+
+
 def test_voxel_average_and_fuse():
     pts = np.array([[0.001, 0, 0], [0.004, 0, 0], [0.5, 0, 0]], np.float32)
     mean, cnt = S.voxel_average(pts, 0.01)
