@@ -412,3 +412,24 @@ async fn a_full_queue_sheds_with_503_and_retry_after() {
     );
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test]
+async fn a_request_past_its_deadline_gets_504() {
+    // No network run on N=10000 finishes within a millisecond.
+    let server = common::start(&["--request-timeout-ms", "1"]).await;
+    let url = common::base_url(&server);
+    let body = json!({"correspondences": common::synthetic(10_000)}).to_string();
+    let response = post(&url, JSON, body).await;
+    assert_eq!(response.status(), StatusCode::GATEWAY_TIMEOUT);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error_type"], json!("deadline_exceeded"));
+    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
+    assert_conforms(
+        &doc,
+        "/register",
+        "post",
+        StatusCode::GATEWAY_TIMEOUT,
+        &body,
+    );
+    server.shutdown().await.unwrap();
+}

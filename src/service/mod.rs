@@ -54,7 +54,6 @@ pub struct Registered {
     pub model: Arc<ModelCard>,
     pub queue_time: Duration,
     pub inference_time: Duration,
-    pub batch_size: usize,
 }
 
 struct Job {
@@ -344,7 +343,6 @@ impl Worker {
                         model: card.clone(),
                         queue_time,
                         inference_time,
-                        batch_size,
                     }));
                 }
             }
