@@ -66,14 +66,16 @@ def compute_features(
     scan); None orients them consistently with a tangent-plane propagation instead.
     """
     pcd = to_pcd(points).voxel_down_sample(voxel)
+    if len(pcd.points) == 0:  # e.g. a frame facing a wall closer than the depth cut
+        z3, z33 = np.zeros((0, 3), np.float32), np.zeros((0, 33), np.float32)
+        return CloudFeatures(z3, z3.copy(), z33, voxel)
     nr = 2 * voxel if normal_radius is None else normal_radius
     fr = 5 * voxel if fpfh_radius is None else fpfh_radius
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=nr, max_nn=30))
-    if len(pcd.points) > 0:
-        if viewpoint is not None:
-            pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, np.float64))
-        elif len(pcd.points) > 10:
-            pcd.orient_normals_consistent_tangent_plane(10)
+    if viewpoint is not None:
+        pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, np.float64))
+    elif len(pcd.points) > 10:
+        pcd.orient_normals_consistent_tangent_plane(10)
     f = o3d.pipelines.registration.compute_fpfh_feature(
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=fr, max_nn=100)
     )

@@ -142,6 +142,13 @@ def test_features_identity_pair():
     assert p.inlier_ratio > 0.9
 
 
+def test_empty_cloud_features():
+    f = F.compute_features(np.zeros((0, 3), np.float32), 0.05)
+    assert len(f) == 0 and f.fpfh.shape == (0, 33)
+    one = F.compute_features(np.zeros((1, 3), np.float32), 0.05)
+    assert one.fpfh.shape == (1, 33)
+
+
 def test_3dmatch_loader_roundtrip(tmp_path):
     rng = np.random.default_rng(0)
     pts = _room_cloud(2)
