@@ -433,3 +433,59 @@ async fn a_request_past_its_deadline_gets_504() {
     );
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test]
+async fn several_models_are_served_by_name() {
+    let dir = std::env::temp_dir().join(format!("detarnet-models-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let shipped = common::repo_path("model");
+    for name in ["detarnet-indoor", "detarnet-copy"] {
+        std::fs::copy(
+            shipped.join("detarnet-indoor.onnx"),
+            dir.join(format!("{name}.onnx")),
+        )
+        .unwrap();
+        let text = std::fs::read_to_string(shipped.join("detarnet-indoor.json")).unwrap();
+        let mut card: Value = serde_json::from_str(&text).unwrap();
+        card["name"] = json!(name);
+        card["version"] = json!(format!("{name}-v"));
+        std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
+    }
+    let server = common::start(&[
+        "--model-dir",
+        dir.to_str().unwrap(),
+        "--default-model",
+        "detarnet-copy",
+    ])
+    .await;
+    let url = common::base_url(&server);
+    let info: Value = reqwest::get(format!("{url}/info"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(info["default_model"], json!("detarnet-copy"));
+    assert_eq!(info["models"].as_array().unwrap().len(), 2);
+    let pair = common::synthetic(32);
+    for (model, expected) in [
+        (None, "detarnet-copy"),
+        (Some("detarnet-indoor"), "detarnet-indoor"),
+    ] {
+        let mut body = json!({"correspondences": pair});
+        if let Some(model) = model {
+            body["model"] = json!(model);
+        }
+        let answer: Value = post(&url, JSON, body.to_string())
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(
+            answer["model"],
+            json!({"name": expected, "version": format!("{expected}-v")})
+        );
+    }
+    server.shutdown().await.unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -15,8 +15,8 @@ pub fn repo_path(relative: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(relative)
 }
 
-/// Starts a server on `127.0.0.1:0` for both transports with `extra` flags, and waits until
-/// it is ready.
+/// Starts a server on `127.0.0.1:0` for both transports with `extra` flags (the shipped
+/// `model/` unless they name a `--model-dir`), and waits until it is ready.
 pub async fn start(extra: &[&str]) -> Running {
     let model_dir = repo_path("model");
     let mut argv = vec![
@@ -26,9 +26,10 @@ pub async fn start(extra: &[&str]) -> Running {
         "127.0.0.1:0",
         "--grpc",
         "127.0.0.1:0",
-        "--model-dir",
-        model_dir.to_str().unwrap(),
     ];
+    if !extra.contains(&"--model-dir") {
+        argv.extend(["--model-dir", model_dir.to_str().unwrap()]);
+    }
     argv.extend_from_slice(extra);
     let Command::Serve(args) = Cli::parse_from(argv).command;
     let running = server::start(&args).await.expect("server starts");
