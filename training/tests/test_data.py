@@ -195,6 +195,35 @@ def test_frames_loader_roundtrip(tmp_path):
     assert a["inlier_ratio"].max() > 0
 
 
+def test_kitti_loader_roundtrip(tmp_path):
+    world = _room_cloud(4, n=150000, half=3.0).astype(np.float64) * 5.0  # ~30 m across
+    seq = tmp_path / "kitti" / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    (tmp_path / "kitti" / "poses").mkdir()
+    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    rng = np.random.default_rng(0)
+    poses, c = [], world.mean(0)
+    for k in range(3):
+        t = _rigid(rng, max_angle=0.1, max_t=0.0)
+        t[:3, 3] = c + [6.0 * k - 6.0, 0.5 * k, 0.0]
+        poses.append(t)
+        inv = np.linalg.inv(t)
+        scan = world @ inv[:3, :3].T + inv[:3, 3]
+        scan = scan[np.linalg.norm(scan[:, :2], axis=1) < 12.0]
+        np.column_stack([scan, np.ones(len(scan))]).astype(np.float32).tofile(
+            seq / "velodyne" / f"{k:06d}.bin"
+        )
+    np.savetxt(tmp_path / "kitti" / "poses" / "00.txt", np.array([p[:3].ravel() for p in poses]))
+    n = D.convert_kitti(tmp_path / "kitti", tmp_path / "out", min_dist=10.0)
+    assert n == 1  # scans 0 and 2 are 12 m apart
+    a = D.read_shard(D.shard_path(tmp_path / "out", 0))
+    _check_contract(a)
+    _check_labels(a, 0.6)
+    gt = np.linalg.inv(poses[2]) @ poses[0]
+    assert np.allclose(a["rotation"][0], gt[:3, :3], atol=2e-3)
+    assert np.allclose(a["translation"][0], gt[:3, 3], atol=0.05)
+
+
 def test_pcd_and_ply_readers(tmp_path):
     pts = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
     o3d.io.write_point_cloud(str(tmp_path / "a.pcd"), F.to_pcd(pts), write_ascii=False)
