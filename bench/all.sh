@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Every benchmark of BENCHMARKS.md in order, then the plots: ~12 min on the quiet 2-core machine.
+#
+#   bench/all.sh            # the real run, into bench/results/
+#   SMOKE=1 bench/all.sh    # seconds-long smoke of every script under nice, into /tmp/bench-smoke/
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+py=$HOME/.cache/detarnet/venv/bin/python
+export PYTHONPATH=$root
+if [ "${SMOKE:-0}" = 1 ]; then
+  out=/tmp/bench-smoke
+  mkdir -p "$out"
+  nice -n 15 bench/load.sh --duration 1 --concurrency 1 16 --sizes 512 --out "$out/load.json"
+  nice -n 15 "$py" bench/limit.py --sizes 512 --repeats 3 --budget-s 0.5 --load "$out/load.json" --out "$out/limit.json"
+  nice -n 15 "$py" bench/quant.py --pairs 2 --rounds 3 --budget-s 5 --out "$out/quant.json"
+  nice -n 15 "$py" bench/peers.py --pairs 2 --ransac-pairs 1 --eager-pairs 1 --ransac-budget-s 1 --out "$out/peers.json"
+  exit 0
+fi
+bench/load.sh
+"$py" bench/limit.py
+"$py" bench/quant.py
+"$py" bench/peers.py
+"$py" bench/plots.py

@@ -1,0 +1,191 @@
+"""Loopback load on the release server: HTTP JSON, HTTP protobuf and gRPC, by concurrency and by N.
+
+    bench/load.sh                                   # full sweep, ~8 min, writes bench/results/load.json
+    bench/load.sh --duration 1 --concurrency 1 8 --sizes 512   # smoke
+    bench/load.sh -- --workers 2 --intra-op-threads 1           # flags after -- go to `detarnet serve`
+
+Each point is closed-loop: `c` clients, each with its own keep-alive connection (HTTP) or channel
+(gRPC), send back-to-back requests for `--duration` seconds; every request they started is counted.
+Latency percentiles are over successful requests. A shed request (HTTP 503 / RESOURCE_EXHAUSTED)
+is counted and the client backs off 10 ms before its next one, so shedding does not turn into a
+busy loop that steals the server's cores. Bodies are the golden pair's correspondences tiled to N.
+Needs grpcio (the docker venv has it); everything else is the standard library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import http.client
+import itertools
+import json
+import os
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from server import ROOT, Server, proc_kib
+
+GOLDEN = ROOT / "tests" / "golden" / "detarnet-indoor.json"
+SHED_BACKOFF_S = 0.01
+
+
+def rows(n: int) -> list[list[float]]:
+    golden = json.loads(GOLDEN.read_text())["correspondences"]
+    return list(itertools.islice(itertools.cycle(golden), n))
+
+
+def protobuf_body(r: list[list[float]]) -> bytes:
+    """RegisterRequest with only field 1 (packed repeated float), encoded by hand."""
+    packed = struct.pack(f"<{6 * len(r)}f", *(v for row in r for v in row))
+    length, varint = len(packed), b""
+    while True:
+        byte, length = length & 0x7F, length >> 7
+        varint += bytes([byte | (0x80 if length else 0)])
+        if not length:
+            return b"\x0a" + varint + packed
+
+
+def http_client(port: int, body: bytes, ctype: str):
+    conn = [http.client.HTTPConnection("127.0.0.1", port, timeout=60)]
+
+    def call() -> str:
+        try:
+            conn[0].request("POST", "/register", body=body, headers={"Content-Type": ctype})
+            resp = conn[0].getresponse()
+            resp.read()
+        except (OSError, http.client.HTTPException):
+            conn[0].close()
+            conn[0] = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+            return "error"
+        return "ok" if resp.status == 200 else "shed" if resp.status == 503 else "error"
+
+    return call
+
+
+def grpc_client(port: int, body: bytes):
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+    register = channel.unary_unary("/detarnet.v1.Registration/Register")  # raw bytes both ways
+
+    def call() -> str:
+        try:
+            register(body, timeout=60)
+        except grpc.RpcError as e:
+            return "shed" if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED else "error"
+        return "ok"
+
+    return call
+
+
+def percentile(sorted_ms: list[float], q: float) -> float | None:
+    if not sorted_ms:
+        return None
+    return sorted_ms[min(len(sorted_ms) - 1, int(q * len(sorted_ms)))]
+
+
+def run_point(make_client, concurrency: int, duration: float) -> dict:
+    records: list[tuple[float, str]] = []
+    lock = threading.Lock()
+    clients = [make_client() for _ in range(concurrency)]
+    clients[0]()  # warm-up (first request at a new N), not counted
+    start = time.perf_counter()
+    deadline = start + duration
+
+    def loop(call) -> None:
+        while time.perf_counter() < deadline:
+            t0 = time.perf_counter()
+            outcome = call()
+            with lock:
+                records.append((1e3 * (time.perf_counter() - t0), outcome))
+            if outcome == "shed":
+                time.sleep(SHED_BACKOFF_S)
+
+    threads = [threading.Thread(target=loop, args=(c,)) for c in clients]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    elapsed = time.perf_counter() - start
+    ok = sorted(ms for ms, outcome in records if outcome == "ok")
+    return {
+        "concurrency": concurrency,
+        "seconds": round(elapsed, 3),
+        "requests": len(records),
+        "ok": len(ok),
+        "shed": sum(outcome == "shed" for _, outcome in records),
+        "errors": sum(outcome == "error" for _, outcome in records),
+        "throughput_rps": round(len(ok) / elapsed, 2),
+        **{f"{name}_ms": percentile(ok, q) for name, q in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99))},
+        "max_ms": ok[-1] if ok else None,
+        "loadavg_1m": os.getloadavg()[0],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=5.0, help="seconds per point")
+    ap.add_argument("--concurrency", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64])
+    ap.add_argument("--n", type=int, default=2560, help="correspondences for the concurrency sweep")
+    ap.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=[512, 1024, 2560, 5000, 10000],
+        help="N for the size sweep at concurrency 1",
+    )
+    ap.add_argument("--protocols", nargs="+", default=["http-json", "http-protobuf", "grpc"])
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "load.json")
+    ap.add_argument("serve_flags", nargs=argparse.REMAINDER, help="after --: flags for `detarnet serve`")
+    args = ap.parse_args()
+    flags = [f for f in args.serve_flags if f != "--"]
+
+    results = []
+    meta = {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "serve_flags": flags,
+        "cores": os.cpu_count(),
+        "loadavg_start": os.getloadavg(),
+        "training_done": Path("/tmp/training-done").exists(),
+        "duration_s": args.duration,
+    }
+    with Server(flags) as server:
+        meta["rss_after_ready_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
+        points = [("concurrency", args.n, c) for c in args.concurrency]
+        points += [("size", n, 1) for n in args.sizes]
+        for (sweep, n, c), protocol in itertools.product(points, args.protocols):
+            r = rows(n)
+            if protocol == "grpc":
+                body = protobuf_body(r)
+                make = lambda body=body: grpc_client(server.grpc, body)
+            else:
+                body = (
+                    json.dumps({"correspondences": r}).encode()
+                    if protocol == "http-json"
+                    else protobuf_body(r)
+                )
+                ctype = "application/json" if protocol == "http-json" else "application/x-protobuf"
+                make = lambda body=body, ctype=ctype: http_client(server.http, body, ctype)
+            point = {"sweep": sweep, "protocol": protocol, "n": n, **run_point(make, c, args.duration)}
+            point["rss_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
+            point["peak_rss_mib"] = round(proc_kib(server.pid, "VmHWM") / 1024, 1)
+            results.append(point)
+            print(
+                f"{sweep:11s} {protocol:13s} N={n:<5d} c={c:<3d} ok={point['ok']:<5d} shed={point['shed']:<5d} "
+                f"err={point['errors']:<3d} {point['throughput_rps']:7.1f} req/s  p50={point['p50_ms'] or 0:7.1f} "
+                f"p90={point['p90_ms'] or 0:7.1f} p99={point['p99_ms'] or 0:7.1f} max={point['max_ms'] or 0:7.1f} ms  "
+                f"peak RSS {point['peak_rss_mib']} MiB  load {point['loadavg_1m']:.1f}",
+                flush=True,
+            )
+    meta["loadavg_end"] = os.getloadavg()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"meta": meta, "points": results}, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""The service against its peers on the same validation pairs: time per pair and accuracy.
+
+    PYTHONPATH=. ~/.cache/detarnet/venv/bin/python bench/peers.py --pairs 100 --ransac-pairs 32
+
+Methods (one pair at a time, as a client sends them; each timed on its own, nothing else running):
+  service-http    the release server, POST /register JSON over loopback (body pre-encoded; the
+                  time is request to last byte of the response)
+  onnxruntime-py  the shipped ONNX under Python onnxruntime + the weighted SVD (training.evaluate)
+  torch-eager     the same architecture in PyTorch eager, RANDOM weights (no torch weights are
+                  committed): its time is comparable, its accuracy is not, so it is not scored
+  ransac          Open3D RANSAC on the correspondences, 50000 iterations, 0.999, 0.1 m
+  fgr             Open3D FGR on the correspondences, 0.1 m
+  kabsch-all      plain Kabsch over all correspondences with equal weights (numpy): the floor
+RANSAC sees only the first --ransac-pairs pairs, and stops early after --ransac-budget-s; every
+method is also scored on the pairs RANSAC finished ("ransac_subset"), the like-for-like comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import hashlib
+import http.client
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training import metrics
+from training.evaluate import OnnxNetwork, run_network, run_open3d
+from training.model import DetarNet, ModelConfig
+from training.train import load_sets
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from server import ROOT, Server
+
+
+def run_service(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    rs, ts, times = [], [], []
+    with Server() as server:
+        conn = http.client.HTTPConnection("127.0.0.1", server.http, timeout=120)
+        for pair in corr:
+            body = json.dumps({"correspondences": pair.tolist()}).encode()
+            start = time.perf_counter()
+            conn.request("POST", "/register", body=body, headers={"Content-Type": "application/json"})
+            resp = conn.getresponse()
+            data = resp.read()
+            times.append(time.perf_counter() - start)
+            if resp.status != 200:
+                raise RuntimeError(f"service answered {resp.status}: {data[:200]!r}")
+            answer = json.loads(data)
+            rs.append(answer["rotation"])
+            ts.append(answer["translation"])
+    return np.array(rs), np.array(ts), times
+
+
+def run_ransac(
+    corr: np.ndarray, threshold: float, budget_s: float
+) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """RANSAC pair by pair until `budget_s` is spent (at least one pair): it takes seconds a pair."""
+    rs, ts, times = [], [], []
+    start = time.perf_counter()
+    for pair in corr:
+        r, t, seconds = run_open3d("ransac", pair[None], threshold)
+        rs.append(r[0])
+        ts.append(t[0])
+        times.append(seconds)
+        if time.perf_counter() - start > budget_s:
+            break
+    return np.array(rs), np.array(ts), times
+
+
+def kabsch_all(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    rs, ts, times = [], [], []
+    for pair in corr.astype(np.float64):
+        start = time.perf_counter()
+        x, y = pair[:, :3], pair[:, 3:]
+        mx, my = x.mean(0), y.mean(0)
+        u, _, vt = np.linalg.svd((y - my).T @ (x - mx))
+        r = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+        times.append(time.perf_counter() - start)
+        rs.append(r)
+        ts.append(my - r @ mx)
+    return np.array(rs), np.array(ts), times
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--set", default="val2")
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--ransac-pairs", type=int, default=32)
+    ap.add_argument("--ransac-budget-s", type=float, default=240.0, help="RANSAC stops after this")
+    ap.add_argument("--eager-pairs", type=int, default=32, help="pairs timed in torch eager")
+    ap.add_argument("--onnx", type=Path, default=ROOT / "model" / "detarnet-indoor.onnx")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threshold", type=float, default=0.1, help="RANSAC / FGR inlier distance (m)")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "peers.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    data = load_sets([args.set], limit=args.pairs)
+    corr = data["correspondences"]
+    card = json.loads(args.onnx.with_suffix(".json").read_text())
+    centering = card["input_centering"]
+    eager = DetarNet(ModelConfig(**card["model_config"])).eval()
+    ransac_pairs = min(args.ransac_pairs, len(corr))
+
+    def timed(fn):
+        """Wrap (r, t, median seconds) helpers so every method yields (r, t, seconds per pair)."""
+        r, t, seconds = fn()
+        return r, t, seconds if isinstance(seconds, list) else [seconds]
+
+    methods = {  # RANSAC first: the pairs it finishes within its budget are the common subset
+        "ransac": (lambda: run_ransac(corr[:ransac_pairs], args.threshold, args.ransac_budget_s), True),
+        "service-http": (lambda: run_service(corr), True),
+        "onnxruntime-py": (lambda: run_network(OnnxNetwork(args.onnx, args.threads), corr, centering), True),
+        "torch-eager": (lambda: run_network(eager, corr[: args.eager_pairs], centering), False),
+        "fgr": (lambda: run_open3d("fgr", corr, args.threshold), True),
+        "kabsch-all": (lambda: kabsch_all(corr), True),
+    }
+    results = {}
+    for name, (fn, scored) in methods.items():
+        load = os.getloadavg()[0]
+        r, t, seconds = timed(fn)
+        n = len(r)
+        if name == "ransac":
+            ransac_pairs = n
+        entry = {"pairs": n, "ms_per_pair_median": 1e3 * float(np.median(seconds)), "loadavg_1m": load}
+        if scored:
+            re = metrics.rotation_error_deg(data["rotation"][:n], r)
+            te = metrics.translation_error(data["translation"][:n], t)
+            entry["all"] = metrics.summarize(re, te)
+            entry["ransac_subset"] = metrics.summarize(re[:ransac_pairs], te[:ransac_pairs])
+        results[name] = entry
+        acc = entry.get("ransac_subset", {})
+        print(
+            f"{name:15s} pairs={n:<4d} {entry['ms_per_pair_median']:9.2f} ms/pair  "
+            f"recall(subset)={acc.get('recall', float('nan')):.3f} "
+            f"MRE={acc.get('mre_deg', float('nan')):.2f} MTE={acc.get('mte_m', float('nan')):.3f}  "
+            f"load {load:.1f}",
+            flush=True,
+        )
+    out = {
+        "meta": {
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "set": args.set,
+            "ransac_pairs": ransac_pairs,
+            "onnx": str(args.onnx.relative_to(ROOT)) if args.onnx.is_relative_to(ROOT) else str(args.onnx),
+            "onnx_sha256": hashlib.sha256(args.onnx.read_bytes()).hexdigest(),
+            "model_training": card.get("training"),
+            "threads": args.threads,
+            "training_done": Path("/tmp/training-done").exists(),
+            "inlier_ratio_median": float(np.median(data["labels"].mean(1))),
+        },
+        "methods": results,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The PNGs of BENCHMARKS.md from bench/results/{load,peers,limit}.json (each plot skipped if its input is missing).
+
+~/.cache/detarnet/venv/bin/python bench/plots.py
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+RESULTS = Path(__file__).resolve().parent / "results"
+PROTOCOLS = ("http-json", "http-protobuf", "grpc")
+
+
+def read(name: str) -> dict | None:
+    path = RESULTS / name
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def save(fig, name: str) -> None:
+    fig.tight_layout()
+    fig.savefig(RESULTS / name, dpi=80)
+    print(f"wrote {RESULTS / name}")
+
+
+def accuracy_vs_time(peers: dict) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    subset = peers["meta"]["ransac_pairs"]
+    for i, (name, m) in enumerate(peers["methods"].items()):
+        ms = m["ms_per_pair_median"]
+        if "ransac_subset" in m:
+            recall = m["ransac_subset"]["recall"]
+            ax.scatter(ms, recall, s=40)
+            ax.annotate(
+                name, (ms, recall), textcoords="offset points", xytext=(4, 6 + 10 * (i % 3)), fontsize=8
+            )
+        else:
+            ax.axvline(ms, ls="--", color="grey")
+            ax.annotate(f"{name}\n(time only)", (ms, 0.5), fontsize=8, color="grey", rotation=90)
+    ax.set_xscale("log")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("median time per pair (ms, log)")
+    ax.set_ylabel(f"recall (5 deg, 15 cm) on the {subset} RANSAC pairs")
+    ax.set_title(f"{peers['meta']['set']}: accuracy vs time, one pair at a time")
+    ax.grid(alpha=0.3, which="both")
+    save(fig, "accuracy-vs-time.png")
+
+
+def latency_vs_concurrency(load: dict) -> None:
+    fig, (lat, thr) = plt.subplots(1, 2, figsize=(11, 4))
+    shed_ax = thr.twinx()
+    for proto in PROTOCOLS:
+        pts = [
+            p for p in load["points"] if p["sweep"] == "concurrency" and p["protocol"] == proto and p["ok"]
+        ]
+        if not pts:
+            continue
+        c = [p["concurrency"] for p in pts]
+        (line,) = lat.plot(c, [p["p50_ms"] for p in pts], marker="o", label=f"{proto} p50")
+        lat.plot(c, [p["p99_ms"] for p in pts], ls="--", color=line.get_color(), label=f"{proto} p99")
+        thr.plot(c, [p["throughput_rps"] for p in pts], marker="o", label=proto)
+        shed = [p["shed"] / max(p["requests"], 1) for p in pts]
+        shed_ax.plot(c, [100 * s for s in shed], ls=":", color=line.get_color())
+    n = load["points"][0]["n"]
+    for ax, title in (
+        (lat, f"latency of successful requests, N={n}"),
+        (thr, "throughput (solid, req/s); % of requests shed (dotted)"),
+    ):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("concurrent clients")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    lat.set_yscale("log")
+    lat.set_ylabel("ms")
+    thr.set_ylabel("successful req/s")
+    shed_ax.set_ylabel("% shed (503 / RESOURCE_EXHAUSTED)")
+    shed_ax.set_ylim(0, 100)
+    save(fig, "latency-vs-concurrency.png")
+
+
+def latency_vs_n(load: dict, limit: dict | None) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for proto in PROTOCOLS:
+        pts = [p for p in load["points"] if p["sweep"] == "size" and p["protocol"] == proto and p["ok"]]
+        if pts:
+            ax.plot([p["n"] for p in pts], [p["p50_ms"] for p in pts], marker="o", label=f"{proto} p50, c=1")
+    if limit:
+        rows = limit["sizes"]
+        ax.plot([r["n"] for r in rows], [r["floor_ms_fp32"] for r in rows], "k--", label="fp32 MatMul floor")
+        ax.plot([r["n"] for r in rows], [r["floor_ms_int8"] for r in rows], "k:", label="int8 MatMul floor")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("correspondences N")
+    ax.set_ylabel("ms")
+    ax.set_title("end-to-end latency vs N (loopback)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    save(fig, "latency-vs-n.png")
+
+
+def main() -> None:
+    load, peers, limit = read("load.json"), read("peers.json"), read("limit.json")
+    if peers:
+        accuracy_vs_time(peers)
+    if load:
+        latency_vs_concurrency(load)
+        latency_vs_n(load, limit)
+
+
+if __name__ == "__main__":
+    main()
