@@ -17,6 +17,7 @@ if [ "${SMOKE:-0}" = 1 ]; then
   nice -n 15 "$py" bench/peers.py --pairs 2 --ransac-pairs 1 --eager-pairs 1 --ransac-budget-s 1 --out "$out/peers.json"
   exit 0
 fi
+cargo build --release --locked  # a no-op when target/release/detarnet is up to date with src/
 bench/load.sh
 "$py" bench/limit.py
 "$py" bench/quant.py

@@ -38,6 +38,8 @@ from training.train import load_sets
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server import ROOT, Server
 
+SERVER_TIMING: dict[str, list[float]] = {}  # the service's own timing_ms per stage, per pair
+
 
 def run_service(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
     rs, ts, times = [], [], []
@@ -53,6 +55,8 @@ def run_service(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
             if resp.status != 200:
                 raise RuntimeError(f"service answered {resp.status}: {data[:200]!r}")
             answer = json.loads(data)
+            for stage, ms in answer["timing_ms"].items():
+                SERVER_TIMING.setdefault(stage, []).append(ms)
             rs.append(answer["rotation"])
             ts.append(answer["translation"])
     return np.array(rs), np.array(ts), times
@@ -135,6 +139,8 @@ def main() -> None:
             te = metrics.translation_error(data["translation"][:n], t)
             entry["all"] = metrics.summarize(re, te)
             entry["ransac_subset"] = metrics.summarize(re[:ransac_pairs], te[:ransac_pairs])
+        if name == "service-http":
+            entry["server_timing_ms_median"] = {k: float(np.median(v)) for k, v in SERVER_TIMING.items()}
         results[name] = entry
         acc = entry.get("ransac_subset", {})
         print(
