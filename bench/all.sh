@@ -19,6 +19,11 @@ if [ "${SMOKE:-0}" = 1 ]; then
 fi
 cargo build --release --locked  # a no-op when target/release/detarnet is up to date with src/
 bench/load.sh
+# Two other server configurations at c = 1 and 8 (the c=8 scaling target), protobuf only.
+bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-workers2.json \
+  -- --workers 2 --intra-op-threads 1
+bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-batch8.json \
+  -- --max-batch 8 --batch-window-us 2000
 "$py" bench/limit.py
 "$py" bench/quant.py
 "$py" bench/peers.py

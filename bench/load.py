@@ -7,8 +7,8 @@
 Each point is closed-loop: `c` clients, each with its own keep-alive connection (HTTP) or channel
 (gRPC), send back-to-back requests for `--duration` seconds; every request they started is counted.
 Latency percentiles are over successful requests. A shed request (HTTP 503 / RESOURCE_EXHAUSTED)
-is counted and the client backs off 10 ms before its next one, so shedding does not turn into a
-busy loop that steals the server's cores. Bodies are the golden pair's correspondences tiled to N.
+is counted and the client backs off --shed-backoff-ms (100 ms; the server's Retry-After says 1 s)
+before its next one, so shedding does not turn into a busy loop that steals the server's cores. Bodies are the golden pair's correspondences tiled to N.
 Needs grpcio (the docker venv has it); everything else is the standard library.
 """
 
@@ -32,7 +32,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server import ROOT, Server, proc_kib
 
 GOLDEN = ROOT / "tests" / "golden" / "detarnet-indoor.json"
-SHED_BACKOFF_S = 0.01
 
 
 def rows(n: int) -> list[list[float]]:
@@ -88,7 +87,7 @@ def percentile(sorted_ms: list[float], q: float) -> float | None:
     return sorted_ms[min(len(sorted_ms) - 1, int(q * len(sorted_ms)))]
 
 
-def run_point(make_client, concurrency: int, duration: float) -> dict:
+def run_point(make_client, concurrency: int, duration: float, backoff_s: float) -> dict:
     records: list[tuple[float, str]] = []
     lock = threading.Lock()
     clients = [make_client() for _ in range(concurrency)]
@@ -103,7 +102,7 @@ def run_point(make_client, concurrency: int, duration: float) -> dict:
             with lock:
                 records.append((1e3 * (time.perf_counter() - t0), outcome))
             if outcome == "shed":
-                time.sleep(SHED_BACKOFF_S)
+                time.sleep(backoff_s)
 
     threads = [threading.Thread(target=loop, args=(c,)) for c in clients]
     for t in threads:
@@ -129,16 +128,20 @@ def run_point(make_client, concurrency: int, duration: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=5.0, help="seconds per point")
-    ap.add_argument("--concurrency", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64])
+    ap.add_argument("--concurrency", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64])
     ap.add_argument("--n", type=int, default=2560, help="correspondences for the concurrency sweep")
     ap.add_argument(
         "--sizes",
         type=int,
-        nargs="+",
+        nargs="*",
         default=[512, 1024, 2560, 5000, 10000],
         help="N for the size sweep at concurrency 1",
     )
+    ap.add_argument(
+        "--shed-backoff-ms", type=float, default=100.0, help="client pause after a shed (server says 1 s)"
+    )
     ap.add_argument("--protocols", nargs="+", default=["http-json", "http-protobuf", "grpc"])
+    ap.add_argument("--model-dir", type=Path, default=ROOT / "model")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "load.json")
     ap.add_argument("serve_flags", nargs=argparse.REMAINDER, help="after --: flags for `detarnet serve`")
     args = ap.parse_args()
@@ -152,8 +155,9 @@ def main() -> None:
         "loadavg_start": os.getloadavg(),
         "training_done": Path("/tmp/training-done").exists(),
         "duration_s": args.duration,
+        "shed_backoff_ms": args.shed_backoff_ms,
     }
-    with Server(flags) as server:
+    with Server(flags, args.model_dir) as server:
         meta["rss_after_ready_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
         points = [("concurrency", args.n, c) for c in args.concurrency]
         points += [("size", n, 1) for n in args.sizes]
@@ -170,7 +174,12 @@ def main() -> None:
                 )
                 ctype = "application/json" if protocol == "http-json" else "application/x-protobuf"
                 make = lambda body=body, ctype=ctype: http_client(server.http, body, ctype)
-            point = {"sweep": sweep, "protocol": protocol, "n": n, **run_point(make, c, args.duration)}
+            point = {
+                "sweep": sweep,
+                "protocol": protocol,
+                "n": n,
+                **run_point(make, c, args.duration, args.shed_backoff_ms / 1e3),
+            }
             point["rss_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
             point["peak_rss_mib"] = round(proc_kib(server.pid, "VmHWM") / 1024, 1)
             results.append(point)

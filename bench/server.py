@@ -30,8 +30,13 @@ def proc_kib(pid: int, field: str) -> int:
 class Server:
     """`with Server(extra_flags) as s:` -> s.http, s.grpc ports; s.pid; SIGTERM and wait on exit."""
 
-    def __init__(self, flags: list[str] | None = None, log: Path = Path("/tmp/detarnet-bench.log")):
-        self.flags, self.log = flags or [], log
+    def __init__(
+        self,
+        flags: list[str] | None = None,
+        model_dir: Path = ROOT / "model",
+        log: Path = Path("/tmp/detarnet-bench.log"),
+    ):
+        self.flags, self.model_dir, self.log = flags or [], model_dir, log
         self.http, self.grpc = free_port(), free_port()
 
     def __enter__(self) -> Self:
@@ -45,7 +50,7 @@ class Server:
             "--grpc",
             f"127.0.0.1:{self.grpc}",
             "--model-dir",
-            str(ROOT / "model"),
+            str(self.model_dir),
             *self.flags,
         ]
         self.proc = subprocess.Popen(cmd, stdout=self.log.open("w"), stderr=subprocess.STDOUT)
