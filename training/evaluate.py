@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training import metrics
+from training import datasets, metrics
+from training import features as F
 from training.model import register
 from training.train import load_sets
 
@@ -41,13 +42,37 @@ class OnnxNetwork:
         return torch.from_numpy(t), torch.from_numpy(logits)
 
 
-def run_network(net, corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def write_real_sets(min_overlap: float = 0.3) -> list[str]:
+    """The shared real scans as indoor-scale evaluation sets `real-bunny` and `real-lidar`.
+
+    FPFH and labels come from the scans at their own scale (bunny 3 mm voxels, LiDAR 30 cm, with
+    2-voxel inlier labels); the coordinates are then scaled by 0.05 / voxel, so the indoor model
+    sees geometry of the size it was trained on and every indoor threshold (recall's 15 cm,
+    RANSAC's 0.1 m) means the same number of voxels. Rotation errors are scale-free.
+    """
+    made = []
+    scans = [("real-bunny", 0.003, datasets.load_bunny_pairs(min_overlap=min_overlap))]
+    src, tgt, t_tgt_src = datasets.load_lidar_pair()
+    scans.append(("real-lidar", 0.3, [("lidar", src, tgt, t_tgt_src, None)]))
+    for name, voxel, pairs in scans:
+        real = [F.real_pair(s, t, tr, voxel=voxel, seed=i) for i, (_, s, t, tr, _) in enumerate(pairs)]
+        for p in real:
+            p.correspondences *= 0.05 / voxel
+            p.translation *= 0.05 / voxel
+        datasets.write_shard(datasets.shard_path(datasets.set_dir(name), 0), datasets.stack_pairs(real))
+        made.append(
+            f"{name}: {len(real)} pairs, median inlier ratio {np.median([p.inlier_ratio for p in real]):.3f}"
+        )
+    return made
+
+
+def run_network(net, corr: np.ndarray, centering: str) -> tuple[np.ndarray, np.ndarray, float]:
     """One pair at a time, as a client would send them: rotation, translation, seconds per pair."""
     rs, ts, times = [], [], []
     with torch.no_grad():
         for pair in corr:
             start = time.perf_counter()
-            out = register(net, torch.from_numpy(pair)[None])
+            out = register(net, torch.from_numpy(pair)[None], centering)
             times.append(time.perf_counter() - start)
             rs.append(out["rotation"][0].numpy())
             ts.append(out["translation"][0].numpy())
@@ -120,6 +145,7 @@ def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--set", default="val", help="shard set under $DETARNET_CACHE/data")
+    ap.add_argument("--make-real-sets", action="store_true", help="write real-bunny / real-lidar first")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--onnx", type=Path)
     src.add_argument("--checkpoint", type=Path)
@@ -132,13 +158,18 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
+    if args.make_real_sets:
+        print("\n".join(write_real_sets()))
     data = load_sets([args.set], limit=args.pairs)
     if args.onnx:
         net = OnnxNetwork(args.onnx, args.threads)
+        centering = json.loads(args.onnx.with_suffix(".json").read_text())["input_centering"]
     else:
         from training.export import load_checkpoint
 
-        net = load_checkpoint(args.checkpoint)[0].eval()
+        net, ckpt = load_checkpoint(args.checkpoint)
+        net.eval()
+        centering = ckpt["train_config"]["input_centering"]
     corr = data["correspondences"]
     inlier_ratio = data["labels"].mean(1)
 
@@ -153,10 +184,10 @@ def main() -> None:
         }
 
     everything = np.arange(len(corr))
-    results = {"detarnet": score(*run_network(net, corr), everything)}
+    results = {"detarnet": score(*run_network(net, corr, centering), everything)}
     subset = everything[: args.baseline_pairs]
     if len(subset):
-        results["detarnet (baseline pairs)"] = score(*run_network(net, corr[subset]), subset)
+        results["detarnet (baseline pairs)"] = score(*run_network(net, corr[subset], centering), subset)
         for method in ("ransac", "fgr"):
             results[method] = score(*run_open3d(method, corr[subset], args.threshold), subset)
 

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from training.model import DetarNet, ModelConfig, register
+from training.train import TrainConfig
 
 OPSET = 18
 GOLDEN_N = 512
@@ -75,21 +76,22 @@ def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
     return np.concatenate([x, y], 1).astype(np.float32), r, t, labels
 
 
-def solve(net: DetarNet, correspondences: np.ndarray) -> dict:
+def solve(net: DetarNet, correspondences: np.ndarray, centering: str) -> dict:
     """The reference answer for one pair, computed exactly as serving must compute it."""
     with torch.no_grad():
-        out = register(net.eval(), torch.from_numpy(correspondences)[None])
+        out = register(net.eval(), torch.from_numpy(correspondences)[None], centering)
     keys = ("network_input", "network_translation", "logits", "rotation", "translation")
     return {k: out[k][0].tolist() for k in keys}
 
 
-def write_golden(net: DetarNet, name: str, path: Path) -> None:
+def write_golden(net: DetarNet, name: str, centering: str, path: Path) -> None:
     corr = synthetic_pair(GOLDEN_N, seed=7)[0]
     golden = {
         "model": name,
         "n": GOLDEN_N,
+        "input_centering": centering,
         "correspondences": corr.tolist(),
-        **solve(net, corr),
+        **solve(net, corr, centering),
         "tolerance": 1e-4,
     }
     path.write_text(json.dumps(golden))
@@ -117,16 +119,18 @@ def main() -> None:
     if args.checkpoint:
         net, ckpt = load_checkpoint(args.checkpoint)
         training = {k: ckpt[k] for k in ("train_config", "step", "data") if k in ckpt}
+        centering = ckpt["train_config"]["input_centering"]
     else:
         torch.manual_seed(args.random_init)
         net, training = DetarNet(), {"note": f"untrained, random weights from seed {args.random_init}"}
+        centering = TrainConfig.input_centering
     net.eval()
     args.model_dir.mkdir(parents=True, exist_ok=True)
     args.golden_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = args.model_dir / f"{args.name}.onnx"
     export_onnx(net, onnx_path)
     golden_path = args.golden_dir / f"{args.name}.json"
-    write_golden(net, args.name, golden_path)
+    write_golden(net, args.name, centering, golden_path)
 
     card = {
         "name": args.name,
@@ -137,7 +141,7 @@ def main() -> None:
         "opset": OPSET,
         "inputs": {"correspondences": "float32 [B, N, 6], x then y, metres"},
         "outputs": {"translation": "float32 [B, 3]", "logits": "float32 [B, N]"},
-        "input_centering": "mean_of_both_clouds",
+        "input_centering": centering,
         "inlier_threshold_m": 0.1,
         "voxel_size_m": 0.05,
         "correspondences_per_pair": 2560,

@@ -220,9 +220,25 @@ def weighted_rotation(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torc
     return (u @ d @ vh).to(x.dtype)
 
 
-def centring_point(correspondences: torch.Tensor) -> torch.Tensor:
-    """c = (mean x + mean y) / 2, the ARCHITECTURE.md input-centring contract. [B, N, 6] -> [B, 3]."""
-    return 0.5 * (correspondences[..., :3].mean(1) + correspondences[..., 3:].mean(1))
+CENTERINGS = ("per_cloud_mean", "mean_of_both_clouds", "none")
+
+
+def centring_points(correspondences: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points (c_x, c_y) [B, 3] the source and target clouds are shifted by (ARCHITECTURE.md).
+
+    "per_cloud_mean" centres each cloud on its own mean, so the network's translation is only
+    the residual offset between the clouds; "mean_of_both_clouds" shifts both by one common
+    point, which leaves R c - c (metres for a cloud metres from its origin) inside t'.
+    """
+    x, y = correspondences[..., :3], correspondences[..., 3:]
+    if mode == "per_cloud_mean":
+        return x.mean(1), y.mean(1)
+    if mode == "mean_of_both_clouds":
+        c = 0.5 * (x.mean(1) + y.mean(1))
+        return c, c
+    if mode == "none":
+        return torch.zeros_like(x[:, 0]), torch.zeros_like(y[:, 0])
+    raise ValueError(f"unknown input_centering {mode!r}")
 
 
 @dataclass
@@ -274,17 +290,18 @@ def total_loss(parts: dict[str, torch.Tensor], w: LossWeights, align_on: bool) -
     return loss
 
 
-def register(net: DetarNet, correspondences: torch.Tensor) -> dict[str, torch.Tensor]:
+def register(net, correspondences: torch.Tensor, centering: str) -> dict[str, torch.Tensor]:
     """The full pipeline serving runs: centre, network, weighted SVD, un-centre.
 
     correspondences [B, N, 6] in the caller's frame -> rotation [B, 3, 3], translation [B, 3]
     (y ≈ R x + t), logits [B, N], plus the centred network input and raw network translation.
+    With x' = x - c_x and y' = y - c_y the network sees y' ≈ R x' + t', so t = t' + c_y - R c_x.
     """
-    c = centring_point(correspondences)
-    centred = correspondences - torch.cat([c, c], -1)[:, None]
+    cx, cy = centring_points(correspondences, centering)
+    centred = correspondences - torch.cat([cx, cy], -1)[:, None]
     t_net, logits = net(centred)
     r = weighted_rotation(centred[..., :3], centred[..., 3:] - t_net[:, None], inlier_weights(logits))
-    t = t_net + c - torch.einsum("bij,bj->bi", r, c)
+    t = t_net + cy - torch.einsum("bij,bj->bi", r, cx)
     return {
         "rotation": r,
         "translation": t,

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from training import metrics
-from training.model import DetarNet, LossWeights, ModelConfig, centring_point, losses, register, total_loss
+from training.model import DetarNet, LossWeights, ModelConfig, centring_points, losses, register, total_loss
 
 
 def cache_dir() -> Path:
@@ -46,6 +46,7 @@ class TrainConfig:
     # degrees with probability `rotate_prob`; real clients send clouds in arbitrary frames.
     rotate_max_deg: float = 60.0
     rotate_prob: float = 0.5
+    input_centering: str = "per_cloud_mean"  # see model.centring_points; recorded in the model card
     time_limit_min: float = 110.0
     threads: int = 2
     compile: bool = False  # torch.compile the training forward (about 1.3x faster on CPU here)
@@ -97,10 +98,9 @@ def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict
     corr[..., :3] = np.einsum("bij,bnj->bni", q, corr[..., :3])
     r = r @ q.transpose(0, 2, 1)  # y = R x = (R Q^T)(Q x)
 
-    corr_t = torch.from_numpy(corr)
-    c = centring_point(corr_t).numpy()
-    corr -= np.concatenate([c, c], -1)[:, None]
-    t_centred = np.einsum("bij,bj->bi", r, c) + t - c
+    cx, cy = (c.numpy() for c in centring_points(torch.from_numpy(corr), cfg.input_centering))
+    corr -= np.concatenate([cx, cy], -1)[:, None]
+    t_centred = np.einsum("bij,bj->bi", r, cx) + t - cy  # y' = R x' + (R c_x + t - c_y)
 
     def to(a):
         return torch.from_numpy(np.ascontiguousarray(a)).float()
@@ -114,12 +114,12 @@ def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict
 
 
 @torch.no_grad()
-def evaluate(net: DetarNet, data: dict, device: str, batch: int = 16) -> dict:
+def evaluate(net: DetarNet, data: dict, device: str, centering: str, batch: int = 16) -> dict:
     net.eval()
     re, te, precision, recall_inl = [], [], [], []
     for s in range(0, len(data["labels"]), batch):
         corr = torch.from_numpy(data["correspondences"][s : s + batch]).float().to(device)
-        out = register(net, corr)
+        out = register(net, corr, centering)
         r, t = out["rotation"].cpu().numpy(), out["translation"].cpu().numpy()
         re.append(metrics.rotation_error_deg(data["rotation"][s : s + batch], r))
         te.append(metrics.translation_error(data["translation"][s : s + batch], t))
@@ -165,7 +165,11 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         step, elapsed, best = ckpt["step"], ckpt["elapsed_s"], tuple(ckpt["best"])
-        if ckpt["data"]["val"] != cfg.val_set:  # scores on another validation set do not compare
+        # Scores on another validation set, or under another input convention, do not compare.
+        if (
+            ckpt["data"]["val"] != cfg.val_set
+            or ckpt["train_config"].get("input_centering") != cfg.input_centering
+        ):
             best = (-1.0, -1.0)
         rng.bit_generator.state = ckpt["rng"]
         print(f"resumed from {last} at step {step}")
@@ -196,7 +200,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
             print(f"step {step} loss {loss.item():.3f} elapsed {time.time() - started:.0f}s", flush=True)
 
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            summary = evaluate(net, val, device)
+            summary = evaluate(net, val, device, cfg.input_centering)
             record = {
                 "step": step,
                 "elapsed_s": round(time.time() - started, 1),

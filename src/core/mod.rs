@@ -12,7 +12,7 @@ use nalgebra::Vector3;
 
 use crate::error::Result;
 use model::Network;
-use pair::Correspondences;
+use pair::{Centre, Correspondences};
 use solver::{Solution, SolveOptions};
 
 /// One pair to register, with its solver options.
@@ -50,7 +50,7 @@ pub fn register_batch(
             .or(trained_threshold.filter(|_| request.options.refine)),
         ..request.options
     };
-    let centres: Vec<Vector3<f64>> = requests.iter().map(|r| r.pair.centre(centering)).collect();
+    let centres: Vec<Centre> = requests.iter().map(|r| r.pair.centre(centering)).collect();
     let mut input = Vec::with_capacity(requests.len() * n * 6);
     for (request, c) in requests.iter().zip(&centres) {
         request.pair.write_centred(c, &mut input);

@@ -30,6 +30,8 @@ const OUTPUT_LOGITS: &str = "logits";
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Centering {
+    /// Subtract each cloud's own mean from it.
+    PerCloudMean,
     /// Subtract `c = (mean x + mean y) / 2` from both clouds.
     MeanOfBothClouds,
     /// Feed coordinates as given.

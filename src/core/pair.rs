@@ -54,28 +54,50 @@ impl Correspondences {
         Vector3::new(r[0].into(), r[1].into(), r[2].into())
     }
 
-    /// The common point `c` subtracted from both clouds before the network.
-    pub fn centre(&self, centering: Centering) -> Vector3<f64> {
+    /// The points subtracted from the source and the target cloud before the network.
+    pub fn centre(&self, centering: Centering) -> Centre {
+        let mean = |point: fn(&Self, usize) -> Vector3<f64>| {
+            (0..self.len()).fold(Vector3::zeros(), |acc, i| acc + point(self, i))
+                / self.len() as f64
+        };
         match centering {
-            Centering::None => Vector3::zeros(),
+            Centering::None => Centre {
+                source: Vector3::zeros(),
+                target: Vector3::zeros(),
+            },
+            Centering::PerCloudMean => Centre {
+                source: mean(Self::source),
+                target: mean(Self::target),
+            },
             Centering::MeanOfBothClouds => {
-                let sum = (0..self.len()).fold(Vector3::zeros(), |acc, i| {
-                    acc + self.source(i) + self.target(i)
-                });
-                sum / (2 * self.len()) as f64
+                let c = (mean(Self::source) + mean(Self::target)) / 2.0;
+                Centre {
+                    source: c,
+                    target: c,
+                }
             }
         }
     }
 
-    /// Appends the network input, every point minus `c`, to `out`.
-    pub fn write_centred(&self, c: &Vector3<f64>, out: &mut Vec<f32>) {
-        out.extend(
-            self.values
-                .iter()
-                .enumerate()
-                .map(|(k, v)| (f64::from(*v) - c[k % 3]) as f32),
-        );
+    /// Appends the network input, source points minus `c_x` and target points minus `c_y`.
+    pub fn write_centred(&self, c: &Centre, out: &mut Vec<f32>) {
+        out.extend(self.values.iter().enumerate().map(|(k, v)| {
+            let shift = if k % 6 < 3 {
+                c.source[k % 3]
+            } else {
+                c.target[k % 3]
+            };
+            (f64::from(*v) - shift) as f32
+        }));
     }
+}
+
+/// The shift applied to each cloud: the network sees `x - source` and `y - target`, so its
+/// translation `t'` maps back as `t = t' + target - R source`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Centre {
+    pub source: Vector3<f64>,
+    pub target: Vector3<f64>,
 }
 
 #[cfg(test)]
@@ -94,13 +116,28 @@ mod tests {
     }
 
     #[test]
-    fn centres_on_the_mean_of_both_clouds() {
-        let pair = Correspondences::new(vec![0.0, 0.0, 0.0, 2.0, 4.0, 6.0]).unwrap();
-        let c = pair.centre(Centering::MeanOfBothClouds);
-        assert_eq!(c, Vector3::new(1.0, 2.0, 3.0));
-        assert_eq!(pair.centre(Centering::None), Vector3::zeros());
+    fn centres_by_each_convention() {
+        let pair = Correspondences::new(vec![
+            0.0, 0.0, 0.0, 2.0, 4.0, 6.0, //
+            2.0, 0.0, 0.0, 4.0, 4.0, 6.0,
+        ])
+        .unwrap();
+        let both = pair.centre(Centering::MeanOfBothClouds);
+        assert_eq!(both.source, Vector3::new(2.0, 2.0, 3.0));
+        assert_eq!(both.target, both.source);
+        let none = pair.centre(Centering::None);
+        assert_eq!(
+            (none.source, none.target),
+            (Vector3::zeros(), Vector3::zeros())
+        );
+        let per_cloud = pair.centre(Centering::PerCloudMean);
+        assert_eq!(per_cloud.source, Vector3::new(1.0, 0.0, 0.0));
+        assert_eq!(per_cloud.target, Vector3::new(3.0, 4.0, 6.0));
         let mut out = Vec::new();
-        pair.write_centred(&c, &mut out);
-        assert_eq!(out, vec![-1.0, -2.0, -3.0, 1.0, 2.0, 3.0]);
+        pair.write_centred(&per_cloud, &mut out);
+        assert_eq!(
+            out,
+            vec![-1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0]
+        );
     }
 }

@@ -9,7 +9,7 @@
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
-use crate::core::pair::Correspondences;
+use crate::core::pair::{Centre, Correspondences};
 
 /// Refinement needs a residual threshold; without one in the request or the model card it
 /// uses the indoor inlier label distance (DESIGN.md section 3).
@@ -73,11 +73,11 @@ pub struct Solution {
 
 /// Solves the rotation for one pair.
 ///
-/// `centre` is the `c` the network input was shifted by, `net_translation` the network's `t'`
+/// `centre` is what the network input was shifted by, `net_translation` the network's `t'`
 /// in that shifted frame, `logits` one per correspondence.
 pub fn solve(
     pair: &Correspondences,
-    centre: &Vector3<f64>,
+    centre: &Centre,
     net_translation: &Vector3<f64>,
     logits: &[f32],
     options: &SolveOptions,
@@ -87,8 +87,8 @@ pub fn solve(
         .iter()
         .map(|l| f64::from(l.max(0.0)).tanh())
         .collect();
-    let source = |i: usize| pair.source(i) - centre;
-    let target = |i: usize| pair.target(i) - centre - net_translation;
+    let source = |i: usize| pair.source(i) - centre.source;
+    let target = |i: usize| pair.target(i) - centre.target - net_translation;
 
     let (mut rotation, mut invalid) = if pair.len() < MIN_INLIERS {
         (Matrix3::identity(), Some(Invalid::TooFewCorrespondences))
@@ -98,7 +98,7 @@ pub fn solve(
             Err(reason) => (Matrix3::identity(), Some(reason)),
         }
     };
-    let mut translation = net_translation + centre - rotation * centre;
+    let mut translation = net_translation + centre.target - rotation * centre.source;
 
     // Refinement labels by residual, so it needs a threshold even when the request gave none.
     let threshold = options
@@ -297,9 +297,9 @@ mod tests {
         }
     }
 
-    /// The network's `t'` for a perfect prediction: `t = t' + c - R c`.
-    fn perfect_net_translation(case: &Case, c: &Vector3<f64>) -> Vector3<f64> {
-        case.translation - c + case.rotation * c
+    /// The network's `t'` for a perfect prediction: `t = t' + c_y - R c_x`.
+    fn perfect_net_translation(case: &Case, c: &Centre) -> Vector3<f64> {
+        case.translation - c.target + case.rotation * c.source
     }
 
     fn assert_recovered(solution: &Solution, case: &Case, tol: f64) {
@@ -318,7 +318,11 @@ mod tests {
             for _ in 0..5 {
                 let n = 400;
                 let case = case(&mut rng, n, n * percent / 100);
-                for centering in [Centering::MeanOfBothClouds, Centering::None] {
+                for centering in [
+                    Centering::PerCloudMean,
+                    Centering::MeanOfBothClouds,
+                    Centering::None,
+                ] {
                     let c = case.pair.centre(centering);
                     let t = perfect_net_translation(&case, &c);
                     let s = solve(&case.pair, &c, &t, &case.logits, &SolveOptions::default());
@@ -428,7 +432,7 @@ mod tests {
         .unwrap();
         let s = solve(
             &pair,
-            &Vector3::zeros(),
+            &pair.centre(Centering::None),
             &Vector3::zeros(),
             &[5.0, 5.0],
             &SolveOptions::default(),

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from training.export import synthetic_pair
-from training.model import DetarNet, ModelConfig, losses, register, weighted_rotation
+from training.model import CENTERINGS, DetarNet, ModelConfig, losses, register, weighted_rotation
 from training.train import random_rotations
 
 SMALL = ModelConfig(channels=32, cfd_layers=3, sca_blocks=2)
@@ -82,9 +82,10 @@ def test_register_recovers_pose_from_perfect_logits():
         def forward(self, centred):
             x, y = centred[..., :3].double(), centred[..., 3:].double()
             m = torch.from_numpy(labels).bool()
-            t_c = (y[0][m] - x[0][m] @ torch.from_numpy(r).T).mean(0)
+            t_c = (y[0][m] - x[0][m] @ torch.from_numpy(r).T).mean(0)  # t' in whatever frame
             return t_c[None].float(), torch.where(m, 20.0, -20.0)[None]
 
-    out = register(Oracle(), torch.from_numpy(corr)[None])
-    assert np.allclose(out["rotation"][0].numpy(), r, atol=2e-3)
-    assert np.allclose(out["translation"][0].numpy(), t, atol=1e-2)
+    for centering in CENTERINGS:
+        out = register(Oracle(), torch.from_numpy(corr)[None], centering)
+        assert np.allclose(out["rotation"][0].numpy(), r, atol=2e-3), centering
+        assert np.allclose(out["translation"][0].numpy(), t, atol=1e-2), centering

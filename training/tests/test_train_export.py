@@ -59,5 +59,5 @@ def test_shipped_model_card_and_golden_agree():
     t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
     assert np.abs(t[0] - golden["network_translation"]).max() < golden["tolerance"]
     assert np.abs(logits[0] - golden["logits"]).max() < golden["tolerance"]
-    assert card["input_centering"] == "mean_of_both_clouds"
+    assert card["input_centering"] == golden["input_centering"]
     assert ModelConfig(**card["model_config"])  # the card's config builds a network
