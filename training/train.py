@@ -20,12 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training import metrics
+from training import datasets, metrics
 from training.model import DetarNet, LossWeights, ModelConfig, centring_points, losses, register, total_loss
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet"))
 
 
 @dataclass
@@ -55,19 +51,20 @@ class TrainConfig:
 
 
 def load_sets(names: list[str], limit: int | None = None) -> dict[str, np.ndarray]:
+    """The sets' shards concatenated (the first `limit` pairs when given)."""
     keys = ("correspondences", "labels", "rotation", "translation")
     parts = {k: [] for k in keys}
     count = 0
     for name in names:
-        for shard in sorted((cache_dir() / "data" / name).glob("shard-*.npz")):
-            with np.load(shard) as z:
-                for k in keys:
-                    parts[k].append(z[k])
-                count += len(z["labels"])
+        for shard in datasets.list_shards(datasets.set_dir(name)):
+            arrays = datasets.read_shard(shard)
+            for k in keys:
+                parts[k].append(arrays[k])
+            count += len(arrays["labels"])
             if limit and count >= limit:
                 break
     if not parts["labels"]:
-        raise FileNotFoundError(f"no shards for {names} under {cache_dir() / 'data'}")
+        raise FileNotFoundError(f"no shards for {names} under {datasets.set_dir('')}")
     out = {k: np.concatenate(v) for k, v in parts.items()}
     return {k: v[:limit] for k, v in out.items()} if limit else out
 
@@ -143,7 +140,7 @@ def lr_at(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
 
 
 def shard_count(names: list[str]) -> int:
-    return sum(len(list((cache_dir() / "data" / n).glob("shard-*.npz"))) for n in names)
+    return sum(len(datasets.list_shards(datasets.set_dir(n))) for n in names)
 
 
 def train(cfg: TrainConfig, out: Path) -> list[dict]:
@@ -245,7 +242,7 @@ def main() -> None:
     cfg = TrainConfig(**json.loads(args.config.read_text()))
     if args.steps is not None:
         cfg.steps = args.steps
-    train(cfg, args.out or cache_dir() / "runs" / cfg.name)
+    train(cfg, args.out or datasets.cache_dir() / "runs" / cfg.name)
 
 
 if __name__ == "__main__":
