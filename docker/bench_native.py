@@ -21,16 +21,25 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HTTP_PORT, GRPC_PORT = 28431, 28432
-golden = json.load(open(os.path.join(ROOT, "tests/golden/detarnet-indoor.json")))
+with open(os.path.join(ROOT, "tests/golden/detarnet-indoor.json")) as f:
+    golden = json.load(f)
 body = json.dumps({"correspondences": golden["correspondences"]}).encode()
 cache = os.environ.get("DETARNET_CACHE", os.path.expanduser("~/.cache/detarnet"))
-env = dict(os.environ, ORT_DYLIB_PATH=os.path.join(cache, "lib/libonnxruntime.so.1.31.1"),
-           DETARNET_MODEL_DIR=os.path.join(ROOT, "model"), RUST_LOG="warn")
+env = dict(
+    os.environ,
+    ORT_DYLIB_PATH=os.path.join(cache, "lib/libonnxruntime.so.1.31.1"),
+    DETARNET_MODEL_DIR=os.path.join(ROOT, "model"),
+    RUST_LOG="warn",
+)
 
 
 def run(binary, n=150, clients=2):
-    p = subprocess.Popen([binary, "serve", "--http", f"127.0.0.1:{HTTP_PORT}", "--grpc", f"127.0.0.1:{GRPC_PORT}"],
-                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [binary, "serve", "--http", f"127.0.0.1:{HTTP_PORT}", "--grpc", f"127.0.0.1:{GRPC_PORT}"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         for _ in range(200):
             try:
@@ -66,8 +75,12 @@ def run(binary, n=150, clients=2):
     finally:
         p.terminate()
         p.wait()
-    return (len(lat) / wall, statistics.median(lat), statistics.median(s[0] for s in stages),
-            statistics.median(s[1] for s in stages))
+    return (
+        len(lat) / wall,
+        statistics.median(lat),
+        statistics.median(s[0] for s in stages),
+        statistics.median(s[1] for s in stages),
+    )
 
 
 def main():
@@ -79,12 +92,17 @@ def main():
         for name, binary in order:
             r = run(binary)
             res[name].append(r)
-            print(f"{name:8s} round {rnd}: {r[0]:.1f} req/s, median latency {r[1]:.2f} ms, "
-                  f"rust-side (decode+solve) {r[2]:.3f} ms, inference {r[3]:.1f} ms", flush=True)
+            print(
+                f"{name:8s} round {rnd}: {r[0]:.1f} req/s, median latency {r[1]:.2f} ms, "
+                f"rust-side (decode+solve) {r[2]:.3f} ms, inference {r[3]:.1f} ms",
+                flush=True,
+            )
     for name, rs in res.items():
-        print(f"{name:8s} median of rounds: {statistics.median(r[0] for r in rs):.1f} req/s, "
-              f"{statistics.median(r[1] for r in rs):.2f} ms, rust-side {statistics.median(r[2] for r in rs):.3f} ms, "
-              f"inference {statistics.median(r[3] for r in rs):.1f} ms")
+        print(
+            f"{name:8s} median of rounds: {statistics.median(r[0] for r in rs):.1f} req/s, "
+            f"{statistics.median(r[1] for r in rs):.2f} ms, rust-side {statistics.median(r[2] for r in rs):.3f} ms, "
+            f"inference {statistics.median(r[3] for r in rs):.1f} ms"
+        )
 
 
 if __name__ == "__main__":

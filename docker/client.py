@@ -44,9 +44,11 @@ def mat3(flat_or_rows):
 
 
 def det3(m):
-    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+    return (
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    )
 
 
 def orthonormality_error(m):
@@ -61,16 +63,23 @@ def orthonormality_error(m):
 def check_answer(tag, rotation, translation, golden, tol):
     r = mat3(rotation)
     t = [float(v) for v in translation]
-    check(len(t) == 3 and all(math.isfinite(v) for row in r for v in row + t),
-          f"{tag}: rotation 3x3 and translation 3, all finite")
-    check(orthonormality_error(r) < 1e-4 and abs(det3(r) - 1.0) < 1e-4,
-          f"{tag}: rotation is a proper rotation (R^T R = I, det R = 1)",
-          f"|R^T R - I|max={orthonormality_error(r):.2e}, det={det3(r):.6f}")
+    check(
+        len(t) == 3 and all(math.isfinite(v) for row in r for v in row + t),
+        f"{tag}: rotation 3x3 and translation 3, all finite",
+    )
+    check(
+        orthonormality_error(r) < 1e-4 and abs(det3(r) - 1.0) < 1e-4,
+        f"{tag}: rotation is a proper rotation (R^T R = I, det R = 1)",
+        f"|R^T R - I|max={orthonormality_error(r):.2e}, det={det3(r):.6f}",
+    )
     gr, gt = mat3(golden["rotation"]), [float(v) for v in golden["translation"]]
     dr = max(abs(r[i][j] - gr[i][j]) for i in range(3) for j in range(3))
     dt = max(abs(t[i] - gt[i]) for i in range(3))
-    check(dr < tol and dt < tol, f"{tag}: matches the golden rotation and translation to {tol:g}",
-          f"max|dR|={dr:.2e}, max|dt|={dt:.2e}")
+    check(
+        dr < tol and dt < tol,
+        f"{tag}: matches the golden rotation and translation to {tol:g}",
+        f"max|dR|={dr:.2e}, max|dt|={dt:.2e}",
+    )
 
 
 # ------------------------------------------------------------------------------------ HTTP
@@ -96,14 +105,22 @@ def cmd_http(args):
     t0 = time.perf_counter()
     status, data = http_register(conn, http_body(golden))
     ms = (time.perf_counter() - t0) * 1e3
-    if not check(status == 200, "http: POST /register (golden pair, JSON) -> 200",
-                 f"got {status}, {ms:.1f} ms"):
+    if not check(
+        status == 200, "http: POST /register (golden pair, JSON) -> 200", f"got {status}, {ms:.1f} ms"
+    ):
         print(data[:500].decode(errors="replace"))
         return
     answer = json.loads(data)
-    print("     answer: " + json.dumps({k: answer.get(k) for k in
-                                         ("rotation", "translation", "valid", "num_inliers", "model",
-                                          "timing_ms")}), flush=True)
+    print(
+        "     answer: "
+        + json.dumps(
+            {
+                k: answer.get(k)
+                for k in ("rotation", "translation", "valid", "num_inliers", "model", "timing_ms")
+            }
+        ),
+        flush=True,
+    )
     check(answer.get("valid") is True, "http: answer says valid", f"reason={answer.get('reason')!r}")
     check_answer("http", answer["rotation"], answer["translation"], golden, args.tol)
     status, data = http_register(conn, b'{"correspondences": [[1, 2, 3]]}')
@@ -113,9 +130,10 @@ def cmd_http(args):
 # ------------------------------------------------------------------------------------ gRPC
 def grpc_modules(stubs):
     sys.path.insert(0, stubs)
-    import grpc  # noqa: F401
     import detarnet_pb2
     import detarnet_pb2_grpc
+    import grpc
+
     return grpc, detarnet_pb2, detarnet_pb2_grpc
 
 
@@ -127,6 +145,7 @@ def grpc_request(pb2, golden):
 def cmd_grpc(args):
     grpc, pb2, pb2_grpc = grpc_modules(args.stubs)
     from grpc_health.v1 import health_pb2, health_pb2_grpc
+
     golden = load_golden(args.golden)
     channel = grpc.insecure_channel(f"127.0.0.1:{args.grpc}")
     grpc.channel_ready_future(channel).result(timeout=10)
@@ -135,27 +154,36 @@ def cmd_grpc(args):
     for service in ("", "detarnet.v1.Registration"):
         try:
             st = health.Check(health_pb2.HealthCheckRequest(service=service), timeout=5).status
-            check(st == health_pb2.HealthCheckResponse.SERVING,
-                  f"grpc: health.Check({service!r}) -> SERVING", health_pb2.HealthCheckResponse.ServingStatus.Name(st))
+            check(
+                st == health_pb2.HealthCheckResponse.SERVING,
+                f"grpc: health.Check({service!r}) -> SERVING",
+                health_pb2.HealthCheckResponse.ServingStatus.Name(st),
+            )
         except grpc.RpcError as e:
             check(False, f"grpc: health.Check({service!r})", f"{e.code()}: {e.details()}")
 
     # tonic-reflection serves grpc.reflection.v1; grpcio-reflection ships only the v1alpha
     # messages, which are the same on the wire, so call the v1 method with them.
     from grpc_reflection.v1alpha import reflection_pb2 as rpb2
+
     names, errors = [], []
     for package in ("grpc.reflection.v1", "grpc.reflection.v1alpha"):
-        call = channel.stream_stream(f"/{package}.ServerReflection/ServerReflectionInfo",
-                                     request_serializer=rpb2.ServerReflectionRequest.SerializeToString,
-                                     response_deserializer=rpb2.ServerReflectionResponse.FromString)
+        call = channel.stream_stream(
+            f"/{package}.ServerReflection/ServerReflectionInfo",
+            request_serializer=rpb2.ServerReflectionRequest.SerializeToString,
+            response_deserializer=rpb2.ServerReflectionResponse.FromString,
+        )
         try:
             for r in call(iter([rpb2.ServerReflectionRequest(list_services="")]), timeout=5):
                 names += [s.name for s in r.list_services_response.service]
             break
         except grpc.RpcError as e:
             errors.append(f"{package}: {e.code()}")
-    check("detarnet.v1.Registration" in names, f"grpc: reflection ({package}) lists detarnet.v1.Registration",
-          ", ".join(names) or "; ".join(errors))
+    check(
+        "detarnet.v1.Registration" in names,
+        f"grpc: reflection ({package}) lists detarnet.v1.Registration",
+        ", ".join(names) or "; ".join(errors),
+    )
 
     stub = pb2_grpc.RegistrationStub(channel)
     t0 = time.perf_counter()
@@ -166,9 +194,19 @@ def cmd_grpc(args):
         return
     ms = (time.perf_counter() - t0) * 1e3
     check(True, "grpc: Register(golden pair) -> OK", f"{ms:.1f} ms")
-    print("     answer: " + json.dumps({"rotation": list(resp.rotation), "translation": list(resp.translation),
-                                         "valid": resp.valid, "num_inliers": resp.num_inliers,
-                                         "model": f"{resp.model.name} {resp.model.version}"}), flush=True)
+    print(
+        "     answer: "
+        + json.dumps(
+            {
+                "rotation": list(resp.rotation),
+                "translation": list(resp.translation),
+                "valid": resp.valid,
+                "num_inliers": resp.num_inliers,
+                "model": f"{resp.model.name} {resp.model.version}",
+            }
+        ),
+        flush=True,
+    )
     check(resp.valid, "grpc: answer says valid", f"reason={resp.reason!r}")
     check_answer("grpc", list(resp.rotation), list(resp.translation), golden, args.tol)
 
@@ -176,8 +214,9 @@ def cmd_grpc(args):
     try:
         out = stub.RegisterBatch(batch, timeout=30)
         check(len(out.results) == 3, "grpc: RegisterBatch(3 pairs) -> 3 results", f"{len(out.results)}")
-        check_answer("grpc batch[2]", list(out.results[2].rotation), list(out.results[2].translation),
-                     golden, args.tol)
+        check_answer(
+            "grpc batch[2]", list(out.results[2].rotation), list(out.results[2].translation), golden, args.tol
+        )
     except grpc.RpcError as e:
         check(False, "grpc: RegisterBatch", f"{e.code()}: {e.details()}")
 
@@ -185,8 +224,11 @@ def cmd_grpc(args):
         stub.Register(pb2.RegisterRequest(correspondences=[1.0, 2.0, 3.0]), timeout=10)
         check(False, "grpc: malformed pair -> INVALID_ARGUMENT", "call succeeded")
     except grpc.RpcError as e:
-        check(e.code() == grpc.StatusCode.INVALID_ARGUMENT, "grpc: malformed pair -> INVALID_ARGUMENT",
-              str(e.code()))
+        check(
+            e.code() == grpc.StatusCode.INVALID_ARGUMENT,
+            "grpc: malformed pair -> INVALID_ARGUMENT",
+            str(e.code()),
+        )
 
 
 # ----------------------------------------------------------------------------------- drain
@@ -253,26 +295,36 @@ def cmd_drain(args):
     while os.path.exists(f"/proc/{args.pid}") and time.monotonic() < deadline:
         time.sleep(0.005)
     gone = time.monotonic() - ts
-    print(f"     PID 1 gone {gone:.3f} s after SIGTERM" if gone < 60 else "     PID 1 still running 60 s after SIGTERM",
-          flush=True)
+    print(
+        f"     PID 1 gone {gone:.3f} s after SIGTERM"
+        if gone < 60
+        else "     PID 1 still running 60 s after SIGTERM",
+        flush=True,
+    )
     before = [r for r in records if r[2] < ts]
     inflight = [r for r in records if r[1] < ts <= r[2]]
     after = [r for r in records if r[1] >= ts]
-    check(all(r[3] for r in before) and len(before) > 0,
-          "drain: requests before SIGTERM all succeeded",
-          f"{sum(r[3] for r in before)}/{len(before)} pairs of {len(big['correspondences'])} in {args.before:.1f} s, "
-          f"{len(before) / args.before:.0f} req/s with {len(threads)} clients")
+    check(
+        all(r[3] for r in before) and len(before) > 0,
+        "drain: requests before SIGTERM all succeeded",
+        f"{sum(r[3] for r in before)}/{len(before)} pairs of {len(big['correspondences'])} in {args.before:.1f} s, "
+        f"{len(before) / args.before:.0f} req/s with {len(threads)} clients",
+    )
     bad = [r for r in inflight if not r[3]]
     by_kind = {k: sum(1 for r in inflight if r[0] == k) for k in ("http", "grpc")}
-    check(len(inflight) > 0 and not bad,
-          "drain: requests in flight at SIGTERM all completed (HTTP 200 / gRPC OK)",
-          f"{len(inflight) - len(bad)}/{len(inflight)} (http {by_kind['http']}, grpc {by_kind['grpc']}); "
-          f"started up to {ts - min((r[1] for r in inflight), default=ts):.3f} s before it, "
-          f"last finished {max((r[2] for r in inflight), default=ts) - ts:.3f} s after it"
-          + (f"; failures: {sorted(set(r[4] for r in bad))[:3]}" if bad else ""))
+    check(
+        len(inflight) > 0 and not bad,
+        "drain: requests in flight at SIGTERM all completed (HTTP 200 / gRPC OK)",
+        f"{len(inflight) - len(bad)}/{len(inflight)} (http {by_kind['http']}, grpc {by_kind['grpc']}); "
+        f"started up to {ts - min((r[1] for r in inflight), default=ts):.3f} s before it, "
+        f"last finished {max((r[2] for r in inflight), default=ts) - ts:.3f} s after it"
+        + (f"; failures: {sorted({r[4] for r in bad})[:3]}" if bad else ""),
+    )
     if after:
-        print(f"     {len(after)} request(s) raced the signal (sent after it): "
-              f"{sum(r[3] for r in after)} succeeded, others: {sorted(set(r[4] for r in after if not r[3]))[:2]}")
+        print(
+            f"     {len(after)} request(s) raced the signal (sent after it): "
+            f"{sum(r[3] for r in after)} succeeded, others: {sorted({r[4] for r in after if not r[3]})[:2]}"
+        )
     if failures:
         for r in records[-5:]:
             print("     ", r)
