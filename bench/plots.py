@@ -30,7 +30,6 @@ def save(fig, name: str) -> None:
 
 def accuracy_vs_time(peers: dict) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    subset = peers["meta"]["ransac_pairs"]
     for i, (name, m) in enumerate(peers["methods"].items()):
         ms = m["ms_per_pair_median"]
         if "ransac_subset" in m:
@@ -45,7 +44,7 @@ def accuracy_vs_time(peers: dict) -> None:
     ax.set_xscale("log")
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("median time per pair (ms, log)")
-    ax.set_ylabel(f"recall (5 deg, 15 cm) on the {subset} RANSAC pairs")
+    ax.set_ylabel("recall (5 deg, 15 cm)")
     ax.set_title(f"{peers['meta']['set']}: accuracy vs time, one pair at a time")
     ax.grid(alpha=0.3, which="both")
     save(fig, "accuracy-vs-time.png")
