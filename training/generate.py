@@ -79,6 +79,18 @@ def _drift(poses: np.ndarray, frames: list[int], rng, cfg: GenConfig) -> list[np
     return out
 
 
+def _accepted_pair(src, tgt, pose_src, pose_tgt, min_overlap, easy, kind, cfg, rng):
+    """The pair src -> tgt, or None when its overlap is below `min_overlap` or it is an easy
+    pair (overlap above easy[0]) dropped by the thinning that keeps only a share easy[1]."""
+    t = F.relative_pose(pose_src, pose_tgt)
+    ov = F.overlap_ratio(src, tgt, t[:3, :3], t[:3, 3], 2 * cfg.voxel)
+    if ov < min_overlap:
+        return None
+    if ov > easy[0] and rng.random() > easy[1]:
+        return None
+    return F.make_pair(src, tgt, t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=kind, overlap=ov)
+
+
 def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:
     """One shard: a room, a trajectory, frame pairs and fragment pairs from it."""
     rng = np.random.default_rng([seed, index])
@@ -118,15 +130,10 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
             break
         if rng.random() < 0.5:
             a, b = b, a
-        t = F.relative_pose(poses[a], poses[b])
-        ov = F.overlap_ratio(frags[a], frags[b], t[:3, :3], t[:3, 3], 2 * cfg.voxel)
-        if ov < cfg.fragment_min_overlap:
-            continue
-        if ov > cfg.fragment_easy[0] and rng.random() > cfg.fragment_easy[1]:
-            continue
-        pairs.append(
-            F.make_pair(frags[a], frags[b], t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=1, overlap=ov)
-        )
+        pair = _accepted_pair(frags[a], frags[b], poses[a], poses[b], cfg.fragment_min_overlap,
+                              cfg.fragment_easy, 1, cfg, rng)  # fmt: skip
+        if pair is not None:
+            pairs.append(pair)
 
     # frame pairs fill the rest
     tries = 0
@@ -139,15 +146,10 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
         b = a + gap if rng.random() < 0.5 else a - gap
         if b not in feats or len(feats[b]) < cfg.min_points:
             continue
-        t = F.relative_pose(poses[a], poses[b])
-        ov = F.overlap_ratio(feats[a], feats[b], t[:3, :3], t[:3, 3], 2 * cfg.voxel)
-        if ov < cfg.frame_min_overlap:
-            continue
-        if ov > cfg.frame_easy[0] and rng.random() > cfg.frame_easy[1]:
-            continue
-        pairs.append(
-            F.make_pair(feats[a], feats[b], t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=0, overlap=ov)
-        )
+        pair = _accepted_pair(feats[a], feats[b], poses[a], poses[b], cfg.frame_min_overlap,
+                              cfg.frame_easy, 0, cfg, rng)  # fmt: skip
+        if pair is not None:
+            pairs.append(pair)
     if len(pairs) < cfg.pairs_per_shard:  # a degenerate room: repeat what we have
         if not pairs:
             raise RuntimeError(f"shard {index}: no usable pair")
