@@ -28,7 +28,15 @@ fn network(intra_op: usize) -> Network {
         .iter()
         .find(|f| f.card.name == "detarnet-indoor")
         .unwrap();
-    Network::load(&env, file, SessionThreads { intra_op }).unwrap()
+    Network::load(
+        &env,
+        file,
+        SessionThreads {
+            intra_op,
+            spinning: true,
+        },
+    )
+    .unwrap()
 }
 
 fn benches(c: &mut Criterion) {

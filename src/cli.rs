@@ -61,6 +61,12 @@ pub struct ServeArgs {
     /// onnxruntime intra-op threads per session. Default: the cores divided among the workers.
     #[arg(long, env = "DETARNET_INTRA_OP_THREADS")]
     pub intra_op_threads: Option<usize>,
+    /// Let onnxruntime's intra-op threads spin between operators instead of sleeping. The
+    /// network is hundreds of short operators, and waking a sleeping thread for each cost
+    /// about 15% of the latency at N=2560 (BENCHMARKS.md); turn it off when the server shares
+    /// its cores with other work.
+    #[arg(long, env = "DETARNET_INTRA_OP_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
+    pub intra_op_spinning: bool,
     /// Most same-N pairs run through the network as one batch (1: no batching).
     #[arg(long, env = "DETARNET_MAX_BATCH", default_value_t = 1)]
     pub max_batch: usize,
@@ -83,6 +89,10 @@ pub struct ServeArgs {
     /// Per-request deadline in milliseconds, queueing included.
     #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
     pub request_timeout_ms: u64,
+    /// Longest an HTTP request body may take to arrive, in milliseconds; a slower client gets
+    /// 408 and its connection's buffer back.
+    #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000)]
+    pub body_timeout_ms: u64,
     /// Log format: `text` or `json`. Levels come from `RUST_LOG` (default `info`).
     #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
     pub log_format: String,

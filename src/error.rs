@@ -35,6 +35,9 @@ pub enum Error {
     /// The work queue is full: the request was shed rather than queued without bound.
     #[error("server overloaded, retry later")]
     Overloaded,
+    /// The client sent its body too slowly: it did not arrive within the body deadline.
+    #[error("request body not received within {0} ms")]
+    BodyTimeout(u64),
     /// The request did not finish within the server's per-request deadline.
     #[error("deadline of {0} ms exceeded")]
     DeadlineExceeded(u64),
@@ -70,6 +73,7 @@ impl Error {
             Error::UnknownModel(_) => "unknown_model",
             Error::RouteNotFound(_) => "not_found",
             Error::Overloaded => "overloaded",
+            Error::BodyTimeout(_) => "body_timeout",
             Error::DeadlineExceeded(_) => "deadline_exceeded",
             Error::ShuttingDown => "shutting_down",
             Error::Inference(_) => "inference_failed",
@@ -89,6 +93,7 @@ impl Error {
             Error::BodyTooLarge { .. } => S::PAYLOAD_TOO_LARGE,
             Error::UnknownModel(_) | Error::RouteNotFound(_) => S::NOT_FOUND,
             Error::Overloaded | Error::ShuttingDown => S::SERVICE_UNAVAILABLE,
+            Error::BodyTimeout(_) => S::REQUEST_TIMEOUT,
             Error::DeadlineExceeded(_) => S::GATEWAY_TIMEOUT,
             Error::Inference(_)
             | Error::ModelLoad { .. }
@@ -109,7 +114,7 @@ impl Error {
             Error::UnknownModel(_) | Error::RouteNotFound(_) => C::NotFound,
             Error::Overloaded => C::ResourceExhausted,
             Error::ShuttingDown => C::Unavailable,
-            Error::DeadlineExceeded(_) => C::DeadlineExceeded,
+            Error::BodyTimeout(_) | Error::DeadlineExceeded(_) => C::DeadlineExceeded,
             Error::Inference(_)
             | Error::ModelLoad { .. }
             | Error::Runtime(_)

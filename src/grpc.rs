@@ -55,7 +55,7 @@ impl GrpcService {
         .await;
         let status: std::result::Result<Vec<pb::RegisterResponse>, Status> =
             outcome.map_err(|e: crate::error::Error| {
-                tracing::info!(method, error = %e, "request failed");
+                tracing::debug!(method, error = %e, "request failed");
                 e.into()
             });
         let code = match &status {

@@ -3,11 +3,10 @@
 //! already have the gRPC messages, `application/x-protobuf`.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::body::{Body, Bytes};
+use axum::extract::{MatchedPath, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -15,7 +14,7 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use prost::Message;
 use serde_json::json;
-use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
+use tower_http::trace::{DefaultMakeSpan, DefaultOnFailure, DefaultOnResponse, TraceLayer};
 use tracing::Level;
 
 use crate::api::{self, ErrorBody, TimingMs, pb};
@@ -28,7 +27,6 @@ const PROTOBUF: &str = "application/x-protobuf";
 pub const OPENAPI: &str = include_str!("openapi.json");
 
 pub fn router(engine: Arc<Engine>) -> Router {
-    let body_limit = engine.limits().max_body_bytes;
     Router::new()
         .route("/register", post(register))
         .route("/health", get(health))
@@ -38,11 +36,14 @@ pub fn router(engine: Arc<Engine>) -> Router {
         .route("/openapi.json", get(openapi))
         .route_layer(middleware::from_fn_with_state(engine.clone(), count))
         .fallback(not_found)
-        .layer(DefaultBodyLimit::max(body_limit))
+        // Per-request access lines at DEBUG (`RUST_LOG=tower_http=debug`): under overload the
+        // server answers thousands of 503s a second, and logging each one took the CPU the
+        // admitted requests needed. Counts by route and status are in /metrics.
         .layer(
             TraceLayer::new_for_http()
-                .make_span_with(DefaultMakeSpan::new().level(Level::INFO))
-                .on_response(DefaultOnResponse::new().level(Level::INFO)),
+                .make_span_with(DefaultMakeSpan::new().level(Level::DEBUG))
+                .on_response(DefaultOnResponse::new().level(Level::DEBUG))
+                .on_failure(DefaultOnFailure::new().level(Level::DEBUG)),
         )
         .with_state(engine)
 }
@@ -82,18 +83,39 @@ fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
     Some(value.split(';').next()?.trim().to_ascii_lowercase())
 }
 
+/// The whole body, within the byte limit and the body deadline. The deadline covers the
+/// whole body, not each read: a client trickling a byte at a time would otherwise hold its
+/// connection and buffer for as long as it likes.
+async fn read_body(body: Body, engine: &Engine) -> Result<Bytes> {
+    let limits = engine.limits();
+    let read = axum::body::to_bytes(body, limits.max_body_bytes);
+    match tokio::time::timeout(Duration::from_millis(limits.body_timeout_ms), read).await {
+        Err(_) => Err(Error::BodyTimeout(limits.body_timeout_ms)),
+        Ok(Ok(bytes)) => Ok(bytes),
+        Ok(Err(e)) => {
+            let over_limit =
+                std::iter::successors(Some(&e as &(dyn std::error::Error + 'static)), |e| {
+                    e.source()
+                })
+                .any(|e| e.is::<http_body_util::LengthLimitError>());
+            Err(if over_limit {
+                Error::BodyTooLarge {
+                    limit: limits.max_body_bytes,
+                }
+            } else {
+                Error::Malformed(format!("reading the body: {e}"))
+            })
+        }
+    }
+}
+
 async fn register(
     State(engine): State<Arc<Engine>>,
     headers: HeaderMap,
-    body: std::result::Result<Bytes, BytesRejection>,
+    body: Body,
 ) -> Result<Response> {
+    let body = read_body(body, &engine).await?;
     let started = Instant::now();
-    let body = body.map_err(|rejection| match rejection.status() {
-        StatusCode::PAYLOAD_TOO_LARGE => Error::BodyTooLarge {
-            limit: engine.limits().max_body_bytes,
-        },
-        _ => Error::Malformed(rejection.body_text()),
-    })?;
     // Before decoding: shedding must stay cheap for the server to recover from overload.
     let admission = engine.try_admit(1)?;
     let content_type = media_type(&headers, header::CONTENT_TYPE).unwrap_or_default();

@@ -48,6 +48,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         max_body_bytes: args.max_body_bytes,
         max_in_flight: args.max_in_flight,
         request_timeout_ms: args.request_timeout_ms,
+        body_timeout_ms: args.body_timeout_ms,
     };
     let (workers, intra_op) = args.inference_threads();
     if workers == 0 || intra_op == 0 || args.max_batch == 0 {
@@ -58,7 +59,10 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let config = EngineConfig {
         limits,
         workers,
-        threads: model::SessionThreads { intra_op },
+        threads: model::SessionThreads {
+            intra_op,
+            spinning: args.intra_op_spinning,
+        },
         batching: Batching {
             max_size: args.max_batch,
             window: Duration::from_micros(args.batch_window_us),
@@ -79,7 +83,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let models: Vec<&str> = engine.models().iter().map(|m| m.name.as_str()).collect();
     tracing::info!(
         library = %library.display(), model_dir = %model_dir.display(), ?models,
-        workers, intra_op_threads = intra_op,
+        workers, intra_op_threads = intra_op, intra_op_spinning = args.intra_op_spinning,
         max_batch = args.max_batch, "models loaded"
     );
 
@@ -106,6 +110,9 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         .map_err(|e| Error::Config(format!("gRPC reflection: {e}")))?;
     let grpc = tokio::spawn(
         tonic::transport::Server::builder()
+            // Bounds a whole call, message upload included (slow clients); tonic also ends a
+            // call at the client's `grpc-timeout` when that is sooner.
+            .timeout(limits.request_timeout() + Duration::from_millis(limits.body_timeout_ms))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(crate::grpc::service(engine.clone()))
@@ -158,7 +165,7 @@ impl Running {
             .set_not_serving::<RegistrationServer<GrpcService>>()
             .await;
         self.stop.cancel();
-        let grace = Duration::from_millis(self.engine.limits().request_timeout_ms) + DRAIN_GRACE;
+        let grace = self.engine.limits().request_timeout() + DRAIN_GRACE;
         let servers = async {
             let http = self.http.await;
             let grpc = self.grpc.await;

@@ -134,6 +134,30 @@ async fn overload_is_resource_exhausted() {
 }
 
 #[tokio::test]
+async fn a_client_deadline_shorter_than_the_servers_is_honoured() {
+    let server = common::start(&[]).await;
+    let mut client = client(&server).await;
+    let big = || request(common::synthetic(10_000).into_iter().flatten().collect());
+    // No network run on N=10000 finishes within 5 ms; the server's own timeout is 10 s.
+    // tonic's server enforces `grpc-timeout` by ending the call (CANCELLED, "Timeout expired").
+    let mut short = tonic::Request::new(big());
+    short
+        .metadata_mut()
+        .insert("grpc-timeout", "5m".parse().unwrap());
+    let started = std::time::Instant::now();
+    let status = client.register(short).await.unwrap_err();
+    assert_eq!(status.code(), Code::Cancelled, "{status:?}");
+    assert!(status.message().contains("Timeout expired"), "{status:?}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(5));
+    // A generous client deadline changes nothing, and the server kept serving.
+    let mut long = tonic::Request::new(big());
+    long.metadata_mut()
+        .insert("grpc-timeout", "60S".parse().unwrap());
+    assert!(client.register(long).await.is_ok());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
 async fn health_and_reflection() {
     let server = common::start(&[]).await;
     let channel = Channel::from_shared(format!("http://{}", server.grpc_addr))

@@ -435,6 +435,55 @@ async fn a_request_past_its_deadline_gets_504() {
 }
 
 #[tokio::test]
+async fn a_body_trickling_past_the_body_deadline_gets_408() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = common::start(&["--body-timeout-ms", "300"]).await;
+    let mut stream = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    // Promise 1000 bytes, send 10, then keep the connection open without sending the rest.
+    stream
+        .write_all(
+            b"POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+              content-length: 1000\r\n\r\n{\"correspon",
+        )
+        .await
+        .unwrap();
+    let mut answer = Vec::new();
+    let read = tokio::time::timeout(
+        std::time::Duration::from_secs(10),
+        stream.read_to_end(&mut answer),
+    );
+    // The server answers and closes; a short read error after the answer is fine too.
+    let _ = read
+        .await
+        .expect("the server answers a slow body within its deadline");
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    let body: Value = serde_json::from_str(answer.split("\r\n\r\n").nth(1).unwrap()).unwrap();
+    assert_eq!(body["error_type"], json!("body_timeout"));
+    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
+    assert_conforms(
+        &doc,
+        "/register",
+        "post",
+        StatusCode::REQUEST_TIMEOUT,
+        &body,
+    );
+
+    // Nothing else broke: a normal request on a new connection is answered.
+    let url = common::base_url(&server);
+    let ok = post(
+        &url,
+        JSON,
+        json!({"correspondences": common::synthetic(64)}).to_string(),
+    )
+    .await;
+    assert_eq!(ok.status(), StatusCode::OK);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
 async fn several_models_are_served_by_name() {
     let dir = std::env::temp_dir().join(format!("detarnet-models-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

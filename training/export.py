@@ -23,22 +23,11 @@ OPSET = 18
 GOLDEN_N = 512
 
 
-class OnnxContract(torch.nn.Module):
-    """correspondences [B, N, 6] -> (translation [B, 3], logits [B, N]); nothing else."""
-
-    def __init__(self, net: DetarNet):
-        super().__init__()
-        self.net = net
-
-    def forward(self, correspondences):
-        return self.net(correspondences)
-
-
 def export_onnx(net: DetarNet, path: Path) -> None:
     net = net.eval()
     dummy = torch.randn(2, 256, 6)
     torch.onnx.export(
-        OnnxContract(net).eval(),
+        net,
         (dummy,),
         str(path),
         input_names=["correspondences"],

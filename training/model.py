@@ -1,10 +1,14 @@
 """DetarNet (AAAI 2022) as fixed by DESIGN.md section 1, plus the weighted SVD and the losses.
 
-Layout choice: features are [batch, channels, N] with N innermost, and both clouds are stacked
-on the batch axis ([source batch; target batch]) so the Siamese weights run once. That makes
-every 1x1 convolution a plain MatMul over a contiguous N axis and context normalisation a
-LayerNormalization over the last axis, which onnxruntime runs as one fused kernel. The ONNX
-graph (export.py) is this module in eval mode, so training and serving share one definition.
+Layout choice: features are [batch, channels, N] with N innermost, so every 1x1 convolution is
+a MatMul over a contiguous N axis and every reduction over N (context normalisation, weighted
+pooling) reads contiguous memory. The two clouds run through the Siamese layers as two tensors
+with the same weights rather than one stacked batch: stacking costs a copy (Concat) and two
+Slices per CFD layer in the exported graph and buys nothing, since a MatMul over [B, C, N] is
+one GEMM per sample either way. The ONNX graph (export.py) is this module in eval mode, so
+training and serving share one definition; the eval-mode branches below (batch norm as a
+multiply-add, biases that a normalisation cancels left out) are exact algebraic rewrites that
+shorten the exported graph. In training, batch norm's batch statistics are per cloud.
 """
 
 from __future__ import annotations
@@ -36,12 +40,16 @@ class ModelConfig:
 
 
 class Conv1x1(nn.Module):
-    """A pointwise convolution written as MatMul so the exported graph is a single GEMM."""
+    """A pointwise convolution written as MatMul so the exported graph is a single GEMM.
 
-    def __init__(self, c_in: int, c_out: int, groups: int = 1):
+    `bias=False` where a normalisation over N follows: it subtracts the mean over N, so a
+    per-channel bias would cancel exactly and never receive a gradient.
+    """
+
+    def __init__(self, c_in: int, c_out: int, groups: int = 1, bias: bool = True):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(c_out, c_in))
-        self.bias = nn.Parameter(torch.zeros(c_out))
+        self.bias = nn.Parameter(torch.zeros(c_out)) if bias else None
         if groups > 1:
             # Grouped convolution as a block-diagonal dense matrix: the mask folds into the
             # weight at export, and these matrices are too small for the zeros to matter.
@@ -50,21 +58,44 @@ class Conv1x1(nn.Module):
         else:
             self.mask = None
         nn.init.kaiming_uniform_(self.weight, a=5**0.5)
-        bound = 1 / (c_in / groups) ** 0.5
-        nn.init.uniform_(self.bias, -bound, bound)
+        if self.bias is not None:
+            bound = 1 / (c_in / groups) ** 0.5
+            nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         w = self.weight if self.mask is None else self.weight * self.mask
         if torch.onnx.is_in_onnx_export():
             # Broadcast MatMul: onnxruntime runs it as a batched GEMM without copies.
-            return torch.matmul(w, x) + self.bias[:, None]
-        # In eager PyTorch the broadcast matmul copies x; baddbmm over an expanded view does not.
+            y = torch.matmul(w, x)
+            return y if self.bias is None else y + self.bias[:, None]
+        # In eager PyTorch the broadcast matmul copies x; (b)bmm over an expanded view does not.
+        if self.bias is None:
+            return torch.bmm(w.expand(x.shape[0], -1, -1), x)
         return torch.baddbmm(self.bias[None, :, None], w.expand(x.shape[0], -1, -1), x)
 
 
+def batch_norm_affine(bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eval-mode batch norm as the per-channel map f -> scale * f + shift."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return scale, bn.bias - bn.running_mean * scale
+
+
 def context_norm(f: torch.Tensor) -> torch.Tensor:
-    """Per sample, per channel: (f - mean_N) / sqrt(var_N + eps), biased variance."""
+    """Per sample, per channel: (f - mean_N) / sqrt(var_N + eps), biased variance.
+
+    Written as LayerNormalization over the last (N) axis: onnxruntime runs it as one kernel
+    parallel over rows, where its InstanceNormalization (the same maths) is single-threaded
+    and measured slower here even with batch norm folded into it (BENCHMARKS.md).
+    """
     return F.layer_norm(f, f.shape[-1:], eps=CN_EPS)
+
+
+def context_batch_norm(f: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
+    """BN(CN(f)); in eval mode BN is its per-channel multiply-add (no running-statistics op)."""
+    if bn.training:
+        return bn(context_norm(f))
+    scale, shift = batch_norm_affine(bn)
+    return context_norm(f) * scale[:, None] + shift[:, None]
 
 
 class CNBlock(nn.Module):
@@ -72,14 +103,19 @@ class CNBlock(nn.Module):
 
     def __init__(self, c: int):
         super().__init__()
-        self.conv1, self.conv2 = Conv1x1(c, c), Conv1x1(c, c)
+        self.conv1, self.conv2 = Conv1x1(c, c, bias=False), Conv1x1(c, c, bias=False)
         self.bn1 = nn.BatchNorm1d(c, eps=CN_EPS)
         self.bn2 = nn.BatchNorm1d(c, eps=CN_EPS)
 
     def forward(self, f: torch.Tensor) -> torch.Tensor:
-        h = F.relu(self.bn1(context_norm(self.conv1(f))))
-        h = F.relu(self.bn2(context_norm(self.conv2(h))))
+        h = F.relu(context_batch_norm(self.conv1(f), self.bn1))
+        h = F.relu(context_batch_norm(self.conv2(h), self.bn2))
         return f + h
+
+
+def weighted_sum_over_n(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum_n w[b, 0, n] * f[b, :, n] -> [B, C, 1], as a GEMV (one pass, no [B, C, N] temporary)."""
+    return torch.matmul(f, w.transpose(1, 2))
 
 
 class CFDLayer(nn.Module):
@@ -94,17 +130,17 @@ class CFDLayer(nn.Module):
         elif pooling != "mean":
             raise ValueError(f"unknown delta_pooling {pooling!r}")
 
-    def forward(self, f: torch.Tensor, batch: int):
-        f = self.block(f)
-        fx, fy = f[:batch], f[batch:]
+    def forward(self, fx: torch.Tensor, fy: torch.Tensor):
+        """-> (fx drifted by delta, fy, delta [B, C], the new difference fy - fx)."""
+        fx, fy = self.block(fx), self.block(fy)
         diff = fy - fx
         if self.pooling == "weighted":
             w = torch.sigmoid(self.weight_conv(diff))  # [B, 1, N]
-            delta = (w * diff).sum(-1) / (w.sum(-1) + 1e-6)
+            delta = weighted_sum_over_n(diff, w) / (w.sum(-1, keepdim=True) + 1e-6)  # [B, C, 1]
         else:
-            delta = diff.mean(-1)
-        fx = fx + delta[..., None]
-        return torch.cat([fx, fy], 0), delta, fy - fx
+            delta = diff.mean(-1, keepdim=True)
+        fx = fx + delta
+        return fx, fy, delta[..., 0], fy - fx
 
 
 class ChannelAttention(nn.Module):
@@ -120,24 +156,31 @@ class ChannelAttention(nn.Module):
 
 
 class SCAUnit(nn.Module):
-    """h(u) = ChannelAtt(ReLU(BN(WeightedCN(conv(u)))))."""
+    """h(u) = ChannelAtt(ReLU(BN(WeightedCN(conv(u))))).
+
+    Neither the conv nor the attention logit has a bias: the softmax over N ignores a constant
+    logit shift, and the weighted CN subtracts the weighted mean.
+    """
 
     def __init__(self, cfg: ModelConfig):
         c = cfg.channels
         super().__init__()
-        self.conv = Conv1x1(c, c)
-        self.attention_logit = Conv1x1(c, 1)
+        self.conv = Conv1x1(c, c, bias=False)
+        self.attention_logit = Conv1x1(c, 1, bias=False)
         self.bn = nn.BatchNorm1d(c, eps=CN_EPS)
         self.channel_att = ChannelAttention(c, cfg.attention_reduction, cfg.attention_groups)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
         u = self.conv(u)
         a = torch.softmax(self.attention_logit(u), dim=-1)  # [B, 1, N]
-        mu = (a * u).sum(-1, keepdim=True)
-        centred = u - mu
-        var = (a * centred * centred).sum(-1, keepdim=True)
-        u = centred / torch.sqrt(var + CN_EPS)
-        return self.channel_att(F.relu(self.bn(u)))
+        centred = u - weighted_sum_over_n(u, a)
+        inv_std = torch.rsqrt(weighted_sum_over_n(centred * centred, a) + CN_EPS)  # [B, C, 1]
+        if self.bn.training:
+            u = self.bn(centred * inv_std)
+        else:  # BN folded into the per-sample scale: one multiply-add pass over [B, C, N]
+            scale, shift = batch_norm_affine(self.bn)
+            u = centred * (inv_std * scale[:, None]) + shift[:, None]
+        return self.channel_att(F.relu(u))
 
 
 class SCABlock(nn.Module):
@@ -173,18 +216,17 @@ class DetarNet(nn.Module):
 
         With `with_drift` also returns the K intermediate translations [B, K, 3] (drift loss).
         """
-        batch = correspondences.shape[0]
         pts = correspondences.transpose(1, 2)  # [B, 6, N]
         x, y = pts[:, :3], pts[:, 3:]
-        f = self.embed(torch.cat([x, y], 0))  # [2B, C, N]
-        deltas, diffs = [], []
+        fx, fy = self.embed(x), self.embed(y)
+        deltas, feature = [], None
         for layer in self.cfd:
-            f, delta, diff = layer(f, batch)
+            fx, fy, delta, diff = layer(fx, fy)
             deltas.append(delta)
-            diffs.append(diff)
+            # element-wise max over the K layers' differences, kept as a running maximum
+            feature = diff if feature is None else torch.maximum(feature, diff)
         translation = self.translation_mlp(torch.cat(deltas, -1))
 
-        feature = torch.stack(diffs, 0).amax(0)  # element-wise max over the K layers
         if self.cfg.ceu_branches == "both":
             # The coordinate branch sees y - t with t detached: the classifier should not
             # pull the translation estimate, which has its own loss (the "decoupling").

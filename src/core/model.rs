@@ -140,6 +140,8 @@ pub fn init_runtime(library: &Path) -> Result<Environment> {
 #[derive(Debug, Clone, Copy)]
 pub struct SessionThreads {
     pub intra_op: usize,
+    /// Intra-op threads busy-wait between operators (see `ServeArgs::intra_op_spinning`).
+    pub spinning: bool,
 }
 
 /// Raw graph outputs for a batch of `batch` pairs of `n` correspondences.
@@ -175,7 +177,7 @@ impl Network {
             .map_err(step)?
             .with_inter_threads(1)
             .map_err(step)?
-            .with_intra_op_spinning(false)
+            .with_intra_op_spinning(threads.spinning)
             .map_err(step)?
             .with_inter_op_spinning(false)
             .map_err(step)?

@@ -35,7 +35,16 @@ pub struct Limits {
     pub max_body_bytes: usize,
     /// Most pairs admitted at once, queued or running; beyond it requests are shed.
     pub max_in_flight: usize,
+    /// Longest a request may take once its body is in, queueing included.
     pub request_timeout_ms: u64,
+    /// Longest the whole request body may take to arrive (HTTP).
+    pub body_timeout_ms: u64,
+}
+
+impl Limits {
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_millis(self.request_timeout_ms)
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -239,7 +248,9 @@ impl Engine {
     }
 
     /// Registers `requests` with the named model (or the default) and waits for every result
-    /// within the request deadline.
+    /// within the request deadline. Work whose caller stopped waiting (this deadline, a
+    /// gRPC client's shorter `grpc-timeout`, which tonic enforces by dropping the call, or a
+    /// disconnect) is skipped by the inference threads.
     pub async fn register(
         &self,
         admission: Admission,
@@ -255,7 +266,7 @@ impl Engine {
                 .position(|m| m.name == name)
                 .ok_or_else(|| Error::UnknownModel(name.to_owned()))?,
         };
-        let timeout = Duration::from_millis(self.config.limits.request_timeout_ms);
+        let timeout = self.config.limits.request_timeout();
         let deadline = tokio::time::Instant::now() + timeout;
         let enqueued = Instant::now();
         let (jobs, replies): (Vec<Job>, Vec<_>) = requests
