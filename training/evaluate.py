@@ -151,6 +151,12 @@ def main() -> None:
     src.add_argument("--checkpoint", type=Path)
     ap.add_argument("--pairs", type=int, default=512)
     ap.add_argument("--baseline-pairs", type=int, default=100, help="pairs given to RANSAC and FGR (0: none)")
+    ap.add_argument(
+        "--baselines",
+        default="ransac,fgr",
+        help="which baselines run on the baseline pairs (RANSAC at 50000 iterations can take tens of "
+        "seconds a pair here, so it may be scored once on a few pairs and FGR on many)",
+    )
     ap.add_argument("--threshold", type=float, default=0.1, help="RANSAC/FGR inlier distance (m)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, help="metrics JSON")
@@ -188,7 +194,7 @@ def main() -> None:
     subset = everything[: args.baseline_pairs]
     if len(subset):
         results["detarnet (baseline pairs)"] = score(*run_network(net, corr[subset], centering), subset)
-        for method in ("ransac", "fgr"):
+        for method in args.baselines.split(","):
             results[method] = score(*run_open3d(method, corr[subset], args.threshold), subset)
 
     header = f"{'method':28s} {'pairs':>5s} {'recall':>7s} {'MRE':>7s} {'MTE':>7s} {'medRE':>7s} {'medTE':>7s} {'mAP':>6s} {'s/pair':>8s}"
