@@ -1,24 +1,36 @@
-//! Inference and solve cost per pair at the service's typical sizes, on the shipped model.
+//! Cost of each stage of a request at the service's typical sizes, on the shipped model:
+//! decode (JSON, protobuf) with validation, inference, solve, encode (JSON, protobuf).
 //! Input: the golden pair's correspondences repeated up to N.
 //!
 //!     cargo bench --bench registration
 
 use std::sync::Arc;
 
-use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use detarnet::cli;
+use std::time::Duration;
+
+use clap::Parser;
+use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use detarnet::api::{self, TimingMs, pb};
+use detarnet::cli::{self, Cli, Command};
 use detarnet::core::model::{self, Network, SessionThreads};
 use detarnet::core::pair::Correspondences;
 use detarnet::core::solver::{self, SolveOptions};
+use detarnet::core::{PairRequest, register_batch};
+use detarnet::service::{Limits, Registered};
 use nalgebra::Vector3;
+use prost::Message;
 
 const SIZES: [usize; 3] = [512, 2560, 10_000];
 
-fn pair_of(n: usize) -> Correspondences {
+fn rows_of(n: usize) -> Vec<[f32; 6]> {
     let text = std::fs::read_to_string("tests/golden/detarnet-indoor.json").expect("golden file");
     let golden: serde_json::Value = serde_json::from_str(&text).unwrap();
     let rows: Vec<[f32; 6]> = serde_json::from_value(golden["correspondences"].clone()).unwrap();
-    Correspondences::new(rows.iter().cycle().take(n).flatten().copied().collect()).unwrap()
+    rows.into_iter().cycle().take(n).collect()
+}
+
+fn pair_of(n: usize) -> Correspondences {
+    Correspondences::new(rows_of(n).into_iter().flatten().collect()).unwrap()
 }
 
 fn network(intra_op: usize) -> Network {
@@ -86,6 +98,68 @@ fn benches(c: &mut Criterion) {
         }
     }
     solve.finish();
+
+    let limits = default_limits();
+    let mut decode = c.benchmark_group("decode");
+    for n in SIZES {
+        let rows = rows_of(n);
+        let json = serde_json::to_vec(&serde_json::json!({ "correspondences": rows })).unwrap();
+        let protobuf = pb::RegisterRequest {
+            correspondences: rows.iter().flatten().copied().collect(),
+            ..Default::default()
+        }
+        .encode_to_vec();
+        decode.throughput(Throughput::Elements(n as u64));
+        decode.bench_function(BenchmarkId::new("json", n), |b| {
+            b.iter(|| api::decode_json(&json, &limits).unwrap())
+        });
+        decode.bench_function(BenchmarkId::new("protobuf", n), |b| {
+            b.iter(|| {
+                let request = pb::RegisterRequest::decode(protobuf.as_slice()).unwrap();
+                api::decode_pb(request, &limits).unwrap()
+            })
+        });
+    }
+    decode.finish();
+
+    let mut encode = c.benchmark_group("encode");
+    for n in SIZES {
+        let request = PairRequest {
+            pair: pair_of(n),
+            options: SolveOptions::default(),
+        };
+        let (mut results, inference_time) = register_batch(&mut net, &[&request]).unwrap();
+        let registered = Registered {
+            result: results.pop().unwrap(),
+            model: card.clone(),
+            queue_time: Duration::ZERO,
+            inference_time,
+        };
+        let timing = TimingMs::new(&registered, Duration::ZERO, inference_time);
+        encode.throughput(Throughput::Elements(n as u64));
+        let fresh = || registered.clone();
+        encode.bench_function(BenchmarkId::new("json", n), |b| {
+            b.iter_batched(
+                fresh,
+                |r| serde_json::to_vec(&api::to_json(r, timing, false)).unwrap(),
+                BatchSize::SmallInput,
+            )
+        });
+        encode.bench_function(BenchmarkId::new("protobuf", n), |b| {
+            b.iter_batched(
+                fresh,
+                |r| api::to_pb(r, timing, false).encode_to_vec(),
+                BatchSize::SmallInput,
+            )
+        });
+    }
+    encode.finish();
+}
+
+/// The limits `detarnet serve` runs with by default.
+fn default_limits() -> Limits {
+    let Command::Serve(args) = Cli::parse_from(["detarnet", "serve"]).command;
+    args.limits()
 }
 
 criterion_group!(registration, benches);

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::PairRequest;
 use crate::core::solver::SolveOptions;
 use crate::error::{Error, Result};
-use crate::service::{Engine, Registered};
+use crate::service::{Limits, Registered};
 
 /// Generated from `proto/detarnet.proto`.
 pub mod pb {
@@ -57,12 +57,12 @@ fn options(inlier_threshold: Option<f32>, refine: bool) -> Result<SolveOptions> 
 
 /// Parses and validates a JSON body. JSON has no NaN; numbers too large for f32 (`1e39`)
 /// become infinite and are rejected like NaN, numbers beyond f64 fail to parse.
-pub fn decode_json(body: &[u8], engine: &Engine) -> Result<Decoded> {
+pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
     let request: JsonRegisterRequest =
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
     let values = request.correspondences.into_iter().flatten().collect();
     let pair = PairRequest {
-        pair: engine.check_pair(values)?,
+        pair: limits.check_pair(values)?,
         options: options(request.inlier_threshold, request.refine)?,
     };
     Ok(Decoded {
@@ -72,24 +72,24 @@ pub fn decode_json(body: &[u8], engine: &Engine) -> Result<Decoded> {
     })
 }
 
-fn pair_from_pb(request: pb::RegisterRequest, engine: &Engine) -> Result<PairRequest> {
+fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairRequest> {
     Ok(PairRequest {
-        pair: engine.check_pair(request.correspondences)?,
+        pair: limits.check_pair(request.correspondences)?,
         options: options(request.inlier_threshold, request.refine)?,
     })
 }
 
-pub fn decode_pb(request: pb::RegisterRequest, engine: &Engine) -> Result<Decoded> {
+pub fn decode_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<Decoded> {
     let (model, return_logits) = (request.model.clone(), request.return_logits);
     Ok(Decoded {
         model: Some(model),
-        pairs: vec![pair_from_pb(request, engine)?],
+        pairs: vec![pair_from_pb(request, limits)?],
         return_logits,
     })
 }
 
 /// All pairs of a batch must share one model and the logits choice: they run as one request.
-pub fn decode_pb_batch(request: pb::RegisterBatchRequest, engine: &Engine) -> Result<Decoded> {
+pub fn decode_pb_batch(request: pb::RegisterBatchRequest, limits: &Limits) -> Result<Decoded> {
     let first = request
         .pairs
         .first()
@@ -105,7 +105,7 @@ pub fn decode_pb_batch(request: pb::RegisterBatchRequest, engine: &Engine) -> Re
                     "pairs[{i}]: all pairs of a batch must name the same model and return_logits"
                 )));
             }
-            pair_from_pb(pair, engine).map_err(|e| match e {
+            pair_from_pb(pair, limits).map_err(|e| match e {
                 Error::InvalidInput(m) => Error::InvalidInput(format!("pairs[{i}]: {m}")),
                 other => other,
             })

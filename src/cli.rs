@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use clap::{Args, Parser, Subcommand};
 
 use crate::error::{Error, Result};
+use crate::service::Limits;
 
 /// File name of the onnxruntime build this binary is made for (`ort` 2.0.0-rc.15, API 31).
 pub const ONNXRUNTIME_LIBRARY: &str = "libonnxruntime.so.1.31.1";
@@ -99,6 +100,17 @@ pub struct ServeArgs {
 }
 
 impl ServeArgs {
+    pub fn limits(&self) -> Limits {
+        Limits {
+            max_correspondences: self.max_correspondences,
+            max_pairs: self.max_pairs,
+            max_body_bytes: self.max_body_bytes,
+            max_in_flight: self.max_in_flight,
+            request_timeout_ms: self.request_timeout_ms,
+            body_timeout_ms: self.body_timeout_ms,
+        }
+    }
+
     /// `(workers, intra-op threads per session)`: explicit values, else two threads per
     /// session on half the cores, which measured best on a 2-core machine (one session using
     /// both cores beat two single-threaded sessions in both latency and throughput).

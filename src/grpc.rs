@@ -8,8 +8,8 @@ use tonic::{Request, Response, Status};
 
 use crate::api::{self, Decoded, TimingMs, pb};
 use crate::error::Result;
-use crate::service::Engine;
 use crate::service::metrics::Stage;
+use crate::service::{Engine, Limits};
 
 pub struct GrpcService {
     engine: Arc<Engine>,
@@ -29,12 +29,12 @@ impl GrpcService {
         &self,
         method: &str,
         pairs: usize,
-        decode: impl FnOnce(&Engine) -> Result<Decoded>,
+        decode: impl FnOnce(&Limits) -> Result<Decoded>,
     ) -> std::result::Result<Vec<pb::RegisterResponse>, Status> {
         let started = Instant::now();
         let outcome = async {
             let admission = self.engine.try_admit(pairs)?;
-            let decoded = decode(&self.engine)?;
+            let decoded = decode(self.engine.limits())?;
             let decode_time = started.elapsed();
             let metrics = self.engine.metrics();
             metrics.stage(Stage::Decode, decode_time);
@@ -77,7 +77,7 @@ impl pb::registration_server::Registration for GrpcService {
     ) -> std::result::Result<Response<pb::RegisterResponse>, Status> {
         let request = request.into_inner();
         let mut results = self
-            .run("Register", 1, |engine| api::decode_pb(request, engine))
+            .run("Register", 1, |limits| api::decode_pb(request, limits))
             .await?;
         let result = results.pop().ok_or_else(|| Status::internal("no result"))?;
         Ok(Response::new(result))
@@ -90,8 +90,8 @@ impl pb::registration_server::Registration for GrpcService {
         let request = request.into_inner();
         let pairs = request.pairs.len();
         let results = self
-            .run("RegisterBatch", pairs, |engine| {
-                api::decode_pb_batch(request, engine)
+            .run("RegisterBatch", pairs, |limits| {
+                api::decode_pb_batch(request, limits)
             })
             .await?;
         Ok(Response::new(pb::RegisterBatchResponse { results }))

@@ -120,11 +120,11 @@ async fn register(
     let admission = engine.try_admit(1)?;
     let content_type = media_type(&headers, header::CONTENT_TYPE).unwrap_or_default();
     let decoded = match content_type.as_str() {
-        "application/json" => api::decode_json(&body, &engine)?,
+        "application/json" => api::decode_json(&body, engine.limits())?,
         PROTOBUF | "application/protobuf" => {
             let request =
                 pb::RegisterRequest::decode(body).map_err(|e| Error::Malformed(e.to_string()))?;
-            api::decode_pb(request, &engine)?
+            api::decode_pb(request, engine.limits())?
         }
         other => return Err(Error::UnsupportedMediaType(other.to_owned())),
     };

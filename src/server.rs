@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::grpc::GrpcService;
 use crate::service::metrics::Metrics;
 use crate::service::queue::Batching;
-use crate::service::{Engine, EngineConfig, Limits};
+use crate::service::{Engine, EngineConfig};
 
 /// Connections still open this long after shutdown began are dropped.
 const DRAIN_GRACE: Duration = Duration::from_secs(5);
@@ -42,14 +42,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let environment = model::init_runtime(&library)?;
     let model_dir = cli::find_model_dir(args.model_dir.as_deref())?;
     let files = model::discover(&model_dir)?;
-    let limits = Limits {
-        max_correspondences: args.max_correspondences,
-        max_pairs: args.max_pairs,
-        max_body_bytes: args.max_body_bytes,
-        max_in_flight: args.max_in_flight,
-        request_timeout_ms: args.request_timeout_ms,
-        body_timeout_ms: args.body_timeout_ms,
-    };
+    let limits = args.limits();
     let (workers, intra_op) = args.inference_threads();
     if workers == 0 || intra_op == 0 || args.max_batch == 0 {
         return Err(Error::Config(

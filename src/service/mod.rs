@@ -45,6 +45,19 @@ impl Limits {
     pub fn request_timeout(&self) -> Duration {
         Duration::from_millis(self.request_timeout_ms)
     }
+
+    /// Checks a decoded pair against the limits.
+    pub fn check_pair(&self, values: Vec<f32>) -> Result<Correspondences> {
+        let limit = self.max_correspondences;
+        if values.len() / 6 > limit {
+            return Err(Error::TooLarge {
+                what: "number of correspondences",
+                got: values.len() / 6,
+                limit,
+            });
+        }
+        Correspondences::new(values)
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -57,7 +70,7 @@ pub struct EngineConfig {
 }
 
 /// A finished pair with the times spent on its way.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Registered {
     pub result: PairResult,
     pub model: Arc<ModelCard>,
@@ -232,19 +245,6 @@ impl Engine {
             _permit: permit,
             pairs,
         })
-    }
-
-    /// Checks a decoded pair against the limits.
-    pub fn check_pair(&self, values: Vec<f32>) -> Result<Correspondences> {
-        let limit = self.config.limits.max_correspondences;
-        if values.len() / 6 > limit {
-            return Err(Error::TooLarge {
-                what: "number of correspondences",
-                got: values.len() / 6,
-                limit,
-            });
-        }
-        Correspondences::new(values)
     }
 
     /// Registers `requests` with the named model (or the default) and waits for every result
