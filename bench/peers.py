@@ -5,9 +5,12 @@
 Methods (one pair at a time, as a client sends them; each timed on its own, nothing else running):
   service-http    the release server, POST /register JSON over loopback (body pre-encoded; the
                   time is request to last byte of the response)
-  onnxruntime-py  the shipped ONNX under Python onnxruntime + the weighted SVD (training.evaluate)
+  onnxruntime-py  the shipped ONNX under Python onnxruntime + the service's default consensus
+                  estimator (training.evaluate, training/consensus.py)
+  onnxruntime-py-network  the same with the paper's estimator (network t, weighted SVD)
   torch-eager     the same architecture in PyTorch eager, RANDOM weights (no torch weights are
-                  committed): its time is comparable, its accuracy is not, so it is not scored
+                  committed) and the paper's estimator: its time is comparable, its accuracy is
+                  not, so it is not scored
   ransac          Open3D RANSAC on the correspondences, 50000 iterations, 0.999, 0.1 m
   fgr             Open3D FGR on the correspondences, 0.1 m
   kabsch-all      plain Kabsch over all correspondences with equal weights (numpy): the floor
@@ -94,14 +97,16 @@ def kabsch_all(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--set", default="val2")
+    ap.add_argument("--set", default="val4")
     ap.add_argument("--pairs", type=int, default=100)
     ap.add_argument("--ransac-pairs", type=int, default=32)
     ap.add_argument("--ransac-budget-s", type=float, default=240.0, help="RANSAC stops after this")
     ap.add_argument("--eager-pairs", type=int, default=32, help="pairs timed in torch eager")
     ap.add_argument("--onnx", type=Path, default=ROOT / "model" / "detarnet-indoor.onnx")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--threshold", type=float, default=0.1, help="RANSAC / FGR inlier distance (m)")
+    ap.add_argument(
+        "--threshold", type=float, default=0.1, help="RANSAC / FGR / consensus inlier distance (m)"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "peers.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -111,6 +116,7 @@ def main() -> None:
     card = json.loads(args.onnx.with_suffix(".json").read_text())
     centering = card["input_centering"]
     eager = DetarNet(ModelConfig(**card["model_config"])).eval()
+    onnx = OnnxNetwork(args.onnx, args.threads)
     ransac_pairs = min(args.ransac_pairs, len(corr))
 
     def timed(fn):
@@ -121,8 +127,15 @@ def main() -> None:
     methods = {  # RANSAC first: the pairs it finishes within its budget are the common subset
         "ransac": (lambda: run_ransac(corr[:ransac_pairs], args.threshold, args.ransac_budget_s), True),
         "service-http": (lambda: run_service(corr), True),
-        "onnxruntime-py": (lambda: run_network(OnnxNetwork(args.onnx, args.threads), corr, centering), True),
-        "torch-eager": (lambda: run_network(eager, corr[: args.eager_pairs], centering), False),
+        "onnxruntime-py": (lambda: run_network(onnx, corr, centering, "consensus", args.threshold), True),
+        "onnxruntime-py-network": (
+            lambda: run_network(onnx, corr, centering, "network", args.threshold),
+            True,
+        ),
+        "torch-eager": (
+            lambda: run_network(eager, corr[: args.eager_pairs], centering, "network", args.threshold),
+            False,
+        ),
         "fgr": (lambda: run_open3d("fgr", corr, args.threshold), True),
         "kabsch-all": (lambda: kabsch_all(corr), True),
     }

@@ -4,7 +4,7 @@
 
 Writes the quantised model to /tmp (never into model/). Speed: both sessions in one process,
 alternating one run each on the same N=2560 pair, medians. Accuracy: the paper's metrics over
-the val2 pairs through training.evaluate.run_network with an OnnxNetwork on each model, plus
+the val4 pairs through training.evaluate.run_network with an OnnxNetwork on each model, plus
 how far the int8 outputs move from the fp32 ones.
 """
 
@@ -54,7 +54,7 @@ def main() -> None:
     ap.add_argument(
         "--stem", type=Path, default=Path("/tmp/detarnet-indoor.onnx"), help="stem for the /tmp copies"
     )
-    ap.add_argument("--set", default="val2")
+    ap.add_argument("--set", default="val4")
     ap.add_argument("--pairs", type=int, default=100)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=100)
@@ -92,7 +92,9 @@ def main() -> None:
 
     accuracy, outputs = {}, {}
     for name, net in nets.items():
-        r, t, seconds = run_network(net, corr, card["input_centering"])
+        r, t, seconds = run_network(
+            net, corr, card["input_centering"], "consensus", card["inlier_threshold_m"]
+        )
         re = metrics.rotation_error_deg(data["rotation"], r)
         te = metrics.translation_error(data["translation"], t)
         accuracy[name] = {**metrics.summarize(re, te), "ms_per_pair_median": 1e3 * seconds}

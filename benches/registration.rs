@@ -14,7 +14,7 @@ use detarnet::api::{self, TimingMs, pb};
 use detarnet::cli::{self, Cli, Command};
 use detarnet::core::model::{self, Network, SessionThreads};
 use detarnet::core::pair::Correspondences;
-use detarnet::core::solver::{self, SolveOptions};
+use detarnet::core::solver::{self, Estimator, SolveOptions};
 use detarnet::core::{PairRequest, register_batch};
 use detarnet::service::{Limits, Registered};
 use nalgebra::Vector3;
@@ -83,12 +83,20 @@ fn benches(c: &mut Criterion) {
         );
         solve.throughput(Throughput::Elements(n as u64));
         for (name, options) in [
-            ("plain", SolveOptions::default()),
+            ("consensus", SolveOptions::default()),
             (
-                "refine",
+                "network",
+                SolveOptions {
+                    estimator: Estimator::Network,
+                    ..SolveOptions::default()
+                },
+            ),
+            (
+                "network-refine",
                 SolveOptions {
                     inlier_threshold: Some(0.1),
                     refine: true,
+                    estimator: Estimator::Network,
                 },
             ),
         ] {

@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::core::PairRequest;
-use crate::core::solver::SolveOptions;
+use crate::core::solver::{Estimator, SolveOptions};
 use crate::error::{Error, Result};
 use crate::service::{Limits, Registered};
 
@@ -37,11 +37,13 @@ pub struct JsonRegisterRequest {
     pub inlier_threshold: Option<f32>,
     #[serde(default)]
     pub refine: bool,
+    /// `consensus` (default) or `network`.
+    pub estimator: Option<String>,
     #[serde(default)]
     pub return_logits: bool,
 }
 
-fn options(inlier_threshold: Option<f32>, refine: bool) -> Result<SolveOptions> {
+fn options(inlier_threshold: Option<f32>, refine: bool, estimator: &str) -> Result<SolveOptions> {
     if let Some(t) = inlier_threshold
         && !(t.is_finite() && t > 0.0)
     {
@@ -49,9 +51,18 @@ fn options(inlier_threshold: Option<f32>, refine: bool) -> Result<SolveOptions> 
             "inlier_threshold must be a positive number of metres, got {t}"
         )));
     }
+    let estimator = match estimator {
+        "" => Estimator::default(),
+        name => Estimator::parse(name).ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "estimator must be \"consensus\" or \"network\", got {name:?}"
+            ))
+        })?,
+    };
     Ok(SolveOptions {
         inlier_threshold,
         refine,
+        estimator,
     })
 }
 
@@ -63,7 +74,11 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
     let values = request.correspondences.into_iter().flatten().collect();
     let pair = PairRequest {
         pair: limits.check_pair(values)?,
-        options: options(request.inlier_threshold, request.refine)?,
+        options: options(
+            request.inlier_threshold,
+            request.refine,
+            request.estimator.as_deref().unwrap_or_default(),
+        )?,
     };
     Ok(Decoded {
         model: request.model,
@@ -75,7 +90,7 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
 fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairRequest> {
     Ok(PairRequest {
         pair: limits.check_pair(request.correspondences)?,
-        options: options(request.inlier_threshold, request.refine)?,
+        options: options(request.inlier_threshold, request.refine, &request.estimator)?,
     })
 }
 

@@ -33,7 +33,20 @@ async fn golden_pair_through_register_and_register_batch() {
     req.return_logits = true;
 
     let answer = client.register(req.clone()).await.unwrap().into_inner();
-    golden.check(&answer.rotation, &answer.translation, &answer.logits);
+    golden.check(
+        &answer.rotation,
+        &answer.translation,
+        &answer.logits,
+        &answer.inliers,
+    );
+    let mut network = req.clone();
+    network.estimator = "network".into();
+    let answer_network = client.register(network).await.unwrap().into_inner();
+    golden.check_network(
+        &answer_network.rotation,
+        &answer_network.translation,
+        &answer_network.logits,
+    );
     assert_eq!(answer.transform.len(), 16);
     assert_eq!(answer.inlier_probability.len(), golden.n);
     assert_eq!(answer.model.unwrap().name, golden.model);
@@ -53,7 +66,7 @@ async fn golden_pair_through_register_and_register_batch() {
         .results;
     assert_eq!(results.len(), 4);
     for r in [&results[0], &results[2]] {
-        golden.check(&r.rotation, &r.translation, &r.logits);
+        golden.check(&r.rotation, &r.translation, &r.logits, &r.inliers);
     }
     assert_eq!(results[1].logits, results[3].logits);
     assert_ne!(results[0].logits, results[1].logits);
@@ -71,11 +84,18 @@ async fn errors_map_to_grpc_codes() {
     inf.correspondences[0] = f32::NEG_INFINITY;
     let mut unknown = ok();
     unknown.model = "nope".into();
+    let mut unknown_estimator = ok();
+    unknown_estimator.estimator = "ransac".into();
     let cases = [
         ("NaN", nan.clone(), Code::InvalidArgument),
         ("inf", inf, Code::InvalidArgument),
         ("ragged", request(vec![0.0; 13]), Code::InvalidArgument),
         ("empty", request(vec![]), Code::InvalidArgument),
+        (
+            "unknown estimator",
+            unknown_estimator,
+            Code::InvalidArgument,
+        ),
         ("unknown model", unknown, Code::NotFound),
         (
             "N above limit",

@@ -54,6 +54,19 @@ fn assert_conforms(doc: &Value, path: &str, method: &str, status: StatusCode, bo
     );
 }
 
+/// Rotation (row-major), translation and logits of a JSON answer.
+fn transform_and_logits(answer: &Value) -> (Vec<f64>, Vec<f64>, Vec<f32>) {
+    let rotation = answer["rotation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+        .collect();
+    let translation = serde_json::from_value(answer["translation"].clone()).unwrap();
+    let logits = serde_json::from_value(answer["logits"].clone()).unwrap();
+    (rotation, translation, logits)
+}
+
 #[tokio::test]
 async fn golden_pair_through_json_and_protobuf_bodies() {
     let server = common::start(&[]).await;
@@ -72,31 +85,14 @@ async fn golden_pair_through_json_and_protobuf_bodies() {
         "{timing}"
     );
     let answer: Value = response.json().await.unwrap();
-    let rotation: Vec<f64> = answer["rotation"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
-        .collect();
-    let translation: Vec<f64> = serde_json::from_value(answer["translation"].clone()).unwrap();
-    let logits: Vec<f32> = serde_json::from_value(answer["logits"].clone()).unwrap();
-    golden.check(&rotation, &translation, &logits);
+    let (rotation, translation, logits) = transform_and_logits(&answer);
+    let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
+    golden.check(&rotation, &translation, &logits, &inliers);
     let probability: Vec<f32> =
         serde_json::from_value(answer["inlier_probability"].clone()).unwrap();
     for (p, l) in probability.iter().zip(&golden.logits) {
         assert!((p - 1.0 / (1.0 + (-l).exp())).abs() < 1e-5);
     }
-    let positive: Vec<u64> = (0..golden.n as u64)
-        .filter(|&i| golden.logits[i as usize] > 0.0)
-        .collect();
-    let inliers: Vec<u64> = serde_json::from_value(answer["inliers"].clone()).unwrap();
-    // A logit within the tolerance of 0 may fall either way.
-    let borderline = golden
-        .logits
-        .iter()
-        .filter(|l| l.abs() as f64 <= golden.tolerance)
-        .count();
-    assert!(inliers.len().abs_diff(positive.len()) <= borderline);
     assert_eq!(answer["num_inliers"], json!(inliers.len()));
     assert_eq!(answer["model"]["name"], json!(golden.model));
     let transform = &answer["transform"];
@@ -119,7 +115,35 @@ async fn golden_pair_through_json_and_protobuf_bodies() {
     assert_eq!(response.status(), StatusCode::OK);
     assert_eq!(response.headers()["content-type"], PROTOBUF);
     let answer = pb::RegisterResponse::decode(response.bytes().await.unwrap()).unwrap();
-    golden.check(&answer.rotation, &answer.translation, &answer.logits);
+    golden.check(
+        &answer.rotation,
+        &answer.translation,
+        &answer.logits,
+        &answer.inliers,
+    );
+
+    // The paper's estimator: the network's translation and the weighted SVD; inliers by logit.
+    let body = json!({
+        "correspondences": golden.correspondences,
+        "return_logits": true,
+        "estimator": "network",
+    });
+    let answer: Value = post(&url, JSON, body.to_string())
+        .await
+        .json()
+        .await
+        .unwrap();
+    let (rotation, translation, logits) = transform_and_logits(&answer);
+    golden.check_network(&rotation, &translation, &logits);
+    let positive = golden.logits.iter().filter(|&&l| l > 0.0).count();
+    let inliers = answer["inliers"].as_array().unwrap().len();
+    // A logit within the tolerance of 0 may fall either way.
+    let borderline = golden
+        .logits
+        .iter()
+        .filter(|l| l.abs() as f64 <= golden.tolerance)
+        .count();
+    assert!(inliers.abs_diff(positive) <= borderline);
 
     // A protobuf request answered in JSON when the client does not ask for protobuf.
     let response = post(&url, PROTOBUF, request.encode_to_vec()).await;
@@ -204,6 +228,15 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
             "negative threshold",
             JSON,
             json!({"correspondences": [row], "inlier_threshold": -1})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "unknown estimator",
+            JSON,
+            json!({"correspondences": [row], "estimator": "ransac"})
                 .to_string()
                 .into_bytes(),
             StatusCode::BAD_REQUEST,
@@ -338,8 +371,11 @@ async fn responses_conform_to_the_openapi_document() {
         json!({"inlier_threshold": 0.1}),
         json!({"refine": true}),
         json!({"refine": true, "inlier_threshold": 0.2, "return_logits": true, "model": "detarnet-indoor"}),
+        json!({"estimator": "network"}),
+        json!({"estimator": "network", "refine": true}),
+        json!({"estimator": "consensus", "inlier_threshold": 0.05}),
     ];
-    for extra in options {
+    for extra in options.iter() {
         let mut body = json!({"correspondences": common::synthetic(300)});
         body.as_object_mut()
             .unwrap()
@@ -360,13 +396,16 @@ async fn responses_conform_to_the_openapi_document() {
             .starts_with("text/plain")
     );
     let text = metrics.text().await.unwrap();
+    let answered = options.len();
     for needle in [
-        r#"detarnet_requests_total{route="/register",status="200",transport="http"} 4"#,
+        &format!(
+            r#"detarnet_requests_total{{route="/register",status="200",transport="http"}} {answered}"#
+        ),
         r#"detarnet_stage_seconds_count{stage="inference"}"#,
         r#"detarnet_stage_seconds_count{stage="decode"}"#,
         r#"detarnet_stage_seconds_count{stage="queue"}"#,
         r#"detarnet_stage_seconds_count{stage="solve"}"#,
-        r#"detarnet_stage_seconds_count{stage="total"} 4"#,
+        &format!(r#"detarnet_stage_seconds_count{{stage="total"}} {answered}"#),
         "detarnet_batch_size_count",
         "detarnet_queue_depth",
     ] {

@@ -21,6 +21,7 @@ import torch
 
 from training import datasets, metrics
 from training import features as F
+from training.consensus import consensus
 from training.model import register
 from training.train import load_sets
 
@@ -66,16 +67,30 @@ def write_real_sets(min_overlap: float = 0.3) -> list[str]:
     return made
 
 
-def run_network(net, corr: np.ndarray, centering: str) -> tuple[np.ndarray, np.ndarray, float]:
-    """One pair at a time, as a client would send them: rotation, translation, seconds per pair."""
+ESTIMATORS = ("consensus", "network")
+
+
+def run_network(
+    net, corr: np.ndarray, centering: str, estimator: str, threshold: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """One pair at a time, as a client would send them: rotation, translation, seconds per pair.
+
+    `estimator` is the service's: "network" (the paper's translation and weighted SVD) or
+    "consensus" (its default, `training/consensus.py`; where no triple of the pool is a proper
+    triangle the service answers `valid: false`, and the network's answer is scored here).
+    """
     rs, ts, times = [], [], []
     with torch.no_grad():
         for pair in corr:
             start = time.perf_counter()
             out = register(net, torch.from_numpy(pair)[None], centering)
+            r, t = out["rotation"][0].numpy(), out["translation"][0].numpy()
+            if estimator == "consensus":
+                found = consensus(pair, out["logits"][0].numpy(), threshold)
+                r, t = found if found is not None else (r, t)
             times.append(time.perf_counter() - start)
-            rs.append(out["rotation"][0].numpy())
-            ts.append(out["translation"][0].numpy())
+            rs.append(r)
+            ts.append(t)
     return np.array(rs), np.array(ts), float(np.median(times))
 
 
@@ -157,7 +172,9 @@ def main() -> None:
         help="which baselines run on the baseline pairs (RANSAC at 50000 iterations can take tens of "
         "seconds a pair here, so it may be scored once on a few pairs and FGR on many)",
     )
-    ap.add_argument("--threshold", type=float, default=0.1, help="RANSAC/FGR inlier distance (m)")
+    ap.add_argument(
+        "--threshold", type=float, default=0.1, help="inlier distance (m) of RANSAC, FGR and consensus"
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, help="metrics JSON")
     ap.add_argument("--plot", type=Path, help="robustness PNG")
@@ -190,10 +207,15 @@ def main() -> None:
         }
 
     everything = np.arange(len(corr))
-    results = {"detarnet": score(*run_network(net, corr, centering), everything)}
+    results = {
+        f"detarnet-{e}": score(*run_network(net, corr, centering, e, args.threshold), everything)
+        for e in ESTIMATORS
+    }
     subset = everything[: args.baseline_pairs]
     if len(subset):
-        results["detarnet (baseline pairs)"] = score(*run_network(net, corr[subset], centering), subset)
+        for e in ESTIMATORS:
+            run = run_network(net, corr[subset], centering, e, args.threshold)
+            results[f"detarnet-{e} (baseline pairs)"] = score(*run, subset)
         for method in args.baselines.split(","):
             results[method] = score(*run_open3d(method, corr[subset], args.threshold), subset)
 
@@ -204,9 +226,10 @@ def main() -> None:
             f"{name:28s} {r['pairs']:5d} {r['recall']:7.3f} {r['mre_deg']:7.2f} {r['mte_m']:7.3f} "
             f"{r['median_re_deg']:7.2f} {r['median_te_m']:7.3f} {r['map']:6.1f} {r['seconds_per_pair']:8.4f}"
         )
+    full_set = [f"detarnet-{e}" for e in ESTIMATORS]
     if args.plot:
         # Like for like: with baselines, every curve is over the baseline pairs.
-        shown = {k: v for k, v in results.items() if k != "detarnet"} if len(subset) else results
+        shown = {k: v for k, v in results.items() if k not in full_set} if len(subset) else results
         robustness_plot(shown, inlier_ratio[subset] if len(subset) else inlier_ratio, args.plot)
     if args.out:
         summary = {

@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from training.consensus import consensus
 from training.model import DetarNet, ModelConfig, register
 from training.train import TrainConfig
 
 OPSET = 18
 GOLDEN_N = 512
+INLIER_THRESHOLD_M = 0.1  # DESIGN.md section 3: labels at 0.1 m
 
 
 def export_onnx(net: DetarNet, path: Path) -> None:
@@ -66,11 +68,29 @@ def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
 
 
 def solve(net: DetarNet, correspondences: np.ndarray, centering: str) -> dict:
-    """The reference answer for one pair, computed exactly as serving must compute it."""
+    """The reference answers for one pair, computed exactly as serving must compute them.
+
+    Top level: the service's default answer (the consensus estimator) with its inliers;
+    `network`: the paper's estimator (the network's translation, weighted SVD).
+    """
     with torch.no_grad():
         out = register(net.eval(), torch.from_numpy(correspondences)[None], centering)
-    keys = ("network_input", "network_translation", "logits", "rotation", "translation")
-    return {k: out[k][0].tolist() for k in keys}
+    logits = out["logits"][0].numpy()
+    found = consensus(correspondences, logits, INLIER_THRESHOLD_M)
+    if found is None:
+        raise ValueError("the golden pair has no proper triangle among its best correspondences")
+    r, t = found
+    x, y = correspondences[:, :3].astype(np.float64), correspondences[:, 3:].astype(np.float64)
+    inliers = np.flatnonzero(np.linalg.norm(x @ r.T + t - y, axis=1) < INLIER_THRESHOLD_M)
+    return {
+        "network_input": out["network_input"][0].tolist(),
+        "network_translation": out["network_translation"][0].tolist(),
+        "logits": logits.tolist(),
+        "rotation": r.tolist(),
+        "translation": t.tolist(),
+        "inliers": inliers.tolist(),
+        "network": {"rotation": out["rotation"][0].tolist(), "translation": out["translation"][0].tolist()},
+    }
 
 
 def write_golden(net: DetarNet, name: str, centering: str, path: Path) -> None:
@@ -79,6 +99,7 @@ def write_golden(net: DetarNet, name: str, centering: str, path: Path) -> None:
         "model": name,
         "n": GOLDEN_N,
         "input_centering": centering,
+        "inlier_threshold_m": INLIER_THRESHOLD_M,
         "correspondences": corr.tolist(),
         **solve(net, corr, centering),
         "tolerance": 1e-4,
@@ -131,7 +152,7 @@ def main() -> None:
         "inputs": {"correspondences": "float32 [B, N, 6], x then y, metres"},
         "outputs": {"translation": "float32 [B, 3]", "logits": "float32 [B, N]"},
         "input_centering": centering,
-        "inlier_threshold_m": 0.1,
+        "inlier_threshold_m": INLIER_THRESHOLD_M,
         "voxel_size_m": 0.05,
         "correspondences_per_pair": 2560,
         "parameters": sum(p.numel() for p in net.parameters()),

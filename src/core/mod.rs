@@ -41,13 +41,14 @@ pub fn register_batch(
     let n = requests.first().map_or(0, |r| r.pair.len());
     debug_assert!(requests.iter().all(|r| r.pair.len() == n));
     let centering = network.card().centering;
-    // Refinement without a threshold in the request uses the one the model was trained with.
+    // Labelling by residual without a threshold in the request uses the one the model was
+    // trained with.
     let trained_threshold = network.card().inlier_threshold;
     let options = |request: &PairRequest| SolveOptions {
         inlier_threshold: request
             .options
             .inlier_threshold
-            .or(trained_threshold.filter(|_| request.options.refine)),
+            .or(trained_threshold.filter(|_| request.options.labels_by_residual())),
         ..request.options
     };
     let centres: Vec<Centre> = requests.iter().map(|r| r.pair.centre(centering)).collect();

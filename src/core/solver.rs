@@ -1,19 +1,26 @@
-//! Rotation from the network's logits by weighted SVD (DESIGN.md section 1), inlier labels,
-//! and the optional refinement.
+//! R and t from the network's outputs, inlier labels, and the optional refinement.
 //!
-//! The network gives the translation and per-correspondence logits; the rotation is solved
-//! here, in f64, on the centred coordinates the network saw, then the translation is mapped
-//! back to the caller's frame (`t = t' + c - R c`). An answer the data cannot determine is
-//! reported as `valid = false` with a reason instead of as noise, and never contains NaN.
+//! Two estimators. `Network` is the paper's (DESIGN.md section 1): the network gives the
+//! translation, the rotation is the weighted SVD of the centred coordinates with weights
+//! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c - R c`). `Consensus`
+//! (the default) trusts the network's ranking rather than its translation: hypotheses from
+//! triples of the highest-scored correspondences, each scored by how many of all the
+//! correspondences it explains, the best one polished by least squares on its inliers. On the
+//! generated validation pairs the network's logits rank inliers several times above their base
+//! rate while its translation is often off by a metre, so this measured far more accurate
+//! (training/README.md); it is deterministic (a fixed-seed generator, mirrored by
+//! `training/consensus.py`, which the golden file pins). Everything runs in f64. An answer the
+//! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
+//! never contains NaN.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
 use crate::core::pair::{Centre, Correspondences};
 
-/// Refinement needs a residual threshold; without one in the request or the model card it
-/// uses the indoor inlier label distance (DESIGN.md section 3).
-pub const DEFAULT_REFINE_THRESHOLD: f32 = 0.1;
+/// Consensus and refinement label by residual; without a threshold in the request or the
+/// model card they use the indoor inlier label distance (DESIGN.md section 3).
+pub const DEFAULT_INLIER_THRESHOLD: f32 = 0.1;
 const REFINE_ITERATIONS: usize = 10;
 const MIN_INLIERS: usize = 3;
 /// Below this total weight no correspondence is trusted and R is undetermined.
@@ -21,12 +28,49 @@ const MIN_WEIGHT_SUM: f64 = 1e-6;
 /// Second singular value below this fraction of the first: rank < 2, R undetermined.
 const RANK_TOLERANCE: f64 = 1e-6;
 
+/// Consensus: hypotheses are drawn from this many of the highest logits...
+pub const CONSENSUS_POOL: usize = 256;
+/// ...this many of them, each a triple of distinct correspondences...
+pub const CONSENSUS_HYPOTHESES: usize = 500;
+/// ...and the best is re-fitted to its inliers this many times.
+const CONSENSUS_POLISH_ROUNDS: usize = 3;
+const CONSENSUS_SEED: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// How R and t are estimated from the network's outputs (see the module docs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Estimator {
+    /// The paper's: the network's translation, the rotation by weighted SVD.
+    Network,
+    /// Hypothesise-and-verify over the highest-scored correspondences.
+    #[default]
+    Consensus,
+}
+
+impl Estimator {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "network" => Some(Estimator::Network),
+            "consensus" => Some(Estimator::Consensus),
+            _ => None,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct SolveOptions {
-    /// Label inliers by residual below this many metres instead of by `logit > 0`.
+    /// Label inliers by residual below this many metres instead of by `logit > 0` (the
+    /// consensus estimator always labels by residual, with the default distance if unset).
     pub inlier_threshold: Option<f32>,
     /// Re-estimate R and t by reweighted Kabsch on the residual inliers.
     pub refine: bool,
+    pub estimator: Estimator,
+}
+
+impl SolveOptions {
+    /// Whether inliers are labelled by residual (so a threshold is needed) rather than by logit.
+    pub fn labels_by_residual(&self) -> bool {
+        self.inlier_threshold.is_some() || self.refine || self.estimator == Estimator::Consensus
+    }
 }
 
 /// Why an answer is not valid.
@@ -83,28 +127,33 @@ pub fn solve(
     options: &SolveOptions,
 ) -> Solution {
     debug_assert_eq!(pair.len(), logits.len());
-    let weights: Vec<f64> = logits
-        .iter()
-        .map(|l| f64::from(l.max(0.0)).tanh())
-        .collect();
-    let source = |i: usize| pair.source(i) - centre.source;
-    let target = |i: usize| pair.target(i) - centre.target - net_translation;
-
-    let (mut rotation, mut invalid) = if pair.len() < MIN_INLIERS {
-        (Matrix3::identity(), Some(Invalid::TooFewCorrespondences))
-    } else {
-        match weighted_rotation((0..pair.len()).map(|i| (weights[i], source(i), target(i)))) {
-            Ok(r) => (r, None),
-            Err(reason) => (Matrix3::identity(), Some(reason)),
-        }
-    };
-    let mut translation = net_translation + centre.target - rotation * centre.source;
-
-    // Refinement labels by residual, so it needs a threshold even when the request gave none.
+    // Labelling by residual needs a threshold even when the request gave none.
     let threshold = options
         .inlier_threshold
-        .or(options.refine.then_some(DEFAULT_REFINE_THRESHOLD))
+        .or(options
+            .labels_by_residual()
+            .then_some(DEFAULT_INLIER_THRESHOLD))
         .map(f64::from);
+    let estimate = if pair.len() < MIN_INLIERS {
+        Err(Invalid::TooFewCorrespondences)
+    } else {
+        match options.estimator {
+            Estimator::Network => network_estimate(pair, centre, net_translation, logits),
+            Estimator::Consensus => consensus(
+                pair,
+                logits,
+                threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD.into()),
+            ),
+        }
+    };
+    let (mut rotation, mut translation, mut invalid) = match estimate {
+        Ok((r, t)) => (r, t, None),
+        Err(reason) => (
+            Matrix3::identity(),
+            net_translation + centre.target - centre.source,
+            Some(reason),
+        ),
+    };
     if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
         (rotation, translation) = refine(pair, rotation, translation, threshold);
     }
@@ -147,6 +196,117 @@ pub fn solve(
         rmse,
         invalid,
     }
+}
+
+/// The paper's estimate: weighted SVD on the centred frame with the network's `t'`.
+fn network_estimate(
+    pair: &Correspondences,
+    centre: &Centre,
+    net_translation: &Vector3<f64>,
+    logits: &[f32],
+) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    let source = |i: usize| pair.source(i) - centre.source;
+    let target = |i: usize| pair.target(i) - centre.target - net_translation;
+    let weight = |i: usize| f64::from(logits[i].max(0.0)).tanh();
+    let rotation = weighted_rotation((0..pair.len()).map(|i| (weight(i), source(i), target(i))))?;
+    Ok((
+        rotation,
+        net_translation + centre.target - rotation * centre.source,
+    ))
+}
+
+/// SplitMix64: a tiny generator whose exact sequence `training/consensus.py` reproduces.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n as u64) as usize
+    }
+}
+
+/// Least-squares rigid fit (Kabsch, equal weights) to the correspondences `indices`.
+fn fit(pair: &Correspondences, indices: &[usize]) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    let count = indices.len() as f64;
+    let mx = indices
+        .iter()
+        .map(|&i| pair.source(i))
+        .sum::<Vector3<f64>>()
+        / count;
+    let my = indices
+        .iter()
+        .map(|&i| pair.target(i))
+        .sum::<Vector3<f64>>()
+        / count;
+    let terms = indices
+        .iter()
+        .map(|&i| (1.0, pair.source(i) - mx, pair.target(i) - my));
+    let rotation = weighted_rotation(terms)?;
+    Ok((rotation, my - rotation * mx))
+}
+
+fn inliers_of(
+    pair: &Correspondences,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    threshold: f64,
+) -> Vec<usize> {
+    (0..pair.len())
+        .filter(|&i| residual(pair, r, t, i) < threshold)
+        .collect()
+}
+
+/// Hypothesise-and-verify guided by the logits (see the module docs). Fails only when no
+/// triple of the pool is a proper triangle.
+fn consensus(
+    pair: &Correspondences,
+    logits: &[f32],
+    threshold: f64,
+) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    let mut order: Vec<usize> = (0..pair.len()).collect();
+    order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
+    let pool = &order[..order.len().min(CONSENSUS_POOL)];
+    let mut rng = SplitMix64(CONSENSUS_SEED);
+    let mut best: Option<(usize, Matrix3<f64>, Vector3<f64>)> = None;
+    for _ in 0..CONSENSUS_HYPOTHESES {
+        let a = pool[rng.below(pool.len())];
+        let mut b = pool[rng.below(pool.len())];
+        while b == a {
+            b = pool[rng.below(pool.len())];
+        }
+        let mut c = pool[rng.below(pool.len())];
+        while c == a || c == b {
+            c = pool[rng.below(pool.len())];
+        }
+        let Ok((r, t)) = fit(pair, &[a, b, c]) else {
+            continue;
+        };
+        let support = (0..pair.len())
+            .filter(|&i| residual(pair, &r, &t, i) < threshold)
+            .count();
+        if best.as_ref().is_none_or(|(most, _, _)| support > *most) {
+            best = Some((support, r, t));
+        }
+    }
+    let (_, mut rotation, mut translation) = best.ok_or(Invalid::DegenerateGeometry)?;
+    for _ in 0..CONSENSUS_POLISH_ROUNDS {
+        let inliers = inliers_of(pair, &rotation, &translation, threshold);
+        if inliers.len() < MIN_INLIERS {
+            break;
+        }
+        match fit(pair, &inliers) {
+            Ok((r, t)) => (rotation, translation) = (r, t),
+            Err(_) => break,
+        }
+    }
+    Ok((rotation, translation))
 }
 
 fn residual(pair: &Correspondences, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize) -> f64 {
@@ -297,6 +457,15 @@ mod tests {
         }
     }
 
+    const ESTIMATORS: [Estimator; 2] = [Estimator::Network, Estimator::Consensus];
+
+    fn with(estimator: Estimator) -> SolveOptions {
+        SolveOptions {
+            estimator,
+            ..SolveOptions::default()
+        }
+    }
+
     /// The network's `t'` for a perfect prediction: `t = t' + c_y - R c_x`.
     fn perfect_net_translation(case: &Case, c: &Centre) -> Vector3<f64> {
         case.translation - c.target + case.rotation * c.source
@@ -325,9 +494,11 @@ mod tests {
                 ] {
                     let c = case.pair.centre(centering);
                     let t = perfect_net_translation(&case, &c);
-                    let s = solve(&case.pair, &c, &t, &case.logits, &SolveOptions::default());
-                    assert_recovered(&s, &case, 1e-5);
-                    assert!(s.rmse.unwrap() < 1e-5);
+                    for estimator in ESTIMATORS {
+                        let s = solve(&case.pair, &c, &t, &case.logits, &with(estimator));
+                        assert_recovered(&s, &case, 1e-5);
+                        assert!(s.rmse.unwrap() < 1e-5);
+                    }
                 }
             }
         }
@@ -343,7 +514,7 @@ mod tests {
         let t = perfect_net_translation(&case, &c);
         let opts = SolveOptions {
             inlier_threshold: Some(0.05),
-            refine: false,
+            ..with(Estimator::Network)
         };
         let s = solve(&case.pair, &c, &t, &case.logits, &opts);
         assert_eq!(s.inliers, case.inliers);
@@ -356,12 +527,13 @@ mod tests {
             let case = case(&mut rng, 500, 500 * percent / 100);
             let c = case.pair.centre(Centering::MeanOfBothClouds);
             let t = perfect_net_translation(&case, &c) + Vector3::new(0.03, -0.02, 0.01);
-            let plain = solve(&case.pair, &c, &t, &case.logits, &SolveOptions::default());
+            let plain = solve(&case.pair, &c, &t, &case.logits, &with(Estimator::Network));
             let plain_err = (plain.translation - case.translation).norm();
             assert!(plain_err > 1e-3, "the rough start must be off: {plain_err}");
             let opts = SolveOptions {
                 inlier_threshold: Some(0.2),
                 refine: true,
+                estimator: Estimator::Network,
             };
             let s = solve(&case.pair, &c, &t, &case.logits, &opts);
             assert_recovered(&s, &case, 1e-5);
@@ -389,22 +561,20 @@ mod tests {
             .collect();
         let pair = Correspondences::new(values).unwrap();
         let c = pair.centre(Centering::MeanOfBothClouds);
-        let s = solve(
-            &pair,
-            &c,
-            &Vector3::new(1.0, 0.0, 0.0),
-            &[3.0; 50],
-            &SolveOptions::default(),
-        );
-        assert_invalid(&s, Invalid::DegenerateGeometry);
-        let opts = SolveOptions {
-            inlier_threshold: Some(0.1),
-            refine: true,
-        };
-        assert_invalid(
-            &solve(&pair, &c, &Vector3::zeros(), &[3.0; 50], &opts),
-            Invalid::DegenerateGeometry,
-        );
+        for estimator in ESTIMATORS {
+            let t = Vector3::new(1.0, 0.0, 0.0);
+            let s = solve(&pair, &c, &t, &[3.0; 50], &with(estimator));
+            assert_invalid(&s, Invalid::DegenerateGeometry);
+            let opts = SolveOptions {
+                inlier_threshold: Some(0.1),
+                refine: true,
+                estimator,
+            };
+            assert_invalid(
+                &solve(&pair, &c, &Vector3::zeros(), &[3.0; 50], &opts),
+                Invalid::DegenerateGeometry,
+            );
+        }
     }
 
     #[test]
@@ -417,7 +587,7 @@ mod tests {
             &c,
             &Vector3::zeros(),
             &[-1.0; 100],
-            &SolveOptions::default(),
+            &with(Estimator::Network),
         );
         assert_invalid(&s, Invalid::ZeroWeight);
         assert!(s.inliers.is_empty());
@@ -447,13 +617,15 @@ mod tests {
         let c = case.pair.centre(Centering::MeanOfBothClouds);
         let t = perfect_net_translation(&case, &c);
         // f32 coordinates leave residuals far above 1e-12 m: nothing passes the threshold.
-        let opts = SolveOptions {
-            inlier_threshold: Some(1e-12),
-            refine: false,
-        };
-        let s = solve(&case.pair, &c, &t, &case.logits, &opts);
-        assert!(s.inliers.is_empty());
-        assert_invalid(&s, Invalid::TooFewInliers);
+        for estimator in ESTIMATORS {
+            let opts = SolveOptions {
+                inlier_threshold: Some(1e-12),
+                ..with(estimator)
+            };
+            let s = solve(&case.pair, &c, &t, &case.logits, &opts);
+            assert!(s.inliers.is_empty());
+            assert_invalid(&s, Invalid::TooFewInliers);
+        }
     }
 
     #[test]
@@ -464,21 +636,76 @@ mod tests {
         case.logits[1] = f32::MIN;
         let c = case.pair.centre(Centering::MeanOfBothClouds);
         let t = Vector3::new(1e30, -1e30, 0.0);
-        let s = solve(
-            &case.pair,
-            &c,
-            &t,
-            &case.logits,
-            &SolveOptions {
-                inlier_threshold: None,
+        for estimator in ESTIMATORS {
+            let opts = SolveOptions {
                 refine: true,
-            },
+                ..with(estimator)
+            };
+            let s = solve(&case.pair, &c, &t, &case.logits, &opts);
+            assert!(
+                s.rotation
+                    .iter()
+                    .chain(s.translation.iter())
+                    .all(|v| v.is_finite())
+            );
+        }
+    }
+
+    #[test]
+    fn consensus_recovers_with_a_weak_classifier_and_a_wrong_translation() {
+        // 75% outliers, logits that only lean towards the inliers (N(1, 1) vs N(0, 1)), and a
+        // network translation 2 m off: the network estimator fails, consensus does not.
+        let mut rng = StdRng::seed_from_u64(21);
+        for _ in 0..5 {
+            let mut case = case(&mut rng, 1000, 750);
+            for (i, l) in case.logits.iter_mut().enumerate() {
+                let noise: f32 = rng.random_range(-1.7..1.7);
+                *l = noise + if i < 250 { 1.0 } else { 0.0 };
+            }
+            let c = case.pair.centre(Centering::PerCloudMean);
+            let t = perfect_net_translation(&case, &c) + Vector3::new(2.0, 0.0, 0.0);
+            let s = solve(
+                &case.pair,
+                &c,
+                &t,
+                &case.logits,
+                &with(Estimator::Consensus),
+            );
+            assert_recovered(&s, &case, 1e-5);
+            let paper = solve(&case.pair, &c, &t, &case.logits, &with(Estimator::Network));
+            assert!((paper.translation - case.translation).norm() > 0.5);
+        }
+    }
+
+    #[test]
+    fn splitmix64_is_the_standard_sequence() {
+        // training/consensus.py asserts the same values.
+        let mut rng = SplitMix64(0);
+        let first = [rng.next(), rng.next(), rng.next()];
+        assert_eq!(
+            first,
+            [
+                0xE220_A839_7B1D_CDAF,
+                0x6E78_9E6A_A1B9_65F4,
+                0x06C4_5D18_8009_454F
+            ]
         );
-        assert!(
-            s.rotation
-                .iter()
-                .chain(s.translation.iter())
-                .all(|v| v.is_finite())
-        );
+    }
+
+    #[test]
+    fn consensus_is_deterministic() {
+        let mut rng = StdRng::seed_from_u64(23);
+        let case = case(&mut rng, 600, 400);
+        let c = case.pair.centre(Centering::PerCloudMean);
+        let run = || {
+            solve(
+                &case.pair,
+                &c,
+                &Vector3::zeros(),
+                &case.logits,
+                &SolveOptions::default(),
+            )
+        };
+        assert_eq!(run(), run());
     }
 }

@@ -43,14 +43,25 @@ pub fn base_url(running: &Running) -> String {
     format!("http://{}", running.http_addr)
 }
 
+/// A rotation and translation as the golden file writes them.
+#[derive(Debug, Deserialize)]
+pub struct Transform {
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+}
+
+/// `tests/golden/<model>.json` (training/export.py): top level is the service's default
+/// answer (consensus estimator), `network` the paper's estimator.
 #[derive(Debug, Deserialize)]
 pub struct Golden {
     pub model: String,
     pub n: usize,
     pub correspondences: Vec<[f32; 6]>,
     pub logits: Vec<f32>,
-    pub rotation: [[f64; 3]; 3],
-    pub translation: [f64; 3],
+    #[serde(flatten)]
+    pub consensus: Transform,
+    pub inliers: Vec<u32>,
+    pub network: Transform,
     pub tolerance: f64,
 }
 
@@ -65,10 +76,23 @@ impl Golden {
         self.correspondences.iter().flatten().copied().collect()
     }
 
-    /// Asserts rotation, translation and logits match within the file's tolerance.
-    pub fn check(&self, rotation: &[f64], translation: &[f64], logits: &[f32]) {
+    /// Asserts a default (consensus) answer: transform and logits within the file's
+    /// tolerance, and the same inliers.
+    pub fn check(&self, rotation: &[f64], translation: &[f64], logits: &[f32], inliers: &[u32]) {
+        self.check_transform(&self.consensus, rotation, translation);
+        self.check_logits(logits);
+        assert_eq!(inliers, self.inliers.as_slice());
+    }
+
+    /// Asserts an `estimator: "network"` answer.
+    pub fn check_network(&self, rotation: &[f64], translation: &[f64], logits: &[f32]) {
+        self.check_transform(&self.network, rotation, translation);
+        self.check_logits(logits);
+    }
+
+    fn check_transform(&self, want: &Transform, rotation: &[f64], translation: &[f64]) {
         let tol = self.tolerance;
-        let expected_r: Vec<f64> = self.rotation.iter().flatten().copied().collect();
+        let expected_r: Vec<f64> = want.rotation.iter().flatten().copied().collect();
         assert_eq!(rotation.len(), 9);
         for (got, want) in rotation.iter().zip(&expected_r) {
             assert!(
@@ -76,17 +100,20 @@ impl Golden {
                 "rotation {rotation:?} vs {expected_r:?}"
             );
         }
-        for (got, want) in translation.iter().zip(&self.translation) {
+        for (got, expected) in translation.iter().zip(&want.translation) {
             assert!(
-                (got - want).abs() <= tol,
+                (got - expected).abs() <= tol,
                 "translation {translation:?} vs {:?}",
-                self.translation
+                want.translation
             );
         }
+    }
+
+    fn check_logits(&self, logits: &[f32]) {
         assert_eq!(logits.len(), self.n);
         for (i, (got, want)) in logits.iter().zip(&self.logits).enumerate() {
             assert!(
-                (got - want).abs() as f64 <= tol,
+                (got - want).abs() as f64 <= self.tolerance,
                 "logit {i}: {got} vs {want}"
             );
         }
