@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from training import datasets, metrics
+from training.consensus import consensus
 from training.model import DetarNet, LossWeights, ModelConfig, centring_points, losses, register, total_loss
 
 
@@ -43,6 +44,10 @@ class TrainConfig:
     rotate_max_deg: float = 60.0
     rotate_prob: float = 0.5
     input_centering: str = "per_cloud_mean"  # see model.centring_points; recorded in the model card
+    inlier_threshold: float = 0.1  # metres: the consensus estimator's, as serving uses it
+    # best.pt is chosen by recall then mAP of the service's default estimator ("consensus_") or
+    # of the paper's ("")
+    select_by: str = "consensus_"
     time_limit_min: float = 110.0
     threads: int = 2
     compile: bool = False  # torch.compile the training forward (about 1.3x faster on CPU here)
@@ -111,21 +116,34 @@ def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict
 
 
 @torch.no_grad()
-def evaluate(net: DetarNet, data: dict, device: str, centering: str, batch: int = 16) -> dict:
+def evaluate(
+    net: DetarNet, data: dict, device: str, centering: str, threshold: float, batch: int = 16
+) -> dict:
+    """Validation metrics of the paper's estimator, plus `consensus_*` of the service's default
+    (training/consensus.py), which is what checkpoint selection uses."""
     net.eval()
-    re, te, precision, recall_inl = [], [], [], []
+    re, te, cre, cte, precision, recall_inl = [], [], [], [], [], []
     for s in range(0, len(data["labels"]), batch):
         corr = torch.from_numpy(data["correspondences"][s : s + batch]).float().to(device)
         out = register(net, corr, centering)
         r, t = out["rotation"].cpu().numpy(), out["translation"].cpu().numpy()
-        re.append(metrics.rotation_error_deg(data["rotation"][s : s + batch], r))
-        te.append(metrics.translation_error(data["translation"][s : s + batch], t))
-        pred = out["logits"].cpu().numpy() > 0
+        logits = out["logits"].cpu().numpy()
+        r_gt, t_gt = data["rotation"][s : s + batch], data["translation"][s : s + batch]
+        re.append(metrics.rotation_error_deg(r_gt, r))
+        te.append(metrics.translation_error(t_gt, t))
+        found = [consensus(c, lg, threshold) for c, lg in zip(data["correspondences"][s : s + batch], logits)]
+        r_c = np.array([f[0] if f is not None else a for f, a in zip(found, r)])
+        t_c = np.array([f[1] if f is not None else a for f, a in zip(found, t)])
+        cre.append(metrics.rotation_error_deg(r_gt, r_c))
+        cte.append(metrics.translation_error(t_gt, t_c))
+        pred = logits > 0
         gt = data["labels"][s : s + batch] > 0
         precision.append((pred & gt).sum(1) / np.maximum(pred.sum(1), 1))
         recall_inl.append((pred & gt).sum(1) / np.maximum(gt.sum(1), 1))
     net.train()
     summary = metrics.summarize(np.concatenate(re), np.concatenate(te))
+    for k, v in metrics.summarize(np.concatenate(cre), np.concatenate(cte)).items():
+        summary[f"consensus_{k}"] = v
     summary["inlier_precision"] = float(np.concatenate(precision).mean())
     summary["inlier_recall"] = float(np.concatenate(recall_inl).mean())
     return summary
@@ -162,10 +180,10 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         step, elapsed, best = ckpt["step"], ckpt["elapsed_s"], tuple(ckpt["best"])
-        # Scores on another validation set, or under another input convention, do not compare.
-        if (
-            ckpt["data"]["val"] != cfg.val_set
-            or ckpt["train_config"].get("input_centering") != cfg.input_centering
+        # Scores on another validation set, input convention or estimator do not compare.
+        if any(
+            ckpt["train_config"].get(k, default) != getattr(cfg, k)
+            for k, default in (("val_set", None), ("input_centering", None), ("select_by", ""))
         ):
             best = (-1.0, -1.0)
         rng.bit_generator.state = ckpt["rng"]
@@ -197,7 +215,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
             print(f"step {step} loss {loss.item():.3f} elapsed {time.time() - started:.0f}s", flush=True)
 
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            summary = evaluate(net, val, device, cfg.input_centering)
+            summary = evaluate(net, val, device, cfg.input_centering, cfg.inlier_threshold)
             record = {
                 "step": step,
                 "elapsed_s": round(time.time() - started, 1),
@@ -219,7 +237,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
                 "data": {"train": cfg.train_sets, "val": cfg.val_set},
                 "validation": summary,
             }
-            score = (summary["recall"], summary["map"])
+            score = (summary[f"{cfg.select_by}recall"], summary[f"{cfg.select_by}map"])
             if score > best:
                 best = score
                 torch.save(state, out / "best.pt")
