@@ -273,6 +273,11 @@ fn consensus(
     let mut order: Vec<usize> = (0..pair.len()).collect();
     order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
     let pool = &order[..order.len().min(CONSENSUS_POOL)];
+    // Scoring is the hot loop (hypotheses x N): points converted once, squared distances.
+    let points: Vec<(Vector3<f64>, Vector3<f64>)> = (0..pair.len())
+        .map(|i| (pair.source(i), pair.target(i)))
+        .collect();
+    let squared_threshold = threshold * threshold;
     let mut rng = SplitMix64(CONSENSUS_SEED);
     let mut best: Option<(usize, Matrix3<f64>, Vector3<f64>)> = None;
     for _ in 0..CONSENSUS_HYPOTHESES {
@@ -288,8 +293,9 @@ fn consensus(
         let Ok((r, t)) = fit(pair, &[a, b, c]) else {
             continue;
         };
-        let support = (0..pair.len())
-            .filter(|&i| residual(pair, &r, &t, i) < threshold)
+        let support = points
+            .iter()
+            .filter(|(x, y)| (r * x + t - y).norm_squared() < squared_threshold)
             .count();
         if best.as_ref().is_none_or(|(most, _, _)| support > *most) {
             best = Some((support, r, t));
