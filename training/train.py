@@ -131,9 +131,11 @@ def evaluate(
         r_gt, t_gt = data["rotation"][s : s + batch], data["translation"][s : s + batch]
         re.append(metrics.rotation_error_deg(r_gt, r))
         te.append(metrics.translation_error(t_gt, t))
-        found = [consensus(c, lg, threshold) for c, lg in zip(data["correspondences"][s : s + batch], logits)]
-        r_c = np.array([f[0] if f is not None else a for f, a in zip(found, r)])
-        t_c = np.array([f[1] if f is not None else a for f, a in zip(found, t)])
+        r_c, t_c = r.astype(np.float64), t.astype(np.float64)  # the network's where consensus finds none
+        for i, (c, lg) in enumerate(zip(data["correspondences"][s : s + batch], logits, strict=True)):
+            found = consensus(c, lg, threshold)
+            if found is not None:
+                r_c[i], t_c[i] = found
         cre.append(metrics.rotation_error_deg(r_gt, r_c))
         cte.append(metrics.translation_error(t_gt, t_c))
         pred = logits > 0
