@@ -67,6 +67,13 @@ fn transform_and_logits(answer: &Value) -> (Vec<f64>, Vec<f64>, Vec<f32>) {
     (rotation, translation, logits)
 }
 
+/// A `/register` error body: the expected `error_type`, and the shape OpenAPI documents.
+fn assert_register_error(body: &Value, status: StatusCode, error_type: &str) {
+    assert_eq!(body["error_type"], json!(error_type), "{body}");
+    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
+    assert_conforms(&doc, "/register", "post", status, body);
+}
+
 #[tokio::test]
 async fn golden_pair_through_json_and_protobuf_bodies() {
     let server = common::start(&[]).await;
@@ -440,15 +447,7 @@ async fn a_full_queue_sheds_with_503_and_retry_after() {
     assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(response.headers()["retry-after"], "1");
     let body: Value = response.json().await.unwrap();
-    assert_eq!(body["error_type"], json!("overloaded"));
-    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
-    assert_conforms(
-        &doc,
-        "/register",
-        "post",
-        StatusCode::SERVICE_UNAVAILABLE,
-        &body,
-    );
+    assert_register_error(&body, StatusCode::SERVICE_UNAVAILABLE, "overloaded");
     server.shutdown().await.unwrap();
 }
 
@@ -461,15 +460,7 @@ async fn a_request_past_its_deadline_gets_504() {
     let response = post(&url, JSON, body).await;
     assert_eq!(response.status(), StatusCode::GATEWAY_TIMEOUT);
     let body: Value = response.json().await.unwrap();
-    assert_eq!(body["error_type"], json!("deadline_exceeded"));
-    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
-    assert_conforms(
-        &doc,
-        "/register",
-        "post",
-        StatusCode::GATEWAY_TIMEOUT,
-        &body,
-    );
+    assert_register_error(&body, StatusCode::GATEWAY_TIMEOUT, "deadline_exceeded");
     server.shutdown().await.unwrap();
 }
 
@@ -500,15 +491,7 @@ async fn a_body_trickling_past_the_body_deadline_gets_408() {
     let answer = String::from_utf8_lossy(&answer);
     assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
     let body: Value = serde_json::from_str(answer.split("\r\n\r\n").nth(1).unwrap()).unwrap();
-    assert_eq!(body["error_type"], json!("body_timeout"));
-    let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
-    assert_conforms(
-        &doc,
-        "/register",
-        "post",
-        StatusCode::REQUEST_TIMEOUT,
-        &body,
-    );
+    assert_register_error(&body, StatusCode::REQUEST_TIMEOUT, "body_timeout");
 
     // Nothing else broke: a normal request on a new connection is answered.
     let url = common::base_url(&server);
