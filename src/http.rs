@@ -3,7 +3,7 @@
 //! already have the gRPC messages, `application/x-protobuf`.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::body::{Body, Bytes};
 use axum::extract::{MatchedPath, Request, State};
@@ -19,8 +19,8 @@ use tracing::Level;
 
 use crate::api::{self, ErrorBody, TimingMs, pb};
 use crate::error::{Error, Result};
-use crate::service::Engine;
 use crate::service::metrics::Stage;
+use crate::service::{Engine, Limits};
 
 const PROTOBUF: &str = "application/x-protobuf";
 /// The OpenAPI description of this router, checked against real responses by the tests.
@@ -86,10 +86,9 @@ fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
 /// The whole body, within the byte limit and the body deadline. The deadline covers the
 /// whole body, not each read: a client trickling a byte at a time would otherwise hold its
 /// connection and buffer for as long as it likes.
-async fn read_body(body: Body, engine: &Engine) -> Result<Bytes> {
-    let limits = engine.limits();
+async fn read_body(body: Body, limits: &Limits) -> Result<Bytes> {
     let read = axum::body::to_bytes(body, limits.max_body_bytes);
-    match tokio::time::timeout(Duration::from_millis(limits.body_timeout_ms), read).await {
+    match tokio::time::timeout(limits.body_timeout(), read).await {
         Err(_) => Err(Error::BodyTimeout(limits.body_timeout_ms)),
         Ok(Ok(bytes)) => Ok(bytes),
         Ok(Err(e)) => {
@@ -114,7 +113,7 @@ async fn register(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response> {
-    let body = read_body(body, &engine).await?;
+    let body = read_body(body, engine.limits()).await?;
     let started = Instant::now();
     // Before decoding: shedding must stay cheap for the server to recover from overload.
     let admission = engine.try_admit(1)?;

@@ -105,7 +105,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         tonic::transport::Server::builder()
             // Bounds a whole call, message upload included (slow clients); tonic also ends a
             // call at the client's `grpc-timeout` when that is sooner.
-            .timeout(limits.request_timeout() + Duration::from_millis(limits.body_timeout_ms))
+            .timeout(limits.request_timeout() + limits.body_timeout())
             .add_service(health_service)
             .add_service(reflection)
             .add_service(crate::grpc::service(engine.clone()))

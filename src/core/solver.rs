@@ -2,7 +2,7 @@
 //!
 //! Two estimators. `Network` is the paper's (DESIGN.md section 1): the network gives the
 //! translation, the rotation is the weighted SVD of the centred coordinates with weights
-//! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c - R c`). `Consensus`
+//! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c_y - R c_x`). `Consensus`
 //! (the default) trusts the network's ranking rather than its translation: hypotheses from
 //! triples of the highest-scored correspondences, each scored by how many of all the
 //! correspondences it explains, the best one polished by least squares on its inliers. On the
@@ -128,22 +128,15 @@ pub fn solve(
 ) -> Solution {
     debug_assert_eq!(pair.len(), logits.len());
     // Labelling by residual needs a threshold even when the request gave none.
-    let threshold = options
-        .inlier_threshold
-        .or(options
-            .labels_by_residual()
-            .then_some(DEFAULT_INLIER_THRESHOLD))
-        .map(f64::from);
+    let residual_threshold =
+        f64::from(options.inlier_threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD));
+    let threshold = options.labels_by_residual().then_some(residual_threshold);
     let estimate = if pair.len() < MIN_INLIERS {
         Err(Invalid::TooFewCorrespondences)
     } else {
         match options.estimator {
             Estimator::Network => network_estimate(pair, centre, net_translation, logits),
-            Estimator::Consensus => consensus(
-                pair,
-                logits,
-                threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD.into()),
-            ),
+            Estimator::Consensus => consensus(pair, logits, residual_threshold),
         }
     };
     let (mut rotation, mut translation, mut invalid) = match estimate {
@@ -157,13 +150,13 @@ pub fn solve(
     if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
         (rotation, translation) = refine(pair, rotation, translation, threshold);
     }
-    let inliers: Vec<u32> = (0..pair.len())
-        .filter(|&i| match threshold {
-            None => logits[i] > 0.0,
-            Some(threshold) => residual(pair, &rotation, &translation, i) < threshold,
-        })
-        .map(|i| i as u32)
-        .collect();
+    let inliers: Vec<u32> = match threshold {
+        None => (0..pair.len()).filter(|&i| logits[i] > 0.0).collect(),
+        Some(threshold) => inliers_of(pair, &rotation, &translation, threshold),
+    }
+    .into_iter()
+    .map(|i| i as u32)
+    .collect();
 
     let rmse = (!inliers.is_empty()).then(|| {
         let sum: f64 = inliers
@@ -252,6 +245,7 @@ fn fit(pair: &Correspondences, indices: &[usize]) -> Result<(Matrix3<f64>, Vecto
     Ok((rotation, my - rotation * mx))
 }
 
+/// Indices of the correspondences within `threshold` of `y = R x + t`, ascending.
 fn inliers_of(
     pair: &Correspondences,
     r: &Matrix3<f64>,

@@ -46,6 +46,10 @@ impl Limits {
         Duration::from_millis(self.request_timeout_ms)
     }
 
+    pub fn body_timeout(&self) -> Duration {
+        Duration::from_millis(self.body_timeout_ms)
+    }
+
     /// Checks a decoded pair against the limits.
     pub fn check_pair(&self, values: Vec<f32>) -> Result<Correspondences> {
         let limit = self.max_correspondences;
