@@ -56,10 +56,22 @@ def fit(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return r, my - r @ mx
 
 
+def _split(correspondences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return correspondences[:, :3].astype(np.float64), correspondences[:, 3:].astype(np.float64)
+
+
+def _within(x: np.ndarray, y: np.ndarray, r: np.ndarray, t: np.ndarray, threshold: float) -> np.ndarray:
+    return np.linalg.norm(x @ r.T + t - y, axis=1) < threshold
+
+
+def inliers(correspondences: np.ndarray, r: np.ndarray, t: np.ndarray, threshold: float) -> np.ndarray:
+    """Indices of the correspondences within `threshold` of `y = R x + t`, as the service labels them."""
+    return np.flatnonzero(_within(*_split(correspondences), r, t, threshold))
+
+
 def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float):
     """correspondences [N, 6] (caller's frame), logits [N] -> (R [3, 3], t [3]) or None."""
-    x = correspondences[:, :3].astype(np.float64)
-    y = correspondences[:, 3:].astype(np.float64)
+    x, y = _split(correspondences)
     order = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
     pool = order[: min(POOL, len(order))]
     rng = SplitMix64(SEED)
@@ -77,18 +89,27 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
         if fitted is None:
             continue
         r, t = fitted
-        support = int((np.linalg.norm(x @ r.T + t - y, axis=1) < threshold).sum())
+        support = int(_within(x, y, r, t, threshold).sum())
         if support > most:
             best, most = fitted, support
     if best is None:
         return None
     r, t = best
     for _ in range(POLISH_ROUNDS):
-        inliers = np.linalg.norm(x @ r.T + t - y, axis=1) < threshold
-        if inliers.sum() < MIN_INLIERS:
+        inside = _within(x, y, r, t, threshold)
+        if inside.sum() < MIN_INLIERS:
             break
-        fitted = fit(x[inliers], y[inliers])
+        fitted = fit(x[inside], y[inside])
         if fitted is None:
             break
         r, t = fitted
     return r, t
+
+
+def consensus_or(
+    correspondences: np.ndarray, logits: np.ndarray, threshold: float, r: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The consensus answer, or (r, t) (the network estimator's) where no triple of the pool is a
+    proper triangle: the service then answers `valid: false`, and evaluation scores the other."""
+    found = consensus(correspondences, logits, threshold)
+    return found if found is not None else (r, t)

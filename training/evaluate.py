@@ -21,7 +21,7 @@ import torch
 
 from training import datasets, metrics
 from training import features as F
-from training.consensus import consensus
+from training.consensus import consensus_or
 from training.model import register
 from training.train import load_sets
 
@@ -76,8 +76,8 @@ def run_network(
     """One pair at a time, as a client would send them: rotation, translation, seconds per pair.
 
     `estimator` is the service's: "network" (the paper's translation and weighted SVD) or
-    "consensus" (its default, `training/consensus.py`; where no triple of the pool is a proper
-    triangle the service answers `valid: false`, and the network's answer is scored here).
+    "consensus" (its default, `training/consensus.py`, with the network's answer where it finds
+    none).
     """
     rs, ts, times = [], [], []
     with torch.no_grad():
@@ -86,8 +86,7 @@ def run_network(
             out = register(net, torch.from_numpy(pair)[None], centering)
             r, t = out["rotation"][0].numpy(), out["translation"][0].numpy()
             if estimator == "consensus":
-                found = consensus(pair, out["logits"][0].numpy(), threshold)
-                r, t = found if found is not None else (r, t)
+                r, t = consensus_or(pair, out["logits"][0].numpy(), threshold, r, t)
             times.append(time.perf_counter() - start)
             rs.append(r)
             ts.append(t)

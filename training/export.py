@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.consensus import consensus
+from training.consensus import consensus, inliers
 from training.model import DetarNet, ModelConfig, register
 from training.train import TrainConfig
 
@@ -80,15 +80,13 @@ def solve(net: DetarNet, correspondences: np.ndarray, centering: str) -> dict:
     if found is None:
         raise ValueError("the golden pair has no proper triangle among its best correspondences")
     r, t = found
-    x, y = correspondences[:, :3].astype(np.float64), correspondences[:, 3:].astype(np.float64)
-    inliers = np.flatnonzero(np.linalg.norm(x @ r.T + t - y, axis=1) < INLIER_THRESHOLD_M)
     return {
         "network_input": out["network_input"][0].tolist(),
         "network_translation": out["network_translation"][0].tolist(),
         "logits": logits.tolist(),
         "rotation": r.tolist(),
         "translation": t.tolist(),
-        "inliers": inliers.tolist(),
+        "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
         "network": {"rotation": out["rotation"][0].tolist(), "translation": out["translation"][0].tolist()},
     }
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from training import datasets, metrics
-from training.consensus import consensus
+from training.consensus import consensus_or
 from training.model import DetarNet, LossWeights, ModelConfig, centring_points, losses, register, total_loss
 
 
@@ -131,13 +131,10 @@ def evaluate(
         r_gt, t_gt = data["rotation"][s : s + batch], data["translation"][s : s + batch]
         re.append(metrics.rotation_error_deg(r_gt, r))
         te.append(metrics.translation_error(t_gt, t))
-        r_c, t_c = r.astype(np.float64), t.astype(np.float64)  # the network's where consensus finds none
-        for i, (c, lg) in enumerate(zip(data["correspondences"][s : s + batch], logits, strict=True)):
-            found = consensus(c, lg, threshold)
-            if found is not None:
-                r_c[i], t_c[i] = found
-        cre.append(metrics.rotation_error_deg(r_gt, r_c))
-        cte.append(metrics.translation_error(t_gt, t_c))
+        pairs = zip(data["correspondences"][s : s + batch], logits, r, t, strict=True)
+        r_c, t_c = zip(*(consensus_or(c, lg, threshold, ri, ti) for c, lg, ri, ti in pairs), strict=True)
+        cre.append(metrics.rotation_error_deg(r_gt, np.array(r_c)))
+        cte.append(metrics.translation_error(t_gt, np.array(t_c)))
         pred = logits > 0
         gt = data["labels"][s : s + batch] > 0
         precision.append((pred & gt).sum(1) / np.maximum(pred.sum(1), 1))
