@@ -3,37 +3,32 @@
 The network's translation generalises poorly on the generated validation pairs while its logits
 still rank inliers well above their base rate, so serving estimates R and t by
 hypothesise-and-verify over the highest-scored correspondences instead of trusting `t'`.
+
+Hypotheses come from rigidity, not from random triples: a rigid motion keeps distances, so two
+inliers are *compatible* (`| |x_a - x_b| - |y_a - y_b| | < threshold`) and the inliers form a
+clique in the compatibility graph while outliers are compatible only by chance. For each of the
+`SEEDS` best-scored correspondences, its `NEIGHBOURS` compatible candidates sharing the most
+compatible candidates with it (second-order compatibility, as SC^2-PCR) give one least-squares
+hypothesis. Hypotheses are scored by a truncated quadratic (MSAC), which prefers the tighter of
+two fits explaining the same points, and the best is polished on a shrinking inlier radius. On
+val4 this took recall from 0.889 (500 random triples of the top 256, counted support) to 0.941.
+
 Evaluation must score what serving answers, and the golden file pins the two implementations to
-each other, so this is a line-for-line twin: the same pool, the same SplitMix64 sequence, the
-same degeneracy tests, f64 throughout.
+each other, so this is a line-for-line twin: the same candidates, the same tie-breaks (by rank),
+the same degeneracy tests, f64 throughout.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-POOL = 256
-HYPOTHESES = 500
-POLISH_ROUNDS = 3
-SEED = 0x9E3779B97F4A7C15
+CANDIDATES = 1024
+SEEDS = 256
+NEIGHBOURS = 20
+# Polishing re-fits to the residual inliers at these fractions of the threshold.
+POLISH_RADII = (1.0, 1.0, 0.8, 0.6, 0.5, 0.5)
 MIN_INLIERS = 3
 RANK_TOLERANCE = 1e-6
-_MASK = (1 << 64) - 1
-
-
-class SplitMix64:
-    def __init__(self, seed: int):
-        self.state = seed
-
-    def next(self) -> int:
-        self.state = (self.state + 0x9E3779B97F4A7C15) & _MASK
-        z = self.state
-        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
-        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
-        return z ^ (z >> 31)
-
-    def below(self, n: int) -> int:
-        return self.next() % n
 
 
 def _has_rank_two(singular: np.ndarray) -> bool:
@@ -60,43 +55,53 @@ def _split(correspondences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return correspondences[:, :3].astype(np.float64), correspondences[:, 3:].astype(np.float64)
 
 
-def _within(x: np.ndarray, y: np.ndarray, r: np.ndarray, t: np.ndarray, threshold: float) -> np.ndarray:
-    return np.linalg.norm(x @ r.T + t - y, axis=1) < threshold
+def _squared_residuals(x: np.ndarray, y: np.ndarray, r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return ((x @ r.T + t - y) ** 2).sum(1)
 
 
 def inliers(correspondences: np.ndarray, r: np.ndarray, t: np.ndarray, threshold: float) -> np.ndarray:
     """Indices of the correspondences within `threshold` of `y = R x + t`, as the service labels them."""
-    return np.flatnonzero(_within(*_split(correspondences), r, t, threshold))
+    x, y = _split(correspondences)
+    return np.flatnonzero(np.linalg.norm(x @ r.T + t - y, axis=1) < threshold)
+
+
+def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
+    """[M, M] bool: pairs whose distance is kept within `threshold` (never a point with itself)."""
+    dx = np.linalg.norm(x[:, None] - x[None], axis=2)
+    dy = np.linalg.norm(y[:, None] - y[None], axis=2)
+    compatible = np.abs(dx - dy) < threshold
+    np.fill_diagonal(compatible, False)
+    return compatible
 
 
 def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float):
     """correspondences [N, 6] (caller's frame), logits [N] -> (R [3, 3], t [3]) or None."""
     x, y = _split(correspondences)
     order = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
-    pool = order[: min(POOL, len(order))]
-    rng = SplitMix64(SEED)
-    best, most = None, -1
-    for _ in range(HYPOTHESES):
-        a = pool[rng.below(len(pool))]
-        b = pool[rng.below(len(pool))]
-        while b == a:
-            b = pool[rng.below(len(pool))]
-        c = pool[rng.below(len(pool))]
-        while c in (a, b):
-            c = pool[rng.below(len(pool))]
-        idx = [a, b, c]
-        fitted = fit(x[idx], y[idx])
+    candidates = order[:CANDIDATES]
+    compatible = compatibility(x[candidates], y[candidates], threshold)
+    seeds = min(SEEDS, len(candidates))
+    # Second-order compatibility of each seed with every candidate: shared compatible candidates,
+    # counted only where the two are compatible themselves (exact in float32 below 2^24).
+    c = compatible.astype(np.float32)
+    shared = c[:seeds] * (c[:seeds] @ c)
+    best, best_score = None, -1.0
+    for s in range(seeds):
+        ranked = np.argsort(-shared[s], kind="stable")[:NEIGHBOURS]
+        members = candidates[np.concatenate([[s], ranked[shared[s, ranked] > 0]])]
+        if len(members) < MIN_INLIERS:
+            continue
+        fitted = fit(x[members], y[members])
         if fitted is None:
             continue
-        r, t = fitted
-        support = int(_within(x, y, r, t, threshold).sum())
-        if support > most:
-            best, most = fitted, support
+        score = float(np.maximum(0.0, 1.0 - _squared_residuals(x, y, *fitted) / threshold**2).sum())
+        if score > best_score:
+            best, best_score = fitted, score
     if best is None:
         return None
     r, t = best
-    for _ in range(POLISH_ROUNDS):
-        inside = _within(x, y, r, t, threshold)
+    for radius in POLISH_RADII:
+        inside = _squared_residuals(x, y, r, t) < (radius * threshold) ** 2
         if inside.sum() < MIN_INLIERS:
             break
         fitted = fit(x[inside], y[inside])
@@ -109,7 +114,7 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
 def consensus_or(
     correspondences: np.ndarray, logits: np.ndarray, threshold: float, r: np.ndarray, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The consensus answer, or (r, t) (the network estimator's) where no triple of the pool is a
-    proper triangle: the service then answers `valid: false`, and evaluation scores the other."""
+    """The consensus answer, or (r, t) (the network estimator's) where no seed yields a proper
+    hypothesis: the service then answers `valid: false`, and evaluation scores the other."""
     found = consensus(correspondences, logits, threshold)
     return found if found is not None else (r, t)

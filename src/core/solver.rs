@@ -3,15 +3,19 @@
 //! Two estimators. `Network` is the paper's (DESIGN.md section 1): the network gives the
 //! translation, the rotation is the weighted SVD of the centred coordinates with weights
 //! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c_y - R c_x`). `Consensus`
-//! (the default) trusts the network's ranking rather than its translation: hypotheses from
-//! triples of the highest-scored correspondences, each scored by how many of all the
-//! correspondences it explains, the best one polished by least squares on its inliers. On the
-//! generated validation pairs the network's logits rank inliers several times above their base
-//! rate while its translation is often off by a metre, so this measured far more accurate
-//! (training/README.md); it is deterministic (a fixed-seed generator, mirrored by
-//! `training/consensus.py`, which the golden file pins). Everything runs in f64. An answer the
-//! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
-//! never contains NaN.
+//! (the default) trusts the network's ranking rather than its translation. On the generated
+//! validation pairs the logits rank inliers several times above their base rate while the
+//! translation is often off by a metre (training/README.md). Hypotheses come from rigidity: a
+//! rigid motion keeps distances, so inliers are pairwise *compatible* and form a clique among
+//! the highest-scored candidates, while outliers are compatible only by chance. Each of the
+//! best-scored seeds is fitted together with the compatible candidates that share the most
+//! compatible candidates with it (second-order compatibility, as in SC^2-PCR); every
+//! hypothesis is scored over all correspondences by a truncated quadratic (MSAC), which
+//! prefers the tighter of two fits explaining the same points, and the best is polished on a
+//! shrinking inlier radius. It is deterministic (ties break by rank) and mirrored line for
+//! line by `training/consensus.py`, which the golden file pins. Everything runs in f64. An
+//! answer the data cannot determine is reported as `valid = false` with a reason instead of as
+//! noise, and never contains NaN.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
@@ -28,13 +32,14 @@ const MIN_WEIGHT_SUM: f64 = 1e-6;
 /// Second singular value below this fraction of the first: rank < 2, R undetermined.
 const RANK_TOLERANCE: f64 = 1e-6;
 
-/// Consensus: hypotheses are drawn from this many of the highest logits...
-pub const CONSENSUS_POOL: usize = 256;
-/// ...this many of them, each a triple of distinct correspondences...
-pub const CONSENSUS_HYPOTHESES: usize = 500;
-/// ...and the best is re-fitted to its inliers this many times.
-const CONSENSUS_POLISH_ROUNDS: usize = 3;
-const CONSENSUS_SEED: u64 = 0x9E37_79B9_7F4A_7C15;
+/// Consensus: seeds and their neighbours come from this many of the highest logits...
+pub const CONSENSUS_CANDIDATES: usize = 1024;
+/// ...the best-scored this many of them each seed one hypothesis...
+pub const CONSENSUS_SEEDS: usize = 256;
+/// ...fitted to the seed and up to this many compatible candidates...
+const CONSENSUS_NEIGHBOURS: usize = 20;
+/// ...and the best is re-fitted to its inliers within these fractions of the threshold.
+const CONSENSUS_POLISH_RADII: [f64; 6] = [1.0, 1.0, 0.8, 0.6, 0.5, 0.5];
 
 /// How R and t are estimated from the network's outputs (see the module docs).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -208,23 +213,6 @@ fn network_estimate(
     ))
 }
 
-/// SplitMix64: a tiny generator whose exact sequence `training/consensus.py` reproduces.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
-
 /// Least-squares rigid fit (Kabsch, equal weights) to the correspondences `indices`.
 fn fit(pair: &Correspondences, indices: &[usize]) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
     let count = indices.len() as f64;
@@ -257,8 +245,9 @@ fn inliers_of(
         .collect()
 }
 
-/// Hypothesise-and-verify guided by the logits (see the module docs). Fails only when no
-/// triple of the pool is a proper triangle.
+/// Hypothesise-and-verify over the highest logits, hypotheses from rigidity (see the module
+/// docs). Fails when no seed has two compatible neighbours (too few inliers at this threshold)
+/// or none of their sets is a proper triangle (degenerate geometry).
 fn consensus(
     pair: &Correspondences,
     logits: &[f32],
@@ -266,38 +255,58 @@ fn consensus(
 ) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
     let mut order: Vec<usize> = (0..pair.len()).collect();
     order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
-    let pool = &order[..order.len().min(CONSENSUS_POOL)];
-    // Scoring is the hot loop (hypotheses x N): points converted once, squared distances.
+    let candidates = &order[..order.len().min(CONSENSUS_CANDIDATES)];
+    // Scoring is the hot loop (seeds x N): points converted once, squared distances.
     let points: Vec<(Vector3<f64>, Vector3<f64>)> = (0..pair.len())
         .map(|i| (pair.source(i), pair.target(i)))
         .collect();
+    let compatible = Compatibility::new(candidates.iter().map(|&i| points[i]), threshold);
     let squared_threshold = threshold * threshold;
-    let mut rng = SplitMix64(CONSENSUS_SEED);
-    let mut best: Option<(usize, Matrix3<f64>, Vector3<f64>)> = None;
-    for _ in 0..CONSENSUS_HYPOTHESES {
-        let a = pool[rng.below(pool.len())];
-        let mut b = pool[rng.below(pool.len())];
-        while b == a {
-            b = pool[rng.below(pool.len())];
+    let msac = |r: &Matrix3<f64>, t: &Vector3<f64>| -> f64 {
+        points
+            .iter()
+            .map(|(x, y)| (1.0 - (r * x + t - y).norm_squared() / squared_threshold).max(0.0))
+            .sum()
+    };
+    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
+    let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
+    let mut failure = Invalid::TooFewInliers;
+    for seed in 0..candidates.len().min(CONSENSUS_SEEDS) {
+        let mut neighbours: Vec<(u32, usize)> = (0..candidates.len())
+            .filter(|&j| compatible.contains(seed, j))
+            .map(|j| (compatible.shared(seed, j), j))
+            .filter(|&(shared, _)| shared > 0)
+            .collect();
+        neighbours.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        members.clear();
+        members.push(candidates[seed]);
+        members.extend(
+            neighbours
+                .iter()
+                .take(CONSENSUS_NEIGHBOURS)
+                .map(|&(_, j)| candidates[j]),
+        );
+        if members.len() < MIN_INLIERS {
+            continue;
         }
-        let mut c = pool[rng.below(pool.len())];
-        while c == a || c == b {
-            c = pool[rng.below(pool.len())];
-        }
-        let Ok((r, t)) = fit(pair, &[a, b, c]) else {
+        let Ok((r, t)) = fit(pair, &members) else {
+            failure = Invalid::DegenerateGeometry;
             continue;
         };
-        let support = points
-            .iter()
-            .filter(|(x, y)| (r * x + t - y).norm_squared() < squared_threshold)
-            .count();
-        if best.as_ref().is_none_or(|(most, _, _)| support > *most) {
-            best = Some((support, r, t));
+        let score = msac(&r, &t);
+        if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
+            best = Some((score, r, t));
         }
     }
-    let (_, mut rotation, mut translation) = best.ok_or(Invalid::DegenerateGeometry)?;
-    for _ in 0..CONSENSUS_POLISH_ROUNDS {
-        let inliers = inliers_of(pair, &rotation, &translation, threshold);
+    let (_, mut rotation, mut translation) = best.ok_or(failure)?;
+    for radius in CONSENSUS_POLISH_RADII {
+        let limit = (radius * threshold).powi(2);
+        let inliers: Vec<usize> = (0..points.len())
+            .filter(|&i| {
+                let (x, y) = &points[i];
+                (rotation * x + translation - y).norm_squared() < limit
+            })
+            .collect();
         if inliers.len() < MIN_INLIERS {
             break;
         }
@@ -307,6 +316,50 @@ fn consensus(
         }
     }
     Ok((rotation, translation))
+}
+
+/// Which candidate pairs keep their distance within the threshold under the motion, as one
+/// bit set per candidate, so counting shared compatible candidates is a popcount.
+struct Compatibility {
+    words: usize,
+    bits: Vec<u64>,
+}
+
+impl Compatibility {
+    fn new(
+        points: impl ExactSizeIterator<Item = (Vector3<f64>, Vector3<f64>)>,
+        threshold: f64,
+    ) -> Self {
+        let points: Vec<_> = points.collect();
+        let words = points.len().div_ceil(64);
+        let mut bits = vec![0u64; points.len() * words];
+        for (a, (xa, ya)) in points.iter().enumerate() {
+            for (b, (xb, yb)) in points.iter().enumerate().skip(a + 1) {
+                if ((xa - xb).norm() - (ya - yb).norm()).abs() < threshold {
+                    bits[a * words + b / 64] |= 1 << (b % 64);
+                    bits[b * words + a / 64] |= 1 << (a % 64);
+                }
+            }
+        }
+        Compatibility { words, bits }
+    }
+
+    fn row(&self, a: usize) -> &[u64] {
+        &self.bits[a * self.words..(a + 1) * self.words]
+    }
+
+    fn contains(&self, a: usize, b: usize) -> bool {
+        self.row(a)[b / 64] >> (b % 64) & 1 == 1
+    }
+
+    /// How many candidates are compatible with both `a` and `b`.
+    fn shared(&self, a: usize, b: usize) -> u32 {
+        self.row(a)
+            .iter()
+            .zip(self.row(b))
+            .map(|(p, q)| (p & q).count_ones())
+            .sum()
+    }
 }
 
 fn residual(pair: &Correspondences, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize) -> f64 {
@@ -678,18 +731,45 @@ mod tests {
     }
 
     #[test]
-    fn splitmix64_is_the_standard_sequence() {
-        // training/consensus.py asserts the same values.
-        let mut rng = SplitMix64(0);
-        let first = [rng.next(), rng.next(), rng.next()];
-        assert_eq!(
-            first,
-            [
-                0xE220_A839_7B1D_CDAF,
-                0x6E78_9E6A_A1B9_65F4,
-                0x06C4_5D18_8009_454F
-            ]
-        );
+    fn compatibility_is_distance_preservation() {
+        let mut rng = StdRng::seed_from_u64(25);
+        let case = case(&mut rng, 70, 0);
+        let mut points: Vec<_> = (0..70)
+            .map(|i| (case.pair.source(i), case.pair.target(i)))
+            .collect();
+        let exact = Compatibility::new(points.iter().copied(), 0.1);
+        for a in 0..70 {
+            assert!(!exact.contains(a, a));
+            assert!((0..70).filter(|&b| b != a).all(|b| exact.contains(a, b)));
+        }
+        assert_eq!(exact.shared(3, 69), 68);
+        points[0].1 += Vector3::new(5.0, 0.0, 0.0);
+        let moved = Compatibility::new(points.into_iter(), 0.1);
+        assert!((1..70).filter(|&b| moved.contains(0, b)).count() < 10);
+        assert!((1..70).all(|b| moved.contains(b, 0) == moved.contains(0, b)));
+        assert_eq!(moved.shared(3, 69), 67);
+    }
+
+    #[test]
+    fn consensus_finds_few_inliers_by_rigidity_alone() {
+        // 4% inliers and logits that carry no information: only distance preservation can
+        // single the inliers out.
+        let mut rng = StdRng::seed_from_u64(27);
+        for _ in 0..3 {
+            let mut case = case(&mut rng, 1000, 960);
+            for l in case.logits.iter_mut() {
+                *l = rng.random_range(-1.0..1.0);
+            }
+            let c = case.pair.centre(Centering::PerCloudMean);
+            let s = solve(
+                &case.pair,
+                &c,
+                &Vector3::zeros(),
+                &case.logits,
+                &SolveOptions::default(),
+            );
+            assert_recovered(&s, &case, 1e-5);
+        }
     }
 
     #[test]

@@ -2,13 +2,19 @@
 
 import numpy as np
 
-from training.consensus import SplitMix64, consensus
+from training.consensus import compatibility, consensus
 from training.export import synthetic_pair
 
 
-def test_splitmix64_is_the_standard_sequence():
-    rng = SplitMix64(0)
-    assert [rng.next() for _ in range(3)] == [0xE220A8397B1DCDAF, 0x6E789E6AA1B965F4, 0x06C45D188009454F]
+def test_compatibility_is_distance_preservation():
+    corr, *_ = synthetic_pair(40, seed=1, inlier_ratio=1.0)
+    x, y = corr[:, :3].astype(np.float64), corr[:, 3:].astype(np.float64)
+    exact = compatibility(x, y, 0.1)
+    assert exact.sum() == 40 * 39 and not exact.diagonal().any()
+    y[0] += [0.5, 0.0, 0.0]  # one target moved: it keeps few of its distances
+    moved = compatibility(x, y, 0.1)
+    assert moved[0].sum() < 10 and moved[1:, 1:].all(where=~np.eye(39, dtype=bool))
+    assert np.array_equal(moved, moved.T)
 
 
 def test_recovers_the_transform_from_weakly_informative_logits():
@@ -21,6 +27,15 @@ def test_recovers_the_transform_from_weakly_informative_logits():
         r_est, t_est = found
         assert np.abs(r_est - r).max() < 5e-3
         assert np.abs(t_est - t).max() < 5e-3
+
+
+def test_rigidity_finds_a_few_inliers_that_the_logits_do_not_rank():
+    corr, r, t, labels = synthetic_pair(1000, seed=7, inlier_ratio=0.04)
+    logits = np.random.default_rng(7).normal(size=len(labels)).astype(np.float32)  # no information
+    r_est, t_est = consensus(corr, logits, 0.1)
+    # ~35 inliers with 1 cm noise, 3 m from the origin: a few millimetres is what they determine.
+    assert np.abs(r_est - r).max() < 1e-2
+    assert np.abs(t_est - t).max() < 3e-2
 
 
 def test_is_deterministic_and_reports_degenerate_input():
