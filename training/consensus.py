@@ -66,10 +66,17 @@ def inliers(correspondences: np.ndarray, r: np.ndarray, t: np.ndarray, threshold
 
 
 def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
-    """[M, M] bool: pairs whose distance is kept within `threshold` (never a point with itself)."""
-    dx = np.linalg.norm(x[:, None] - x[None], axis=2)
-    dy = np.linalg.norm(y[:, None] - y[None], axis=2)
-    compatible = np.abs(dx - dy) < threshold
+    """[M, M] bool: pairs whose distance is kept within `threshold` (never a point with itself).
+
+    `| |x_a - x_b| - |y_a - y_b| | < threshold` without square roots, as the Rust twin: with
+    squared distances p, q and s = p + q - threshold^2, it holds iff s < 0 or s^2 < 4 p q; in
+    float32, the precision of the coordinates as sent.
+    """
+    x, y = x.astype(np.float32), y.astype(np.float32)
+    p = ((x[:, None] - x[None]) ** 2).sum(2)
+    q = ((y[:, None] - y[None]) ** 2).sum(2)
+    s = p + q - np.float32(threshold * threshold)
+    compatible = (s < 0) | (s * s < 4 * p * q)
     np.fill_diagonal(compatible, False)
     return compatible
 
@@ -79,7 +86,7 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
     x, y = _split(correspondences)
     order = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
     candidates = order[:CANDIDATES]
-    compatible = compatibility(x[candidates], y[candidates], threshold)
+    compatible = compatibility(correspondences[candidates, :3], correspondences[candidates, 3:], threshold)
     seeds = min(SEEDS, len(candidates))
     # Second-order compatibility of each seed with every candidate: shared compatible candidates,
     # counted only where the two are compatible themselves (exact in float32 below 2^24).

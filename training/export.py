@@ -22,6 +22,7 @@ from training.train import TrainConfig
 
 OPSET = 18
 GOLDEN_N = 512
+CONSENSUS_GOLDEN = Path("tests/golden/consensus.json")
 INLIER_THRESHOLD_M = 0.1  # DESIGN.md section 3: labels at 0.1 m
 
 
@@ -105,6 +106,26 @@ def write_golden(net: DetarNet, name: str, centering: str, path: Path) -> None:
     path.write_text(json.dumps(golden))
 
 
+def consensus_case() -> dict:
+    """A hard pair for the consensus estimator alone: 6% inliers, logits that only lean towards
+    them. The model's golden pair is easy enough that most estimators agree on it; this one pins
+    the answers (R, t, the exact inliers) of the Rust twin and `training/consensus.py` to each
+    other where the estimator has real work to do. Polishing converges, so it pins answers, not
+    every intermediate step."""
+    corr, *_, labels = synthetic_pair(1024, seed=11, inlier_ratio=0.06)
+    logits = (np.random.default_rng(11).normal(size=len(labels)) + labels).astype(np.float32)
+    r, t = consensus(corr, logits, INLIER_THRESHOLD_M)
+    return {
+        "inlier_threshold_m": INLIER_THRESHOLD_M,
+        "correspondences": corr.tolist(),
+        "logits": logits.tolist(),
+        "rotation": r.tolist(),
+        "translation": t.tolist(),
+        "inliers": inliers(corr, r, t, INLIER_THRESHOLD_M).tolist(),
+        "tolerance": 1e-6,
+    }
+
+
 def load_checkpoint(path: Path) -> tuple[DetarNet, dict]:
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     net = DetarNet(ModelConfig(**ckpt["model_config"]))
@@ -139,6 +160,7 @@ def main() -> None:
     export_onnx(net, onnx_path)
     golden_path = args.golden_dir / f"{args.name}.json"
     write_golden(net, args.name, centering, golden_path)
+    (args.golden_dir / CONSENSUS_GOLDEN.name).write_text(json.dumps(consensus_case()))
 
     card = {
         "name": args.name,

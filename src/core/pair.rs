@@ -42,6 +42,11 @@ impl Correspondences {
         self.values.is_empty()
     }
 
+    /// Row `i` as sent: `x, y, z, x', y', z'`.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.values[6 * i..6 * i + 6]
+    }
+
     /// Source point `x_i` in f64.
     pub fn source(&self, i: usize) -> Vector3<f64> {
         let r = &self.values[6 * i..6 * i + 3];

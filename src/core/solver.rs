@@ -256,35 +256,25 @@ fn consensus(
     let mut order: Vec<usize> = (0..pair.len()).collect();
     order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
     let candidates = &order[..order.len().min(CONSENSUS_CANDIDATES)];
-    // Scoring is the hot loop (seeds x N): points converted once, squared distances.
-    let points: Vec<(Vector3<f64>, Vector3<f64>)> = (0..pair.len())
-        .map(|i| (pair.source(i), pair.target(i)))
-        .collect();
-    let compatible = Compatibility::new(candidates.iter().map(|&i| points[i]), threshold);
-    let squared_threshold = threshold * threshold;
-    let msac = |r: &Matrix3<f64>, t: &Vector3<f64>| -> f64 {
-        points
-            .iter()
-            .map(|(x, y)| (1.0 - (r * x + t - y).norm_squared() / squared_threshold).max(0.0))
-            .sum()
-    };
+    let columns = Columns::of(pair);
+    let compatible = Compatibility::new(pair, candidates, threshold);
     let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
-    let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
     let mut failure = Invalid::TooFewInliers;
+    let mut ranked = Vec::with_capacity(candidates.len());
+    let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
     for seed in 0..candidates.len().min(CONSENSUS_SEEDS) {
-        let mut neighbours: Vec<(u32, usize)> = (0..candidates.len())
-            .filter(|&j| compatible.contains(seed, j))
-            .map(|j| (compatible.shared(seed, j), j))
-            .filter(|&(shared, _)| shared > 0)
-            .collect();
-        neighbours.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        compatible.rank_neighbours(seed, &mut ranked);
+        let top = ranked.len().min(CONSENSUS_NEIGHBOURS);
+        if top > 0 && top < ranked.len() {
+            ranked.select_nth_unstable_by(top - 1, |a, b| b.cmp(a));
+        }
+        ranked[..top].sort_unstable_by(|a, b| b.cmp(a));
         members.clear();
         members.push(candidates[seed]);
         members.extend(
-            neighbours
+            ranked[..top]
                 .iter()
-                .take(CONSENSUS_NEIGHBOURS)
-                .map(|&(_, j)| candidates[j]),
+                .map(|&key| candidates[!(key as u32) as usize]),
         );
         if members.len() < MIN_INLIERS {
             continue;
@@ -293,20 +283,14 @@ fn consensus(
             failure = Invalid::DegenerateGeometry;
             continue;
         };
-        let score = msac(&r, &t);
+        let score = columns.msac(&r, &t, threshold);
         if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
             best = Some((score, r, t));
         }
     }
     let (_, mut rotation, mut translation) = best.ok_or(failure)?;
     for radius in CONSENSUS_POLISH_RADII {
-        let limit = (radius * threshold).powi(2);
-        let inliers: Vec<usize> = (0..points.len())
-            .filter(|&i| {
-                let (x, y) = &points[i];
-                (rotation * x + translation - y).norm_squared() < limit
-            })
-            .collect();
+        let inliers = columns.within(&rotation, &translation, radius * threshold);
         if inliers.len() < MIN_INLIERS {
             break;
         }
@@ -318,6 +302,62 @@ fn consensus(
     Ok((rotation, translation))
 }
 
+/// Both clouds as f64 columns: the loops over every correspondence for every hypothesis are
+/// the consensus's hot path, and in this layout they vectorise.
+struct Columns {
+    source: [Vec<f64>; 3],
+    target: [Vec<f64>; 3],
+}
+
+impl Columns {
+    fn of(pair: &Correspondences) -> Self {
+        let column = |k: usize| (0..pair.len()).map(|i| f64::from(pair.row(i)[k])).collect();
+        Columns {
+            source: std::array::from_fn(column),
+            target: std::array::from_fn(|k| column(k + 3)),
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.source[0].len()
+    }
+
+    #[inline(always)]
+    fn squared_residual(&self, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize) -> f64 {
+        let (x, y, z) = (self.source[0][i], self.source[1][i], self.source[2][i]);
+        let e0 = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t[0] - self.target[0][i];
+        let e1 = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t[1] - self.target[1][i];
+        let e2 = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t[2] - self.target[2][i];
+        e0 * e0 + e1 * e1 + e2 * e2
+    }
+
+    /// MSAC score: the sum of `max(0, 1 - residual^2 / threshold^2)`.
+    fn msac(&self, r: &Matrix3<f64>, t: &Vector3<f64>, threshold: f64) -> f64 {
+        const LANES: usize = 8;
+        let inverse = 1.0 / (threshold * threshold);
+        let n = self.len();
+        let whole = n / LANES * LANES;
+        let mut lanes = [0.0; LANES];
+        for base in (0..whole).step_by(LANES) {
+            for (k, lane) in lanes.iter_mut().enumerate() {
+                *lane += (1.0 - self.squared_residual(r, t, base + k) * inverse).max(0.0);
+            }
+        }
+        let tail: f64 = (whole..n)
+            .map(|i| (1.0 - self.squared_residual(r, t, i) * inverse).max(0.0))
+            .sum();
+        lanes.iter().sum::<f64>() + tail
+    }
+
+    /// Indices with residual below `radius`, ascending.
+    fn within(&self, r: &Matrix3<f64>, t: &Vector3<f64>, radius: f64) -> Vec<usize> {
+        let limit = radius * radius;
+        (0..self.len())
+            .filter(|&i| self.squared_residual(r, t, i) < limit)
+            .collect()
+    }
+}
+
 /// Which candidate pairs keep their distance within the threshold under the motion, as one
 /// bit set per candidate, so counting shared compatible candidates is a popcount.
 struct Compatibility {
@@ -326,19 +366,38 @@ struct Compatibility {
 }
 
 impl Compatibility {
-    fn new(
-        points: impl ExactSizeIterator<Item = (Vector3<f64>, Vector3<f64>)>,
-        threshold: f64,
-    ) -> Self {
-        let points: Vec<_> = points.collect();
-        let words = points.len().div_ceil(64);
-        let mut bits = vec![0u64; points.len() * words];
-        for (a, (xa, ya)) in points.iter().enumerate() {
-            for (b, (xb, yb)) in points.iter().enumerate().skip(a + 1) {
-                if ((xa - xb).norm() - (ya - yb).norm()).abs() < threshold {
-                    bits[a * words + b / 64] |= 1 << (b % 64);
-                    bits[b * words + a / 64] |= 1 << (a % 64);
-                }
+    /// `| |x_a - x_b| - |y_a - y_b| | < threshold` without square roots: with squared
+    /// distances `p`, `q` and `s = p + q - threshold^2`, it holds iff `s < 0` or
+    /// `s^2 < 4 p q`. In f32, the precision of the coordinates themselves, so four lanes go at
+    /// once; `training/consensus.py` evaluates the same expression.
+    fn new(pair: &Correspondences, candidates: &[usize], threshold: f64) -> Self {
+        let m = candidates.len();
+        let coordinate =
+            |k: usize| -> Vec<f32> { candidates.iter().map(|&i| pair.row(i)[k]).collect() };
+        let c: [Vec<f32>; 6] = std::array::from_fn(coordinate);
+        let squared_threshold = (threshold * threshold) as f32;
+        let words = m.div_ceil(64);
+        let mut bits = vec![0u64; m * words];
+        let mut row = vec![false; m];
+        for a in 0..m {
+            let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
+            for (b, out) in row.iter_mut().enumerate() {
+                let (dx, dy, dz) = (c[0][b] - ax, c[1][b] - ay, c[2][b] - az);
+                let (ex, ey, ez) = (c[3][b] - bx, c[4][b] - by, c[5][b] - bz);
+                let p = dx * dx + dy * dy + dz * dz;
+                let q = ex * ex + ey * ey + ez * ez;
+                let s = p + q - squared_threshold;
+                *out = (s < 0.0) | (s * s < 4.0 * p * q);
+            }
+            row[a] = false;
+            for (word, chunk) in bits[a * words..(a + 1) * words]
+                .iter_mut()
+                .zip(row.chunks(64))
+            {
+                *word = chunk
+                    .iter()
+                    .enumerate()
+                    .fold(0, |acc, (k, &on)| acc | (u64::from(on) << k));
             }
         }
         Compatibility { words, bits }
@@ -348,8 +407,31 @@ impl Compatibility {
         &self.bits[a * self.words..(a + 1) * self.words]
     }
 
-    fn contains(&self, a: usize, b: usize) -> bool {
-        self.row(a)[b / 64] >> (b % 64) & 1 == 1
+    /// The candidates compatible with `a`, ascending.
+    #[cfg(test)]
+    fn neighbours(&self, a: usize) -> Vec<usize> {
+        (0..self.bits.len() / self.words)
+            .filter(|&b| self.row(a)[b / 64] >> (b % 64) & 1 == 1)
+            .collect()
+    }
+
+    /// Into `ranked`, one key per candidate compatible with `seed` and sharing at least one
+    /// compatible candidate with it: shared count in the high half, the complement of its
+    /// index in the low, so that larger keys rank first and ties go to the better logit.
+    fn rank_neighbours(&self, seed: usize, ranked: &mut Vec<u64>) {
+        ranked.clear();
+        let row = self.row(seed);
+        for (w, &word) in row.iter().enumerate() {
+            let mut rest = word;
+            while rest != 0 {
+                let j = 64 * w + rest.trailing_zeros() as usize;
+                rest &= rest - 1;
+                let shared = self.shared(seed, j);
+                if shared > 0 {
+                    ranked.push((u64::from(shared) << 32) | u64::from(!(j as u32)));
+                }
+            }
+        }
     }
 
     /// How many candidates are compatible with both `a` and `b`.
@@ -734,19 +816,19 @@ mod tests {
     fn compatibility_is_distance_preservation() {
         let mut rng = StdRng::seed_from_u64(25);
         let case = case(&mut rng, 70, 0);
-        let mut points: Vec<_> = (0..70)
-            .map(|i| (case.pair.source(i), case.pair.target(i)))
-            .collect();
-        let exact = Compatibility::new(points.iter().copied(), 0.1);
+        let all: Vec<usize> = (0..70).collect();
+        let exact = Compatibility::new(&case.pair, &all, 0.1);
         for a in 0..70 {
-            assert!(!exact.contains(a, a));
-            assert!((0..70).filter(|&b| b != a).all(|b| exact.contains(a, b)));
+            let expected: Vec<usize> = (0..70).filter(|&b| b != a).collect();
+            assert_eq!(exact.neighbours(a), expected);
         }
         assert_eq!(exact.shared(3, 69), 68);
-        points[0].1 += Vector3::new(5.0, 0.0, 0.0);
-        let moved = Compatibility::new(points.into_iter(), 0.1);
-        assert!((1..70).filter(|&b| moved.contains(0, b)).count() < 10);
-        assert!((1..70).all(|b| moved.contains(b, 0) == moved.contains(0, b)));
+        let mut values: Vec<f32> = (0..70).flat_map(|i| case.pair.row(i).to_vec()).collect();
+        values[3] += 5.0; // the first target point moves 5 m
+        let moved = Compatibility::new(&Correspondences::new(values).unwrap(), &all, 0.1);
+        let of_moved = moved.neighbours(0);
+        assert!(of_moved.len() < 10);
+        assert!((1..70).all(|b| moved.neighbours(b).contains(&0) == of_moved.contains(&b)));
         assert_eq!(moved.shared(3, 69), 67);
     }
 
@@ -770,6 +852,41 @@ mod tests {
             );
             assert_recovered(&s, &case, 1e-5);
         }
+    }
+
+    #[test]
+    fn consensus_matches_its_python_twin_on_a_hard_pair() {
+        // Written by training/export.py (consensus_case); pytest checks the Python side.
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/consensus.json");
+        let golden: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let numbers = |key: &str| -> Vec<f64> {
+            let flat = golden[key].as_array().unwrap().iter();
+            flat.flat_map(|v| match v.as_array() {
+                Some(row) => row.iter().map(|x| x.as_f64().unwrap()).collect(),
+                None => vec![v.as_f64().unwrap()],
+            })
+            .collect()
+        };
+        let values = numbers("correspondences")
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let pair = Correspondences::new(values).unwrap();
+        let logits: Vec<f32> = numbers("logits").iter().map(|&v| v as f32).collect();
+        let options = SolveOptions {
+            inlier_threshold: Some(golden["inlier_threshold_m"].as_f64().unwrap() as f32),
+            ..SolveOptions::default()
+        };
+        let c = pair.centre(Centering::None);
+        let s = solve(&pair, &c, &Vector3::zeros(), &logits, &options);
+        let tolerance = golden["tolerance"].as_f64().unwrap();
+        let rotation = Matrix3::from_row_slice(&numbers("rotation"));
+        let translation = Vector3::from_column_slice(&numbers("translation"));
+        assert!((s.rotation - rotation).abs().max() < tolerance);
+        assert!((s.translation - translation).abs().max() < tolerance);
+        let inliers: Vec<u32> = numbers("inliers").iter().map(|&i| i as u32).collect();
+        assert_eq!(s.inliers, inliers);
     }
 
     #[test]

@@ -1,9 +1,11 @@
 """The consensus estimator (the service's default; its Rust twin is pinned by the golden file)."""
 
+import json
+
 import numpy as np
 
 from training.consensus import compatibility, consensus
-from training.export import synthetic_pair
+from training.export import CONSENSUS_GOLDEN, consensus_case, synthetic_pair
 
 
 def test_compatibility_is_distance_preservation():
@@ -45,3 +47,11 @@ def test_is_deterministic_and_reports_degenerate_input():
     assert np.array_equal(first[0], second[0]) and np.array_equal(first[1], second[1])
     line = np.repeat(np.linspace(0, 1, 50)[:, None], 6, 1).astype(np.float32)  # collinear points
     assert consensus(line, np.ones(50, np.float32), 0.1) is None
+
+
+def test_the_committed_consensus_golden_file_is_what_this_estimator_answers():
+    committed = json.loads(CONSENSUS_GOLDEN.read_text())
+    fresh = consensus_case()
+    assert committed["inliers"] == fresh["inliers"]
+    for key in ("rotation", "translation"):
+        assert np.abs(np.array(committed[key]) - np.array(fresh[key])).max() < committed["tolerance"]
