@@ -6,12 +6,13 @@ hypothesise-and-verify over the highest-scored correspondences instead of trusti
 
 Hypotheses come from rigidity, not from random triples: a rigid motion keeps distances, so two
 inliers are *compatible* (`| |x_a - x_b| - |y_a - y_b| | < threshold`) and the inliers form a
-clique in the compatibility graph while outliers are compatible only by chance. For each of the
-`SEEDS` best-scored correspondences, its `NEIGHBOURS` compatible candidates sharing the most
+clique in the compatibility graph while outliers are compatible only by chance. The candidates
+are half the network's best-scored and half an even spread over the rest (`candidates_of`). For
+each of the first `SEEDS` candidates, its `NEIGHBOURS` compatible candidates sharing the most
 compatible candidates with it (second-order compatibility, as SC^2-PCR) give one least-squares
 hypothesis. Hypotheses are scored by a truncated quadratic (MSAC), which prefers the tighter of
 two fits explaining the same points, and the best is polished on a shrinking inlier radius. On
-val4 this took recall from 0.889 (500 random triples of the top 256, counted support) to 0.941.
+val4 this took recall from 0.889 (500 random triples of the top 256, counted support) to 0.951.
 
 Evaluation must score what serving answers, and the golden file pins the two implementations to
 each other, so this is a line-for-line twin: the same candidates, the same tie-breaks (by rank),
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-CANDIDATES = 1024
+CANDIDATES = 1024  # half the best-scored, half an even spread over the rest
 SEEDS = 256
 NEIGHBOURS = 20
 # Polishing re-fits to the residual inliers at these fractions of the threshold.
@@ -81,11 +82,29 @@ def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
     return compatible
 
 
+def candidates_of(logits: np.ndarray) -> np.ndarray:
+    """Candidate indices in seed order: the CANDIDATES / 2 best-scored (ties by index)
+    interleaved with an even spread over the others (ascending index, every (L-1)/(M-1)-th).
+
+    The spread keeps the inliers that the network ranks low within reach: on val4 the top 1024
+    alone reached recall 0.941, random candidates 0.949, this mix 0.951 (val3: 0.832, 0.809,
+    0.848)."""
+    ranked = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
+    top = ranked[: CANDIDATES // 2]
+    rest = np.sort(ranked[CANDIDATES // 2 :])
+    room = CANDIDATES - len(top)
+    if len(rest) > room:
+        rest = rest[np.arange(room) * (len(rest) - 1) // (room - 1)]
+    order = []
+    for i in range(max(len(top), len(rest))):
+        order.extend(part[i] for part in (top, rest) if i < len(part))
+    return np.array(order, dtype=np.int64)
+
+
 def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float):
     """correspondences [N, 6] (caller's frame), logits [N] -> (R [3, 3], t [3]) or None."""
     x, y = _split(correspondences)
-    order = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
-    candidates = order[:CANDIDATES]
+    candidates = candidates_of(logits)
     compatible = compatibility(correspondences[candidates, :3], correspondences[candidates, 3:], threshold)
     seeds = min(SEEDS, len(candidates))
     # Second-order compatibility of each seed with every candidate: shared compatible candidates,

@@ -213,6 +213,9 @@ def main() -> None:
     subset = everything[: args.baseline_pairs]
     if len(subset):
         for e in ESTIMATORS:
+            if len(subset) == len(everything):  # the same pairs: nothing new to run
+                results[f"detarnet-{e} (baseline pairs)"] = results[f"detarnet-{e}"]
+                continue
             run = run_network(net, corr[subset], centering, e, args.threshold)
             results[f"detarnet-{e} (baseline pairs)"] = score(*run, subset)
         for method in args.baselines.split(","):

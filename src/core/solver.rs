@@ -3,13 +3,14 @@
 //! Two estimators. `Network` is the paper's (DESIGN.md section 1): the network gives the
 //! translation, the rotation is the weighted SVD of the centred coordinates with weights
 //! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c_y - R c_x`). `Consensus`
-//! (the default) trusts the network's ranking rather than its translation. On the generated
+//! (the default) uses the network's ranking rather than its translation. On the generated
 //! validation pairs the logits rank inliers several times above their base rate while the
 //! translation is often off by a metre (training/README.md). Hypotheses come from rigidity: a
 //! rigid motion keeps distances, so inliers are pairwise *compatible* and form a clique among
-//! the highest-scored candidates, while outliers are compatible only by chance. Each of the
-//! best-scored seeds is fitted together with the compatible candidates that share the most
-//! compatible candidates with it (second-order compatibility, as in SC^2-PCR); every
+//! the candidates (half the highest-scored, half spread over the rest), while outliers are
+//! compatible only by chance. Each seed is fitted together with the compatible candidates
+//! that share the most compatible candidates with it (second-order compatibility, as in
+//! SC^2-PCR); every
 //! hypothesis is scored over all correspondences by a truncated quadratic (MSAC), which
 //! prefers the tighter of two fits explaining the same points, and the best is polished on a
 //! shrinking inlier radius. It is deterministic (ties break by rank) and mirrored line for
@@ -32,9 +33,10 @@ const MIN_WEIGHT_SUM: f64 = 1e-6;
 /// Second singular value below this fraction of the first: rank < 2, R undetermined.
 const RANK_TOLERANCE: f64 = 1e-6;
 
-/// Consensus: seeds and their neighbours come from this many of the highest logits...
+/// Consensus: seeds and their neighbours come from this many candidates, half of them the
+/// highest logits and half spread over the rest...
 pub const CONSENSUS_CANDIDATES: usize = 1024;
-/// ...the best-scored this many of them each seed one hypothesis...
+/// ...the first this many of them (half of each kind) each seed one hypothesis...
 pub const CONSENSUS_SEEDS: usize = 256;
 /// ...fitted to the seed and up to this many compatible candidates...
 const CONSENSUS_NEIGHBOURS: usize = 20;
@@ -253,9 +255,7 @@ fn consensus(
     logits: &[f32],
     threshold: f64,
 ) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
-    let mut order: Vec<usize> = (0..pair.len()).collect();
-    order.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
-    let candidates = &order[..order.len().min(CONSENSUS_CANDIDATES)];
+    let candidates = &candidates_of(logits);
     let columns = Columns::of(pair);
     let compatible = Compatibility::new(pair, candidates, threshold);
     let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
@@ -300,6 +300,30 @@ fn consensus(
         }
     }
     Ok((rotation, translation))
+}
+
+/// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
+/// index) interleaved with an even spread over the others (ascending index, every
+/// `(L-1)/(M-1)`-th). The spread keeps inliers the network ranks low within reach (on val4 the
+/// top 1024 alone gave recall 0.941, this mix 0.951; training/README.md).
+fn candidates_of(logits: &[f32]) -> Vec<usize> {
+    let mut ranked: Vec<usize> = (0..logits.len()).collect();
+    ranked.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
+    let (top, rest) = ranked.split_at_mut(logits.len().min(CONSENSUS_CANDIDATES / 2));
+    rest.sort_unstable();
+    let room = CONSENSUS_CANDIDATES - top.len();
+    let spread: Vec<usize> = if rest.len() > room {
+        (0..room)
+            .map(|k| rest[k * (rest.len() - 1) / (room - 1)])
+            .collect()
+    } else {
+        rest.to_vec()
+    };
+    let mut order = Vec::with_capacity(top.len() + spread.len());
+    for i in 0..top.len().max(spread.len()) {
+        order.extend(top.get(i).into_iter().chain(spread.get(i)));
+    }
+    order
 }
 
 /// Both clouds as f64 columns: the loops over every correspondence for every hypothesis are
@@ -887,6 +911,26 @@ mod tests {
         assert!((s.translation - translation).abs().max() < tolerance);
         let inliers: Vec<u32> = numbers("inliers").iter().map(|&i| i as u32).collect();
         assert_eq!(s.inliers, inliers);
+    }
+
+    #[test]
+    fn candidates_interleave_the_best_with_a_spread_over_the_rest() {
+        // Logits rising with the index: the best are the last 512 indices.
+        let logits: Vec<f32> = (0..3000).map(|i| i as f32).collect();
+        let order = candidates_of(&logits);
+        assert_eq!(order.len(), CONSENSUS_CANDIDATES);
+        assert_eq!(&order[..4], &[2999, 0, 2998, 4]); // 4 = 1 * 2487 / 511
+        assert_eq!(order[CONSENSUS_CANDIDATES - 1], 2487);
+        let mut unique = order.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), order.len());
+        // Fewer correspondences than candidates: every one, the best first.
+        let small = candidates_of(&logits[..600]);
+        assert_eq!(small.len(), 600);
+        assert_eq!(&small[..3], &[599, 0, 598]);
+        // The spread (indices 0..88) runs out first; the best-scored continue alone.
+        assert_eq!((small[176], small[599]), (511, 88));
     }
 
     #[test]

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from training.consensus import compatibility, consensus
+from training.consensus import CANDIDATES, candidates_of, compatibility, consensus
 from training.export import CONSENSUS_GOLDEN, consensus_case, synthetic_pair
 
 
@@ -55,3 +55,14 @@ def test_the_committed_consensus_golden_file_is_what_this_estimator_answers():
     assert committed["inliers"] == fresh["inliers"]
     for key in ("rotation", "translation"):
         assert np.abs(np.array(committed[key]) - np.array(fresh[key])).max() < committed["tolerance"]
+
+
+def test_candidates_interleave_the_best_with_a_spread_over_the_rest():
+    # The same expectations as the Rust twin's test.
+    logits = np.arange(3000, dtype=np.float32)  # the best are the last 512 indices
+    order = candidates_of(logits)
+    assert len(order) == CANDIDATES == len(set(order.tolist()))
+    assert order[:4].tolist() == [2999, 0, 2998, 4] and order[-1] == 2487
+    small = candidates_of(logits[:600])
+    assert len(small) == 600 and small[:3].tolist() == [599, 0, 598]
+    assert (small[176], small[599]) == (511, 88)  # the spread (0..88) runs out first
