@@ -12,7 +12,7 @@ each of the first `SEEDS` candidates, its `NEIGHBOURS` compatible candidates sha
 compatible candidates with it (second-order compatibility, as SC^2-PCR) give one least-squares
 hypothesis. Hypotheses are scored by a truncated quadratic (MSAC), which prefers the tighter of
 two fits explaining the same points, and the best is polished on a shrinking inlier radius. On
-val4 this took recall from 0.889 (500 random triples of the top 256, counted support) to 0.951.
+val4 this took recall from 0.889 (500 random triples of the top 256, counted support) to 0.945.
 
 Evaluation must score what serving answers, and the golden file pins the two implementations to
 each other, so this is a line-for-line twin: the same candidates, the same tie-breaks (by rank),
@@ -87,8 +87,8 @@ def candidates_of(logits: np.ndarray) -> np.ndarray:
     interleaved with an even spread over the others (ascending index, every (L-1)/(M-1)-th).
 
     The spread keeps the inliers that the network ranks low within reach: on val4 the top 1024
-    alone reached recall 0.941, random candidates 0.949, this mix 0.951 (val3: 0.832, 0.809,
-    0.848)."""
+    alone reached recall 0.941, random logits 0.949, this mix 0.945 (val3: 0.832, 0.809,
+    0.836; training/README.md)."""
     ranked = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
     top = ranked[: CANDIDATES // 2]
     rest = np.sort(ranked[CANDIDATES // 2 :])

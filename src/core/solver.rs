@@ -305,7 +305,7 @@ fn consensus(
 /// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
 /// index) interleaved with an even spread over the others (ascending index, every
 /// `(L-1)/(M-1)`-th). The spread keeps inliers the network ranks low within reach (on val4 the
-/// top 1024 alone gave recall 0.941, this mix 0.951; training/README.md).
+/// top 1024 alone gave recall 0.941, this mix 0.945; training/README.md).
 fn candidates_of(logits: &[f32]) -> Vec<usize> {
     let mut ranked: Vec<usize> = (0..logits.len()).collect();
     ranked.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
