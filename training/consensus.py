@@ -16,7 +16,7 @@ val4 this took recall from 0.889 (500 random triples of the top 256, counted sup
 
 Evaluation must score what serving answers, and the golden file pins the two implementations to
 each other, so this is a line-for-line twin: the same candidates, the same tie-breaks (by rank),
-the same degeneracy tests, f64 throughout.
+the same degeneracy tests, f64 throughout but for the float32 compatibility test.
 """
 
 from __future__ import annotations

@@ -10,13 +10,13 @@
 //! the candidates (half the highest-scored, half spread over the rest), while outliers are
 //! compatible only by chance. Each seed is fitted together with the compatible candidates
 //! that share the most compatible candidates with it (second-order compatibility, as in
-//! SC^2-PCR); every
-//! hypothesis is scored over all correspondences by a truncated quadratic (MSAC), which
-//! prefers the tighter of two fits explaining the same points, and the best is polished on a
-//! shrinking inlier radius. It is deterministic (ties break by rank) and mirrored line for
-//! line by `training/consensus.py`, which the golden file pins. Everything runs in f64. An
-//! answer the data cannot determine is reported as `valid = false` with a reason instead of as
-//! noise, and never contains NaN.
+//! SC^2-PCR); every hypothesis is scored over all correspondences by a truncated quadratic
+//! (MSAC), which prefers the tighter of two fits explaining the same points, and the best is
+//! polished on a shrinking inlier radius. It is deterministic (ties break by rank) and mirrored
+//! line for line by `training/consensus.py`, which the golden files pin. Everything runs in
+//! f64 except the compatibility test, which is f32 like the coordinates as sent. An answer the
+//! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
+//! never contains NaN.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
