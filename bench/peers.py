@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from training import metrics
-from training.evaluate import OnnxNetwork, run_network, run_open3d
+from training.evaluate import OnnxNetwork, open3d_pair, run_network
 from training.model import DetarNet, ModelConfig
 from training.train import load_sets
 
@@ -65,16 +65,17 @@ def run_service(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
     return np.array(rs), np.array(ts), times
 
 
-def run_ransac(
-    corr: np.ndarray, threshold: float, budget_s: float
+def run_open3d(
+    method: str, corr: np.ndarray, threshold: float, budget_s: float = float("inf")
 ) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """RANSAC pair by pair until `budget_s` is spent (at least one pair): it takes seconds a pair."""
+    """Open3D pair by pair, timed now (no cached answers), until `budget_s` is spent (at least one
+    pair): RANSAC takes seconds a pair."""
     rs, ts, times = [], [], []
     start = time.perf_counter()
     for pair in corr:
-        r, t, seconds = run_open3d("ransac", pair[None], threshold)
-        rs.append(r[0])
-        ts.append(t[0])
+        r, t, seconds = open3d_pair(method, pair, threshold)
+        rs.append(r)
+        ts.append(t)
         times.append(seconds)
         if time.perf_counter() - start > budget_s:
             break
@@ -125,7 +126,10 @@ def main() -> None:
         return r, t, seconds if isinstance(seconds, list) else [seconds]
 
     methods = {  # RANSAC first: the pairs it finishes within its budget are the common subset
-        "ransac": (lambda: run_ransac(corr[:ransac_pairs], args.threshold, args.ransac_budget_s), True),
+        "ransac": (
+            lambda: run_open3d("ransac", corr[:ransac_pairs], args.threshold, args.ransac_budget_s),
+            True,
+        ),
         "service-http": (lambda: run_service(corr), True),
         "onnxruntime-py": (lambda: run_network(onnx, corr, centering, "consensus", args.threshold), True),
         "onnxruntime-py-network": (

@@ -11,6 +11,7 @@ always scored on those same pairs too, so the comparison is like for like.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
 import time
@@ -93,34 +94,67 @@ def run_network(
     return np.array(rs), np.array(ts), float(np.median(times))
 
 
-def run_open3d(method: str, corr: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, float]:
+def open3d_pair(method: str, pair: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """One pair through Open3D's RANSAC or FGR on correspondences: rotation, translation, seconds."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    rs, ts, times = [], [], []
-    index = o3d.utility.Vector2iVector(np.repeat(np.arange(corr.shape[1])[:, None], 2, 1))
-    for pair in corr.astype(np.float64):
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, :3]))
-        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, 3:]))
-        start = time.perf_counter()
-        if method == "ransac":
-            result = reg.registration_ransac_based_on_correspondence(
-                src,
-                dst,
-                index,
-                threshold,
-                reg.TransformationEstimationPointToPoint(False),
-                3,
-                [],
-                reg.RANSACConvergenceCriteria(50000, 0.999),
-            )
-        else:
-            option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=threshold)
-            result = reg.registration_fgr_based_on_correspondence(src, dst, index, option)
-        times.append(time.perf_counter() - start)
-        rs.append(result.transformation[:3, :3])
-        ts.append(result.transformation[:3, 3])
-    return np.array(rs), np.array(ts), float(np.median(times))
+    pair = pair.astype(np.float64)
+    index = o3d.utility.Vector2iVector(np.repeat(np.arange(len(pair))[:, None], 2, 1))
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, :3]))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, 3:]))
+    start = time.perf_counter()
+    if method == "ransac":
+        result = reg.registration_ransac_based_on_correspondence(
+            src,
+            dst,
+            index,
+            threshold,
+            reg.TransformationEstimationPointToPoint(False),
+            3,
+            [],
+            reg.RANSACConvergenceCriteria(50000, 0.999),
+        )
+    else:
+        option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=threshold)
+        result = reg.registration_fgr_based_on_correspondence(src, dst, index, option)
+    seconds = time.perf_counter() - start
+    return result.transformation[:3, :3], result.transformation[:3, 3], seconds
+
+
+def _cached_open3d_pair(method: str, pair: np.ndarray, threshold: float, path: Path) -> dict:
+    """`open3d_pair`, remembered in `path` (keyed by the pair's bytes) so long runs resume."""
+    digest = hashlib.sha256(pair.tobytes()).hexdigest()
+    if path.exists():
+        cached = json.loads(path.read_text())
+        if cached["sha256"] == digest:
+            return cached
+    r, t, seconds = open3d_pair(method, pair, threshold)
+    answer = {"sha256": digest, "rotation": r.tolist(), "translation": t.tolist(), "seconds": seconds}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(answer))
+    tmp.replace(path)
+    return answer
+
+
+def run_open3d(
+    method: str, corr: np.ndarray, threshold: float, set_name: str
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Every pair of `corr` through `open3d_pair`.
+
+    RANSAC at 50000 iterations takes tens of seconds a pair here (Open3D already runs it on both
+    cores), so each pair's answer is kept under `$DETARNET_CACHE/baselines/<set>/<method>-<threshold>/`
+    as soon as it is known: a stopped run resumes where it was, and a later evaluation of the same
+    pairs reuses it (the seconds are then those of the run that computed it).
+    """
+    folder = datasets.cache_dir() / "baselines" / set_name / f"{method}-{threshold:g}"
+    answers = [
+        _cached_open3d_pair(method, pair, threshold, folder / f"{i:05d}.json") for i, pair in enumerate(corr)
+    ]
+    rs = np.array([a["rotation"] for a in answers])
+    ts = np.array([a["translation"] for a in answers])
+    return rs, ts, float(np.median([a["seconds"] for a in answers]))
 
 
 def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None:
@@ -219,7 +253,7 @@ def main() -> None:
             run = run_network(net, corr[subset], centering, e, args.threshold)
             results[f"detarnet-{e} (baseline pairs)"] = score(*run, subset)
         for method in args.baselines.split(","):
-            results[method] = score(*run_open3d(method, corr[subset], args.threshold), subset)
+            results[method] = score(*run_open3d(method, corr[subset], args.threshold, args.set), subset)
 
     header = f"{'method':28s} {'pairs':>5s} {'recall':>7s} {'MRE':>7s} {'MTE':>7s} {'medRE':>7s} {'medTE':>7s} {'mAP':>6s} {'s/pair':>8s}"
     print(header)
