@@ -75,6 +75,32 @@ fn assert_register_error(body: &Value, status: StatusCode, error_type: &str) {
 }
 
 #[tokio::test]
+async fn int8_variant_answers_its_own_golden_pair() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let int8 = common::golden_of("detarnet-indoor-int8");
+    let body = json!({
+        "correspondences": int8.correspondences,
+        "return_logits": true,
+        "model": int8.model,
+    });
+    let response = post(&url, JSON, body.to_string()).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let answer: Value = response.json().await.unwrap();
+    assert_eq!(answer["model"]["name"], json!(int8.model));
+    let (rotation, translation, logits) = transform_and_logits(&answer);
+    let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
+    int8.check(&rotation, &translation, &logits, &inliers);
+    // The quantised logits are not the fp32 ones: the variant really ran.
+    let fp32 = common::golden();
+    let moved = logits
+        .iter()
+        .zip(&fp32.logits)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-3);
+    assert!(moved.count() > int8.n / 2);
+}
+
+#[tokio::test]
 async fn golden_pair_through_json_and_protobuf_bodies() {
     let server = common::start(&[]).await;
     let url = common::base_url(&server);
@@ -148,7 +174,7 @@ async fn golden_pair_through_json_and_protobuf_bodies() {
     let borderline = golden
         .logits
         .iter()
-        .filter(|l| l.abs() as f64 <= golden.tolerance)
+        .filter(|l| l.abs() as f64 <= golden.logit_tolerance)
         .count();
     assert!(inliers.abs_diff(positive) <= borderline);
 

@@ -68,14 +68,14 @@ def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
     return np.concatenate([x, y], 1).astype(np.float32), r, t, labels
 
 
-def solve(net: DetarNet, correspondences: np.ndarray, centering: str) -> dict:
+def solve(net, correspondences: np.ndarray, centering: str) -> dict:
     """The reference answers for one pair, computed exactly as serving must compute them.
 
     Top level: the service's default answer (the consensus estimator) with its inliers;
     `network`: the paper's estimator (the network's translation, weighted SVD).
     """
     with torch.no_grad():
-        out = register(net.eval(), torch.from_numpy(correspondences)[None], centering)
+        out = register(net, torch.from_numpy(correspondences)[None], centering)
     logits = out["logits"][0].numpy()
     found = consensus(correspondences, logits, INLIER_THRESHOLD_M)
     if found is None:
@@ -92,7 +92,9 @@ def solve(net: DetarNet, correspondences: np.ndarray, centering: str) -> dict:
     }
 
 
-def write_golden(net: DetarNet, name: str, centering: str, path: Path) -> None:
+def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: float = 1e-4) -> None:
+    """`net`: an eval-mode DetarNet, or anything called like one (an OnnxNetwork on an export).
+    Transforms must match to 1e-4; logits to `logit_tolerance`."""
     corr = synthetic_pair(GOLDEN_N, seed=7)[0]
     golden = {
         "model": name,
@@ -102,6 +104,7 @@ def write_golden(net: DetarNet, name: str, centering: str, path: Path) -> None:
         "correspondences": corr.tolist(),
         **solve(net, corr, centering),
         "tolerance": 1e-4,
+        "logit_tolerance": logit_tolerance,
     }
     path.write_text(json.dumps(golden))
 

@@ -62,12 +62,22 @@ pub struct Golden {
     pub consensus: Transform,
     pub inliers: Vec<u32>,
     pub network: Transform,
+    /// For the transforms.
     pub tolerance: f64,
+    /// For the logits: the fp32 model's `tolerance`, an int8 variant's much looser (its
+    /// roundings flip with the last bit of the input; training/quantize.py).
+    pub logit_tolerance: f64,
 }
 
+/// The default model's golden file.
 pub fn golden() -> Golden {
-    let path = repo_path("tests/golden/detarnet-indoor.json");
-    let text = std::fs::read_to_string(&path).expect("golden file written by training/export.py");
+    golden_of("detarnet-indoor")
+}
+
+/// `tests/golden/<model>.json`, written by training/export.py (fp32) or training/quantize.py.
+pub fn golden_of(model: &str) -> Golden {
+    let path = repo_path(&format!("tests/golden/{model}.json"));
+    let text = std::fs::read_to_string(&path).expect("golden file written by training/");
     serde_json::from_str(&text).expect("golden file format of ARCHITECTURE.md")
 }
 
@@ -113,7 +123,7 @@ impl Golden {
         assert_eq!(logits.len(), self.n);
         for (i, (got, want)) in logits.iter().zip(&self.logits).enumerate() {
             assert!(
-                (got - want).abs() as f64 <= self.tolerance,
+                (got - want).abs() as f64 <= self.logit_tolerance,
                 "logit {i}: {got} vs {want}"
             );
         }

@@ -1,0 +1,87 @@
+"""The static int8 variant: which products it quantises, how close it stays to fp32, and the
+shipped variant against its golden file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from training import export, quantize
+from training.model import DetarNet
+
+
+def test_activation_range_maps_onto_int8_with_zero_exact():
+    scale, zero = quantize.activation_quantisation(-0.5, 2.0)
+    assert round(-0.5 / scale) + zero == -128
+    assert round(2.0 / scale) + zero == 127
+    scale, zero = quantize.activation_quantisation(0.0, 3.0)  # after a ReLU
+    assert zero == -128 and scale == pytest.approx(3.0 / 255)
+
+
+def test_weight_levels_are_symmetric_around_the_zero_point():
+    w = np.array([[0.5, -1.0], [0.25, 0.0]])
+    levels, scale = quantize.weight_quantisation(w)
+    assert levels.dtype == np.uint8
+    assert scale == pytest.approx(1.0 / 127)
+    np.testing.assert_allclose((levels.astype(float) - quantize.WEIGHT_ZERO_POINT) * scale, w, atol=scale / 2)
+
+
+@pytest.fixture(scope="module")
+def both(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("int8") / "m.onnx"
+    export.export_onnx(DetarNet().eval(), path)
+    fp32 = onnx.load(path)
+    pairs = np.stack([export.synthetic_pair(512, seed=s)[0] for s in range(4)])
+    inputs = sorted({n.input[1] for n in quantize.targets(fp32)})
+    int8 = quantize.quantise(fp32, quantize.calibrate(fp32, inputs, pairs, "per_cloud_mean"))
+    return fp32, int8
+
+
+def test_every_large_weight_product_is_quantised_and_nothing_else(both):
+    fp32, int8 = both
+    ops = [n.op_type for n in int8.graph.node]
+    assert ops.count("MatMulIntegerToFloat") == len(quantize.targets(fp32)) > 40
+    assert quantize.targets(int8) == []  # no fp32 W @ x of 32+ rows and columns is left
+    assert ops.count("MatMul") == [n.op_type for n in fp32.graph.node].count("MatMul") - ops.count(
+        "MatMulIntegerToFloat"
+    )
+    weights = {i.name: i for i in int8.graph.initializer}
+    assert all(
+        weights[n.input[0]].data_type == onnx.TensorProto.UINT8
+        for n in int8.graph.node
+        if n.op_type == "MatMulIntegerToFloat"
+    )
+
+
+def test_int8_outputs_follow_fp32(both):
+    fp32, int8 = both
+    x = quantize.centred(export.synthetic_pair(1000, seed=9)[0], "per_cloud_mean")
+    run = [
+        ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+            None, {"correspondences": x}
+        )
+        for m in (fp32, int8)
+    ]
+    (t32, l32), (t8, l8) = run
+    assert np.corrcoef(l32[0], l8[0])[0, 1] > 0.99
+    assert np.abs(t8 - t32).max() < 0.05 * max(1.0, np.abs(t32).max())
+
+
+def test_shipped_int8_variant_reproduces_its_golden():
+    card = json.loads(Path("model/detarnet-indoor-int8.json").read_text())
+    golden = json.loads(Path(card["golden"]).read_text())
+    assert (
+        card["quantization"]["from"]["onnx_sha256"]
+        == json.loads(Path("model/detarnet-indoor.json").read_text())["onnx_sha256"]
+    )
+    session = ort.InferenceSession("model/" + card["onnx"], providers=["CPUExecutionProvider"])
+    t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
+    assert np.abs(logits[0] - golden["logits"]).max() <= golden["logit_tolerance"]
+    assert np.abs(t[0] - golden["network_translation"]).max() < 0.05  # 7 mm seen (quantize.py)
