@@ -1,12 +1,13 @@
-"""Dynamic int8 quantisation (onnxruntime quantize_dynamic, MatMul only) of the shipped model: speed and accuracy vs fp32.
+"""The int8 variants against fp32: the shipped static one (model/detarnet-indoor-int8.onnx, made by
+training/quantize.py) and, for reference, onnxruntime's quantize_dynamic of the MatMuls.
 
     PYTHONPATH=. ~/.cache/detarnet/venv/bin/python bench/quant.py --pairs 100
 
-Writes the quantised model to /tmp (never into model/). Speed: both sessions in one process,
-alternating one run each on the same N=2560 pair, medians. Accuracy: the paper's metrics over
-the val4 pairs through training.evaluate.run_network with an OnnxNetwork on each model, plus
-how far the int8 outputs move from the fp32 ones.
-"""
+Writes the dynamic model to /tmp (never into model/). Speed: the three sessions in one process,
+spinning off (so that idle sessions do not steal the cores), alternating one run each on the
+same N=2560 pair, medians. Accuracy: the paper's metrics over the val4 pairs through
+training.evaluate.run_network with an OnnxNetwork on each model, plus how far the int8 answers
+move from the fp32 ones."""
 
 from __future__ import annotations
 
@@ -52,6 +53,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--onnx", type=Path, default=ROOT / "model" / "detarnet-indoor.onnx")
     ap.add_argument(
+        "--int8", type=Path, default=ROOT / "model" / "detarnet-indoor-int8.onnx", help="the shipped variant"
+    )
+    ap.add_argument(
         "--stem", type=Path, default=Path("/tmp/detarnet-indoor.onnx"), help="stem for the /tmp copies"
     )
     ap.add_argument("--set", default="val4")
@@ -67,25 +71,26 @@ def main() -> None:
     del clean.graph.value_info[:]
     stripped = args.stem.with_suffix(".fp32-stripped.onnx")
     onnx.save(clean, str(stripped))
-    # quantize_dynamic's default only quantises a MatMul whose B (second input) is a constant; this
-    # graph computes W @ x with the weight first, so "int8" catches only the 2 translation-MLP
-    # MatMuls. "int8-all" lifts that (MatMulConstBOnly=False): every MatMul, both inputs.
-    variants = {"int8": {}, "int8-all": {"MatMulConstBOnly": False}}
-    paths, ops = {"fp32": args.onnx}, {}
-    for name, extra in variants.items():
-        paths[name] = args.stem.with_suffix(f".{name}.onnx")
-        quantize_dynamic(
-            stripped,
-            paths[name],
-            op_types_to_quantize=["MatMul"],
-            weight_type=QuantType.QInt8,
-            extra_options=extra,
-        )
-        ops[name] = dict(collections.Counter(node.op_type for node in onnx.load(str(paths[name])).graph.node))
+    # For reference, onnxruntime's own dynamic quantiser: by default it only quantises a MatMul
+    # whose B (second input) is a constant, and this graph computes W @ x with the weight first,
+    # so it catches only the 2 translation-MLP MatMuls. The shipped variant is training/quantize.py's.
+    paths = {
+        "fp32": args.onnx,
+        "int8-static": args.int8,
+        "int8-dynamic": args.stem.with_suffix(".int8-dynamic.onnx"),
+    }
+    quantize_dynamic(
+        stripped, paths["int8-dynamic"], op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8
+    )
+    ops = {
+        name: dict(collections.Counter(node.op_type for node in onnx.load(str(path)).graph.node))
+        for name, path in paths.items()
+        if name != "fp32"
+    }
     card = json.loads(args.onnx.with_suffix(".json").read_text())
     data = load_sets([args.set], limit=args.pairs)
     corr = data["correspondences"]
-    nets = {name: OnnxNetwork(path, args.threads) for name, path in paths.items()}
+    nets = {name: OnnxNetwork(path, args.threads, spinning=False) for name, path in paths.items()}
 
     c = corr[0] - np.concatenate([corr[0, :, :3].mean(0), corr[0, :, 3:].mean(0)])  # a centred pair
     speed = interleaved_ms(nets, c[None].astype(np.float32), args.rounds, args.budget_s)
