@@ -8,7 +8,7 @@ FLOPs: every MatMul / Gemm of the shipped ONNX graph, with the shapes of one rea
 so the floor is optimistic. Peak: the best of numpy, torch and a one-node onnxruntime graph on
 the network's dominant GEMM, W[128x128] @ X[2 x 128 x N], fp32, with --threads threads, in the
 graph's layout (wx) and transposed (xw: X[2N x 128] @ W, constant B); int8 the same with
-onnxruntime MatMulInteger (what quantize_dynamic emits) and torch._int_mm.
+onnxruntime MatMulInteger (uint8 A x int8 B, see gemm_graph) and torch._int_mm.
 Floor = FLOPs / peak. The service's latency comes from bench/results/load.json if present.
 """
 
@@ -81,9 +81,15 @@ def best_seconds(fn, repeats: int, budget_s: float) -> float:
 
 def gemm_graph(n: int, int8: bool, weight_first: bool) -> onnx.ModelProto:
     """One MatMul (MatMulInteger for int8): W[128x128] @ X[2 x 128 x n] as the network's graph has
-    it (weight_first), or the transposed layout X[2n x 128] @ W, constant B, that MLAS packs."""
+    it (weight_first), or the transposed layout X[2n x 128] @ W, constant B, that MLAS packs.
+    int8 is uint8 A times int8 B, the combination MLAS runs on VNNI / AMX (int8 A times uint8 B
+    is ~30x slower here): so uint8 weights in `wx` (as training/quantize.py ships), uint8
+    activations in `xw`."""
     rng = np.random.default_rng(0)
-    if int8:
+    if int8 and weight_first:
+        w = numpy_helper.from_array(rng.integers(0, 255, (128, 128), dtype=np.uint8), "w")
+        x_type, y_type, op = TensorProto.INT8, TensorProto.INT32, "MatMulInteger"
+    elif int8:
         w = numpy_helper.from_array(rng.integers(-127, 127, (128, 128), dtype=np.int8), "w")
         x_type, y_type, op = TensorProto.UINT8, TensorProto.INT32, "MatMulInteger"
     else:
@@ -104,8 +110,10 @@ def gemm_peaks(n: int, threads: int, repeats: int, budget_s: float) -> dict[str,
     x2 = np.ascontiguousarray(np.concatenate([x[0], x[1]], 1))  # one [128 x 2n] GEMM
     xt = np.ascontiguousarray(x2.T)  # [2n x 128]
     tw, tx = torch.from_numpy(w), torch.from_numpy(x2)
-    xq = rng.integers(0, 255, (2, 128, n), dtype=np.uint8)
-    xqt = np.ascontiguousarray(xq.transpose(0, 2, 1).reshape(2 * n, 128))
+    xq = rng.integers(-127, 127, (2, 128, n), dtype=np.int8)
+    xqt = np.ascontiguousarray(
+        rng.integers(0, 255, (2, 128, n), dtype=np.uint8).transpose(0, 2, 1).reshape(2 * n, 128)
+    )
     aq = torch.randint(-127, 127, (128, 128), dtype=torch.int8)
     bq = torch.randint(-127, 127, (128, 2 * n), dtype=torch.int8)
     ort_runs = {}
