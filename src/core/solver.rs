@@ -18,6 +18,8 @@
 //! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
 //! never contains NaN.
 
+use std::ops::Range;
+
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
@@ -256,13 +258,58 @@ fn consensus(
     threshold: f64,
 ) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
     let candidates = &candidates_of(logits);
-    let columns = Columns::of(pair);
-    let compatible = Compatibility::new(pair, candidates, threshold);
-    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
-    let mut failure = Invalid::TooFewInliers;
+    let columns = &Columns::of(pair);
+    let compatible = &Compatibility::new(pair, candidates, threshold);
+    let seeds = candidates.len().min(CONSENSUS_SEEDS);
+    let search = |range: Range<usize>| {
+        best_hypothesis(pair, candidates, columns, compatible, threshold, range)
+    };
+    let (first, second) = on_both_cores(|| search(0..seeds / 2), || search(seeds / 2..seeds));
+    // The lower seeds win ties, as in one pass over all seeds.
+    let best = match (first.best, second.best) {
+        (Some(a), Some(b)) => Some(if b.0 > a.0 { b } else { a }),
+        (a, b) => a.or(b),
+    };
+    let failure = if first.degenerate || second.degenerate {
+        Invalid::DegenerateGeometry
+    } else {
+        Invalid::TooFewInliers
+    };
+    let (_, mut rotation, mut translation) = best.ok_or(failure)?;
+    for radius in CONSENSUS_POLISH_RADII {
+        let inliers = columns.within(&rotation, &translation, radius * threshold);
+        if inliers.len() < MIN_INLIERS {
+            break;
+        }
+        match fit(pair, &inliers) {
+            Ok((r, t)) => (rotation, translation) = (r, t),
+            Err(_) => break,
+        }
+    }
+    Ok((rotation, translation))
+}
+
+/// The best-scored hypothesis of some seeds, and whether any of their fits was degenerate.
+struct Hypotheses {
+    best: Option<(f64, Matrix3<f64>, Vector3<f64>)>,
+    degenerate: bool,
+}
+
+fn best_hypothesis(
+    pair: &Correspondences,
+    candidates: &[usize],
+    columns: &Columns,
+    compatible: &Compatibility,
+    threshold: f64,
+    seeds: Range<usize>,
+) -> Hypotheses {
+    let mut found = Hypotheses {
+        best: None,
+        degenerate: false,
+    };
     let mut ranked = Vec::with_capacity(candidates.len());
     let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
-    for seed in 0..candidates.len().min(CONSENSUS_SEEDS) {
+    for seed in seeds {
         compatible.rank_neighbours(seed, &mut ranked);
         let top = ranked.len().min(CONSENSUS_NEIGHBOURS);
         if top > 0 && top < ranked.len() {
@@ -280,26 +327,39 @@ fn consensus(
             continue;
         }
         let Ok((r, t)) = fit(pair, &members) else {
-            failure = Invalid::DegenerateGeometry;
+            found.degenerate = true;
             continue;
         };
         let score = columns.msac(&r, &t, threshold);
-        if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
-            best = Some((score, r, t));
+        if found.best.as_ref().is_none_or(|(most, _, _)| score > *most) {
+            found.best = Some((score, r, t));
         }
     }
-    let (_, mut rotation, mut translation) = best.ok_or(failure)?;
-    for radius in CONSENSUS_POLISH_RADII {
-        let inliers = columns.within(&rotation, &translation, radius * threshold);
-        if inliers.len() < MIN_INLIERS {
-            break;
-        }
-        match fit(pair, &inliers) {
-            Ok((r, t)) => (rotation, translation) = (r, t),
-            Err(_) => break,
-        }
-    }
-    Ok((rotation, translation))
+    found
+}
+
+/// Eight 0 / 1 bytes as the low 8 bits, the first byte lowest: the multiplier moves byte `i`
+/// to bit `56 + i` without carries.
+fn pack_flags(eight: &[u8]) -> u64 {
+    let bytes: [u8; 8] = eight.try_into().expect("8 flags");
+    u64::from_le_bytes(bytes).wrapping_mul(0x0102_0408_1020_4080) >> 56
+}
+
+/// `a` on this thread and `b` on a scoped second one. The consensus runs after the network on
+/// the inference thread, with the cores the network used otherwise idle, so halving its work
+/// across two of them shortens every request (~5 ms at N=2560 on one core).
+fn on_both_cores<A: Send, B: Send>(
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    std::thread::scope(|scope| {
+        let other = scope.spawn(b);
+        let mine = a();
+        let theirs = other
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (mine, theirs)
+    })
 }
 
 /// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
@@ -392,38 +452,48 @@ struct Compatibility {
 impl Compatibility {
     /// `| |x_a - x_b| - |y_a - y_b| | < threshold` without square roots: with squared
     /// distances `p`, `q` and `s = p + q - threshold^2`, it holds iff `s < 0` or
-    /// `s^2 < 4 p q`. In f32, the precision of the coordinates themselves, so four lanes go at
-    /// once; `training/consensus.py` evaluates the same expression.
+    /// `s^2 < 4 p q`. In f32, the precision of the coordinates themselves, 64 candidates at a
+    /// time into one word, so that the test vectorises (NaN padding past the last candidate
+    /// fails it); `training/consensus.py` evaluates the same expression.
     fn new(pair: &Correspondences, candidates: &[usize], threshold: f64) -> Self {
         let m = candidates.len();
-        let coordinate =
-            |k: usize| -> Vec<f32> { candidates.iter().map(|&i| pair.row(i)[k]).collect() };
+        let words = m.div_ceil(64);
+        let coordinate = |k: usize| -> Vec<f32> {
+            let mut column: Vec<f32> = candidates.iter().map(|&i| pair.row(i)[k]).collect();
+            column.resize(64 * words, f32::NAN);
+            column
+        };
         let c: [Vec<f32>; 6] = std::array::from_fn(coordinate);
         let squared_threshold = (threshold * threshold) as f32;
-        let words = m.div_ceil(64);
+        // Rows `rows` into `out` (those rows' words).
+        let fill = |rows: Range<usize>, out: &mut [u64]| {
+            for (a, words_of_a) in rows.zip(out.chunks_mut(words)) {
+                let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
+                for (w, word) in words_of_a.iter_mut().enumerate() {
+                    let block = |k: usize| -> &[f32; 64] {
+                        c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
+                    };
+                    let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
+                    let mut on = [0u8; 64];
+                    for (j, flag) in on.iter_mut().enumerate() {
+                        let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
+                        let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
+                        let p = dx * dx + dy * dy + dz * dz;
+                        let q = ex * ex + ey * ey + ez * ez;
+                        let s = p + q - squared_threshold;
+                        *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
+                    }
+                    *word = on
+                        .chunks_exact(8)
+                        .enumerate()
+                        .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
+                }
+                words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
+            }
+        };
         let mut bits = vec![0u64; m * words];
-        let mut row = vec![false; m];
-        for a in 0..m {
-            let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
-            for (b, out) in row.iter_mut().enumerate() {
-                let (dx, dy, dz) = (c[0][b] - ax, c[1][b] - ay, c[2][b] - az);
-                let (ex, ey, ez) = (c[3][b] - bx, c[4][b] - by, c[5][b] - bz);
-                let p = dx * dx + dy * dy + dz * dz;
-                let q = ex * ex + ey * ey + ez * ez;
-                let s = p + q - squared_threshold;
-                *out = (s < 0.0) | (s * s < 4.0 * p * q);
-            }
-            row[a] = false;
-            for (word, chunk) in bits[a * words..(a + 1) * words]
-                .iter_mut()
-                .zip(row.chunks(64))
-            {
-                *word = chunk
-                    .iter()
-                    .enumerate()
-                    .fold(0, |acc, (k, &on)| acc | (u64::from(on) << k));
-            }
-        }
+        let (upper, lower) = bits.split_at_mut(m / 2 * words);
+        on_both_cores(|| fill(0..m / 2, upper), || fill(m / 2..m, lower));
         Compatibility { words, bits }
     }
 
@@ -931,6 +1001,14 @@ mod tests {
         assert_eq!(&small[..3], &[599, 0, 598]);
         // The spread (indices 0..88) runs out first; the best-scored continue alone.
         assert_eq!((small[176], small[599]), (511, 88));
+    }
+
+    #[test]
+    fn flags_pack_into_bits_first_lowest() {
+        for byte in 0..=255u8 {
+            let flags: Vec<u8> = (0..8).map(|i| byte >> i & 1).collect();
+            assert_eq!(pack_flags(&flags), u64::from(byte));
+        }
     }
 
     #[test]
