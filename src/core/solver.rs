@@ -18,8 +18,6 @@
 //! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
 //! never contains NaN.
 
-use std::ops::Range;
-
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
@@ -261,21 +259,13 @@ fn consensus(
     let columns = &Columns::of(pair);
     let compatible = &Compatibility::new(pair, candidates, threshold);
     let seeds = candidates.len().min(CONSENSUS_SEEDS);
-    let search = |range: Range<usize>| {
-        best_hypothesis(pair, candidates, columns, compatible, threshold, range)
-    };
-    let (first, second) = on_both_cores(|| search(0..seeds / 2), || search(seeds / 2..seeds));
-    // The lower seeds win ties, as in one pass over all seeds.
-    let best = match (first.best, second.best) {
-        (Some(a), Some(b)) => Some(if b.0 > a.0 { b } else { a }),
-        (a, b) => a.or(b),
-    };
-    let failure = if first.degenerate || second.degenerate {
+    let found = best_hypothesis(pair, candidates, columns, compatible, threshold, seeds);
+    let failure = if found.degenerate {
         Invalid::DegenerateGeometry
     } else {
         Invalid::TooFewInliers
     };
-    let (_, mut rotation, mut translation) = best.ok_or(failure)?;
+    let (_, mut rotation, mut translation) = found.best.ok_or(failure)?;
     for radius in CONSENSUS_POLISH_RADII {
         let inliers = columns.within(&rotation, &translation, radius * threshold);
         if inliers.len() < MIN_INLIERS {
@@ -289,7 +279,8 @@ fn consensus(
     Ok((rotation, translation))
 }
 
-/// The best-scored hypothesis of some seeds, and whether any of their fits was degenerate.
+/// The best-scored hypothesis of the first `seeds` candidates (the first on ties), and whether
+/// any of their fits was degenerate.
 struct Hypotheses {
     best: Option<(f64, Matrix3<f64>, Vector3<f64>)>,
     degenerate: bool,
@@ -301,7 +292,7 @@ fn best_hypothesis(
     columns: &Columns,
     compatible: &Compatibility,
     threshold: f64,
-    seeds: Range<usize>,
+    seeds: usize,
 ) -> Hypotheses {
     let mut found = Hypotheses {
         best: None,
@@ -309,7 +300,7 @@ fn best_hypothesis(
     };
     let mut ranked = Vec::with_capacity(candidates.len());
     let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
-    for seed in seeds {
+    for seed in 0..seeds {
         compatible.rank_neighbours(seed, &mut ranked);
         let top = ranked.len().min(CONSENSUS_NEIGHBOURS);
         if top > 0 && top < ranked.len() {
@@ -343,23 +334,6 @@ fn best_hypothesis(
 fn pack_flags(eight: &[u8]) -> u64 {
     let bytes: [u8; 8] = eight.try_into().expect("8 flags");
     u64::from_le_bytes(bytes).wrapping_mul(0x0102_0408_1020_4080) >> 56
-}
-
-/// `a` on this thread and `b` on a scoped second one. The consensus runs after the network on
-/// the inference thread, with the cores the network used otherwise idle, so halving its work
-/// across two of them shortens every request (~5 ms at N=2560 on one core).
-fn on_both_cores<A: Send, B: Send>(
-    a: impl FnOnce() -> A + Send,
-    b: impl FnOnce() -> B + Send,
-) -> (A, B) {
-    std::thread::scope(|scope| {
-        let other = scope.spawn(b);
-        let mine = a();
-        let theirs = other
-            .join()
-            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-        (mine, theirs)
-    })
 }
 
 /// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
@@ -465,35 +439,30 @@ impl Compatibility {
         };
         let c: [Vec<f32>; 6] = std::array::from_fn(coordinate);
         let squared_threshold = (threshold * threshold) as f32;
-        // Rows `rows` into `out` (those rows' words).
-        let fill = |rows: Range<usize>, out: &mut [u64]| {
-            for (a, words_of_a) in rows.zip(out.chunks_mut(words)) {
-                let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
-                for (w, word) in words_of_a.iter_mut().enumerate() {
-                    let block = |k: usize| -> &[f32; 64] {
-                        c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
-                    };
-                    let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
-                    let mut on = [0u8; 64];
-                    for (j, flag) in on.iter_mut().enumerate() {
-                        let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
-                        let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
-                        let p = dx * dx + dy * dy + dz * dz;
-                        let q = ex * ex + ey * ey + ez * ez;
-                        let s = p + q - squared_threshold;
-                        *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
-                    }
-                    *word = on
-                        .chunks_exact(8)
-                        .enumerate()
-                        .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
-                }
-                words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
-            }
-        };
         let mut bits = vec![0u64; m * words];
-        let (upper, lower) = bits.split_at_mut(m / 2 * words);
-        on_both_cores(|| fill(0..m / 2, upper), || fill(m / 2..m, lower));
+        for (a, words_of_a) in bits.chunks_mut(words).enumerate() {
+            let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
+            for (w, word) in words_of_a.iter_mut().enumerate() {
+                let block = |k: usize| -> &[f32; 64] {
+                    c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
+                };
+                let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
+                let mut on = [0u8; 64];
+                for (j, flag) in on.iter_mut().enumerate() {
+                    let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
+                    let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
+                    let p = dx * dx + dy * dy + dz * dz;
+                    let q = ex * ex + ey * ey + ez * ez;
+                    let s = p + q - squared_threshold;
+                    *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
+                }
+                *word = on
+                    .chunks_exact(8)
+                    .enumerate()
+                    .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
+            }
+            words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
+        }
         Compatibility { words, bits }
     }
 
