@@ -256,51 +256,13 @@ fn consensus(
     threshold: f64,
 ) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
     let candidates = &candidates_of(logits);
-    let columns = &Columns::of(pair);
-    let compatible = &Compatibility::new(pair, candidates, threshold);
-    let seeds = candidates.len().min(CONSENSUS_SEEDS);
-    let found = best_hypothesis(pair, candidates, columns, compatible, threshold, seeds);
-    let failure = if found.degenerate {
-        Invalid::DegenerateGeometry
-    } else {
-        Invalid::TooFewInliers
-    };
-    let (_, mut rotation, mut translation) = found.best.ok_or(failure)?;
-    for radius in CONSENSUS_POLISH_RADII {
-        let inliers = columns.within(&rotation, &translation, radius * threshold);
-        if inliers.len() < MIN_INLIERS {
-            break;
-        }
-        match fit(pair, &inliers) {
-            Ok((r, t)) => (rotation, translation) = (r, t),
-            Err(_) => break,
-        }
-    }
-    Ok((rotation, translation))
-}
-
-/// The best-scored hypothesis of the first `seeds` candidates (the first on ties), and whether
-/// any of their fits was degenerate.
-struct Hypotheses {
-    best: Option<(f64, Matrix3<f64>, Vector3<f64>)>,
-    degenerate: bool,
-}
-
-fn best_hypothesis(
-    pair: &Correspondences,
-    candidates: &[usize],
-    columns: &Columns,
-    compatible: &Compatibility,
-    threshold: f64,
-    seeds: usize,
-) -> Hypotheses {
-    let mut found = Hypotheses {
-        best: None,
-        degenerate: false,
-    };
+    let columns = Columns::of(pair);
+    let compatible = Compatibility::new(pair, candidates, threshold);
+    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
+    let mut failure = Invalid::TooFewInliers;
     let mut ranked = Vec::with_capacity(candidates.len());
     let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
-    for seed in 0..seeds {
+    for seed in 0..candidates.len().min(CONSENSUS_SEEDS) {
         compatible.rank_neighbours(seed, &mut ranked);
         let top = ranked.len().min(CONSENSUS_NEIGHBOURS);
         if top > 0 && top < ranked.len() {
@@ -318,22 +280,26 @@ fn best_hypothesis(
             continue;
         }
         let Ok((r, t)) = fit(pair, &members) else {
-            found.degenerate = true;
+            failure = Invalid::DegenerateGeometry;
             continue;
         };
         let score = columns.msac(&r, &t, threshold);
-        if found.best.as_ref().is_none_or(|(most, _, _)| score > *most) {
-            found.best = Some((score, r, t));
+        if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
+            best = Some((score, r, t));
         }
     }
-    found
-}
-
-/// Eight 0 / 1 bytes as the low 8 bits, the first byte lowest: the multiplier moves byte `i`
-/// to bit `56 + i` without carries.
-fn pack_flags(eight: &[u8]) -> u64 {
-    let bytes: [u8; 8] = eight.try_into().expect("8 flags");
-    u64::from_le_bytes(bytes).wrapping_mul(0x0102_0408_1020_4080) >> 56
+    let (_, mut rotation, mut translation) = best.ok_or(failure)?;
+    for radius in CONSENSUS_POLISH_RADII {
+        let inliers = columns.within(&rotation, &translation, radius * threshold);
+        if inliers.len() < MIN_INLIERS {
+            break;
+        }
+        match fit(pair, &inliers) {
+            Ok((r, t)) => (rotation, translation) = (r, t),
+            Err(_) => break,
+        }
+    }
+    Ok((rotation, translation))
 }
 
 /// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
@@ -505,6 +471,13 @@ impl Compatibility {
             .map(|(p, q)| (p & q).count_ones())
             .sum()
     }
+}
+
+/// Eight 0 / 1 bytes as the low 8 bits, the first byte lowest: the multiplier moves byte `i`
+/// to bit `56 + i` without carries.
+fn pack_flags(eight: &[u8]) -> u64 {
+    let bytes: [u8; 8] = eight.try_into().expect("8 flags");
+    u64::from_le_bytes(bytes).wrapping_mul(0x0102_0408_1020_4080) >> 56
 }
 
 fn residual(pair: &Correspondences, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize) -> f64 {
