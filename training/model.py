@@ -332,6 +332,12 @@ def total_loss(parts: dict[str, torch.Tensor], w: LossWeights, align_on: bool) -
     return loss
 
 
+def centre(correspondences: torch.Tensor, centering: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """[B, N, 6] in the caller's frame -> the network's input (x - c_x, y - c_y), c_x, c_y."""
+    cx, cy = centring_points(correspondences, centering)
+    return correspondences - torch.cat([cx, cy], -1)[:, None], cx, cy
+
+
 def register(net, correspondences: torch.Tensor, centering: str) -> dict[str, torch.Tensor]:
     """The full pipeline serving runs: centre, network, weighted SVD, un-centre.
 
@@ -339,8 +345,7 @@ def register(net, correspondences: torch.Tensor, centering: str) -> dict[str, to
     (y ≈ R x + t), logits [B, N], plus the centred network input and raw network translation.
     With x' = x - c_x and y' = y - c_y the network sees y' ≈ R x' + t', so t = t' + c_y - R c_x.
     """
-    cx, cy = centring_points(correspondences, centering)
-    centred = correspondences - torch.cat([cx, cy], -1)[:, None]
+    centred, cx, cy = centre(correspondences, centering)
     t_net, logits = net(centred)
     r = weighted_rotation(centred[..., :3], centred[..., 3:] - t_net[:, None], inlier_weights(logits))
     t = t_net + cy - torch.einsum("bij,bj->bi", r, cx)

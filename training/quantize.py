@@ -35,7 +35,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from training.export import write_golden
-from training.model import centring_points
+from training.model import centre
 from training.train import load_sets
 
 MIN_SIDE = 32  # quantise W @ x only where W is at least this many rows and columns
@@ -62,16 +62,15 @@ def targets(model: onnx.ModelProto) -> list[onnx.NodeProto]:
 
 
 def centred(correspondences: np.ndarray, centering: str) -> np.ndarray:
-    """[N, 6] in the caller's frame -> the network's [1, N, 6] input (as `register` centres it)."""
-    t = torch.from_numpy(correspondences)[None]
-    cx, cy = centring_points(t, centering)
-    return (t - torch.cat([cx, cy], -1)[:, None]).numpy()
+    """[N, 6] in the caller's frame -> the network's [1, N, 6] input, as numpy."""
+    return centre(torch.from_numpy(correspondences)[None], centering)[0].numpy()
 
 
-def calibrate(model: onnx.ModelProto, inputs: list[str], pairs: np.ndarray, centering: str) -> dict:
-    """Range (min, max) of each named tensor over the pairs, from the fp32 graph."""
+def calibrate(model: onnx.ModelProto, pairs: np.ndarray, centering: str) -> dict:
+    """Range (min, max) over the pairs of every `targets` MatMul's activation, from the fp32 graph."""
     import onnxruntime as ort
 
+    inputs = sorted({n.input[1] for n in targets(model)})
     probe = onnx.ModelProto()
     probe.CopyFrom(model)
     for name in inputs:
@@ -171,7 +170,7 @@ def main() -> None:
     card = json.loads(args.onnx.with_suffix(".json").read_text())
     pairs = load_sets([args.calibration_set], limit=args.calibration_pairs)["correspondences"]
     fp32 = onnx.load(args.onnx)
-    ranges = calibrate(fp32, sorted({n.input[1] for n in targets(fp32)}), pairs, card["input_centering"])
+    ranges = calibrate(fp32, pairs, card["input_centering"])
     name = card["name"] + args.suffix
     path = args.onnx.with_name(f"{name}.onnx")
     onnx.save(quantise(fp32, ranges), path)

@@ -39,8 +39,7 @@ def both(tmp_path_factory):
     export.export_onnx(DetarNet().eval(), path)
     fp32 = onnx.load(path)
     pairs = np.stack([export.synthetic_pair(512, seed=s)[0] for s in range(4)])
-    inputs = sorted({n.input[1] for n in quantize.targets(fp32)})
-    int8 = quantize.quantise(fp32, quantize.calibrate(fp32, inputs, pairs, "per_cloud_mean"))
+    int8 = quantize.quantise(fp32, quantize.calibrate(fp32, pairs, "per_cloud_mean"))
     return fp32, int8
 
 
