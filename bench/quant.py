@@ -26,6 +26,7 @@ from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from training import metrics
 from training.evaluate import OnnxNetwork, run_network
+from training.quantize import centred
 from training.train import load_sets
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -92,8 +93,7 @@ def main() -> None:
     corr = data["correspondences"]
     nets = {name: OnnxNetwork(path, args.threads, spinning=False) for name, path in paths.items()}
 
-    c = corr[0] - np.concatenate([corr[0, :, :3].mean(0), corr[0, :, 3:].mean(0)])  # a centred pair
-    speed = interleaved_ms(nets, c[None].astype(np.float32), args.rounds, args.budget_s)
+    speed = interleaved_ms(nets, centred(corr[0], card["input_centering"]), args.rounds, args.budget_s)
 
     accuracy, outputs = {}, {}
     for name, net in nets.items():
