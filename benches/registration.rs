@@ -1,6 +1,6 @@
 //! Cost of each stage of a request at the service's typical sizes, on the shipped model:
 //! decode (JSON, protobuf) with validation, inference, solve, encode (JSON, protobuf).
-//! Input: the golden pair's correspondences repeated up to N.
+//! Input: the golden pair's correspondences repeated up to N, and one generated scan pair.
 //!
 //!     cargo bench --bench registration
 
@@ -31,6 +31,19 @@ fn rows_of(n: usize) -> Vec<[f32; 6]> {
 
 fn pair_of(n: usize) -> Correspondences {
     Correspondences::new(rows_of(n).into_iter().flatten().collect()).unwrap()
+}
+
+const SCAN_PAIR_N: usize = 2560;
+
+/// `benches/data/val4-pair5.f32`: pair 5 of the generated val4 set (`training/DATA.md`; FPFH
+/// correspondences between two simulated Kinect frames, 5% inliers), little-endian f32 [N, 6].
+fn scan_pair() -> Correspondences {
+    let bytes = std::fs::read("benches/data/val4-pair5.f32").expect("scan pair");
+    let values: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    Correspondences::new(values).unwrap()
 }
 
 fn network(intra_op: usize) -> Network {
@@ -82,6 +95,18 @@ fn benches(c: &mut Criterion) {
             out.translation[2].into(),
         );
         solve.throughput(Throughput::Elements(n as u64));
+        if n == SCAN_PAIR_N {
+            // The tiled golden pair repeats its points; a scan pair's are distinct, which is
+            // what the consensus's overlap check pays for.
+            let scan = scan_pair();
+            let c = scan.centre(card.centering);
+            let mut input = Vec::new();
+            scan.write_centred(&c, &mut input);
+            let out = net.run(&input, 1, n).unwrap();
+            solve.bench_function(BenchmarkId::new("consensus-scan", n), |b| {
+                b.iter(|| solver::solve(&scan, &c, &t, &out.logits, &SolveOptions::default()))
+            });
+        }
         for (name, options) in [
             ("consensus", SolveOptions::default()),
             (

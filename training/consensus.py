@@ -11,8 +11,17 @@ are half the network's best-scored and half an even spread over the rest (`candi
 each of the first `SEEDS` candidates, its `NEIGHBOURS` compatible candidates sharing the most
 compatible candidates with it (second-order compatibility, as SC^2-PCR) give one least-squares
 hypothesis. Hypotheses are scored by a truncated quadratic (MSAC), which prefers the tighter of
-two fits explaining the same points, and the best is polished on a shrinking inlier radius. On
-val4 this took recall from 0.889 (500 random triples of the top 256, counted support) to 0.945.
+two fits explaining the same points. On val4 this took recall from 0.889 (500 random triples of
+the top 256, counted support) to 0.945.
+
+The best `RERANKED` distinct hypotheses are then polished on a shrinking inlier radius and
+re-ranked by MSAC times the *overlap* of the two point sets they imply. The correspondences'
+endpoints sample both scans, and under the true motion the scans coincide where they overlap,
+while a motion that is wrong but well supported (a box matched to its twin, a symmetric room
+turned by 90 or 180 degrees) leaves the rest of the scene apart. The overlap is the share of
+distinct source points that land within `OVERLAP_RADIUS` x threshold of a distinct target point,
+plus the same share the other way. Chosen on val3, val4 and val5 (training/README.md): recall
+0.836 / 0.945 / 0.703 -> 0.883 / 0.955 / 0.733.
 
 Evaluation must score what serving answers, and the golden file pins the two implementations to
 each other, so this is a line-for-line twin: the same candidates, the same tie-breaks (by rank),
@@ -22,6 +31,7 @@ the same degeneracy tests, f64 throughout but for the float32 compatibility test
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 CANDIDATES = 1024  # half the best-scored, half an even spread over the rest
 SEEDS = 256
@@ -29,6 +39,11 @@ NEIGHBOURS = 20
 # Polishing re-fits to the residual inliers at these fractions of the threshold.
 POLISH_RADII = (1.0, 1.0, 0.8, 0.6, 0.5, 0.5)
 MIN_INLIERS = 3
+# The best-scoring hypotheses at least 2 degrees or half the threshold apart are re-ranked...
+RERANKED = 10
+DISTINCT_TRACE = 1 + 2 * np.cos(np.radians(2.0))  # trace(R_a^T R_b) below this: > 2 degrees apart
+# ...by MSAC times their overlap at this fraction of the threshold.
+OVERLAP_RADIUS = 0.3
 RANK_TOLERANCE = 1e-6
 
 
@@ -64,6 +79,53 @@ def inliers(correspondences: np.ndarray, r: np.ndarray, t: np.ndarray, threshold
     """Indices of the correspondences within `threshold` of `y = R x + t`, as the service labels them."""
     x, y = _split(correspondences)
     return np.flatnonzero(np.linalg.norm(x @ r.T + t - y, axis=1) < threshold)
+
+
+def _polish(x: np.ndarray, y: np.ndarray, r: np.ndarray, t: np.ndarray, threshold: float):
+    for radius in POLISH_RADII:
+        inside = _squared_residuals(x, y, r, t) < (radius * threshold) ** 2
+        if inside.sum() < MIN_INLIERS:
+            break
+        fitted = fit(x[inside], y[inside])
+        if fitted is None:
+            break
+        r, t = fitted
+    return r, t
+
+
+def msac(x: np.ndarray, y: np.ndarray, r: np.ndarray, t: np.ndarray, threshold: float) -> float:
+    return float(np.maximum(0.0, 1.0 - _squared_residuals(x, y, r, t) / threshold**2).sum())
+
+
+def _distinct(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], threshold: float) -> bool:
+    return (
+        float(np.sum(a[0] * b[0])) < DISTINCT_TRACE
+        or float(np.sum((a[1] - b[1]) ** 2)) > (0.5 * threshold) ** 2
+    )
+
+
+def _distinct_points(points: np.ndarray) -> np.ndarray:
+    return np.unique(points + 0.0, axis=0)  # + 0.0: -0.0 and 0.0 are one point
+
+
+class Overlap:
+    """How well the two point sets coincide under a motion (see the module docs)."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, radius: float):
+        self.source, self.target = _distinct_points(x), _distinct_points(y)
+        self.source_tree, self.target_tree = cKDTree(self.source), cKDTree(self.target)
+        self.radius = radius
+
+    def _share_within(self, points: np.ndarray, tree: cKDTree, of: np.ndarray) -> float:
+        _, nearest = tree.query(points, distance_upper_bound=2 * self.radius)
+        found = nearest < len(of)
+        d = points[found] - of[nearest[found]]
+        return float(((d * d).sum(1) < self.radius**2).sum() / len(points))
+
+    def __call__(self, r: np.ndarray, t: np.ndarray) -> float:
+        forward = self._share_within(self.source @ r.T + t, self.target_tree, self.target)
+        backward = self._share_within((self.target - t) @ r, self.source_tree, self.source)
+        return forward + backward
 
 
 def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
@@ -111,30 +173,29 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
     # counted only where the two are compatible themselves (exact in float32 below 2^24).
     c = compatible.astype(np.float32)
     shared = c[:seeds] * (c[:seeds] @ c)
-    best, best_score = None, -1.0
+    hypotheses = []
     for s in range(seeds):
         ranked = np.argsort(-shared[s], kind="stable")[:NEIGHBOURS]
         members = candidates[np.concatenate([[s], ranked[shared[s, ranked] > 0]])]
         if len(members) < MIN_INLIERS:
             continue
         fitted = fit(x[members], y[members])
-        if fitted is None:
-            continue
-        score = float(np.maximum(0.0, 1.0 - _squared_residuals(x, y, *fitted) / threshold**2).sum())
+        if fitted is not None:
+            hypotheses.append((msac(x, y, *fitted, threshold), fitted))
+    picked = []
+    for _, fitted in sorted(hypotheses, key=lambda h: -h[0]):  # stable: ties in seed order
+        if all(_distinct(fitted, other, threshold) for other in picked):
+            picked.append(fitted)
+            if len(picked) == RERANKED:
+                break
+    overlap = Overlap(x, y, OVERLAP_RADIUS * threshold) if picked else None
+    best, best_score = None, -1.0
+    for fitted in picked:
+        r, t = _polish(x, y, *fitted, threshold)
+        score = msac(x, y, r, t, threshold) * overlap(r, t)
         if score > best_score:
-            best, best_score = fitted, score
-    if best is None:
-        return None
-    r, t = best
-    for radius in POLISH_RADII:
-        inside = _squared_residuals(x, y, r, t) < (radius * threshold) ** 2
-        if inside.sum() < MIN_INLIERS:
-            break
-        fitted = fit(x[inside], y[inside])
-        if fitted is None:
-            break
-        r, t = fitted
-    return r, t
+            best, best_score = (r, t), score
+    return best
 
 
 def consensus_or(

@@ -43,22 +43,26 @@ def export_onnx(net: DetarNet, path: Path) -> None:
     )
 
 
-def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
-    """A pair far from the origin (so centring matters), inliers with 1 cm noise, uniform outliers.
-
-    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t), labels [N] uint8.
-    """
-    rng = np.random.default_rng(seed)
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     a, b, c, d = q
-    r = np.array(
+    return np.array(
         [
             [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
             [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
             [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
         ]
     )
+
+
+def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
+    """A pair far from the origin (so centring matters), inliers with 1 cm noise, uniform outliers.
+
+    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t), labels [N] uint8.
+    """
+    rng = np.random.default_rng(seed)
+    r = random_rotation(rng)
     x = rng.uniform(-1.5, 1.5, size=(n, 3)) + np.array([2.0, -1.0, 3.0])
     t = rng.uniform(-0.5, 0.5, size=3)
     y = x @ r.T + t + rng.normal(scale=0.01, size=(n, 3))
@@ -68,28 +72,77 @@ def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
     return np.concatenate([x, y], 1).astype(np.float32), r, t, labels
 
 
+def twin_box_pair(seed: int):
+    """A scene where the best-supported motion is wrong: a floor, clutter and two identical boxes
+    2 m apart. Every point of the first box is matched to its twin in the second (100
+    correspondences that agree on a motion 2 m off), 35 floor and clutter points to themselves
+    (the true motion), the rest to other scene points at random; each scene point is a target
+    once, so the endpoints sample both scans. MSAC alone prefers the twin motion; the scans'
+    overlap does not (`training/consensus.py`).
+
+    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t).
+    """
+    rng = np.random.default_rng(seed)
+    floor = np.c_[rng.uniform(0, 4, size=(300, 2)), np.zeros(300)]
+    clutter = rng.uniform([0, 0, 0], [4, 4, 2], size=(100, 3))
+    faces = rng.integers(0, 3, size=100)  # a point on one of three faces of a 0.5 m cube
+    box = rng.uniform(0, 0.5, size=(100, 3))
+    box[np.arange(100), faces] = 0.5
+    box_a = box + [1.0, 1.0, 0.0]
+    scene = np.concatenate([floor, clutter, box_a, box_a + [2.0, 0.0, 0.0]])
+    r, t = random_rotation(rng), rng.uniform(-0.5, 0.5, size=3)
+    target = scene @ r.T + t + rng.normal(scale=0.003, size=scene.shape)
+    a, b = np.arange(400, 500), np.arange(500, 600)
+    match = np.arange(len(scene))
+    match[a] = b
+    true = rng.choice(400, size=35, replace=False)
+    rest = np.setdiff1d(np.arange(len(scene)), np.concatenate([a, true]))
+    match[rest] = rng.permutation(np.setdiff1d(np.arange(len(scene)), np.concatenate([b, true])))
+    return np.concatenate([scene, target[match]], 1).astype(np.float32), r, t
+
+
+def consensus_answer(correspondences: np.ndarray, logits: np.ndarray) -> dict:
+    """The service's default answer (the consensus estimator) for one pair, with its inliers."""
+    found = consensus(correspondences, logits, INLIER_THRESHOLD_M)
+    if found is None:
+        raise ValueError("the pair has no proper triangle among its best correspondences")
+    r, t = found
+    return {
+        "rotation": r.tolist(),
+        "translation": t.tolist(),
+        "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
+    }
+
+
 def solve(net, correspondences: np.ndarray, centering: str) -> dict:
     """The reference answers for one pair, computed exactly as serving must compute them.
 
-    Top level: the service's default answer (the consensus estimator) with its inliers;
-    `network`: the paper's estimator (the network's translation, weighted SVD).
+    Top level: the consensus estimator's answer; `network`: the paper's estimator (the
+    network's translation, weighted SVD).
     """
     with torch.no_grad():
         out = register(net, torch.from_numpy(correspondences)[None], centering)
     logits = out["logits"][0].numpy()
-    found = consensus(correspondences, logits, INLIER_THRESHOLD_M)
-    if found is None:
-        raise ValueError("the golden pair has no proper triangle among its best correspondences")
-    r, t = found
     return {
         "network_input": out["network_input"][0].tolist(),
         "network_translation": out["network_translation"][0].tolist(),
         "logits": logits.tolist(),
-        "rotation": r.tolist(),
-        "translation": t.tolist(),
-        "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
+        **consensus_answer(correspondences, logits),
         "network": {"rotation": out["rotation"][0].tolist(), "translation": out["translation"][0].tolist()},
     }
+
+
+def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
+    """Re-derives every golden file's consensus answer from the logits it stores, for a change
+    of the estimator alone: the network's outputs, and so the models, stay as they are."""
+    paths = sorted(p for p in golden_dir.glob("*.json") if p.name != CONSENSUS_GOLDEN.name)
+    for path in paths:
+        golden = json.loads(path.read_text())
+        corr = np.array(golden["correspondences"], np.float32)
+        golden.update(consensus_answer(corr, np.array(golden["logits"], np.float32)))
+        path.write_text(json.dumps(golden))
+    (golden_dir / CONSENSUS_GOLDEN.name).write_text(json.dumps(consensus_case()))
+    return [*paths, golden_dir / CONSENSUS_GOLDEN.name]
 
 
 def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: float = 1e-4) -> None:
@@ -110,22 +163,28 @@ def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: fl
 
 
 def consensus_case() -> dict:
-    """A hard pair for the consensus estimator alone: 6% inliers, logits that only lean towards
-    them. The model's golden pair is easy enough that most estimators agree on it; this one pins
-    the answers (R, t, the exact inliers) of the Rust twin and `training/consensus.py` to each
-    other where the estimator has real work to do. Polishing converges, so it pins answers, not
-    every intermediate step."""
-    corr, *_, labels = synthetic_pair(1024, seed=11, inlier_ratio=0.06)
+    """Hard pairs for the consensus estimator alone. The model's golden pair is easy enough that
+    most estimators agree on it; these pin the answers (R, t, the exact inliers) of the Rust twin
+    and `training/consensus.py` to each other where the estimator has real work to do: 6%
+    inliers with logits that only lean towards them, and the twin-box scene with uninformative
+    logits. Polishing converges, so they pin answers, not every intermediate step."""
+    corr, r, t, labels = synthetic_pair(1024, seed=11, inlier_ratio=0.06)
     logits = (np.random.default_rng(11).normal(size=len(labels)) + labels).astype(np.float32)
-    r, t = consensus(corr, logits, INLIER_THRESHOLD_M)
+    twins, r_twins, t_twins = twin_box_pair(seed=12)
+    twin_logits = np.random.default_rng(12).normal(size=len(twins)).astype(np.float32)
+    cases = [(corr, logits, r, t), (twins, twin_logits, r_twins, t_twins)]
     return {
         "inlier_threshold_m": INLIER_THRESHOLD_M,
-        "correspondences": corr.tolist(),
-        "logits": logits.tolist(),
-        "rotation": r.tolist(),
-        "translation": t.tolist(),
-        "inliers": inliers(corr, r, t, INLIER_THRESHOLD_M).tolist(),
         "tolerance": 1e-6,
+        "cases": [
+            {
+                "correspondences": c.tolist(),
+                "logits": lg.tolist(),
+                **consensus_answer(c, lg),
+                "truth": {"rotation": rr.tolist(), "translation": tt.tolist()},
+            }
+            for c, lg, rr, tt in cases
+        ],
     }
 
 
@@ -141,6 +200,11 @@ def main() -> None:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path)
     src.add_argument("--random-init", type=int, metavar="SEED", help="fixed random weights (for tests)")
+    src.add_argument(
+        "--refresh-consensus",
+        action="store_true",
+        help="only re-derive the golden files' consensus answers from their logits (estimator changes)",
+    )
     ap.add_argument("--name", default="detarnet-indoor")
     ap.add_argument("--version", default="0.1.0")
     ap.add_argument("--model-dir", type=Path, default=Path("model"))
@@ -148,6 +212,9 @@ def main() -> None:
     ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
     args = ap.parse_args()
 
+    if args.refresh_consensus:
+        print("rewrote", ", ".join(map(str, refresh_consensus_answers(args.golden_dir))))
+        return
     if args.checkpoint:
         net, ckpt = load_checkpoint(args.checkpoint)
         training = {k: ckpt[k] for k in ("train_config", "step", "data") if k in ckpt}

@@ -3,6 +3,7 @@
 //! decides where it runs and benches call it directly.
 
 pub mod model;
+mod overlap;
 pub mod pair;
 pub mod solver;
 

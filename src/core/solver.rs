@@ -11,8 +11,11 @@
 //! compatible only by chance. Each seed is fitted together with the compatible candidates
 //! that share the most compatible candidates with it (second-order compatibility, as in
 //! SC^2-PCR); every hypothesis is scored over all correspondences by a truncated quadratic
-//! (MSAC), which prefers the tighter of two fits explaining the same points, and the best is
-//! polished on a shrinking inlier radius. It is deterministic (ties break by rank) and mirrored
+//! (MSAC), which prefers the tighter of two fits explaining the same points. The best few
+//! distinct hypotheses are polished on a shrinking inlier radius and re-ranked by MSAC times
+//! the overlap of the scans they imply (`overlap`): a wrong motion can gather more support than
+//! the true one (a box matched to its twin, a symmetric room turned by 90 degrees), but it
+//! leaves the rest of the scene apart. It is deterministic (ties break by rank) and mirrored
 //! line for line by `training/consensus.py`, which the golden files pin. Everything runs in
 //! f64 except the compatibility test, which is f32 like the coordinates as sent. An answer the
 //! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
@@ -21,6 +24,7 @@
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
+use crate::core::overlap::Overlap;
 use crate::core::pair::{Centre, Correspondences};
 
 /// Consensus and refinement label by residual; without a threshold in the request or the
@@ -40,8 +44,13 @@ pub const CONSENSUS_CANDIDATES: usize = 1024;
 pub const CONSENSUS_SEEDS: usize = 256;
 /// ...fitted to the seed and up to this many compatible candidates...
 const CONSENSUS_NEIGHBOURS: usize = 20;
-/// ...and the best is re-fitted to its inliers within these fractions of the threshold.
+/// ...the best this many distinct ones (`distinct`) are re-fitted to their inliers within
+/// these fractions of the threshold...
+const CONSENSUS_RERANKED: usize = 10;
+const CONSENSUS_DISTINCT_DEGREES: f64 = 2.0;
 const CONSENSUS_POLISH_RADII: [f64; 6] = [1.0, 1.0, 0.8, 0.6, 0.5, 0.5];
+/// ...and re-ranked by MSAC times the scans' overlap within this fraction of the threshold.
+const CONSENSUS_OVERLAP_RADIUS: f64 = 0.3;
 
 /// How R and t are estimated from the network's outputs (see the module docs).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -258,7 +267,7 @@ fn consensus(
     let candidates = &candidates_of(logits);
     let columns = Columns::of(pair);
     let compatible = Compatibility::new(pair, candidates, threshold);
-    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
+    let mut hypotheses = Vec::with_capacity(CONSENSUS_SEEDS);
     let mut failure = Invalid::TooFewInliers;
     let mut ranked = Vec::with_capacity(candidates.len());
     let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
@@ -279,16 +288,62 @@ fn consensus(
         if members.len() < MIN_INLIERS {
             continue;
         }
-        let Ok((r, t)) = fit(pair, &members) else {
-            failure = Invalid::DegenerateGeometry;
-            continue;
-        };
-        let score = columns.msac(&r, &t, threshold);
+        match fit(pair, &members) {
+            Ok((r, t)) => hypotheses.push((columns.msac(&r, &t, threshold), r, t)),
+            Err(_) => failure = Invalid::DegenerateGeometry,
+        }
+    }
+    // Stable: equal scores keep seed order.
+    hypotheses.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut picked: Vec<(Matrix3<f64>, Vector3<f64>)> = Vec::with_capacity(CONSENSUS_RERANKED);
+    for (_, r, t) in hypotheses {
+        if picked
+            .iter()
+            .all(|(r_b, t_b)| distinct((&r, &t), (r_b, t_b), threshold))
+        {
+            picked.push((r, t));
+            if picked.len() == CONSENSUS_RERANKED {
+                break;
+            }
+        }
+    }
+    if picked.is_empty() {
+        return Err(failure);
+    }
+    let overlap = Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
+    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for (r, t) in picked {
+        let (r, t) = polish(pair, &columns, r, t, threshold);
+        let score = columns.msac(&r, &t, threshold) * overlap.score(&r, &t);
         if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
             best = Some((score, r, t));
         }
     }
-    let (_, mut rotation, mut translation) = best.ok_or(failure)?;
+    let (_, rotation, translation) = best.expect("at least one hypothesis was picked");
+    Ok((rotation, translation))
+}
+
+/// Two hypotheses are distinct if their rotations are over 2 degrees apart or their
+/// translations over half the threshold.
+fn distinct(
+    a: (&Matrix3<f64>, &Vector3<f64>),
+    b: (&Matrix3<f64>, &Vector3<f64>),
+    threshold: f64,
+) -> bool {
+    // trace(R_a^T R_b) = 1 + 2 cos(angle between them)
+    let trace = a.0.component_mul(b.0).sum();
+    trace < 1.0 + 2.0 * CONSENSUS_DISTINCT_DEGREES.to_radians().cos()
+        || (a.1 - b.1).norm_squared() > (0.5 * threshold).powi(2)
+}
+
+/// Re-fits to the inliers within shrinking fractions of the threshold; keeps the last proper fit.
+fn polish(
+    pair: &Correspondences,
+    columns: &Columns,
+    mut rotation: Matrix3<f64>,
+    mut translation: Vector3<f64>,
+    threshold: f64,
+) -> (Matrix3<f64>, Vector3<f64>) {
     for radius in CONSENSUS_POLISH_RADII {
         let inliers = columns.within(&rotation, &translation, radius * threshold);
         if inliers.len() < MIN_INLIERS {
@@ -299,7 +354,7 @@ fn consensus(
             Err(_) => break,
         }
     }
-    Ok((rotation, translation))
+    (rotation, translation)
 }
 
 /// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
@@ -891,38 +946,48 @@ mod tests {
     }
 
     #[test]
-    fn consensus_matches_its_python_twin_on_a_hard_pair() {
-        // Written by training/export.py (consensus_case); pytest checks the Python side.
+    fn consensus_matches_its_python_twin_on_hard_pairs() {
+        // Written by training/export.py (consensus_case); pytest checks the Python side. The
+        // second case is the twin-box scene, where MSAC alone picks a motion 2 m off.
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/consensus.json");
         let golden: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        let numbers = |key: &str| -> Vec<f64> {
-            let flat = golden[key].as_array().unwrap().iter();
+        let numbers = |value: &serde_json::Value| -> Vec<f64> {
+            let flat = value.as_array().unwrap().iter();
             flat.flat_map(|v| match v.as_array() {
                 Some(row) => row.iter().map(|x| x.as_f64().unwrap()).collect(),
                 None => vec![v.as_f64().unwrap()],
             })
             .collect()
         };
-        let values = numbers("correspondences")
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
-        let pair = Correspondences::new(values).unwrap();
-        let logits: Vec<f32> = numbers("logits").iter().map(|&v| v as f32).collect();
         let options = SolveOptions {
             inlier_threshold: Some(golden["inlier_threshold_m"].as_f64().unwrap() as f32),
             ..SolveOptions::default()
         };
-        let c = pair.centre(Centering::None);
-        let s = solve(&pair, &c, &Vector3::zeros(), &logits, &options);
         let tolerance = golden["tolerance"].as_f64().unwrap();
-        let rotation = Matrix3::from_row_slice(&numbers("rotation"));
-        let translation = Vector3::from_column_slice(&numbers("translation"));
-        assert!((s.rotation - rotation).abs().max() < tolerance);
-        assert!((s.translation - translation).abs().max() < tolerance);
-        let inliers: Vec<u32> = numbers("inliers").iter().map(|&i| i as u32).collect();
-        assert_eq!(s.inliers, inliers);
+        let cases = golden["cases"].as_array().unwrap();
+        assert_eq!(cases.len(), 2);
+        for case in cases {
+            let values = numbers(&case["correspondences"])
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            let pair = Correspondences::new(values).unwrap();
+            let logits: Vec<f32> = numbers(&case["logits"]).iter().map(|&v| v as f32).collect();
+            let c = pair.centre(Centering::None);
+            let s = solve(&pair, &c, &Vector3::zeros(), &logits, &options);
+            let rotation = Matrix3::from_row_slice(&numbers(&case["rotation"]));
+            let translation = Vector3::from_column_slice(&numbers(&case["translation"]));
+            assert!((s.rotation - rotation).abs().max() < tolerance);
+            assert!((s.translation - translation).abs().max() < tolerance);
+            let inliers: Vec<u32> = numbers(&case["inliers"])
+                .iter()
+                .map(|&i| i as u32)
+                .collect();
+            assert_eq!(s.inliers, inliers);
+            let truth = Matrix3::from_row_slice(&numbers(&case["truth"]["rotation"]));
+            assert!((s.rotation - truth).abs().max() < 1e-2);
+        }
     }
 
     #[test]

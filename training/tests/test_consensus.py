@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 
-from training.consensus import CANDIDATES, candidates_of, compatibility, consensus
-from training.export import CONSENSUS_GOLDEN, consensus_case, synthetic_pair
+from training.consensus import CANDIDATES, Overlap, candidates_of, compatibility, consensus, msac
+from training.export import CONSENSUS_GOLDEN, consensus_case, synthetic_pair, twin_box_pair
 
 
 def test_compatibility_is_distance_preservation():
@@ -52,9 +52,31 @@ def test_is_deterministic_and_reports_degenerate_input():
 def test_the_committed_consensus_golden_file_is_what_this_estimator_answers():
     committed = json.loads(CONSENSUS_GOLDEN.read_text())
     fresh = consensus_case()
-    assert committed["inliers"] == fresh["inliers"]
-    for key in ("rotation", "translation"):
-        assert np.abs(np.array(committed[key]) - np.array(fresh[key])).max() < committed["tolerance"]
+    for old, new in zip(committed["cases"], fresh["cases"], strict=True):
+        assert old["inliers"] == new["inliers"]
+        for key in ("rotation", "translation"):
+            assert np.abs(np.array(old[key]) - np.array(new[key])).max() < committed["tolerance"]
+            assert np.abs(np.array(new[key]) - np.array(new["truth"][key])).max() < 1e-2
+
+
+def test_overlap_overrules_the_better_supported_twin_motion():
+    corr, r, t = twin_box_pair(seed=3)
+    x, y = corr[:, :3].astype(np.float64), corr[:, 3:].astype(np.float64)
+    twin_t = t + r @ np.array([2.0, 0.0, 0.0])  # the first box onto the second
+    assert msac(x, y, r, twin_t, 0.1) > 2 * msac(x, y, r, t, 0.1)
+    overlap = Overlap(x, y, 0.03)
+    assert overlap(r, t) == 2.0 and overlap(r, twin_t) < 0.5
+    logits = np.random.default_rng(3).normal(size=len(corr)).astype(np.float32)
+    r_est, t_est = consensus(corr, logits, 0.1)
+    assert np.abs(r_est - r).max() < 1e-2 and np.abs(t_est - t).max() < 1e-2
+
+
+def test_overlap_counts_distinct_points_within_the_radius():
+    x = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    y = np.array([[0.0, 0, 0], [0, 0, 0], [-0.0, 0, 0], [3, 0, 0]])  # the Rust twin's test
+    overlap = Overlap(x, y, 0.1)
+    assert len(overlap.target) == 2
+    assert overlap(np.eye(3), np.zeros(3)) == 0.5 + 1.0
 
 
 def test_candidates_interleave_the_best_with_a_spread_over_the_rest():
