@@ -111,6 +111,8 @@ def _distinct_points(points: np.ndarray) -> np.ndarray:
 class Overlap:
     """How well the two point sets coincide under a motion (see the module docs)."""
 
+    MAX = 2.0  # every point of both scans coincides
+
     def __init__(self, x: np.ndarray, y: np.ndarray, radius: float):
         self.source, self.target = _distinct_points(x), _distinct_points(y)
         self.source_tree, self.target_tree = cKDTree(self.source), cKDTree(self.target)
@@ -192,7 +194,10 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
     best, best_score = None, -1.0
     for fitted in picked:
         r, t = _polish(x, y, *fitted, threshold)
-        score = msac(x, y, r, t, threshold) * overlap(r, t)
+        support = msac(x, y, r, t, threshold)
+        if best is not None and Overlap.MAX * support <= best_score:
+            continue  # the overlap is at most 2: a fit that cannot win is not worth measuring
+        score = support * overlap(r, t)
         if score > best_score:
             best, best_score = (r, t), score
     return best

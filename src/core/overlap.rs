@@ -25,6 +25,9 @@ pub struct Overlap {
 }
 
 impl Overlap {
+    /// The largest score: every point of both scans coincides.
+    pub const MAX: f64 = 2.0;
+
     pub fn new(pair: &Correspondences, radius: f64) -> Self {
         let endpoints =
             |offset: usize| (0..pair.len()).map(move |i| &pair.row(i)[offset..offset + 3]);

@@ -314,7 +314,15 @@ fn consensus(
     let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
     for (r, t) in picked {
         let (r, t) = polish(pair, &columns, r, t, threshold);
-        let score = columns.msac(&r, &t, threshold) * overlap.score(&r, &t);
+        let support = columns.msac(&r, &t, threshold);
+        // The overlap is at most 2: a fit that cannot win is not worth measuring.
+        if best
+            .as_ref()
+            .is_some_and(|(most, _, _)| Overlap::MAX * support <= *most)
+        {
+            continue;
+        }
+        let score = support * overlap.score(&r, &t);
         if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
             best = Some((score, r, t));
         }
