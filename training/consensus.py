@@ -109,9 +109,7 @@ def _distinct_points(points: np.ndarray) -> np.ndarray:
 
 
 class Overlap:
-    """How well the two point sets coincide under a motion (see the module docs)."""
-
-    MAX = 2.0  # every point of both scans coincides
+    """How well the two point sets coincide under a motion (see the module docs), in [0, 2]."""
 
     def __init__(self, x: np.ndarray, y: np.ndarray, radius: float):
         self.source, self.target = _distinct_points(x), _distinct_points(y)
@@ -124,10 +122,16 @@ class Overlap:
         d = points[found] - of[nearest[found]]
         return float(((d * d).sum(1) < self.radius**2).sum() / len(points))
 
+    def forward(self, r: np.ndarray, t: np.ndarray) -> float:
+        """The share of source points that land near a target point under y = R x + t."""
+        return self._share_within(self.source @ r.T + t, self.target_tree, self.target)
+
+    def backward(self, r: np.ndarray, t: np.ndarray) -> float:
+        """The same share the other way round."""
+        return self._share_within((self.target - t) @ r, self.source_tree, self.source)
+
     def __call__(self, r: np.ndarray, t: np.ndarray) -> float:
-        forward = self._share_within(self.source @ r.T + t, self.target_tree, self.target)
-        backward = self._share_within((self.target - t) @ r, self.source_tree, self.source)
-        return forward + backward
+        return self.forward(r, t) + self.backward(r, t)
 
 
 def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
@@ -194,10 +198,14 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
     best, best_score = None, -1.0
     for fitted in picked:
         r, t = _polish(x, y, *fitted, threshold)
+        # Each share of the overlap is at most 1: a fit that cannot win is measured no further.
         support = msac(x, y, r, t, threshold)
-        if best is not None and Overlap.MAX * support <= best_score:
-            continue  # the overlap is at most 2: a fit that cannot win is not worth measuring
-        score = support * overlap(r, t)
+        if best is not None and 2.0 * support <= best_score:
+            continue
+        forward = overlap.forward(r, t)
+        if best is not None and support * (forward + 1.0) <= best_score:
+            continue
+        score = support * (forward + overlap.backward(r, t))
         if score > best_score:
             best, best_score = (r, t), score
     return best

@@ -25,9 +25,6 @@ pub struct Overlap {
 }
 
 impl Overlap {
-    /// The largest score: every point of both scans coincides.
-    pub const MAX: f64 = 2.0;
-
     pub fn new(pair: &Correspondences, radius: f64) -> Self {
         let endpoints =
             |offset: usize| (0..pair.len()).map(move |i| &pair.row(i)[offset..offset + 3]);
@@ -37,16 +34,23 @@ impl Overlap {
         }
     }
 
-    /// The overlap of the scans under `y = R x + t`, in [0, 2].
-    pub fn score(&self, r: &Matrix3<f64>, t: &Vector3<f64>) -> f64 {
-        let forward = self
-            .target
-            .share_within(self.source.points.iter().map(|p| r * p + t));
+    /// The share of source points that land near a target point under `y = R x + t`, in [0, 1].
+    pub fn forward(&self, r: &Matrix3<f64>, t: &Vector3<f64>) -> f64 {
+        self.target
+            .share_within(self.source.points.iter().map(|p| r * p + t))
+    }
+
+    /// The same share the other way round, target points mapped back by the inverse motion.
+    pub fn backward(&self, r: &Matrix3<f64>, t: &Vector3<f64>) -> f64 {
         let r_inverse = r.transpose();
-        let backward = self
-            .source
-            .share_within(self.target.points.iter().map(|q| r_inverse * (q - t)));
-        forward + backward
+        self.source
+            .share_within(self.target.points.iter().map(|q| r_inverse * (q - t)))
+    }
+
+    /// The overlap of the scans under `y = R x + t`, in [0, 2].
+    #[cfg(test)]
+    fn score(&self, r: &Matrix3<f64>, t: &Vector3<f64>) -> f64 {
+        self.forward(r, t) + self.backward(r, t)
     }
 }
 

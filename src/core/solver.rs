@@ -314,15 +314,17 @@ fn consensus(
     let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
     for (r, t) in picked {
         let (r, t) = polish(pair, &columns, r, t, threshold);
+        // Each share of the overlap is at most 1: a fit that cannot win is measured no further.
+        let cannot_win = |bound: f64| best.as_ref().is_some_and(|(most, _, _)| bound <= *most);
         let support = columns.msac(&r, &t, threshold);
-        // The overlap is at most 2: a fit that cannot win is not worth measuring.
-        if best
-            .as_ref()
-            .is_some_and(|(most, _, _)| Overlap::MAX * support <= *most)
-        {
+        if cannot_win(2.0 * support) {
             continue;
         }
-        let score = support * overlap.score(&r, &t);
+        let forward = overlap.forward(&r, &t);
+        if cannot_win(support * (forward + 1.0)) {
+            continue;
+        }
+        let score = support * (forward + overlap.backward(&r, &t));
         if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
             best = Some((score, r, t));
         }
