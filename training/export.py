@@ -141,8 +141,7 @@ def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
         corr = np.array(golden["correspondences"], np.float32)
         golden.update(consensus_answer(corr, np.array(golden["logits"], np.float32)))
         path.write_text(json.dumps(golden))
-    (golden_dir / CONSENSUS_GOLDEN.name).write_text(json.dumps(consensus_case()))
-    return [*paths, golden_dir / CONSENSUS_GOLDEN.name]
+    return [*paths, write_consensus_golden(golden_dir)]
 
 
 def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: float = 1e-4) -> None:
@@ -188,6 +187,12 @@ def consensus_case() -> dict:
     }
 
 
+def write_consensus_golden(golden_dir: Path) -> Path:
+    path = golden_dir / CONSENSUS_GOLDEN.name
+    path.write_text(json.dumps(consensus_case()))
+    return path
+
+
 def load_checkpoint(path: Path) -> tuple[DetarNet, dict]:
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     net = DetarNet(ModelConfig(**ckpt["model_config"]))
@@ -230,7 +235,7 @@ def main() -> None:
     export_onnx(net, onnx_path)
     golden_path = args.golden_dir / f"{args.name}.json"
     write_golden(net, args.name, centering, golden_path)
-    (args.golden_dir / CONSENSUS_GOLDEN.name).write_text(json.dumps(consensus_case()))
+    write_consensus_golden(args.golden_dir)
 
     card = {
         "name": args.name,

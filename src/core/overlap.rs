@@ -88,10 +88,10 @@ impl Grid {
             ),
             |(lo, hi), p| (lo.inf(p), hi.sup(p)),
         );
-        let extent = if points.is_empty() {
-            Vector3::zeros()
+        let (origin, extent) = if points.is_empty() {
+            (Vector3::zeros(), Vector3::zeros())
         } else {
-            upper - lower
+            (lower, upper - lower)
         };
         let dims_at = |cell: f64| extent.map(|e| (e / cell) as usize + 1);
         let most_cells = (CELLS_PER_POINT * points.len()).max(1);
@@ -102,11 +102,7 @@ impl Grid {
         let dims = dims_at(cell);
         let mut grid = Grid {
             points: Vec::new(),
-            origin: if points.is_empty() {
-                Vector3::zeros()
-            } else {
-                lower
-            },
+            origin,
             cell,
             dims: [dims[0], dims[1], dims[2]],
             starts: vec![0; dims.iter().product::<usize>() + 1],
