@@ -22,7 +22,7 @@ import torch
 
 from training import datasets, metrics
 from training import features as F
-from training.consensus import consensus_or
+from training.consensus import consensus_or, fit
 from training.model import register
 from training.train import load_sets
 
@@ -93,6 +93,20 @@ def run_network(
             rs.append(r)
             ts.append(t)
     return np.array(rs), np.array(ts), float(np.median(times))
+
+
+def labelled_inlier_fit(corr: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Kabsch on each pair's labelled inliers: the ceiling of any estimator that fits a subset of
+    the correspondences, since no subset is cleaner. A pair whose inliers do not fix a motion
+    (fewer than 3, or collinear) gets the identity, which fails unless the motion is one.
+    """
+    rs, ts = [], []
+    for pair, label in zip(corr.astype(np.float64), labels > 0, strict=True):
+        found = fit(pair[label, :3], pair[label, 3:]) if label.sum() >= 3 else None
+        r, t = found if found is not None else (np.eye(3), np.zeros(3))
+        rs.append(r)
+        ts.append(t)
+    return np.array(rs), np.array(ts), 0.0
 
 
 def open3d_pair(method: str, pair: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -245,6 +259,7 @@ def main() -> None:
         f"detarnet-{e}": score(*run_network(net, corr, centering, e, args.threshold), everything)
         for e in ESTIMATORS
     }
+    results["oracle: labelled inliers"] = score(*labelled_inlier_fit(corr, data["labels"]), everything)
     subset = everything[: args.baseline_pairs]
     if len(subset):
         for e in ESTIMATORS:
@@ -263,7 +278,7 @@ def main() -> None:
             f"{name:28s} {r['pairs']:5d} {r['recall']:7.3f} {r['mre_deg']:7.2f} {r['mte_m']:7.3f} "
             f"{r['median_re_deg']:7.2f} {r['median_te_m']:7.3f} {r['map']:6.1f} {r['seconds_per_pair']:8.4f}"
         )
-    full_set = [f"detarnet-{e}" for e in ESTIMATORS]
+    full_set = [f"detarnet-{e}" for e in ESTIMATORS] + ["oracle: labelled inliers"]
     if args.plot:
         # Like for like: with baselines, every curve is over the baseline pairs.
         shown = {k: v for k, v in results.items() if k not in full_set} if len(subset) else results

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -17,8 +18,7 @@ import numpy as np
 import torch
 
 from training.consensus import consensus, inliers
-from training.model import DetarNet, ModelConfig, register
-from training.train import TrainConfig
+from training.model import CN_EPS, DEFAULT_CENTERING, DetarNet, ModelConfig, register
 
 OPSET = 18
 GOLDEN_N = 512
@@ -41,6 +41,90 @@ def export_onnx(net: DetarNet, path: Path) -> None:
         optimize=True,
         external_data=False,
     )
+
+
+def load_onnx_weights(net: DetarNet, path: Path) -> float:
+    """Loads an exported model's weights back into `net`: the inverse of `export_onnx`, so a
+    shipped model can be fine-tuned (`TrainConfig.init_from`) without the checkpoint it came from.
+
+    The export rewrites some parameters into anonymous constants (batch norm folded into a
+    multiply-add, grouped weights masked), so which constant holds which parameter is found by
+    exporting a probe: `net`'s architecture with distinct random values. Batch norm comes back
+    as its folded map (running mean 0, running variance 1 - eps, weight and bias the folded scale
+    and shift), the same function in eval mode only: fine-tune with frozen batch norm. The
+    drift heads are training-only and not in the graph; they are zeroed, so they pull nothing
+    until they have learnt. Returns the largest gap between `net`'s outputs and the model's on a
+    random input; raises ValueError unless it is below 1e-3.
+    """
+    import onnx
+    import onnxruntime as ort
+    from onnx import numpy_helper
+
+    def initializers(model_path: Path) -> dict[str, np.ndarray]:
+        return {i.name: numpy_helper.to_array(i) for i in onnx.load(str(model_path)).graph.initializer}
+
+    probe = DetarNet(net.cfg)
+    with torch.no_grad():
+        for p in probe.parameters():
+            p.normal_()
+        for bn in (m for m in probe.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1 - bn.eps)
+    with tempfile.TemporaryDirectory() as tmp:
+        export_onnx(probe, Path(tmp) / "probe.onnx")
+        probe_values = initializers(Path(tmp) / "probe.onnx")
+    shipped = initializers(path)
+
+    state = net.state_dict()
+    for name, p in probe.named_parameters():
+        if name.startswith("drift_heads."):
+            state[name] = torch.zeros_like(p)
+            continue
+        owner = probe.get_submodule(name.rpartition(".")[0])
+        value = p.detach()
+        if name.endswith("weight") and getattr(owner, "mask", None) is not None:
+            value = value * owner.mask
+        value = value.numpy()
+        match = next(
+            (
+                (key, transposed)
+                for key, a in probe_values.items()
+                if a.size == value.size and a.dtype == value.dtype
+                for transposed in (False, True)
+                if np.allclose(
+                    a.reshape((value.T if transposed else value).shape),
+                    value.T if transposed else value,
+                    1e-6,
+                    0,
+                )
+            ),
+            None,
+        )
+        if match is None:
+            raise ValueError(f"{path}: no initializer holds {name}; is it this architecture's export?")
+        key, transposed = match
+        if shipped.get(key) is None or shipped[key].size != value.size:
+            raise ValueError(f"{path}: initializer {key} for {name} is missing or has another size")
+        restored = shipped[key].reshape((value.T if transposed else value).shape)
+        state[name] = torch.tensor(restored.T if transposed else restored)
+    for name in state:
+        if name.endswith("running_mean"):
+            state[name] = torch.zeros_like(state[name])
+        elif name.endswith("running_var"):
+            state[name] = torch.full_like(state[name], 1 - CN_EPS)
+    net.load_state_dict(state)
+
+    x = np.random.default_rng(0).uniform(-2, 2, size=(2, 512, 6)).astype(np.float32)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    t, logits = session.run(["translation", "logits"], {"correspondences": x})
+    was_training = net.training
+    with torch.no_grad():
+        t_ref, logits_ref = net.eval()(torch.from_numpy(x))
+    net.train(was_training)
+    gap = max(np.abs(t - t_ref.numpy()).max(), np.abs(logits - logits_ref.numpy()).max())
+    if not gap < 1e-3:
+        raise ValueError(f"{path}: the restored weights miss the model's outputs by {gap:.2g}")
+    return float(gap)
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -227,7 +311,7 @@ def main() -> None:
     else:
         torch.manual_seed(args.random_init)
         net, training = DetarNet(), {"note": f"untrained, random weights from seed {args.random_init}"}
-        centering = TrainConfig.input_centering
+        centering = DEFAULT_CENTERING
     net.eval()
     args.model_dir.mkdir(parents=True, exist_ok=True)
     args.golden_dir.mkdir(parents=True, exist_ok=True)

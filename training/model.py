@@ -263,6 +263,7 @@ def weighted_rotation(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torc
 
 
 CENTERINGS = ("per_cloud_mean", "mean_of_both_clouds", "none")
+DEFAULT_CENTERING = CENTERINGS[0]  # what training uses unless configured otherwise
 
 
 def centring_points(correspondences: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:

@@ -22,7 +22,17 @@ import torch
 
 from training import datasets, metrics
 from training.consensus import consensus_or
-from training.model import DetarNet, LossWeights, ModelConfig, centring_points, losses, register, total_loss
+from training.export import load_onnx_weights
+from training.model import (
+    DEFAULT_CENTERING,
+    DetarNet,
+    LossWeights,
+    ModelConfig,
+    centring_points,
+    losses,
+    register,
+    total_loss,
+)
 
 
 @dataclass
@@ -43,7 +53,7 @@ class TrainConfig:
     # degrees with probability `rotate_prob`; real clients send clouds in arbitrary frames.
     rotate_max_deg: float = 60.0
     rotate_prob: float = 0.5
-    input_centering: str = "per_cloud_mean"  # see model.centring_points; recorded in the model card
+    input_centering: str = DEFAULT_CENTERING  # see model.centring_points; recorded in the model card
     inlier_threshold: float = 0.1  # metres: the consensus estimator's, as serving uses it
     # best.pt is chosen by recall then mAP of the service's default estimator ("consensus_") or
     # of the paper's ("")
@@ -53,6 +63,12 @@ class TrainConfig:
     compile: bool = False  # torch.compile the training forward (about 1.3x faster on CPU here)
     seed: int = 0
     loss_weights: dict = field(default_factory=dict)
+    # Fine-tuning: start from an exported model (ONNX, e.g. the shipped one) instead of random
+    # weights when the run folder has no checkpoint yet. Its batch norms come back folded
+    # (export.load_onnx_weights), so they must stay frozen: running statistics fixed, scale
+    # and shift still learnt.
+    init_from: str = ""
+    freeze_batch_norm: bool = False
 
 
 def load_sets(names: list[str], limit: int | None = None) -> dict[str, np.ndarray]:
@@ -139,7 +155,6 @@ def evaluate(
         gt = data["labels"][s : s + batch] > 0
         precision.append((pred & gt).sum(1) / np.maximum(pred.sum(1), 1))
         recall_inl.append((pred & gt).sum(1) / np.maximum(gt.sum(1), 1))
-    net.train()
     summary = metrics.summarize(np.concatenate(re), np.concatenate(te))
     for k, v in metrics.summarize(np.concatenate(cre), np.concatenate(cte)).items():
         summary[f"consensus_{k}"] = v
@@ -156,6 +171,13 @@ def lr_at(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
     return cfg.lr * warm * cosine
 
 
+def set_training_mode(net: DetarNet, freeze_batch_norm: bool) -> None:
+    net.train()
+    if freeze_batch_norm:
+        for bn in (m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+            bn.eval()
+
+
 def shard_count(names: list[str]) -> int:
     return sum(len(datasets.list_shards(datasets.set_dir(n))) for n in names)
 
@@ -167,13 +189,19 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
-    net = DetarNet(ModelConfig(**cfg.model)).to(device)
+    net = DetarNet(ModelConfig(**cfg.model))
+    last = out / "last.pt"
+    fine_tune_start = bool(cfg.init_from) and not last.exists()
+    if fine_tune_start:
+        gap = load_onnx_weights(net, Path(cfg.init_from))
+        print(f"initialised from {cfg.init_from} (its outputs reproduced within {gap:.1g})")
+    net = net.to(device)
+    set_training_mode(net, cfg.freeze_batch_norm)
     forward = torch.compile(net) if cfg.compile else net  # shares net's parameters
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     weights = LossWeights(**cfg.loss_weights)
     rng = np.random.default_rng(cfg.seed)
     step, elapsed, best = 0, 0.0, (-1.0, -1.0)
-    last = out / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location=device, weights_only=False)
         net.load_state_dict(ckpt["model"])
@@ -194,6 +222,45 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
     records = []
     started = time.time() - elapsed
     running: dict[str, float] = {}
+
+    def validate_and_checkpoint() -> None:
+        nonlocal best, running, train_data, shards
+        summary = evaluate(net, val, device, cfg.input_centering, cfg.inlier_threshold)
+        set_training_mode(net, cfg.freeze_batch_norm)
+        record = {
+            "step": step,
+            "elapsed_s": round(time.time() - started, 1),
+            "lr": opt.param_groups[0]["lr"],
+            "train_pairs": len(train_data["labels"]),
+            **{f"loss_{k}": v / cfg.eval_every for k, v in running.items()},
+            **{f"val_{k}": v for k, v in summary.items()},
+        }
+        running = {}
+        records.append(record)
+        print(json.dumps(record), flush=True)
+        log.write(json.dumps(record) + "\n")
+        log.flush()
+        state = {
+            "model": net.state_dict(),
+            "model_config": net.cfg.to_dict(),
+            "train_config": asdict(cfg),
+            "step": step,
+            "data": {"train": cfg.train_sets, "val": cfg.val_set},
+            "validation": summary,
+        }
+        score = (summary[f"{cfg.select_by}recall"], summary[f"{cfg.select_by}map"])
+        if score > best:
+            best = score
+            torch.save(state, out / "best.pt")
+        state.update(optimizer=opt.state_dict(), elapsed_s=time.time() - started, best=list(best))
+        state["rng"] = rng.bit_generator.state
+        torch.save(state, out / "last.tmp")
+        os.replace(out / "last.tmp", last)
+        if shard_count(cfg.train_sets) != shards:  # a running generator has added shards
+            train_data, shards = load_sets(cfg.train_sets), shard_count(cfg.train_sets)
+
+    if fine_tune_start:  # the starting model competes for best.pt like any later step
+        validate_and_checkpoint()
     while step < cfg.steps and time.time() - started < cfg.time_limit_min * 60:
         for group in opt.param_groups:
             group["lr"] = lr_at(step, time.time() - started, cfg)
@@ -212,40 +279,8 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         step += 1
         if step % 50 == 0:
             print(f"step {step} loss {loss.item():.3f} elapsed {time.time() - started:.0f}s", flush=True)
-
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            summary = evaluate(net, val, device, cfg.input_centering, cfg.inlier_threshold)
-            record = {
-                "step": step,
-                "elapsed_s": round(time.time() - started, 1),
-                "lr": opt.param_groups[0]["lr"],
-                "train_pairs": len(train_data["labels"]),
-                **{f"loss_{k}": v / cfg.eval_every for k, v in running.items()},
-                **{f"val_{k}": v for k, v in summary.items()},
-            }
-            running = {}
-            records.append(record)
-            print(json.dumps(record), flush=True)
-            log.write(json.dumps(record) + "\n")
-            log.flush()
-            state = {
-                "model": net.state_dict(),
-                "model_config": net.cfg.to_dict(),
-                "train_config": asdict(cfg),
-                "step": step,
-                "data": {"train": cfg.train_sets, "val": cfg.val_set},
-                "validation": summary,
-            }
-            score = (summary[f"{cfg.select_by}recall"], summary[f"{cfg.select_by}map"])
-            if score > best:
-                best = score
-                torch.save(state, out / "best.pt")
-            state.update(optimizer=opt.state_dict(), elapsed_s=time.time() - started, best=list(best))
-            state["rng"] = rng.bit_generator.state
-            torch.save(state, out / "last.tmp")
-            os.replace(out / "last.tmp", last)
-            if shard_count(cfg.train_sets) != shards:  # a running generator has added shards
-                train_data, shards = load_sets(cfg.train_sets), shard_count(cfg.train_sets)
+            validate_and_checkpoint()
     print(f"done at step {step}; best val recall {best[0]:.3f}, mAP {best[1]:.1f}; checkpoints in {out}")
     return records
 

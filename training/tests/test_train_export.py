@@ -61,3 +61,56 @@ def test_shipped_model_card_and_golden_agree():
     assert np.abs(logits[0] - golden["logits"]).max() < golden["tolerance"]
     assert card["input_centering"] == golden["input_centering"]
     assert ModelConfig(**card["model_config"])  # the card's config builds a network
+
+
+@pytest.fixture(scope="module")
+def small_export(tmp_path_factory):
+    """A small random network with non-trivial batch-norm statistics, exported."""
+    torch.manual_seed(3)
+    net = DetarNet(ModelConfig(**SMALL))
+    with torch.no_grad():
+        for bn in (m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+            bn.weight.uniform_(0.5, 2.0)
+            bn.bias.normal_()
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+    path = tmp_path_factory.mktemp("small") / "small.onnx"
+    export.export_onnx(net.eval(), path)
+    return net, path
+
+
+def test_exported_weights_load_back(small_export):
+    original, path = small_export
+    torch.manual_seed(4)
+    restored = DetarNet(ModelConfig(**SMALL))
+    assert export.load_onnx_weights(restored, path) < 1e-4
+    x = torch.from_numpy(np.random.default_rng(5).normal(size=(2, 300, 6)).astype(np.float32))
+    with torch.no_grad():
+        for a, b in zip(original.eval()(x), restored.eval()(x), strict=True):
+            assert (a - b).abs().max() < 1e-4
+    with pytest.raises(ValueError):  # another architecture has no home in this graph
+        export.load_onnx_weights(DetarNet(ModelConfig(**{**SMALL, "cfd_layers": 3})), path)
+
+
+def test_fine_tuning_starts_from_an_exported_model(synthetic_cache, small_export):
+    _, path = small_export
+    cfg = TrainConfig(
+        batch_size=8,
+        n_train=128,
+        steps=30,
+        eval_every=30,
+        align_warmup=0,
+        val_pairs=16,
+        model=SMALL,
+        lr=3e-3,
+        init_from=str(path),
+        freeze_batch_norm=True,
+    )
+    records = train(cfg, synthetic_cache / "runs" / "fine-tune")
+    assert [r["step"] for r in records] == [0, 30]  # the starting model is scored first
+    state = torch.load(synthetic_cache / "runs" / "fine-tune" / "last.pt", weights_only=False)["model"]
+    running_vars = [v for k, v in state.items() if k.endswith("running_var")]
+    assert all(torch.allclose(v, torch.full_like(v, 1 - 1e-3)) for v in running_vars)  # frozen
+    restored = DetarNet(ModelConfig(**SMALL))
+    export.load_onnx_weights(restored, path)
+    assert (state["embed.weight"] - restored.embed.weight).abs().max() > 0  # it trained
