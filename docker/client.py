@@ -122,6 +122,8 @@ def cmd_http(args):
         flush=True,
     )
     check(answer.get("valid") is True, "http: answer says valid", f"reason={answer.get('reason')!r}")
+    served = (answer.get("model") or {}).get("name")
+    check(served == golden["model"], f"http: answered by {golden['model']}", f"got {served!r}")
     check_answer("http", answer["rotation"], answer["translation"], golden, args.tol)
     status, data = http_register(conn, b'{"correspondences": [[1, 2, 3]]}')
     check(400 <= status < 500, "http: malformed pair -> 4xx", f"got {status}")
@@ -208,6 +210,9 @@ def cmd_grpc(args):
         flush=True,
     )
     check(resp.valid, "grpc: answer says valid", f"reason={resp.reason!r}")
+    check(
+        resp.model.name == golden["model"], f"grpc: answered by {golden['model']}", f"got {resp.model.name!r}"
+    )
     check_answer("grpc", list(resp.rotation), list(resp.translation), golden, args.tol)
 
     batch = pb2.RegisterBatchRequest(pairs=[grpc_request(pb2, golden)] * 3)
