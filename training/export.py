@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from training.consensus import consensus, inliers
-from training.model import CN_EPS, DEFAULT_CENTERING, DetarNet, ModelConfig, register
+from training.model import DEFAULT_CENTERING, DetarNet, ModelConfig, batch_norms, register
 
 OPSET = 18
 GOLDEN_N = 512
@@ -63,13 +63,18 @@ def load_onnx_weights(net: DetarNet, path: Path) -> float:
     def initializers(model_path: Path) -> dict[str, np.ndarray]:
         return {i.name: numpy_helper.to_array(i) for i in onnx.load(str(model_path)).graph.initializer}
 
+    def reset_batch_norm_statistics(module: DetarNet) -> None:
+        """Running mean 0 and variance 1 - eps: eval-mode batch norm is then its own weight and
+        bias as the folded scale and shift."""
+        for bn in batch_norms(module):
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1 - bn.eps)
+
     probe = DetarNet(net.cfg)
     with torch.no_grad():
         for p in probe.parameters():
             p.normal_()
-        for bn in (m for m in probe.modules() if isinstance(m, torch.nn.BatchNorm1d)):
-            bn.running_mean.zero_()
-            bn.running_var.fill_(1 - bn.eps)
+        reset_batch_norm_statistics(probe)
     with tempfile.TemporaryDirectory() as tmp:
         export_onnx(probe, Path(tmp) / "probe.onnx")
         probe_values = initializers(Path(tmp) / "probe.onnx")
@@ -87,32 +92,24 @@ def load_onnx_weights(net: DetarNet, path: Path) -> float:
         value = value.numpy()
         match = next(
             (
-                (key, transposed)
+                (key, oriented.shape, transposed)
                 for key, a in probe_values.items()
                 if a.size == value.size and a.dtype == value.dtype
-                for transposed in (False, True)
-                if np.allclose(
-                    a.reshape((value.T if transposed else value).shape),
-                    value.T if transposed else value,
-                    1e-6,
-                    0,
-                )
+                for oriented, transposed in ((value, False), (value.T, True))
+                if np.allclose(a.reshape(oriented.shape), oriented, 1e-6, 0)
             ),
             None,
         )
         if match is None:
             raise ValueError(f"{path}: no initializer holds {name}; is it this architecture's export?")
-        key, transposed = match
+        key, shape, transposed = match
         if shipped.get(key) is None or shipped[key].size != value.size:
             raise ValueError(f"{path}: initializer {key} for {name} is missing or has another size")
-        restored = shipped[key].reshape((value.T if transposed else value).shape)
+        restored = shipped[key].reshape(shape)
         state[name] = torch.tensor(restored.T if transposed else restored)
-    for name in state:
-        if name.endswith("running_mean"):
-            state[name] = torch.zeros_like(state[name])
-        elif name.endswith("running_var"):
-            state[name] = torch.full_like(state[name], 1 - CN_EPS)
     net.load_state_dict(state)
+    with torch.no_grad():
+        reset_batch_norm_statistics(net)
 
     x = np.random.default_rng(0).uniform(-2, 2, size=(2, 512, 6)).astype(np.float32)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

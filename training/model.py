@@ -80,6 +80,10 @@ def batch_norm_affine(bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
     return scale, bn.bias - bn.running_mean * scale
 
 
+def batch_norms(net: nn.Module) -> list[nn.BatchNorm1d]:
+    return [m for m in net.modules() if isinstance(m, nn.BatchNorm1d)]
+
+
 def context_norm(f: torch.Tensor) -> torch.Tensor:
     """Per sample, per channel: (f - mean_N) / sqrt(var_N + eps), biased variance.
 

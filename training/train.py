@@ -28,6 +28,7 @@ from training.model import (
     DetarNet,
     LossWeights,
     ModelConfig,
+    batch_norms,
     centring_points,
     losses,
     register,
@@ -174,7 +175,7 @@ def lr_at(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
 def set_training_mode(net: DetarNet, freeze_batch_norm: bool) -> None:
     net.train()
     if freeze_batch_norm:
-        for bn in (m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+        for bn in batch_norms(net):
             bn.eval()
 
 
@@ -256,8 +257,8 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         state["rng"] = rng.bit_generator.state
         torch.save(state, out / "last.tmp")
         os.replace(out / "last.tmp", last)
-        if shard_count(cfg.train_sets) != shards:  # a running generator has added shards
-            train_data, shards = load_sets(cfg.train_sets), shard_count(cfg.train_sets)
+        if (count := shard_count(cfg.train_sets)) != shards:  # a running generator has added shards
+            train_data, shards = load_sets(cfg.train_sets), count
 
     if fine_tune_start:  # the starting model competes for best.pt like any later step
         validate_and_checkpoint()

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from training import export
-from training.model import DetarNet, ModelConfig
+from training.model import DetarNet, ModelConfig, batch_norms
 from training.train import TrainConfig, train
 
 SMALL = {"channels": 32, "cfd_layers": 2, "sca_blocks": 1}
@@ -69,7 +69,7 @@ def small_export(tmp_path_factory):
     torch.manual_seed(3)
     net = DetarNet(ModelConfig(**SMALL))
     with torch.no_grad():
-        for bn in (m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+        for bn in batch_norms(net):
             bn.weight.uniform_(0.5, 2.0)
             bn.bias.normal_()
             bn.running_mean.normal_()
