@@ -24,7 +24,7 @@ bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/re
   -- --workers 2 --intra-op-threads 1
 bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-batch8.json \
   -- --max-batch 8 --batch-window-us 2000
-bench/int8_paired.sh  # fp32 and the int8 variant, alternately
+bench/models_paired.sh  # every shipped model as the default, in turn
 "$py" bench/limit.py
 "$py" bench/quant.py
 "$py" bench/peers.py

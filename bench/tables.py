@@ -6,7 +6,9 @@ python3 bench/tables.py [RESULTS_DIR]
 from __future__ import annotations
 
 import json
+import statistics
 import sys
+from collections import defaultdict
 from pathlib import Path
 
 RESULTS = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).resolve().parent / "results"
@@ -31,6 +33,28 @@ def table(header: list[str], rows: list[list]) -> None:
     for row in rows:
         print("| " + " | ".join(fmt(v) for v in row) + " |")
     print()
+
+
+def models_paired(folder: Path) -> None:
+    """bench/models_paired.sh: per model, N and c, the median p50 and throughput over its rounds
+    and both protocols, and the speed-up of each model's p50 over the default model's."""
+    runs = sorted(folder.glob("*.json"))
+    if not runs:
+        return
+    cells = defaultdict(list)  # (model, n, c) -> [(p50, rps)]
+    for path in runs:
+        model = path.stem.rsplit("-", 1)[0]
+        for point in json.loads(path.read_text())["points"]:
+            cells[model, point["n"], point["concurrency"]].append((point["p50_ms"], point["throughput_rps"]))
+    print(f"{folder.name}: {len(runs)} runs\n")
+    models = sorted({m for m, _, _ in cells})
+    base = "detarnet-indoor" if "detarnet-indoor" in models else models[0]
+    rows = []
+    for (model, n, c), values in sorted(cells.items(), key=lambda kv: (kv[0][1], kv[0][2], kv[0][0])):
+        p50 = statistics.median(v[0] for v in values)
+        base_p50 = statistics.median(v[0] for v in cells[base, n, c])
+        rows.append([model, n, c, len(values), p50, statistics.median(v[1] for v in values), base_p50 / p50])
+    table(["model", "N", "c", "runs", "p50 ms", "req/s", f"speed-up vs {base}"], rows)
 
 
 def main() -> None:
@@ -97,6 +121,7 @@ def main() -> None:
             "MTE all",
         ]
         table(cols, rows)
+    models_paired(RESULTS / "models-paired")
 
 
 if __name__ == "__main__":

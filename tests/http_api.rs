@@ -75,29 +75,39 @@ fn assert_register_error(body: &Value, status: StatusCode, error_type: &str) {
 }
 
 #[tokio::test]
-async fn int8_variant_answers_its_own_golden_pair() {
+async fn every_shipped_variant_answers_its_own_golden_pair() {
     let server = common::start(&[]).await;
     let url = common::base_url(&server);
-    let int8 = common::golden_of("detarnet-indoor-int8");
-    let body = json!({
-        "correspondences": int8.correspondences,
-        "return_logits": true,
-        "model": int8.model,
-    });
-    let response = post(&url, JSON, body.to_string()).await;
-    assert_eq!(response.status(), StatusCode::OK);
-    let answer: Value = response.json().await.unwrap();
-    assert_eq!(answer["model"]["name"], json!(int8.model));
-    let (rotation, translation, logits) = transform_and_logits(&answer);
-    let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
-    int8.check(&rotation, &translation, &logits, &inliers);
-    // The quantised logits are not the fp32 ones: the variant really ran.
     let fp32 = common::golden();
-    let moved = logits
-        .iter()
-        .zip(&fp32.logits)
-        .filter(|(a, b)| (*a - *b).abs() > 1e-3);
-    assert!(moved.count() > int8.n / 2);
+    let variants = common::shipped_models()
+        .into_iter()
+        .filter(|name| *name != fp32.model)
+        .collect::<Vec<_>>();
+    assert!(
+        !variants.is_empty(),
+        "model/ ships variants besides the default"
+    );
+    for name in variants {
+        let golden = common::golden_of(&name);
+        let body = json!({
+            "correspondences": golden.correspondences,
+            "return_logits": true,
+            "model": golden.model,
+        });
+        let response = post(&url, JSON, body.to_string()).await;
+        assert_eq!(response.status(), StatusCode::OK, "{name}");
+        let answer: Value = response.json().await.unwrap();
+        assert_eq!(answer["model"]["name"], json!(name));
+        let (rotation, translation, logits) = transform_and_logits(&answer);
+        let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
+        golden.check(&rotation, &translation, &logits, &inliers);
+        // Its logits are not the default model's: the variant really ran.
+        let moved = logits
+            .iter()
+            .zip(&fp32.logits)
+            .filter(|(a, b)| (*a - *b).abs() > 1e-3);
+        assert!(moved.count() > golden.n / 2, "{name}");
+    }
 }
 
 #[tokio::test]

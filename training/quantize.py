@@ -158,7 +158,7 @@ def quantise(model: onnx.ModelProto, ranges: dict) -> onnx.ModelProto:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--onnx", type=Path, default=Path("model/detarnet-indoor.onnx"), help="the fp32 export")
-    ap.add_argument("--calibration-set", default="train4", help="training shards (never validation ones)")
+    ap.add_argument("--calibration-set", default="train5", help="training shards (never validation ones)")
     ap.add_argument("--calibration-pairs", type=int, default=64)
     ap.add_argument("--suffix", default="-int8", help="the variant is <fp32 name><suffix>")
     ap.add_argument("--golden-dir", type=Path, default=Path("tests/golden"))
