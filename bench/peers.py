@@ -3,7 +3,8 @@
     PYTHONPATH=. ~/.cache/detarnet/venv/bin/python bench/peers.py --pairs 100 --ransac-pairs 32
 
 Methods (one pair at a time, as a client sends them; each timed on its own, nothing else running):
-  service-http    the release server, POST /register JSON over loopback (body pre-encoded; the
+  service-http    the release server, POST /register JSON over loopback, asking for the --onnx
+                  model by its card name (body pre-encoded; the
                   time is request to last byte of the response)
   onnxruntime-py  the shipped ONNX under Python onnxruntime + the service's default consensus
                   estimator (training.evaluate, training/consensus.py)
@@ -44,12 +45,12 @@ from server import ROOT, Server
 SERVER_TIMING: dict[str, list[float]] = {}  # the service's own timing_ms per stage, per pair
 
 
-def run_service(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
+def run_service(corr: np.ndarray, model: str) -> tuple[np.ndarray, np.ndarray, list[float]]:
     rs, ts, times = [], [], []
     with Server() as server:
         conn = http.client.HTTPConnection("127.0.0.1", server.http, timeout=120)
         for pair in corr:
-            body = json.dumps({"correspondences": pair.tolist()}).encode()
+            body = json.dumps({"correspondences": pair.tolist(), "model": model}).encode()
             start = time.perf_counter()
             conn.request("POST", "/register", body=body, headers={"Content-Type": "application/json"})
             resp = conn.getresponse()
@@ -130,7 +131,7 @@ def main() -> None:
             lambda: run_open3d("ransac", corr[:ransac_pairs], args.threshold, args.ransac_budget_s),
             True,
         ),
-        "service-http": (lambda: run_service(corr), True),
+        "service-http": (lambda: run_service(corr, card["name"]), True),
         "onnxruntime-py": (lambda: run_network(onnx, corr, centering, "consensus", args.threshold), True),
         "onnxruntime-py-network": (
             lambda: run_network(onnx, corr, centering, "network", args.threshold),

@@ -51,9 +51,15 @@ def test_onnx_matches_pytorch(exported, b, n):
     assert np.abs(logits - logits_ref.numpy()).max() < 1e-4
 
 
-def test_shipped_model_card_and_golden_agree():
-    """The committed model reproduces its own golden file under onnxruntime."""
-    card = json.loads(Path("model/detarnet-indoor.json").read_text())
+FP32_CARDS = sorted(
+    p for p in Path("model").glob("*.json") if "quantization" not in json.loads(p.read_text())
+)
+
+
+@pytest.mark.parametrize("card_path", FP32_CARDS, ids=lambda p: p.stem)
+def test_shipped_model_card_and_golden_agree(card_path):
+    """Each committed fp32 model reproduces its own golden file under onnxruntime."""
+    card = json.loads(card_path.read_text())
     golden = json.loads(Path(card["golden"]).read_text())
     session = ort.InferenceSession("model/" + card["onnx"], providers=["CPUExecutionProvider"])
     t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
