@@ -4,8 +4,8 @@
 
 Methods (one pair at a time, as a client sends them; each timed on its own, nothing else running):
   service-http    the release server, POST /register JSON over loopback, asking for the --onnx
-                  model by its card name (body pre-encoded; the
-                  time is request to last byte of the response)
+                  model by its card name (body pre-encoded; the time is request to last byte
+                  of the response)
   onnxruntime-py  the shipped ONNX under Python onnxruntime + the service's default consensus
                   estimator (training.evaluate, training/consensus.py)
   onnxruntime-py-network  the same with the paper's estimator (network t, weighted SVD)
