@@ -79,8 +79,10 @@ async fn every_shipped_variant_answers_its_own_golden_pair() {
     let server = common::start(&[]).await;
     let url = common::base_url(&server);
     let fp32 = common::golden();
-    let variants = common::shipped_models()
+    let variants = detarnet::core::model::discover(&common::repo_path("model"))
+        .unwrap()
         .into_iter()
+        .map(|found| found.card.name.clone())
         .filter(|name| *name != fp32.model)
         .collect::<Vec<_>>();
     assert!(

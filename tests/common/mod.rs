@@ -74,20 +74,6 @@ pub fn golden() -> Golden {
     golden_of("detarnet-indoor")
 }
 
-/// The names of the models in `model/`, one per card.
-pub fn shipped_models() -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(repo_path("model"))
-        .unwrap()
-        .filter_map(|entry| {
-            let path = entry.unwrap().path();
-            let is_card = path.extension().is_some_and(|e| e == "json");
-            is_card.then(|| path.file_stem().unwrap().to_string_lossy().into_owned())
-        })
-        .collect();
-    names.sort();
-    names
-}
-
 /// `tests/golden/<model>.json`, written by training/export.py (fp32) or training/quantize.py.
 pub fn golden_of(model: &str) -> Golden {
     let path = repo_path(&format!("tests/golden/{model}.json"));
