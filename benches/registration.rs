@@ -103,9 +103,20 @@ fn benches(c: &mut Criterion) {
             let mut input = Vec::new();
             scan.write_centred(&c, &mut input);
             let out = net.run(&input, 1, n).unwrap();
-            solve.bench_function(BenchmarkId::new("consensus-scan", n), |b| {
-                b.iter(|| solver::solve(&scan, &c, &t, &out.logits, &SolveOptions::default()))
-            });
+            for threads in [1, 2] {
+                let options = SolveOptions {
+                    threads,
+                    ..SolveOptions::default()
+                };
+                // One thread keeps the name earlier measurements were recorded under.
+                let name = match threads {
+                    1 => "consensus-scan".to_string(),
+                    _ => format!("consensus-scan-{threads}-threads"),
+                };
+                solve.bench_function(BenchmarkId::new(name, n), |b| {
+                    b.iter(|| solver::solve(&scan, &c, &t, &out.logits, &options))
+                });
+            }
         }
         for (name, options) in [
             ("consensus", SolveOptions::default()),
@@ -122,6 +133,7 @@ fn benches(c: &mut Criterion) {
                     inlier_threshold: Some(0.1),
                     refine: true,
                     estimator: Estimator::Network,
+                    ..SolveOptions::default()
                 },
             ),
         ] {

@@ -63,6 +63,7 @@ fn options(inlier_threshold: Option<f32>, refine: bool, estimator: &str) -> Resu
         inlier_threshold,
         refine,
         estimator,
+        ..SolveOptions::default()
     })
 }
 

@@ -59,13 +59,14 @@ pub struct ServeArgs {
     /// Default: half the cores (at least 1); see ARCHITECTURE.md "Service" for the measurements.
     #[arg(long, env = "DETARNET_WORKERS")]
     pub workers: Option<usize>,
-    /// onnxruntime intra-op threads per session. Default: the cores divided among the workers.
+    /// onnxruntime intra-op threads per session, and threads of the consensus that follows each
+    /// run. Default: the cores divided among the workers.
     #[arg(long, env = "DETARNET_INTRA_OP_THREADS")]
     pub intra_op_threads: Option<usize>,
     /// Let onnxruntime's intra-op threads spin between operators instead of sleeping. The
     /// network is hundreds of short operators, and waking a sleeping thread for each cost
     /// about 15% of the latency at N=2560 (BENCHMARKS.md); turn it off when the server shares
-    /// its cores with other work.
+    /// its cores with other work. They stop spinning as soon as a run returns either way.
     #[arg(long, env = "DETARNET_INTRA_OP_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
     pub intra_op_spinning: bool,
     /// Most same-N pairs run through the network as one batch (1: no batching).

@@ -1,6 +1,7 @@
 //! The registration itself, free of any transport or scheduling: centring, the ONNX network,
-//! the weighted SVD. Everything here is synchronous and owns no threads, so the service layer
-//! decides where it runs and benches call it directly.
+//! the weighted SVD. Everything here is synchronous and keeps no threads (the consensus borrows
+//! scoped helpers for the length of a call, as many as its options allow), so the service layer
+//! decides where it runs and on how many cores, and benches call it directly.
 
 pub mod model;
 mod overlap;
@@ -45,11 +46,14 @@ pub fn register_batch(
     // Labelling by residual without a threshold in the request uses the one the model was
     // trained with.
     let trained_threshold = network.card().inlier_threshold;
+    // The solve runs on the cores the network has just released.
+    let threads = network.threads().intra_op;
     let options = |request: &PairRequest| SolveOptions {
         inlier_threshold: request
             .options
             .inlier_threshold
             .or(trained_threshold.filter(|_| request.options.labels_by_residual())),
+        threads,
         ..request.options
     };
     let centres: Vec<Centre> = requests.iter().map(|r| r.pair.centre(centering)).collect();

@@ -158,6 +158,7 @@ pub struct NetworkOutput {
 pub struct Network {
     session: Session,
     card: Arc<ModelCard>,
+    threads: SessionThreads,
 }
 
 impl Network {
@@ -179,6 +180,9 @@ impl Network {
             .map_err(step)?
             .with_intra_op_spinning(threads.spinning)
             .map_err(step)?
+            // Spin only while a run lasts: between runs the consensus has the cores.
+            .with_config_entry("session.force_spinning_stop", "1")
+            .map_err(step)?
             .with_inter_op_spinning(false)
             .map_err(step)?
             .with_optimization_level(GraphOptimizationLevel::All)
@@ -197,11 +201,16 @@ impl Network {
         Ok(Network {
             session,
             card: file.card.clone(),
+            threads,
         })
     }
 
     pub fn card(&self) -> &Arc<ModelCard> {
         &self.card
+    }
+
+    pub fn threads(&self) -> SessionThreads {
+        self.threads
     }
 
     /// Runs the graph on `input`, `[batch][n][6]` flattened, already centred.

@@ -21,6 +21,8 @@
 //! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
 //! never contains NaN.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
@@ -74,7 +76,7 @@ impl Estimator {
     }
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolveOptions {
     /// Label inliers by residual below this many metres instead of by `logit > 0` (the
     /// consensus estimator always labels by residual, with the default distance if unset).
@@ -82,6 +84,20 @@ pub struct SolveOptions {
     /// Re-estimate R and t by reweighted Kabsch on the residual inliers.
     pub refine: bool,
     pub estimator: Estimator,
+    /// Threads the consensus may split over, the caller's included (the service gives it the
+    /// cores its network just ran on); the answer does not depend on it. 1 by default.
+    pub threads: usize,
+}
+
+impl Default for SolveOptions {
+    fn default() -> Self {
+        SolveOptions {
+            inlier_threshold: None,
+            refine: false,
+            estimator: Estimator::default(),
+            threads: 1,
+        }
+    }
 }
 
 impl SolveOptions {
@@ -154,7 +170,7 @@ pub fn solve(
     } else {
         match options.estimator {
             Estimator::Network => network_estimate(pair, centre, net_translation, logits),
-            Estimator::Consensus => consensus(pair, logits, residual_threshold),
+            Estimator::Consensus => consensus(pair, logits, residual_threshold, options.threads),
         }
     };
     let (mut rotation, mut translation, mut invalid) = match estimate {
@@ -263,21 +279,36 @@ fn inliers_of(
 /// docs). Fails when no seed has two compatible neighbours (too few inliers at this threshold)
 /// or none of their sets is a proper triangle (degenerate geometry).
 ///
-/// Runs as `consensus_avx2` where the CPU has AVX2 (x86-64-v3: every x86 server CPU since
-/// 2013), else as built for the baseline target. Only instruction selection differs: the hot
-/// loops are independent IEEE operations in a fixed order, and Rust never fuses a multiply
-/// and an add on its own, so both give the same bits (`consensus_is_the_same_on_every_cpu`).
+/// The three loops that dominate its time (compatibility rows, seeds, re-ranking) split over
+/// `threads` threads, the caller's and scoped helpers; the parts are merged in the order one
+/// thread would have visited them, so every thread count gives the same answer.
 fn consensus(
     pair: &Correspondences,
     logits: &[f32],
     threshold: f64,
+    threads: usize,
 ) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    with_fastest_instructions(
+        #[inline(always)]
+        || consensus_portable(pair, logits, threshold, threads),
+    )
+}
+
+/// Runs `work` compiled for x86-64-v3 (AVX2, POPCNT, BMI1: every x86 server CPU since 2013)
+/// where the CPU has it, else as built for the baseline target: 4-wide f64 and 8-wide f32
+/// vectors for the residual and compatibility loops, one instruction per popcount for
+/// second-order compatibility. `work` and the helpers it calls are `#[inline(always)]` so that
+/// they compile into the AVX2 copy. Only instruction selection differs: the hot loops are
+/// independent IEEE operations in a fixed order, and Rust never fuses a multiply and an add on
+/// its own, so both give the same bits (`consensus_is_the_same_on_every_cpu`).
+#[inline(always)]
+fn with_fastest_instructions<T>(work: impl FnOnce() -> T) -> T {
     #[cfg(target_arch = "x86_64")]
     if avx2_available() {
-        // SAFETY: `consensus_avx2` needs the features `avx2_available` has just checked.
-        return unsafe { consensus_avx2(pair, logits, threshold) };
+        // SAFETY: `with_avx2` needs the features `avx2_available` has just checked.
+        return unsafe { with_avx2(work) };
     }
-    consensus_portable(pair, logits, threshold)
+    work()
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -287,17 +318,47 @@ fn avx2_available() -> bool {
         && std::is_x86_feature_detected!("bmi1")
 }
 
-/// `consensus_portable` compiled for x86-64-v3: 4-wide f64 and 8-wide f32 vectors for the
-/// residual and compatibility loops, one instruction per popcount for second-order
-/// compatibility. The hot helpers are `#[inline(always)]` so that they compile in here too.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,popcnt,bmi1")]
-fn consensus_avx2(
-    pair: &Correspondences,
-    logits: &[f32],
-    threshold: f64,
-) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
-    consensus_portable(pair, logits, threshold)
+fn with_avx2<T>(work: impl FnOnce() -> T) -> T {
+    work()
+}
+
+/// `work(part)` for each of `parts` parts, in part order: part 0 on this thread, the others on
+/// scoped helper threads. Each part runs through `with_fastest_instructions` again, since a
+/// closure that `std::thread` calls is compiled on its own, outside the caller's AVX2 copy.
+#[inline(always)]
+fn in_parts<T: Send>(parts: usize, work: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    if parts <= 1 {
+        return vec![work(0)];
+    }
+    let part_of = |part: usize| {
+        with_fastest_instructions(
+            #[inline(always)]
+            || work(part),
+        )
+    };
+    std::thread::scope(|scope| {
+        let part_of = &part_of;
+        let helpers: Vec<_> = (1..parts)
+            .map(|part| scope.spawn(move || part_of(part)))
+            .collect();
+        let mut results = vec![part_of(0)];
+        results.extend(helpers.into_iter().map(|helper| {
+            helper
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+        }));
+        results
+    })
+}
+
+/// One seed's hypothesis: its MSAC score, the seed's rank, the fit.
+struct Hypothesis {
+    score: f64,
+    seed: usize,
+    rotation: Matrix3<f64>,
+    translation: Vector3<f64>,
 }
 
 #[inline(always)]
@@ -305,15 +366,102 @@ fn consensus_portable(
     pair: &Correspondences,
     logits: &[f32],
     threshold: f64,
+    threads: usize,
 ) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    let parts = threads.max(1);
     let candidates = &candidates_of(logits);
-    let columns = Columns::of(pair);
-    let compatible = Compatibility::new(pair, candidates, threshold);
-    let mut hypotheses = Vec::with_capacity(CONSENSUS_SEEDS);
-    let mut failure = Invalid::TooFewInliers;
+    let columns = &Columns::of(pair);
+    let compatible = &Compatibility::new(pair, candidates, threshold, parts);
+    let shares = in_parts(
+        parts,
+        #[inline(always)]
+        |part| {
+            seed_hypotheses(
+                pair,
+                columns,
+                compatible,
+                candidates,
+                threshold,
+                (part, parts),
+            )
+        },
+    );
+    let degenerate = shares.iter().any(|(_, degenerate)| *degenerate);
+    let mut hypotheses: Vec<Hypothesis> = shares.into_iter().flat_map(|(h, _)| h).collect();
+    // Equal scores keep seed order, as one thread's stable sort would.
+    hypotheses.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.seed.cmp(&b.seed)));
+    let mut picked: Vec<(Matrix3<f64>, Vector3<f64>)> = Vec::with_capacity(CONSENSUS_RERANKED);
+    for Hypothesis {
+        rotation: r,
+        translation: t,
+        ..
+    } in hypotheses
+    {
+        if picked
+            .iter()
+            .all(|(r_b, t_b)| distinct((&r, &t), (r_b, t_b), threshold))
+        {
+            picked.push((r, t));
+            if picked.len() == CONSENSUS_RERANKED {
+                break;
+            }
+        }
+    }
+    if picked.is_empty() {
+        return Err(if degenerate {
+            Invalid::DegenerateGeometry
+        } else {
+            Invalid::TooFewInliers
+        });
+    }
+    let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
+    let picked = &picked;
+    let reached = &AtomicU64::new(0.0f64.to_bits());
+    let winners = in_parts(
+        parts.min(picked.len()),
+        #[inline(always)]
+        |part| {
+            best_by_overlap(
+                pair,
+                columns,
+                overlap,
+                picked,
+                threshold,
+                (part, parts),
+                reached,
+            )
+        },
+    );
+    // Each part's winner is the first of its best; the first of theirs is one thread's winner.
+    let mut winners: Vec<_> = winners.into_iter().flatten().collect();
+    winners.sort_by_key(|(index, ..)| *index);
+    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for (_, score, r, t) in winners {
+        if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
+            best = Some((score, r, t));
+        }
+    }
+    let (_, rotation, translation) = best.expect("at least one hypothesis was picked");
+    Ok((rotation, translation))
+}
+
+/// The hypotheses of seeds `part`, `part + parts`, ...: each seed fitted with its best-ranked
+/// compatible neighbours, scored by MSAC. Also whether any of their sets was degenerate.
+#[inline(always)]
+fn seed_hypotheses(
+    pair: &Correspondences,
+    columns: &Columns,
+    compatible: &Compatibility,
+    candidates: &[usize],
+    threshold: f64,
+    (part, parts): (usize, usize),
+) -> (Vec<Hypothesis>, bool) {
+    let seeds = candidates.len().min(CONSENSUS_SEEDS);
+    let mut hypotheses = Vec::with_capacity(seeds.div_ceil(parts));
+    let mut degenerate = false;
     let mut ranked = Vec::with_capacity(candidates.len());
     let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
-    for seed in 0..candidates.len().min(CONSENSUS_SEEDS) {
+    for seed in (part..seeds).step_by(parts) {
         compatible.rank_neighbours(seed, &mut ranked);
         let top = ranked.len().min(CONSENSUS_NEIGHBOURS);
         if top > 0 && top < ranked.len() {
@@ -331,33 +479,43 @@ fn consensus_portable(
             continue;
         }
         match fit(pair, &members) {
-            Ok((r, t)) => hypotheses.push((columns.msac(&r, &t, threshold), r, t)),
-            Err(_) => failure = Invalid::DegenerateGeometry,
+            Ok((rotation, translation)) => hypotheses.push(Hypothesis {
+                score: columns.msac(&rotation, &translation, threshold),
+                seed,
+                rotation,
+                translation,
+            }),
+            Err(_) => degenerate = true,
         }
     }
-    // Stable: equal scores keep seed order.
-    hypotheses.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let mut picked: Vec<(Matrix3<f64>, Vector3<f64>)> = Vec::with_capacity(CONSENSUS_RERANKED);
-    for (_, r, t) in hypotheses {
-        if picked
-            .iter()
-            .all(|(r_b, t_b)| distinct((&r, &t), (r_b, t_b), threshold))
-        {
-            picked.push((r, t));
-            if picked.len() == CONSENSUS_RERANKED {
-                break;
-            }
-        }
-    }
-    if picked.is_empty() {
-        return Err(failure);
-    }
-    let overlap = Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
-    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
-    for (r, t) in picked {
-        let (r, t) = polish(pair, &columns, r, t, threshold);
-        // Each share of the overlap is at most 1: a fit that cannot win is measured no further.
-        let cannot_win = |bound: f64| best.as_ref().is_some_and(|(most, _, _)| bound <= *most);
+    (hypotheses, degenerate)
+}
+
+/// Of the picked hypotheses `part`, `part + parts`, ..., each polished, the first with the
+/// highest MSAC x overlap: its index among the picked, its score and its fit.
+///
+/// Each share of the overlap is at most 1, so a fit whose bound cannot beat a score already
+/// reached is measured no further: this part's earlier fits (ties go to them) and any part's
+/// score so far, `reached` (the bits of a non-negative f64, ordered like the values), which
+/// must be beaten outright, since a tie with a later fit must still go to an earlier one.
+/// Which fits the shared bound skips depends on timing; the winner does not.
+#[inline(always)]
+fn best_by_overlap(
+    pair: &Correspondences,
+    columns: &Columns,
+    overlap: &Overlap,
+    picked: &[(Matrix3<f64>, Vector3<f64>)],
+    threshold: f64,
+    (part, parts): (usize, usize),
+    reached: &AtomicU64,
+) -> Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> {
+    let mut best: Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for (index, &(r, t)) in picked.iter().enumerate().skip(part).step_by(parts) {
+        let (r, t) = polish(pair, columns, r, t, threshold);
+        let cannot_win = |bound: f64| {
+            bound < f64::from_bits(reached.load(Ordering::Relaxed))
+                || best.as_ref().is_some_and(|(_, most, ..)| bound <= *most)
+        };
         let support = columns.msac(&r, &t, threshold);
         if cannot_win(2.0 * support) {
             continue;
@@ -367,12 +525,12 @@ fn consensus_portable(
             continue;
         }
         let score = support * (forward + overlap.backward(&r, &t));
-        if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
-            best = Some((score, r, t));
+        reached.fetch_max(score.to_bits(), Ordering::Relaxed);
+        if best.as_ref().is_none_or(|(_, most, ..)| score > *most) {
+            best = Some((index, score, r, t));
         }
     }
-    let (_, rotation, translation) = best.expect("at least one hypothesis was picked");
-    Ok((rotation, translation))
+    best
 }
 
 /// Two hypotheses are distinct if their rotations are over 2 degrees apart or their
@@ -530,9 +688,10 @@ impl Compatibility {
     /// distances `p`, `q` and `s = p + q - threshold^2`, it holds iff `s < 0` or
     /// `s^2 < 4 p q`. In f32, the precision of the coordinates themselves, 64 candidates at a
     /// time into one word, so that the test vectorises (NaN padding past the last candidate
-    /// fails it); `training/consensus.py` evaluates the same expression.
+    /// fails it); `training/consensus.py` evaluates the same expression. The rows split into
+    /// `parts` runs, one a thread (`in_parts`).
     #[inline(always)]
-    fn new(pair: &Correspondences, candidates: &[usize], threshold: f64) -> Self {
+    fn new(pair: &Correspondences, candidates: &[usize], threshold: f64, parts: usize) -> Self {
         let m = candidates.len();
         let words = m.div_ceil(64);
         let coordinate = |k: usize| -> Vec<f32> {
@@ -542,30 +701,41 @@ impl Compatibility {
         };
         let c: [Vec<f32>; 6] = std::array::from_fn(coordinate);
         let squared_threshold = (threshold * threshold) as f32;
-        let mut bits = vec![0u64; m * words];
-        for (a, words_of_a) in bits.chunks_mut(words).enumerate() {
-            let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
-            for (w, word) in words_of_a.iter_mut().enumerate() {
-                let block = |k: usize| -> &[f32; 64] {
-                    c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
-                };
-                let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
-                let mut on = [0u8; 64];
-                for (j, flag) in on.iter_mut().enumerate() {
-                    let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
-                    let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
-                    let p = dx * dx + dy * dy + dz * dz;
-                    let q = ex * ex + ey * ey + ez * ez;
-                    let s = p + q - squared_threshold;
-                    *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
+        let rows_per_part = m.div_ceil(parts.max(1)).max(1);
+        let rows = in_parts(
+            m.div_ceil(rows_per_part),
+            #[inline(always)]
+            |part: usize| -> Vec<u64> {
+                let first = (part * rows_per_part).min(m);
+                let mut bits = vec![0u64; (m.min(first + rows_per_part) - first) * words];
+                for (row, words_of_a) in bits.chunks_mut(words).enumerate() {
+                    let a = first + row;
+                    let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
+                    for (w, word) in words_of_a.iter_mut().enumerate() {
+                        let block = |k: usize| -> &[f32; 64] {
+                            c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
+                        };
+                        let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
+                        let mut on = [0u8; 64];
+                        for (j, flag) in on.iter_mut().enumerate() {
+                            let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
+                            let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
+                            let p = dx * dx + dy * dy + dz * dz;
+                            let q = ex * ex + ey * ey + ez * ez;
+                            let s = p + q - squared_threshold;
+                            *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
+                        }
+                        *word = on
+                            .chunks_exact(8)
+                            .enumerate()
+                            .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
+                    }
+                    words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
                 }
-                *word = on
-                    .chunks_exact(8)
-                    .enumerate()
-                    .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
-            }
-            words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
-        }
+                bits
+            },
+        );
+        let bits = rows.concat();
         Compatibility { words, bits }
     }
 
@@ -843,7 +1013,7 @@ mod tests {
             let opts = SolveOptions {
                 inlier_threshold: Some(0.2),
                 refine: true,
-                estimator: Estimator::Network,
+                ..with(Estimator::Network)
             };
             let s = solve(&case.pair, &c, &t, &case.logits, &opts);
             assert_recovered(&s, &case, 1e-5);
@@ -878,7 +1048,7 @@ mod tests {
             let opts = SolveOptions {
                 inlier_threshold: Some(0.1),
                 refine: true,
-                estimator,
+                ..with(estimator)
             };
             assert_invalid(
                 &solve(&pair, &c, &Vector3::zeros(), &[3.0; 50], &opts),
@@ -992,7 +1162,12 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(25);
         let case = case(&mut rng, 70, 0);
         let all: Vec<usize> = (0..70).collect();
-        let exact = Compatibility::new(&case.pair, &all, 0.1);
+        let exact = Compatibility::new(&case.pair, &all, 0.1, 1);
+        // Rows computed in three runs (three threads) are the same rows.
+        assert_eq!(
+            Compatibility::new(&case.pair, &all, 0.1, 3).bits,
+            exact.bits
+        );
         for a in 0..70 {
             let expected: Vec<usize> = (0..70).filter(|&b| b != a).collect();
             assert_eq!(exact.neighbours(a), expected);
@@ -1000,7 +1175,7 @@ mod tests {
         assert_eq!(exact.shared(3, 69), 68);
         let mut values: Vec<f32> = (0..70).flat_map(|i| case.pair.row(i).to_vec()).collect();
         values[3] += 5.0; // the first target point moves 5 m
-        let moved = Compatibility::new(&Correspondences::new(values).unwrap(), &all, 0.1);
+        let moved = Compatibility::new(&Correspondences::new(values).unwrap(), &all, 0.1, 2);
         let of_moved = moved.neighbours(0);
         assert!(of_moved.len() < 10);
         assert!((1..70).all(|b| moved.neighbours(b).contains(&0) == of_moved.contains(&b)));
@@ -1051,7 +1226,7 @@ mod tests {
         let tolerance = golden["tolerance"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
         assert_eq!(cases.len(), 2);
-        for case in cases {
+        for (case, threads) in cases.iter().flat_map(|case| [(case, 1), (case, 2)]) {
             let values = numbers(&case["correspondences"])
                 .iter()
                 .map(|&v| v as f32)
@@ -1059,6 +1234,7 @@ mod tests {
             let pair = Correspondences::new(values).unwrap();
             let logits: Vec<f32> = numbers(&case["logits"]).iter().map(|&v| v as f32).collect();
             let c = pair.centre(Centering::None);
+            let options = SolveOptions { threads, ..options };
             let s = solve(&pair, &c, &Vector3::zeros(), &logits, &options);
             let rotation = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let translation = Vector3::from_column_slice(&numbers(&case["translation"]));
@@ -1114,9 +1290,29 @@ mod tests {
                 .iter()
                 .map(|l| 0.2 * l + rng.random_range(-1.0..1.0))
                 .collect();
-            let dispatched = consensus(&case.pair, &logits, 0.1);
+            let dispatched = consensus(&case.pair, &logits, 0.1, 1);
             assert!(dispatched.is_ok());
-            assert_eq!(dispatched, consensus_portable(&case.pair, &logits, 0.1));
+            assert_eq!(dispatched, consensus_portable(&case.pair, &logits, 0.1, 1));
+        }
+    }
+
+    #[test]
+    fn consensus_is_the_same_on_any_number_of_threads() {
+        // Poor rankings and few inliers, so that many seeds score alike and the re-ranking's
+        // parts each find a winner: the merge order is what is under test.
+        let mut rng = StdRng::seed_from_u64(37);
+        for (n, outliers) in [(5, 0), (600, 500), (2560, 2460)] {
+            let case = case(&mut rng, n, outliers);
+            let logits: Vec<f32> = case
+                .logits
+                .iter()
+                .map(|l| 0.1 * l + rng.random_range(-1.0..1.0))
+                .collect();
+            let alone = consensus(&case.pair, &logits, 0.1, 1);
+            assert!(alone.is_ok());
+            for threads in [2, 3, 8] {
+                assert_eq!(consensus(&case.pair, &logits, 0.1, threads), alone);
+            }
         }
     }
 
