@@ -53,7 +53,7 @@ def share_layer_norm_scale(model: onnx.ModelProto) -> None:
 
     Context normalisation has no affine part of its own (batch norm's follows it as a per-channel
     multiply-add), yet opset 18 requires a scale, so the exporter builds ones of length N for
-    each of the 40 nodes: a Shape and an Expand apiece, 80 operators at about 6 us each on every
+    each of the 20 nodes: a Shape and an Expand apiece, 40 operators at about 6 us each on every
     request. They normalise tensors whose last axis is the same symbolic N (checked on the
     exporter's shapes), so the first one serves all; onnxruntime's own common-subexpression pass
     cannot see that, since their Shape inputs are different tensors. The one broadcast form of

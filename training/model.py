@@ -2,10 +2,11 @@
 
 Layout choice: features are [batch, channels, N] with N innermost, so every 1x1 convolution is
 a MatMul over a contiguous N axis and every reduction over N (context normalisation, weighted
-pooling) reads contiguous memory. The two clouds run through the Siamese layers as two tensors
-with the same weights rather than one stacked batch: stacking costs a copy (Concat) and two
-Slices per CFD layer in the exported graph and buys nothing, since a MatMul over [B, C, N] is
-one GEMM per sample either way. The ONNX graph (export.py) is this module in eval mode, so
+pooling) reads contiguous memory. The two clouds run through the Siamese layers as one batch,
+source then target stacked on the batch axis ([2B, C, N]), so each shared layer is one operator
+in the exported graph rather than two: 510 nodes instead of 574, ~9% less time at C = 48, where
+the per-operator cost dominates, and level at C = 128 (BENCHMARKS.md section 8). In training
+each cloud keeps its own batch-norm statistics (`context_batch_norm`). The ONNX graph (export.py) is this module in eval mode, so
 training and serving share one definition; the eval-mode branches below (batch norm as a
 multiply-add, biases that a normalisation cancels left out) are exact algebraic rewrites that
 shorten the exported graph. In training, batch norm's batch statistics are per cloud.
@@ -94,10 +95,12 @@ def context_norm(f: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(f, f.shape[-1:], eps=CN_EPS)
 
 
-def context_batch_norm(f: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
-    """BN(CN(f)); in eval mode BN is its per-channel multiply-add (no running-statistics op)."""
+def context_batch_norm(f: torch.Tensor, bn: nn.BatchNorm1d, clouds: int = 1) -> torch.Tensor:
+    """BN(CN(f)), f holding `clouds` clouds stacked on the batch axis. In training each cloud
+    has its own batch statistics, as when the clouds ran through the layer one after the other;
+    in eval mode BN is its per-channel multiply-add (no running-statistics op)."""
     if bn.training:
-        return bn(context_norm(f))
+        return torch.cat([bn(part) for part in context_norm(f).chunk(clouds)])
     scale, shift = batch_norm_affine(bn)
     return context_norm(f) * scale[:, None] + shift[:, None]
 
@@ -111,9 +114,9 @@ class CNBlock(nn.Module):
         self.bn1 = nn.BatchNorm1d(c, eps=CN_EPS)
         self.bn2 = nn.BatchNorm1d(c, eps=CN_EPS)
 
-    def forward(self, f: torch.Tensor) -> torch.Tensor:
-        h = F.relu(context_batch_norm(self.conv1(f), self.bn1))
-        h = F.relu(context_batch_norm(self.conv2(h), self.bn2))
+    def forward(self, f: torch.Tensor, clouds: int = 1) -> torch.Tensor:
+        h = F.relu(context_batch_norm(self.conv1(f), self.bn1, clouds))
+        h = F.relu(context_batch_norm(self.conv2(h), self.bn2, clouds))
         return f + h
 
 
@@ -139,17 +142,21 @@ class CFDLayer(nn.Module):
         elif pooling != "mean":
             raise ValueError(f"unknown delta_pooling {pooling!r}")
 
-    def forward(self, fx: torch.Tensor, fy: torch.Tensor):
-        """-> (fx drifted by delta, fy, delta [B, C], the new difference fy - fx)."""
-        fx, fy = self.block(fx), self.block(fy)
-        diff = fy - fx
+    def forward(self, f: torch.Tensor):
+        """f: [fx; fy] stacked on the batch axis, [2B, C, N] -> (f with fx drifted by delta,
+        delta [B, C], the new difference fy - fx)."""
+        f = self.block(f, clouds=2)
+        half = f.shape[0] // 2  # slices, not chunk(2), keep B symbolic in the export
+        diff = f[half:] - f[:half]
         if self.pooling == "weighted":
             w = torch.sigmoid(self.weight_conv(diff))  # [B, 1, N]
             delta = weighted_sum_over_n(diff, w) / (w.sum(-1, keepdim=True) + 1e-6)  # [B, C, 1]
         else:
             delta = diff.mean(-1, keepdim=True)
-        fx = fx + delta
-        return fx, fy, delta[..., 0], fy - fx
+        # Only the source drifts: one pass over the stack with a zero shift for the target,
+        # rather than splitting and re-stacking it.
+        f = f + torch.cat([delta, torch.zeros_like(delta)])
+        return f, delta[..., 0], diff - delta
 
 
 class ChannelAttention(nn.Module):
@@ -227,10 +234,10 @@ class DetarNet(nn.Module):
         """
         pts = correspondences.transpose(1, 2)  # [B, 6, N]
         x, y = pts[:, :3], pts[:, 3:]
-        fx, fy = self.embed(x), self.embed(y)
+        f = self.embed(torch.cat([x, y]))  # the Siamese layers see both clouds as one batch
         deltas, feature = [], None
         for layer in self.cfd:
-            fx, fy, delta, diff = layer(fx, fy)
+            f, delta, diff = layer(f)
             deltas.append(delta)
             # element-wise max over the K layers' differences, kept as a running maximum
             feature = diff if feature is None else torch.maximum(feature, diff)

@@ -57,10 +57,14 @@ def test_export_shares_one_layer_norm_scale(exported):
     # build one per node (export.share_layer_norm_scale). The parity test above runs this graph.
     graph = onnx.load(str(exported[2])).graph
     norms = [n for n in graph.node if n.op_type == "LayerNormalization"]
-    assert len(norms) == 40
+    assert len(norms) == 20  # 2 per CFD layer, each over both clouds stacked
     assert len({n.input[1] for n in norms}) == 1
-    assert sum(n.op_type == "Expand" for n in graph.node) == 1
-    assert not any(n.op_type == "Transpose" for n in graph.node[1:])  # weighted sums as GEMV
+    scales = {n.input[1] for n in norms}
+    assert sum(n.op_type == "Expand" and n.output[0] in scales for n in graph.node) == 1
+    used = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
+    assert all(set(n.output) & used for n in graph.node)  # the per-node builders are gone
+    # Weighted sums as GEMV: the input's is the one Transpose.
+    assert [n.input[0] for n in graph.node if n.op_type == "Transpose"] == ["correspondences"]
 
 
 FP32_CARDS = sorted(
