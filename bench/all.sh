@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Every benchmark of BENCHMARKS.md in order, then the plots: ~12 min on the quiet 2-core machine.
+# Every benchmark of BENCHMARKS.md in order, then the plots: ~25 min on the quiet 2-core machine.
 #
 #   bench/all.sh            # the real run, into bench/results/
 #   SMOKE=1 bench/all.sh    # seconds-long smoke of every script under nice, into /tmp/bench-smoke/
@@ -19,6 +19,8 @@ if [ "${SMOKE:-0}" = 1 ]; then
 fi
 cargo build --release --locked  # a no-op when target/release/detarnet is up to date with src/
 bench/load.sh
+small=model/detarnet-indoor-small.onnx  # the model that meets the latency target, measured alike
+bench/load.sh --out bench/results/load-small.json -- --default-model detarnet-indoor-small
 # Two other server configurations at c = 1 and 8 (the c=8 scaling target), protobuf only.
 bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-workers2.json \
   -- --workers 2 --intra-op-threads 1
@@ -26,6 +28,8 @@ bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/re
   -- --max-batch 8 --batch-window-us 2000
 bench/models_paired.sh  # every shipped model as the default, in turn
 "$py" bench/limit.py
+"$py" bench/limit.py --onnx "$small" --load bench/results/load-small.json --out bench/results/limit-small.json
 "$py" bench/quant.py
 "$py" bench/peers.py
+"$py" bench/peers.py --onnx "$small" --ransac-pairs 1 --ransac-budget-s 1 --out bench/results/peers-small.json
 "$py" bench/plots.py
