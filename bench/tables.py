@@ -58,36 +58,80 @@ def models_paired(folder: Path) -> None:
 
 
 def main() -> None:
-    load = read("load.json")
-    if load:
-        print(f"load.json: {load['meta']}\n")
-        cols = ["sweep", "protocol", "N", "c", "ok", "shed", "errors", "req/s", "p50", "p90", "p99", "max"]
-        rows = [
-            [p["sweep"], p["protocol"], p["n"], p["concurrency"], p["ok"], p["shed"], p["errors"]]
-            + [p["throughput_rps"], p["p50_ms"], p["p90_ms"], p["p99_ms"], p["max_ms"]]
-            for p in load["points"]
-        ]
-        table(
-            cols + ["peak RSS MiB"],
-            [r + [p["peak_rss_mib"]] for r, p in zip(rows, load["points"], strict=True)],
-        )
-    limit = read("limit.json")
-    if limit:
-        print(f"limit.json: {limit['meta']}\n")
-        peak_cols = list(limit["sizes"][0]["peak_gflops"])
-        rows = [
-            [
-                r["n"],
-                r["gflop"],
-                *(r["peak_gflops"][k] for k in peak_cols),
-                r["floor_ms_fp32"],
-                r["floor_ms_int8"],
+    for suffix in ("", "-small"):  # the default model, then detarnet-indoor-small
+        load = read(f"load{suffix}.json")
+        if load:
+            print(f"load{suffix}.json: {load['meta']}\n")
+            cols = [
+                "sweep",
+                "protocol",
+                "N",
+                "c",
+                "ok",
+                "shed",
+                "errors",
+                "req/s",
+                "p50",
+                "p90",
+                "p99",
+                "max",
             ]
-            + [r["service_http_json_p50_ms"], r.get("service_over_fp32_floor")]
-            for r in limit["sizes"]
-        ]
-        cols = ["N", "GFLOP", *(k.replace("_", " ") + " G/s" for k in peak_cols)]
-        table(cols + ["floor fp32 ms", "floor int8 ms", "service p50 ms", "x fp32 floor"], rows)
+            rows = [
+                [p["sweep"], p["protocol"], p["n"], p["concurrency"], p["ok"], p["shed"], p["errors"]]
+                + [p["throughput_rps"], p["p50_ms"], p["p90_ms"], p["p99_ms"], p["max_ms"]]
+                for p in load["points"]
+            ]
+            table(
+                cols + ["peak RSS MiB"],
+                [r + [p["peak_rss_mib"]] for r, p in zip(rows, load["points"], strict=True)],
+            )
+        limit = read(f"limit{suffix}.json")
+        if limit:
+            print(f"limit{suffix}.json: {limit['meta']}\n")
+            peak_cols = list(limit["sizes"][0]["peak_gflops"])
+            rows = [
+                [
+                    r["n"],
+                    r["gflop"],
+                    *(r["peak_gflops"][k] for k in peak_cols),
+                    r["floor_ms_fp32"],
+                    r["floor_ms_int8"],
+                ]
+                + [r["service_http_json_p50_ms"], r.get("service_over_fp32_floor")]
+                for r in limit["sizes"]
+            ]
+            cols = ["N", "GFLOP", *(k.replace("_", " ") + " G/s" for k in peak_cols)]
+            table(cols + ["floor fp32 ms", "floor int8 ms", "service p50 ms", "x fp32 floor"], rows)
+        peers = read(f"peers{suffix}.json")
+        if peers:
+            print(f"peers{suffix}.json: {peers['meta']}\n")
+            rows = []
+            for name, m in peers["methods"].items():
+                s, a = m.get("ransac_subset", {}), m.get("all", {})
+                rows.append(
+                    [
+                        name,
+                        m["pairs"],
+                        m["ms_per_pair_median"],
+                        s.get("recall"),
+                        s.get("mre_deg"),
+                        s.get("mte_m"),
+                    ]
+                    + [a.get("recall"), a.get("mre_deg"), a.get("mte_m")]
+                )
+            sub = f"on {peers['meta']['ransac_pairs']} RANSAC pairs"
+            cols = [
+                "method",
+                "pairs",
+                "ms/pair",
+                f"recall {sub}",
+                "MRE",
+                "MTE",
+                "recall all",
+                "MRE all",
+                "MTE all",
+            ]
+            table(cols, rows)
     quant = read("quant.json")
     if quant:
         print(f"quant.json: {quant['meta']}\n")
@@ -98,29 +142,6 @@ def main() -> None:
         ]
         table(["model", "ms (N=2560)", "runs", "speed-up", "recall", "MRE deg", "MTE m", "pairs"], rows)
         print(f"vs fp32: {quant['vs_fp32']}\n")
-    peers = read("peers.json")
-    if peers:
-        print(f"peers.json: {peers['meta']}\n")
-        rows = []
-        for name, m in peers["methods"].items():
-            s, a = m.get("ransac_subset", {}), m.get("all", {})
-            rows.append(
-                [name, m["pairs"], m["ms_per_pair_median"], s.get("recall"), s.get("mre_deg"), s.get("mte_m")]
-                + [a.get("recall"), a.get("mre_deg"), a.get("mte_m")]
-            )
-        sub = f"on {peers['meta']['ransac_pairs']} RANSAC pairs"
-        cols = [
-            "method",
-            "pairs",
-            "ms/pair",
-            f"recall {sub}",
-            "MRE",
-            "MTE",
-            "recall all",
-            "MRE all",
-            "MTE all",
-        ]
-        table(cols, rows)
     models_paired(RESULTS / "models-paired")
 
 
