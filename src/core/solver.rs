@@ -1278,18 +1278,25 @@ mod tests {
         }
     }
 
+    /// `case`'s pair with logits that only lean towards the inliers (`lean` x the perfect
+    /// classifier's, plus noise in [-1, 1)), so that every stage of the consensus has work to do.
+    fn poorly_ranked(rng: &mut StdRng, n: usize, outliers: usize, lean: f32) -> (Case, Vec<f32>) {
+        let case = case(rng, n, outliers);
+        let logits = case
+            .logits
+            .iter()
+            .map(|l| lean * l + rng.random_range(-1.0..1.0))
+            .collect();
+        (case, logits)
+    }
+
     #[test]
     fn consensus_is_the_same_on_every_cpu() {
         // The dispatched build (AVX2 where this CPU has it) against the baseline one, bit for
         // bit, on pairs where the ranking is poor, so every stage has work to do.
         let mut rng = StdRng::seed_from_u64(31);
         for (n, outliers) in [(600, 400), (2560, 2400)] {
-            let case = case(&mut rng, n, outliers);
-            let logits: Vec<f32> = case
-                .logits
-                .iter()
-                .map(|l| 0.2 * l + rng.random_range(-1.0..1.0))
-                .collect();
+            let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.2);
             let dispatched = consensus(&case.pair, &logits, 0.1, 1);
             assert!(dispatched.is_ok());
             assert_eq!(dispatched, consensus_portable(&case.pair, &logits, 0.1, 1));
@@ -1302,12 +1309,7 @@ mod tests {
         // parts each find a winner: the merge order is what is under test.
         let mut rng = StdRng::seed_from_u64(37);
         for (n, outliers) in [(5, 0), (600, 500), (2560, 2460)] {
-            let case = case(&mut rng, n, outliers);
-            let logits: Vec<f32> = case
-                .logits
-                .iter()
-                .map(|l| 0.1 * l + rng.random_range(-1.0..1.0))
-                .collect();
+            let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.1);
             let alone = consensus(&case.pair, &logits, 0.1, 1);
             assert!(alone.is_ok());
             for threads in [2, 3, 8] {
