@@ -4,12 +4,12 @@ Layout choice: features are [batch, channels, N] with N innermost, so every 1x1 
 a MatMul over a contiguous N axis and every reduction over N (context normalisation, weighted
 pooling) reads contiguous memory. The two clouds run through the Siamese layers as one batch,
 source then target stacked on the batch axis ([2B, C, N]), so each shared layer is one operator
-in the exported graph rather than two: 510 nodes instead of 574, ~17% less time at C = 48, where
-the per-operator cost dominates, and level at C = 128 and in int8 (BENCHMARKS.md section 8). In training
-each cloud keeps its own batch-norm statistics (`context_batch_norm`). The ONNX graph (export.py) is this module in eval mode, so
-training and serving share one definition; the eval-mode branches below (batch norm as a
-multiply-add, biases that a normalisation cancels left out) are exact algebraic rewrites that
-shorten the exported graph. In training, batch norm's batch statistics are per cloud.
+in the exported graph rather than two: 511 nodes instead of 574, ~17% less time at C = 48, where
+the per-operator cost dominates, and level at C = 128 and in int8 (BENCHMARKS.md section 8). The
+ONNX graph (export.py) is this module in eval mode, so training and serving share one
+definition; the eval-mode branches below (batch norm as a multiply-add, biases that a
+normalisation cancels left out) are exact algebraic rewrites that shorten the exported graph. In
+training, batch norm's batch statistics are per cloud (`context_batch_norm`).
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ class CFDLayer(nn.Module):
         """f: [fx; fy] stacked on the batch axis, [2B, C, N] -> (f with fx drifted by delta,
         delta [B, C], the new difference fy - fx)."""
         f = self.block(f, clouds=2)
-        # fy - fx as [-1, 1] @ [fx; fy]: one GEMV over the stack, where slicing it copies both halves
+        # fy - fx as [-1, 1] @ [fx; fy]: one GEMV over the stack (slicing it copies both halves)
         diff = (self.difference @ f.reshape(2, -1)).reshape(-1, *f.shape[1:])
         if self.pooling == "weighted":
             w = torch.sigmoid(self.weight_conv(diff))  # [B, 1, N]
