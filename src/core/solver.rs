@@ -709,34 +709,40 @@ impl Compatibility {
                 let first = (part * rows_per_part).min(m);
                 let mut bits = vec![0u64; (m.min(first + rows_per_part) - first) * words];
                 for (row, words_of_a) in bits.chunks_mut(words).enumerate() {
-                    let a = first + row;
-                    let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
-                    for (w, word) in words_of_a.iter_mut().enumerate() {
-                        let block = |k: usize| -> &[f32; 64] {
-                            c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
-                        };
-                        let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
-                        let mut on = [0u8; 64];
-                        for (j, flag) in on.iter_mut().enumerate() {
-                            let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
-                            let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
-                            let p = dx * dx + dy * dy + dz * dz;
-                            let q = ex * ex + ey * ey + ez * ez;
-                            let s = p + q - squared_threshold;
-                            *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
-                        }
-                        *word = on
-                            .chunks_exact(8)
-                            .enumerate()
-                            .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
-                    }
-                    words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
+                    Self::fill_row(&c, squared_threshold, first + row, words_of_a);
                 }
                 bits
             },
         );
         let bits = rows.concat();
         Compatibility { words, bits }
+    }
+
+    /// Candidate `a`'s row: bit `b` of `words_of_a` set when `a` and `b` are compatible, `c`
+    /// the six coordinate columns padded with NaN to whole words.
+    #[inline(always)]
+    fn fill_row(c: &[Vec<f32>; 6], squared_threshold: f32, a: usize, words_of_a: &mut [u64]) {
+        let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
+        for (w, word) in words_of_a.iter_mut().enumerate() {
+            let block = |k: usize| -> &[f32; 64] {
+                c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
+            };
+            let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
+            let mut on = [0u8; 64];
+            for (j, flag) in on.iter_mut().enumerate() {
+                let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
+                let (ex, ey, ez) = (y0[j] - bx, y1[j] - by, y2[j] - bz);
+                let p = dx * dx + dy * dy + dz * dz;
+                let q = ex * ex + ey * ey + ez * ez;
+                let s = p + q - squared_threshold;
+                *flag = u8::from((s < 0.0) | (s * s < 4.0 * p * q));
+            }
+            *word = on
+                .chunks_exact(8)
+                .enumerate()
+                .fold(0, |acc, (g, eight)| acc | (pack_flags(eight) << (8 * g)));
+        }
+        words_of_a[a / 64] &= !(1 << (a % 64)); // not compatible with itself
     }
 
     fn row(&self, a: usize) -> &[u64] {
