@@ -109,11 +109,24 @@ def labelled_inlier_fit(corr: np.ndarray, labels: np.ndarray) -> tuple[np.ndarra
     return np.array(rs), np.array(ts), 0.0
 
 
+# The baselines' settings; `_cached_open3d_pair` keys its answers by them, so a change here is
+# recomputed rather than read back.
+OPEN3D_SETTINGS = {
+    "ransac": {"ransac_n": 3, "max_iteration": 50000, "confidence": 0.999},
+    # FGR as its paper runs it: graduated non-convexity down to the threshold, in metres. Open3D's
+    # Python defaults are decrease_mu=False (the kernel never narrows from the cloud's scale) and
+    # use_absolute_scale=False (the threshold is a fraction of the clouds' size, not metres): on
+    # the first 256 val4 pairs those gave recall 0.23 against 0.72 with these (training/README.md).
+    "fgr": {"use_absolute_scale": True, "decrease_mu": True},
+}
+
+
 def open3d_pair(method: str, pair: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, float]:
     """One pair through Open3D's RANSAC or FGR on correspondences: rotation, translation, seconds."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
+    settings = OPEN3D_SETTINGS[method]
     pair = pair.astype(np.float64)
     index = o3d.utility.Vector2iVector(np.repeat(np.arange(len(pair))[:, None], 2, 1))
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair[:, :3]))
@@ -126,20 +139,22 @@ def open3d_pair(method: str, pair: np.ndarray, threshold: float) -> tuple[np.nda
             index,
             threshold,
             reg.TransformationEstimationPointToPoint(False),
-            3,
+            settings["ransac_n"],
             [],
-            reg.RANSACConvergenceCriteria(50000, 0.999),
+            reg.RANSACConvergenceCriteria(settings["max_iteration"], settings["confidence"]),
         )
     else:
-        option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=threshold)
+        option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=threshold, **settings)
         result = reg.registration_fgr_based_on_correspondence(src, dst, index, option)
     seconds = time.perf_counter() - start
     return result.transformation[:3, :3], result.transformation[:3, 3], seconds
 
 
 def _cached_open3d_pair(method: str, pair: np.ndarray, threshold: float, path: Path) -> dict:
-    """`open3d_pair`, remembered in `path` (keyed by the pair's bytes) so long runs resume."""
-    digest = hashlib.sha256(pair.tobytes()).hexdigest()
+    """`open3d_pair`, remembered in `path` (keyed by the pair's bytes and the method's settings) so
+    long runs resume."""
+    settings = json.dumps([method, threshold, OPEN3D_SETTINGS[method]], sort_keys=True).encode()
+    digest = hashlib.sha256(pair.tobytes() + settings).hexdigest()
     if path.exists():
         cached = json.loads(path.read_text())
         if cached["sha256"] == digest:

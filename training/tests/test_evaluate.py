@@ -1,0 +1,32 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from training.evaluate import open3d_pair
+from training.metrics import rotation_error_deg
+
+
+def room_correspondences(seed: int, inlier_share: float, n: int = 2560):
+    """Correspondences in a 5 x 4 x 2.8 m room: a share of them moved by a known motion (1 cm
+    noise), the rest pointing anywhere in the room."""
+    rng = np.random.default_rng(seed)
+    room = np.array([5.0, 4.0, 2.8])
+    x = rng.uniform(0, room, (n, 3))
+    angle = np.radians(40)
+    r = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    t = np.array([0.8, -0.3, 0.1])
+    y = x @ r.T + t + rng.normal(0, 0.01, (n, 3))
+    outlier = rng.random(n) >= inlier_share
+    y[outlier] = rng.uniform(0, room, (outlier.sum(), 3))
+    return np.hstack([x, y]).astype(np.float32), r, t
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fgr_baseline_narrows_to_the_threshold_in_metres(seed):
+    # With Open3D's Python defaults (no graduated non-convexity, threshold relative to the clouds'
+    # size) these pairs came out 16-24 cm off; FGR as its paper runs it fits the 10% inliers.
+    corr, r, t = room_correspondences(seed, inlier_share=0.1)
+    r_fgr, t_fgr, _ = open3d_pair("fgr", corr, threshold=0.1)
+    assert rotation_error_deg(r, r_fgr) < 0.5
+    assert np.linalg.norm(t_fgr - t) < 0.02
