@@ -27,6 +27,8 @@ from training.model import register
 from training.train import load_sets
 
 INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
+# `kind` of a pair in the shards (features.Pair): the real-data bars are per kind.
+KINDS = {0: "frame pairs", 1: "fragment pairs"}
 
 
 class OnnxNetwork:
@@ -262,9 +264,15 @@ def main() -> None:
     def score(r, t, seconds, idx):
         re = metrics.rotation_error_deg(data["rotation"][idx], r)
         te = metrics.translation_error(data["translation"][idx], t)
+        kind = data["kind"][idx]
         return {
             **metrics.summarize(re, te),
             "seconds_per_pair": seconds,
+            "by_kind": {
+                name: metrics.summarize(re[kind == k], te[kind == k])
+                for k, name in KINDS.items()
+                if (kind == k).any()
+            },
             "re": re.tolist(),
             "te": te.tolist(),
         }
@@ -292,6 +300,14 @@ def main() -> None:
         print(
             f"{name:28s} {r['pairs']:5d} {r['recall']:7.3f} {r['mre_deg']:7.2f} {r['mte_m']:7.3f} "
             f"{r['median_re_deg']:7.2f} {r['median_te_m']:7.3f} {r['map']:6.1f} {r['seconds_per_pair']:8.4f}"
+        )
+    for name, r in results.items():
+        print(
+            f"{name:28s} "
+            + "  ".join(
+                f"{kind}: {k['pairs']} pairs, recall {k['recall']:.3f}, mAP {k['map']:.1f}"
+                for kind, k in r["by_kind"].items()
+            )
         )
     full_set = [f"detarnet-{e}" for e in ESTIMATORS] + ["oracle: labelled inliers"]
     if args.plot:

@@ -74,7 +74,7 @@ class TrainConfig:
 
 def load_sets(names: list[str], limit: int | None = None) -> dict[str, np.ndarray]:
     """The sets' shards concatenated (the first `limit` pairs when given)."""
-    keys = ("correspondences", "labels", "rotation", "translation")
+    keys = ("correspondences", "labels", "rotation", "translation", "kind")
     parts = {k: [] for k in keys}
     count = 0
     for name in names:
