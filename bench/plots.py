@@ -31,13 +31,19 @@ def save(fig, name: str) -> None:
 
 def accuracy_vs_time(peers: dict, png: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    # Each method's recall over all the pairs it ran (RANSAC's budget stops it after a few): the
+    # subset shared with RANSAC can be one pair, too few to place anything on this axis.
     for i, (name, m) in enumerate(peers["methods"].items()):
         ms = m["ms_per_pair_median"]
-        if "ransac_subset" in m:
-            recall = m["ransac_subset"]["recall"]
+        if "all" in m:
+            recall = m["all"]["recall"]
             ax.scatter(ms, recall, s=40)
             ax.annotate(
-                name, (ms, recall), textcoords="offset points", xytext=(4, 6 + 10 * (i % 3)), fontsize=8
+                f"{name} ({m['pairs']})",
+                (ms, recall),
+                textcoords="offset points",
+                xytext=(4, 6 + 10 * (i % 3)),
+                fontsize=8,
             )
         else:
             ax.axvline(ms, ls="--", color="grey")
@@ -45,7 +51,7 @@ def accuracy_vs_time(peers: dict, png: str) -> None:
     ax.set_xscale("log")
     ax.set_ylim(-0.05, 1.05)
     ax.set_xlabel("median time per pair (ms, log)")
-    ax.set_ylabel("recall (5 deg, 15 cm)")
+    ax.set_ylabel("recall (5 deg, 15 cm) over the method's pairs (count)")
     ax.set_title(
         f"{peers['meta']['set']}, {Path(peers['meta']['onnx']).stem}: accuracy vs time, one pair at a time"
     )
