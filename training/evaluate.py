@@ -230,6 +230,13 @@ def main() -> None:
     src.add_argument("--onnx", type=Path)
     src.add_argument("--checkpoint", type=Path)
     ap.add_argument("--pairs", type=int, default=512)
+    ap.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        help="score every k-th of the first --pairs pairs: a spread over a set's rooms (each shard is "
+        "one room) for a baseline too slow to run on all of them",
+    )
     ap.add_argument("--baseline-pairs", type=int, default=100, help="pairs given to RANSAC and FGR (0: none)")
     ap.add_argument(
         "--baselines",
@@ -248,7 +255,7 @@ def main() -> None:
 
     if args.make_real_sets:
         print("\n".join(write_real_sets()))
-    data = load_sets([args.set], limit=args.pairs)
+    data = {k: v[:: args.every] for k, v in load_sets([args.set], limit=args.pairs).items()}
     if args.onnx:
         net = OnnxNetwork(args.onnx, args.threads)
         centering = json.loads(args.onnx.with_suffix(".json").read_text())["input_centering"]
