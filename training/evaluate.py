@@ -5,7 +5,10 @@
 The network is run the way serving runs it (the shipped ONNX file under onnxruntime, then the
 weighted SVD), or from a training checkpoint. RANSAC is the expensive baseline (up to 50000
 iterations a pair), so `--baseline-pairs` bounds how many pairs the baselines see; the model is
-always scored on those same pairs too, so the comparison is like for like.
+always scored on those same pairs too, so the comparison is like for like, and `--every` spreads
+them over a set's rooms. Every method is also scored by pair kind (frame pairs, fragment pairs),
+the split of the issue's real-data figures. The baselines run with the settings their papers use
+(`OPEN3D_SETTINGS`); `bench/peers.py` runs them through the same `open3d_pair`.
 """
 
 from __future__ import annotations
