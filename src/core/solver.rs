@@ -417,8 +417,9 @@ fn consensus_portable(
     let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
     let picked = &picked;
     let reached = &AtomicU64::new(0.0f64.to_bits());
+    let reranking_parts = parts.min(picked.len());
     let winners = in_parts(
-        parts.min(picked.len()),
+        reranking_parts,
         #[inline(always)]
         |part| {
             best_by_overlap(
@@ -427,7 +428,7 @@ fn consensus_portable(
                 overlap,
                 picked,
                 threshold,
-                (part, parts),
+                (part, reranking_parts),
                 reached,
             )
         },

@@ -58,8 +58,8 @@ def test_export_shares_one_layer_norm_scale(exported):
     graph = onnx.load(str(exported[2])).graph
     norms = [n for n in graph.node if n.op_type == "LayerNormalization"]
     assert len(norms) == 20  # 2 per CFD layer, each over both clouds stacked
-    assert len({n.input[1] for n in norms}) == 1
     scales = {n.input[1] for n in norms}
+    assert len(scales) == 1
     assert sum(n.op_type == "Expand" and n.output[0] in scales for n in graph.node) == 1
     used = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
     assert all(set(n.output) & used for n in graph.node)  # the per-node builders are gone
