@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use crate::core::PairRequest;
-use crate::core::solver::{Estimator, SolveOptions};
+use crate::core::solver::{Estimator, INLIER_THRESHOLD_RANGE, SolveOptions};
 use crate::error::{Error, Result};
 use crate::service::{Limits, Registered};
 
@@ -45,10 +45,12 @@ pub struct JsonRegisterRequest {
 
 fn options(inlier_threshold: Option<f32>, refine: bool, estimator: &str) -> Result<SolveOptions> {
     if let Some(t) = inlier_threshold
-        && !(t.is_finite() && t > 0.0)
+        && !INLIER_THRESHOLD_RANGE.contains(&t)
     {
         return Err(Error::InvalidInput(format!(
-            "inlier_threshold must be a positive number of metres, got {t}"
+            "inlier_threshold must be between {} and {} metres, got {t}",
+            INLIER_THRESHOLD_RANGE.start(),
+            INLIER_THRESHOLD_RANGE.end()
         )));
     }
     let estimator = match estimator {

@@ -57,11 +57,11 @@ pub struct ServeArgs {
     pub onnxruntime_lib: Option<PathBuf>,
     /// Inference threads, each with its own onnxruntime session per model.
     /// Default: half the cores (at least 1); see ARCHITECTURE.md "Service" for the measurements.
-    #[arg(long, env = "DETARNET_WORKERS")]
+    #[arg(long, env = "DETARNET_WORKERS", value_parser = at_least_one())]
     pub workers: Option<usize>,
     /// onnxruntime intra-op threads per session, and threads of the consensus that follows each
     /// run. Default: the cores divided among the workers.
-    #[arg(long, env = "DETARNET_INTRA_OP_THREADS")]
+    #[arg(long, env = "DETARNET_INTRA_OP_THREADS", value_parser = at_least_one())]
     pub intra_op_threads: Option<usize>,
     /// Let onnxruntime's intra-op threads spin between operators instead of sleeping. The
     /// network is hundreds of short operators, and waking a sleeping thread for each cost
@@ -70,34 +70,40 @@ pub struct ServeArgs {
     #[arg(long, env = "DETARNET_INTRA_OP_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
     pub intra_op_spinning: bool,
     /// Most same-N pairs run through the network as one batch (1: no batching).
-    #[arg(long, env = "DETARNET_MAX_BATCH", default_value_t = 1)]
+    #[arg(long, env = "DETARNET_MAX_BATCH", default_value_t = 1, value_parser = at_least_one())]
     pub max_batch: usize,
     /// How long the oldest waiting pair waits for others to join its batch, in microseconds.
     #[arg(long, env = "DETARNET_BATCH_WINDOW_US", default_value_t = 0)]
     pub batch_window_us: u64,
     /// Most pairs admitted at once, queued or running; beyond it requests are shed at once
-    /// (503 + Retry-After / RESOURCE_EXHAUSTED).
-    #[arg(long, env = "DETARNET_MAX_IN_FLIGHT", default_value_t = 8)]
+    /// (503 + Retry-After / RESOURCE_EXHAUSTED). At least `--max-pairs`, so that the largest
+    /// batch can be admitted.
+    #[arg(long, env = "DETARNET_MAX_IN_FLIGHT", default_value_t = 8, value_parser = at_least_one())]
     pub max_in_flight: usize,
     /// Most correspondences in one pair.
-    #[arg(long, env = "DETARNET_MAX_CORRESPONDENCES", default_value_t = 20_000)]
+    #[arg(long, env = "DETARNET_MAX_CORRESPONDENCES", default_value_t = 20_000, value_parser = at_least_one())]
     pub max_correspondences: usize,
-    /// Most pairs in one RegisterBatch call.
-    #[arg(long, env = "DETARNET_MAX_PAIRS", default_value_t = 32)]
+    /// Most pairs in one RegisterBatch call, admitted together.
+    #[arg(long, env = "DETARNET_MAX_PAIRS", default_value_t = 8, value_parser = at_least_one())]
     pub max_pairs: usize,
     /// Most bytes in a request body or gRPC message.
-    #[arg(long, env = "DETARNET_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    #[arg(long, env = "DETARNET_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024, value_parser = at_least_one())]
     pub max_body_bytes: usize,
     /// Per-request deadline in milliseconds, queueing included.
-    #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
+    #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub request_timeout_ms: u64,
     /// Longest an HTTP request body may take to arrive, in milliseconds; a slower client gets
     /// 408 and its connection's buffer back.
-    #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000)]
+    #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub body_timeout_ms: u64,
     /// Log format: `text` or `json`. Levels come from `RUST_LOG` (default `info`).
     #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
     pub log_format: String,
+}
+
+/// Counts and sizes of which zero would leave a server that answers nothing.
+fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::new().range(1..)
 }
 
 impl ServeArgs {
@@ -191,6 +197,25 @@ mod tests {
         assert_eq!(args.default_model, "detarnet-indoor");
         let (workers, intra_op) = args.inference_threads();
         assert!(args.max_in_flight > 0 && workers > 0 && intra_op > 0);
+    }
+
+    #[test]
+    fn counts_and_deadlines_of_zero_are_refused() {
+        for flag in [
+            "--workers",
+            "--intra-op-threads",
+            "--max-batch",
+            "--max-in-flight",
+            "--max-correspondences",
+            "--max-pairs",
+            "--max-body-bytes",
+            "--request-timeout-ms",
+            "--body-timeout-ms",
+        ] {
+            let parsed = Cli::try_parse_from(["detarnet", "serve", flag, "0"]);
+            assert!(parsed.is_err(), "{flag} 0 accepted");
+            assert!(Cli::try_parse_from(["detarnet", "serve", flag, "1"]).is_ok());
+        }
     }
 
     #[test]

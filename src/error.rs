@@ -47,6 +47,10 @@ pub enum Error {
     /// onnxruntime failed while running a model.
     #[error("inference failed: {0}")]
     Inference(String),
+    /// A fault of the service itself while answering (a caught panic); the details are in
+    /// the server's log, not in the answer.
+    #[error("internal error while registering; the server logged the details")]
+    Internal,
     /// A model or its card could not be loaded at start-up.
     #[error("cannot load model {path}: {message}")]
     ModelLoad { path: PathBuf, message: String },
@@ -77,9 +81,11 @@ impl Error {
             Error::DeadlineExceeded(_) => "deadline_exceeded",
             Error::ShuttingDown => "shutting_down",
             Error::Inference(_) => "inference_failed",
-            Error::ModelLoad { .. } | Error::Runtime(_) | Error::Config(_) | Error::Io(_) => {
-                "internal"
-            }
+            Error::Internal
+            | Error::ModelLoad { .. }
+            | Error::Runtime(_)
+            | Error::Config(_)
+            | Error::Io(_) => "internal",
         }
     }
 
@@ -96,6 +102,7 @@ impl Error {
             Error::BodyTimeout(_) => S::REQUEST_TIMEOUT,
             Error::DeadlineExceeded(_) => S::GATEWAY_TIMEOUT,
             Error::Inference(_)
+            | Error::Internal
             | Error::ModelLoad { .. }
             | Error::Runtime(_)
             | Error::Config(_)
@@ -116,6 +123,7 @@ impl Error {
             Error::ShuttingDown => C::Unavailable,
             Error::BodyTimeout(_) | Error::DeadlineExceeded(_) => C::DeadlineExceeded,
             Error::Inference(_)
+            | Error::Internal
             | Error::ModelLoad { .. }
             | Error::Runtime(_)
             | Error::Config(_)

@@ -34,8 +34,8 @@ pub struct Running {
     grpc: JoinHandle<std::result::Result<(), tonic::transport::Error>>,
 }
 
-/// Loads everything and starts serving. Returns once both listeners are bound; `/ready`
-/// turns true when the inference threads have warmed up.
+/// Loads everything, runs each model once, and starts serving. Returns once both listeners
+/// are bound, ready.
 pub async fn start(args: &ServeArgs) -> Result<Running> {
     let started = Instant::now();
     let library = cli::find_onnxruntime(args.onnxruntime_lib.as_deref())?;
@@ -44,10 +44,11 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let files = model::discover(&model_dir)?;
     let limits = args.limits();
     let (workers, intra_op) = args.inference_threads();
-    if workers == 0 || intra_op == 0 || args.max_batch == 0 {
-        return Err(Error::Config(
-            "workers, intra-op threads and max batch must be >= 1".into(),
-        ));
+    if limits.max_pairs > limits.max_in_flight {
+        return Err(Error::Config(format!(
+            "--max-pairs {} is above --max-in-flight {}: a batch that large could never be admitted",
+            limits.max_pairs, limits.max_in_flight
+        )));
     }
     let config = EngineConfig {
         limits,
@@ -114,18 +115,12 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
                 stop.clone().cancelled_owned(),
             ),
     );
-    {
-        let (engine, health) = (engine.clone(), health.clone());
-        tokio::spawn(async move {
-            engine.wait_warm().await;
-            if engine.is_ready() {
-                health
-                    .set_serving::<RegistrationServer<GrpcService>>()
-                    .await;
-                tracing::info!(elapsed_ms = started.elapsed().as_millis() as u64, "ready");
-            }
-        });
-    }
+    tokio::spawn(follow_readiness(
+        engine.clone(),
+        health.clone(),
+        stop.clone(),
+    ));
+    tracing::info!(elapsed_ms = started.elapsed().as_millis() as u64, "ready");
     tracing::info!(%http_addr, %grpc_addr, "listening");
     Ok(Running {
         http_addr,
@@ -181,6 +176,34 @@ impl Running {
             .map_err(|e| Error::Config(format!("engine shutdown panicked: {e}")))?;
         tracing::info!("shut down");
         Ok(())
+    }
+}
+
+/// How often gRPC health is brought in line with the engine's readiness.
+const HEALTH_POLL: Duration = Duration::from_millis(500);
+
+/// Keeps gRPC health equal to `/ready`: serving while every inference thread is alive and the
+/// server is not draining; shutdown reports not serving itself.
+async fn follow_readiness(engine: Arc<Engine>, health: HealthReporter, stop: CancellationToken) {
+    let mut serving = None;
+    loop {
+        let ready = engine.is_ready();
+        if serving != Some(ready) {
+            if ready {
+                health
+                    .set_serving::<RegistrationServer<GrpcService>>()
+                    .await;
+            } else {
+                health
+                    .set_not_serving::<RegistrationServer<GrpcService>>()
+                    .await;
+            }
+            serving = Some(ready);
+        }
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            _ = tokio::time::sleep(HEALTH_POLL) => {}
+        }
     }
 }
 

@@ -141,7 +141,9 @@ async fn errors_map_to_grpc_codes() {
 
 #[tokio::test]
 async fn overload_is_resource_exhausted() {
-    let server = common::start(&["--max-in-flight", "0"]).await;
+    let server = common::start(&["--max-in-flight", "1", "--max-pairs", "1"]).await;
+    // The one admission slot is taken, as by a request still running.
+    let _taken = server.engine().try_admit(1).unwrap();
     let mut client = client(&server).await;
     let status = client
         .register(request(

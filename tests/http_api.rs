@@ -279,6 +279,33 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
             "invalid_input",
         ),
         (
+            "threshold below range",
+            JSON,
+            json!({"correspondences": [row], "inlier_threshold": 1e-19})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "threshold above range",
+            JSON,
+            json!({"correspondences": [row], "inlier_threshold": 1e30})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "coordinate beyond range",
+            JSON,
+            json!({"correspondences": [row, [1e19, 0, 0, 1e19, 0, 0]]})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
             "unknown estimator",
             JSON,
             json!({"correspondences": [row], "estimator": "ransac"})
@@ -474,7 +501,9 @@ async fn responses_conform_to_the_openapi_document() {
 
 #[tokio::test]
 async fn a_full_queue_sheds_with_503_and_retry_after() {
-    let server = common::start(&["--max-in-flight", "0"]).await;
+    let server = common::start(&["--max-in-flight", "1", "--max-pairs", "1"]).await;
+    // The one admission slot is taken, as by a request still running.
+    let _taken = server.engine().try_admit(1).unwrap();
     let url = common::base_url(&server);
     let response = post(
         &url,

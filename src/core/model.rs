@@ -18,6 +18,7 @@ use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
+use crate::core::solver::INLIER_THRESHOLD_RANGE;
 use crate::error::{Error, Result};
 
 /// Name of the graph input and outputs fixed by the ONNX contract (DESIGN.md section 5).
@@ -63,6 +64,13 @@ struct CardFields {
 impl ModelCard {
     pub fn from_json(raw: serde_json::Value) -> std::result::Result<Self, serde_json::Error> {
         let fields = CardFields::deserialize(&raw)?;
+        if let Some(t) = fields.inlier_threshold_m
+            && !INLIER_THRESHOLD_RANGE.contains(&t)
+        {
+            return Err(serde::de::Error::custom(format!(
+                "inlier_threshold_m is {t}, outside {INLIER_THRESHOLD_RANGE:?} m"
+            )));
+        }
         Ok(ModelCard {
             name: fields.name,
             version: fields.version,
@@ -108,6 +116,16 @@ pub fn discover(dir: &Path) -> Result<Vec<ModelFile>> {
         });
     }
     found.sort_by(|a, b| a.card.name.cmp(&b.card.name));
+    if let Some(twins) = found.windows(2).find(|w| w[0].card.name == w[1].card.name) {
+        return Err(load_err(
+            &twins[1].onnx,
+            format!(
+                "its card names it {:?}, as {} is already named",
+                twins[1].card.name,
+                twins[0].onnx.display()
+            ),
+        ));
+    }
     if found.is_empty() {
         return Err(load_err(
             dir,
@@ -256,6 +274,31 @@ mod tests {
         assert_eq!(card.opset, Some(17));
         assert_eq!(card.inlier_threshold, Some(0.1));
         assert_eq!(card.raw, raw);
+    }
+
+    #[test]
+    fn card_with_a_threshold_out_of_range_is_rejected() {
+        for t in [0.0, -0.1, 1e-9, 1e30] {
+            let raw = serde_json::json!({
+                "name": "m", "version": "1", "input_centering": "none", "inlier_threshold_m": t
+            });
+            let err = ModelCard::from_json(raw).unwrap_err().to_string();
+            assert!(err.contains("inlier_threshold_m"), "{t}: {err}");
+        }
+    }
+
+    #[test]
+    fn two_cards_with_one_name_fail_discovery() {
+        let dir = std::env::temp_dir().join(format!("detarnet-twins-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for file in ["a", "b"] {
+            std::fs::write(dir.join(format!("{file}.onnx")), b"").unwrap();
+            let card = r#"{"name": "same", "version": "1", "input_centering": "none"}"#;
+            std::fs::write(dir.join(format!("{file}.json")), card).unwrap();
+        }
+        let err = discover(&dir).unwrap_err().to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(err.contains("\"same\"") && err.contains("a.onnx"), "{err}");
     }
 
     #[test]

@@ -95,13 +95,16 @@ impl Grid {
         } else {
             (lower, upper - lower)
         };
-        let dims_at = |cell: f64| extent.map(|e| (e / cell) as usize + 1);
-        let most_cells = (CELLS_PER_POINT * points.len()).max(1);
-        let mut cell = 2.0 * radius;
-        while dims_at(cell).iter().product::<usize>() > most_cells {
+        // Counted in f64, where no extent or radius can overflow; once the product is within
+        // `most_cells`, every count is a small integer and converts exactly. A radius of zero,
+        // or one too small to double, starts from the smallest positive cell.
+        let dims_at = |cell: f64| extent.map(|e| (e / cell).floor() + 1.0);
+        let most_cells = (CELLS_PER_POINT * points.len()).max(1) as f64;
+        let mut cell = (2.0 * radius).max(f64::MIN_POSITIVE);
+        while dims_at(cell).product() > most_cells {
             cell *= 1.25;
         }
-        let dims = dims_at(cell);
+        let dims = dims_at(cell).map(|d| d as usize);
         let mut grid = Grid {
             points: Vec::new(),
             origin,
@@ -240,6 +243,40 @@ mod tests {
             let share = grid.share_within(queries.iter().copied());
             assert_eq!(share, brute_share(&queries, &points, radius));
             assert!(share > 0.1 && share < 0.9, "{share}");
+        }
+    }
+
+    #[test]
+    fn extreme_but_finite_input_is_scored_like_brute_force() {
+        // Spreads and radii far outside what a request may carry: the grid must stay small
+        // and exact for every finite value the core could ever be handed.
+        let mut rng = StdRng::seed_from_u64(17);
+        let radii = [0.0, f64::MIN_POSITIVE, 1e-19, 1e-4, 0.1, 10.0, 1e30];
+        let spreads = [0.0, 1e-6, 1.0, 1e5, 1e19, f64::from(f32::MAX)];
+        for (case, (&radius, &spread)) in radii
+            .iter()
+            .flat_map(|r| spreads.iter().map(move |s| (r, s)))
+            .enumerate()
+        {
+            let n = 1 + case % 40;
+            let points: Vec<Vector3<f64>> = (0..n)
+                .map(|_| Vector3::from_fn(|_, _| rng.random_range(-1.0..=1.0) * spread))
+                .collect();
+            let queries: Vec<Vector3<f64>> = points
+                .iter()
+                .map(|p| p + Vector3::from_fn(|_, _| rng.random_range(-1.0..=1.0) * radius))
+                .chain([Vector3::repeat(f64::from(f32::MAX)), Vector3::zeros()])
+                .collect();
+            let grid = Grid::new(points.clone(), radius);
+            assert!(
+                grid.dims.iter().product::<usize>() <= CELLS_PER_POINT * n,
+                "case {case}"
+            );
+            assert_eq!(
+                grid.share_within(queries.iter().copied()),
+                brute_share(&queries, &points, radius),
+                "radius {radius}, spread {spread}"
+            );
         }
     }
 

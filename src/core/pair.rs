@@ -8,7 +8,14 @@ use nalgebra::Vector3;
 use crate::core::model::Centering;
 use crate::error::{Error, Result};
 
-/// `N` correspondences `(x_i, y_i)`, row-major `[N][6]`, all finite, `N >= 1`.
+/// The largest coordinate magnitude accepted, in metres. float32 resolves 8 mm at 100 km, so
+/// beyond it the input can no longer carry a registration at indoor thresholds; clouds in
+/// geo-referenced coordinates are to be shifted to a local origin first. Everything
+/// downstream (the solver's squares and products, the overlap grid) is safe within it.
+pub const MAX_ABS_COORDINATE: f32 = 1.0e5;
+
+/// `N` correspondences `(x_i, y_i)`, row-major `[N][6]`, each coordinate within
+/// `±MAX_ABS_COORDINATE`, `N >= 1`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Correspondences {
     values: Vec<f32>,
@@ -29,6 +36,13 @@ impl Correspondences {
             return Err(Error::InvalidInput(format!(
                 "correspondence {} has a non-finite coordinate",
                 i / 6
+            )));
+        }
+        if let Some(i) = values.iter().position(|v| v.abs() > MAX_ABS_COORDINATE) {
+            return Err(Error::InvalidInput(format!(
+                "correspondence {} has a coordinate of {}, beyond the accepted ±{MAX_ABS_COORDINATE} m",
+                i / 6,
+                values[i]
             )));
         }
         Ok(Correspondences { values })
@@ -118,6 +132,18 @@ mod tests {
         let err = Correspondences::new(v).unwrap_err().to_string();
         assert!(err.contains("correspondence 1"), "{err}");
         assert!(Correspondences::new(vec![0.0, 0.0, f32::INFINITY, 0.0, 0.0, 0.0]).is_err());
+    }
+
+    #[test]
+    fn accepts_coordinates_up_to_the_bound_and_no_further() {
+        let at = |v: f32| Correspondences::new(vec![0.0, 0.0, 0.0, v, 0.0, -v]);
+        assert!(at(MAX_ABS_COORDINATE).is_ok());
+        let err = at(MAX_ABS_COORDINATE * 1.001).unwrap_err().to_string();
+        assert!(
+            err.contains("correspondence 0") && err.contains("beyond"),
+            "{err}"
+        );
+        assert!(at(1e19).is_err());
     }
 
     #[test]

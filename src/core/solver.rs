@@ -32,6 +32,10 @@ use crate::core::pair::{Centre, Correspondences};
 /// Consensus and refinement label by residual; without a threshold in the request or the
 /// model card they use the indoor inlier label distance (DESIGN.md section 3).
 pub const DEFAULT_INLIER_THRESHOLD: f32 = 0.1;
+/// The inlier thresholds accepted from a request or a model card, in metres: from a
+/// millimetre-scale object scan to a coarse outdoor one. Beyond it every row of a room-sized
+/// scene is an inlier of any motion; the solver is safe for any value in it.
+pub const INLIER_THRESHOLD_RANGE: std::ops::RangeInclusive<f32> = 1.0e-4..=10.0;
 const REFINE_ITERATIONS: usize = 10;
 const MIN_INLIERS: usize = 3;
 /// Below this total weight no correspondence is trusted and R is undetermined.
@@ -1135,6 +1139,44 @@ mod tests {
                     .chain(s.translation.iter())
                     .all(|v| v.is_finite())
             );
+        }
+    }
+
+    #[test]
+    fn any_input_within_the_accepted_ranges_is_answered_without_a_panic() {
+        // Coordinates and thresholds at and inside the edges of what decoding lets through
+        // (`MAX_ABS_COORDINATE`, the request's threshold range), mixed within one pair.
+        use crate::core::pair::MAX_ABS_COORDINATE;
+        let mut rng = StdRng::seed_from_u64(21);
+        let scales = [0.0, 1e-6, 1.0, 1e3, f64::from(MAX_ABS_COORDINATE)];
+        for round in 0..40 {
+            let n = [3, 7, 64, 300][round % 4];
+            let values: Vec<f32> = (0..6 * n)
+                .map(|_| {
+                    let scale = scales[rng.random_range(0..scales.len())];
+                    (rng.random_range(-1.0..=1.0) * scale) as f32
+                })
+                .collect();
+            let pair = Correspondences::new(values).unwrap();
+            let logits: Vec<f32> = (0..n).map(|_| rng.random_range(-50.0..50.0)).collect();
+            let threshold = [1e-4f32, 0.1, 10.0][round % 3];
+            let c = pair.centre(Centering::PerCloudMean);
+            for estimator in ESTIMATORS {
+                let opts = SolveOptions {
+                    inlier_threshold: Some(threshold),
+                    refine: round % 2 == 0,
+                    ..with(estimator)
+                };
+                let s = solve(&pair, &c, &Vector3::zeros(), &logits, &opts);
+                assert!(
+                    s.rotation
+                        .iter()
+                        .chain(s.translation.iter())
+                        .all(|v| v.is_finite()),
+                    "round {round}"
+                );
+                assert!(s.inliers.iter().all(|&i| (i as usize) < n));
+            }
         }
     }
 

@@ -8,6 +8,7 @@
 pub mod metrics;
 pub mod queue;
 
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -15,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use ort::environment::Environment;
 use serde::Serialize;
-use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot, watch};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 
 use crate::core::model::{ModelCard, ModelFile, Network, SessionThreads};
 use crate::core::pair::Correspondences;
@@ -116,13 +117,15 @@ pub struct Engine {
     queue: Arc<JobQueue<Job>>,
     metrics: Arc<Metrics>,
     workers: Mutex<Vec<JoinHandle<()>>>,
-    warm: watch::Receiver<bool>,
+    /// Inference threads still pulling work; readiness needs every one of them.
+    alive: Arc<AtomicUsize>,
     draining: AtomicBool,
 }
 
 impl Engine {
-    /// Creates every session (so a broken model fails start-up, not the first request) and
-    /// starts the inference threads, which warm up before the engine reports ready.
+    /// Creates every session and runs each once (so a broken model or card fails start-up,
+    /// not the first request), then starts the inference threads. The engine is ready when
+    /// this returns.
     pub fn start(
         environment: &Environment,
         files: &[ModelFile],
@@ -142,30 +145,29 @@ impl Engine {
             })?;
         let queue = Arc::new(JobQueue::new());
         let in_flight = Arc::new(Semaphore::new(config.limits.max_in_flight));
-        let (warm_tx, warm) = watch::channel(false);
-        let remaining = Arc::new(AtomicUsize::new(config.workers));
-        let warm_tx = Arc::new(warm_tx);
+        let alive = Arc::new(AtomicUsize::new(0));
         let mut workers = Vec::with_capacity(config.workers);
         for index in 0..config.workers {
-            let networks = files
+            let mut networks = files
                 .iter()
                 .map(|f| Network::load(environment, f, config.threads))
                 .collect::<Result<Vec<_>>>()?;
+            for network in &mut networks {
+                warm_up(network)?;
+            }
             let worker = Worker {
                 networks,
                 queue: queue.clone(),
                 metrics: metrics.clone(),
                 batching: config.batching,
             };
-            let (remaining, warm_tx) = (remaining.clone(), warm_tx.clone());
+            alive.fetch_add(1, Ordering::AcqRel);
+            let lifeline = Lifeline(alive.clone());
             let handle = std::thread::Builder::new()
                 .name(format!("inference-{index}"))
                 .spawn(move || {
-                    worker.run(move || {
-                        if remaining.fetch_sub(1, Ordering::AcqRel) == 1 {
-                            warm_tx.send_replace(true);
-                        }
-                    })
+                    let _lifeline = lifeline;
+                    worker.run();
                 })?;
             workers.push(handle);
         }
@@ -177,7 +179,7 @@ impl Engine {
             queue,
             metrics,
             workers: Mutex::new(workers),
-            warm,
+            alive,
             draining: AtomicBool::new(false),
         }))
     }
@@ -198,16 +200,10 @@ impl Engine {
         &self.metrics
     }
 
-    /// Models loaded and warmed up, and not draining.
+    /// Every inference thread alive, and not draining.
     pub fn is_ready(&self) -> bool {
-        *self.warm.borrow() && !self.draining.load(Ordering::Acquire)
-    }
-
-    /// Resolves once every inference thread has warmed up.
-    pub async fn wait_warm(&self) {
-        let mut warm = self.warm.clone();
-        // Only fails if every worker is gone, and then there is nothing to wait for.
-        let _ = warm.wait_for(|w| *w).await;
+        self.alive.load(Ordering::Acquire) == self.config.workers
+            && !self.draining.load(Ordering::Acquire)
     }
 
     /// Marks the engine not ready; in-flight and queued work still completes.
@@ -292,7 +288,7 @@ impl Engine {
         for reply in replies {
             match tokio::time::timeout_at(deadline, reply).await {
                 Err(_) => return Err(Error::DeadlineExceeded(timeout.as_millis() as u64)),
-                Ok(Err(_)) => return Err(Error::Inference("inference thread stopped".into())),
+                Ok(Err(_)) => return Err(Error::Internal),
                 Ok(Ok(result)) => results.push(result?),
             }
         }
@@ -308,10 +304,61 @@ struct Worker {
     batching: Batching,
 }
 
+/// Counts an inference thread as alive until it ends, however it ends.
+struct Lifeline(Arc<AtomicUsize>);
+
+impl Drop for Lifeline {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            tracing::error!("an inference thread stopped by a panic outside a request");
+        }
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// The text of a caught panic, for the log.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
+    payload
+        .downcast_ref::<&str>()
+        .copied()
+        .or_else(|| payload.downcast_ref::<String>().map(String::as_str))
+        .unwrap_or("non-string panic payload")
+}
+
+/// `work`, with a panic turned into `Error::Internal`: no input may take an inference thread
+/// down. The sessions stay usable: onnxruntime reports its failures as errors, not panics, so
+/// a panic can only come from the solver, which keeps no state between calls.
+fn guarded<T>(model: &str, work: impl FnOnce() -> Result<T>) -> Result<T> {
+    catch_unwind(AssertUnwindSafe(work)).unwrap_or_else(|payload| {
+        let message = panic_message(payload.as_ref());
+        tracing::error!(model, panic = message, "registration panicked");
+        Err(Error::Internal)
+    })
+}
+
+/// One run of a network and the solver on a fixed input, so that the first request does not
+/// pay for session initialisation, and a model or card that cannot answer fails start-up.
+fn warm_up(network: &mut Network) -> Result<()> {
+    let values: Vec<f32> = (0..WARMUP_N * 6)
+        .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+        .collect();
+    let request = PairRequest {
+        pair: Correspondences::new(values).expect("warm-up input is finite"),
+        options: Default::default(),
+    };
+    let name = network.card().name.clone();
+    guarded(&name, || register_batch(network, &[&request]))
+        .map(|_| ())
+        .map_err(|e| {
+            Error::Config(format!(
+                "model {:?} failed its warm-up run: {e}",
+                network.card().name
+            ))
+        })
+}
+
 impl Worker {
-    fn run(mut self, on_warm: impl FnOnce()) {
-        self.warm_up();
-        on_warm();
+    fn run(mut self) {
         while let Some(batch) = self.queue.next_batch(self.batching) {
             self.metrics.queue_depth(self.queue.depth());
             // Callers that gave up (deadline, disconnect) dropped their receiver: skip them.
@@ -323,21 +370,6 @@ impl Worker {
         }
     }
 
-    fn warm_up(&mut self) {
-        let values: Vec<f32> = (0..WARMUP_N * 6)
-            .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
-            .collect();
-        let request = PairRequest {
-            pair: Correspondences::new(values).expect("warm-up input is finite"),
-            options: Default::default(),
-        };
-        for network in &mut self.networks {
-            if let Err(e) = register_batch(network, &[&request]) {
-                tracing::error!(model = %network.card().name, error = %e, "warm-up failed");
-            }
-        }
-    }
-
     fn run_batch(&mut self, model: usize, batch: Vec<Job>) {
         let started = Instant::now();
         let batch_size = batch.len();
@@ -345,7 +377,7 @@ impl Worker {
         let requests: Vec<&PairRequest> = batch.iter().map(|j| &j.request).collect();
         let network = &mut self.networks[model];
         let card = network.card().clone();
-        match register_batch(network, &requests) {
+        match guarded(&card.name, || register_batch(network, &requests)) {
             Ok((results, inference_time)) => {
                 self.metrics.stage(Stage::Inference, inference_time);
                 for (job, result) in batch.into_iter().zip(results) {
@@ -364,9 +396,28 @@ impl Worker {
             Err(e) => {
                 tracing::error!(model = %card.name, error = %e, batch_size, "inference failed");
                 for job in batch {
-                    let _ = job.reply.send(Err(Error::Inference(e.to_string())));
+                    let _ = job.reply.send(Err(match &e {
+                        Error::Inference(message) => Error::Inference(message.clone()),
+                        _ => Error::Internal,
+                    }));
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_becomes_the_calls_internal_error_and_the_thread_goes_on() {
+        let answer: Result<u32> = guarded("m", || panic!("index out of bounds"));
+        assert!(matches!(answer, Err(Error::Internal)));
+        let answer: Result<u32> = guarded("m", || panic!("{}", String::from("formatted")));
+        assert!(matches!(answer, Err(Error::Internal)));
+        assert_eq!(guarded("m", || Ok(7)).unwrap(), 7);
+        let failed: Result<u32> = guarded("m", || Err(Error::Inference("run".into())));
+        assert!(matches!(failed, Err(Error::Inference(_))));
     }
 }

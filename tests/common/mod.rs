@@ -4,7 +4,6 @@
 #![allow(dead_code)] // each test binary uses its own subset
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use clap::Parser;
 use detarnet::cli::{Cli, Command};
@@ -16,7 +15,7 @@ pub fn repo_path(relative: &str) -> PathBuf {
 }
 
 /// Starts a server on `127.0.0.1:0` for both transports with `extra` flags (the shipped
-/// `model/` unless they name a `--model-dir`), and waits until it is ready.
+/// `model/` unless they name a `--model-dir`); it is ready once started.
 pub async fn start(extra: &[&str]) -> Running {
     let model_dir = repo_path("model");
     let mut argv = vec![
@@ -32,11 +31,7 @@ pub async fn start(extra: &[&str]) -> Running {
     }
     argv.extend_from_slice(extra);
     let Command::Serve(args) = Cli::parse_from(argv).command;
-    let running = server::start(&args).await.expect("server starts");
-    tokio::time::timeout(Duration::from_secs(60), running.engine().wait_warm())
-        .await
-        .expect("warm-up finishes");
-    running
+    server::start(&args).await.expect("server starts")
 }
 
 pub fn base_url(running: &Running) -> String {
