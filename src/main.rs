@@ -1,11 +1,15 @@
 //! `detarnet` binary: parses the command line, sets up logging, and runs the library's server.
 
+use std::process::ExitCode;
+
 use clap::Parser;
 use detarnet::cli::{Cli, Command};
 use tracing_subscriber::EnvFilter;
 
+/// A failure to start or to shut down cleanly is one line on stderr and exit status 1, never a
+/// backtrace, whatever `RUST_BACKTRACE` says: it is an operator's message, not a crash.
 #[tokio::main]
-async fn main() -> anyhow::Result<()> {
+async fn main() -> ExitCode {
     let Command::Serve(args) = Cli::parse().command;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let logs = tracing_subscriber::fmt().with_env_filter(filter);
@@ -14,7 +18,17 @@ async fn main() -> anyhow::Result<()> {
     } else {
         logs.init();
     }
-    let running = detarnet::server::start(&args).await?;
+    match serve(&args).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("detarnet: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn serve(args: &detarnet::cli::ServeArgs) -> anyhow::Result<()> {
+    let running = detarnet::server::start(args).await?;
     running.run_until_signal().await?;
     Ok(())
 }

@@ -1,0 +1,116 @@
+//! Operator faults on the real binary: each is refused at start-up with one line on stderr and
+//! a non-zero exit status, never a backtrace or a server that starts half-working.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// A model directory holding copies of the shipped small model, its card edited by `edit`.
+fn model_dir_with(test: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("detarnet-{test}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let name = "detarnet-indoor-small";
+    let shipped = common::repo_path("model");
+    std::fs::copy(
+        shipped.join(format!("{name}.onnx")),
+        dir.join(format!("{name}.onnx")),
+    )
+    .unwrap();
+    let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
+    let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
+    edit(&mut card);
+    std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
+    dir
+}
+
+/// `detarnet serve` on ephemeral ports (unless `extra` names `--http`) with `model_dir`.
+fn serve(model_dir: &Path, extra: &[&str]) -> Output {
+    let http = if extra.contains(&"--http") {
+        &[][..]
+    } else {
+        &["--http", "127.0.0.1:0"][..]
+    };
+    Command::new(env!("CARGO_BIN_EXE_detarnet"))
+        .arg("serve")
+        .args(http)
+        .args(["--grpc", "127.0.0.1:0"])
+        .arg("--model-dir")
+        .arg(model_dir)
+        .args(["--default-model", "detarnet-indoor-small"])
+        .args(extra)
+        // A backtrace must not appear even where the environment asks for one.
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .expect("binary runs")
+}
+
+/// Exits non-zero with a one-line message on stderr that contains `expected`.
+fn assert_refused(output: &Output, expected: &str) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "started: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    let message = lines.iter().find(|l| l.contains(expected));
+    assert!(message.is_some(), "no line with {expected:?} in {stderr}");
+    assert!(
+        !stderr.contains("backtrace") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_card_out_of_range_is_refused() {
+    for threshold in [0.0, -0.1, 1e30] {
+        let dir = model_dir_with("threshold", |card| {
+            card["inlier_threshold_m"] = threshold.into();
+        });
+        assert_refused(&serve(&dir, &[]), "inlier_threshold_m");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
+
+#[test]
+fn a_card_with_an_unknown_centring_is_refused() {
+    let dir = model_dir_with("centring", |card| {
+        card["input_centering"] = "median".into();
+    });
+    assert_refused(&serve(&dir, &[]), "cannot load model");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_corrupt_model_file_is_refused() {
+    let dir = model_dir_with("corrupt", |_| {});
+    std::fs::write(dir.join("detarnet-indoor-small.onnx"), b"not an onnx graph").unwrap();
+    assert_refused(&serve(&dir, &[]), "detarnet-indoor-small");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn flags_out_of_range_are_refused() {
+    let dir = common::repo_path("model");
+    for flag in ["--workers", "--max-in-flight", "--max-pairs", "--max-batch"] {
+        assert_refused(&serve(&dir, &[flag, "0"]), flag);
+    }
+    assert_refused(
+        &serve(&dir, &["--max-pairs", "9", "--max-in-flight", "8"]),
+        "--max-pairs 9",
+    );
+}
+
+#[test]
+fn a_port_already_taken_is_refused() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = taken.local_addr().unwrap().to_string();
+    let output = serve(&common::repo_path("model"), &["--http", &address]);
+    assert_refused(&output, "in use");
+}
+
+#[test]
+fn a_missing_onnxruntime_library_is_refused() {
+    let output = serve(
+        &common::repo_path("model"),
+        &["--onnxruntime-lib", "/nonexistent/libonnxruntime.so"],
+    );
+    assert_refused(&output, "onnxruntime library");
+}
