@@ -82,19 +82,20 @@ async fn every_shipped_variant_answers_its_own_golden_pair() {
     let variants = detarnet::core::model::discover(&common::repo_path("model"))
         .unwrap()
         .into_iter()
-        .map(|found| found.card.name.clone())
-        .filter(|name| *name != fp32.model)
+        .map(|found| found.card)
+        .filter(|card| card.name != fp32.model)
         .collect::<Vec<_>>();
     assert!(
         !variants.is_empty(),
         "model/ ships variants besides the default"
     );
-    for name in variants {
-        let golden = common::golden_of(&name);
+    for card in variants {
+        let name = &card.name;
+        let golden = common::golden_of_card(&card.raw);
         let body = json!({
             "correspondences": golden.correspondences,
             "return_logits": true,
-            "model": golden.model,
+            "model": name,
         });
         let response = post(&url, JSON, body.to_string()).await;
         assert_eq!(response.status(), StatusCode::OK, "{name}");

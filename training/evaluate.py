@@ -75,25 +75,47 @@ def write_real_sets(min_overlap: float = 0.3) -> list[str]:
 
 
 ESTIMATORS = ("consensus", "network")
+# What the consensus ranks by (`--logits`): the network's logits, or in their place standard
+# normal noise (seeded by the pair's index: what the estimator achieves with no classifier at
+# all) or the true labels as logits of +-5 (with a perfect one). The gaps are the classifier's
+# worth to the estimator, and the headroom left.
+LOGIT_SOURCES = ("net", "noise", "labels")
+
+
+def replaced_logits(source: str, index: int, logits: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    """The logits the consensus ranks by for `source` (LOGIT_SOURCES), for pair `index`."""
+    if source == "noise":
+        return np.random.default_rng(index).normal(size=len(logits)).astype(np.float32)
+    if source == "labels":
+        return np.where(labels > 0, 5.0, -5.0).astype(np.float32)
+    return logits
 
 
 def run_network(
-    net, corr: np.ndarray, centering: str, estimator: str, threshold: float
+    net,
+    corr: np.ndarray,
+    centering: str,
+    estimator: str,
+    threshold: float,
+    logits_from: str = "net",
+    labels: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """One pair at a time, as a client would send them: rotation, translation, seconds per pair.
 
     `estimator` is the service's: "network" (the paper's translation and weighted SVD) or
     "consensus" (its default, `training/consensus.py`, with the network's answer where it finds
-    none).
+    none), ranking by `logits_from` (LOGIT_SOURCES; `labels` needed for "labels").
     """
     rs, ts, times = [], [], []
     with torch.no_grad():
-        for pair in corr:
+        for i, pair in enumerate(corr):
             start = time.perf_counter()
             out = register(net, torch.from_numpy(pair)[None], centering)
             r, t = out["rotation"][0].numpy(), out["translation"][0].numpy()
             if estimator == "consensus":
-                r, t = consensus_or(pair, out["logits"][0].numpy(), threshold, r, t)
+                label = None if labels is None else labels[i]
+                logits = replaced_logits(logits_from, i, out["logits"][0].numpy(), label)
+                r, t = consensus_or(pair, logits, threshold, r, t)
             times.append(time.perf_counter() - start)
             rs.append(r)
             ts.append(t)
@@ -250,6 +272,12 @@ def main() -> None:
     ap.add_argument(
         "--threshold", type=float, default=0.1, help="inlier distance (m) of RANSAC, FGR and consensus"
     )
+    ap.add_argument(
+        "--logits",
+        default="net",
+        help="comma-separated sources the consensus ranks by, each scored as its own row: net (the "
+        "network's logits), noise, labels (LOGIT_SOURCES)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, help="metrics JSON")
     ap.add_argument("--plot", type=Path, help="robustness PNG")
@@ -292,6 +320,14 @@ def main() -> None:
         f"detarnet-{e}": score(*run_network(net, corr, centering, e, args.threshold), everything)
         for e in ESTIMATORS
     }
+    for source in args.logits.split(","):
+        if source not in LOGIT_SOURCES:
+            ap.error(f"--logits: {source!r} is not one of {LOGIT_SOURCES}")
+        if source != "net":
+            run = run_network(net, corr, centering, "consensus", args.threshold, source, data["labels"])
+            results[f"detarnet-consensus, {source} logits"] = score(*run, everything)
+    identity = (np.repeat(np.eye(3)[None], len(corr), 0), np.zeros((len(corr), 3)), 0.0)
+    results["identity transform"] = score(*identity, everything)
     results["oracle: labelled inliers"] = score(*labelled_inlier_fit(corr, data["labels"]), everything)
     subset = everything[: args.baseline_pairs]
     if len(subset):
@@ -319,7 +355,11 @@ def main() -> None:
                 for kind, k in r["by_kind"].items()
             )
         )
-    full_set = [f"detarnet-{e}" for e in ESTIMATORS] + ["oracle: labelled inliers"]
+    full_set = [f"detarnet-{e}" for e in ESTIMATORS] + [
+        k
+        for k in results
+        if k.startswith("detarnet-consensus, ") or k in ("identity transform", "oracle: labelled inliers")
+    ]
     if args.plot:
         # Like for like: with baselines, every curve is over the baseline pairs.
         shown = {k: v for k, v in results.items() if k not in full_set} if len(subset) else results

@@ -38,6 +38,7 @@ class GenConfig:
     pairs_per_shard: int = 256
     fragment_fraction: float = 0.35  # share of fragment pairs per shard
     n_frames: int = 420  # trajectory length at 30 Hz
+    speed: tuple[float, float] = (0.006, 0.02)  # camera path, metres per 30 Hz frame (per sequence)
     render_every: int = 3  # frames rendered (10 Hz); gaps and fragment windows in 30 Hz frames
     frame_gap: tuple[int, int] = (10, 100)
     frame_min_overlap: float = 0.3
@@ -95,7 +96,9 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
     """One shard: a room, a trajectory, frame pairs and fragment pairs from it."""
     rng = np.random.default_rng([seed, index])
     scene = S.make_scene(rng, clutter=rng.uniform(*cfg.clutter))
-    poses = S.make_trajectory(scene, rng, cfg.n_frames, look_at_objects=cfg.look_at_objects)
+    poses = S.make_trajectory(
+        scene, rng, cfg.n_frames, speed=tuple(cfg.speed), look_at_objects=cfg.look_at_objects
+    )
     k = cfg.image_scale
     cam = S.Camera(width=round(640 * k), height=round(480 * k), fx=585.0 * k, fy=585.0 * k,
                    cx=320.0 * k, cy=240.0 * k)  # fmt: skip

@@ -4,12 +4,18 @@
 
 Every 1x1 convolution of the export is `W @ x` with the weights as MatMul's first input. MLAS
 runs an integer GEMM fast (VNNI / AMX, ~4x fp32 on the 128x128 layers here) only for uint8 A
-times int8 B, so the weights become uint8 (symmetric, zero point 128) and the activations int8.
-onnxruntime's own quantiser cannot produce that: dynamic quantisation quantises a MatMul only
-when its *second* input is constant and makes activations uint8 (the slow int8 x uint8 path,
-BENCHMARKS.md section 4). Each target MatMul becomes
+times int8 B, so the weights become uint8 and the activations int8. onnxruntime's own quantiser
+cannot produce that: dynamic quantisation quantises a MatMul only when its *second* input is
+constant and makes activations uint8 (the slow int8 x uint8 path, BENCHMARKS.md section 4).
 
-    QuantizeLinear(x, s_x, z_x) -> com.microsoft.MatMulIntegerToFloat(W_u8, x_q, s_w * s_x, 1, 128, z_x)
+The weights are 7-bit: levels -63..63 stored around zero point 64, so every stored byte is at
+most 127. x86 CPUs without VNNI multiply uint8 x int8 with `vpmaddubsw`, which adds two
+products in a signed 16-bit lane and saturates: with full-range bytes (255 x -128, twice) the
+sum overflows and the answer is wrong on those CPUs only. With bytes <= 127 the largest sum is
+2 x 127 x 128 = 32512, so every kernel computes the same exact integers on every CPU, whatever
+the activations. Each target MatMul becomes
+
+    QuantizeLinear(x, s_x, z_x) -> com.microsoft.MatMulIntegerToFloat(W_u8, x_q, s_w * s_x, 1, 64, z_x)
 
 with one static activation scale per tensor, calibrated (min / max) on training pairs, never
 on validation pairs. Calibration is robust here because most quantised inputs follow a context
@@ -18,7 +24,9 @@ drops it. Small products (the 3- and 6-channel embedding, the 1-row heads) and t
 two activations stay fp32.
 
 The card is the fp32 model's with the new name, the quantisation settings and the variant's own
-validation numbers; the golden file is written from onnxruntime's output of the new graph.
+validation numbers. It names the fp32 model's golden file, not one of its own: the variant must
+give its source's answer there (the same inliers, R and t) on every CPU, with logits within
+`LOGIT_TOLERANCE`, so no golden taken on one CPU can hide a kernel that differs on another.
 """
 
 from __future__ import annotations
@@ -34,17 +42,16 @@ import onnx
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
-from training.export import write_golden
 from training.model import centre
 from training.train import load_sets
 
 MIN_SIDE = 32  # quantise W @ x only where W is at least this many rows and columns
-WEIGHT_ZERO_POINT = 128
-# A one-ulp change of the input (float32 vs float64 centring) flips some roundings, and the
-# flips compound over 66 quantised layers: on the golden pair, 20 random relative perturbations
-# of 2e-7 moved the logits by up to 0.31 and the network's translation by up to 7 mm. Its answer
-# (consensus R, t and inliers) does not move, so the golden file pins that at 1e-4 and the
-# logits only this loosely.
+WEIGHT_ZERO_POINT = 64
+WEIGHT_LEVELS = 63  # |level| at most this: stored bytes 1..127, never saturating (above)
+# A one-ulp change of the input (float32 vs float64 centring, another CPU's fp32 kernels) flips
+# some roundings of the quantisers, and the flips compound over 66 quantised layers, so the
+# logits are held to the fp32 source only this loosely; its answer (consensus R, t and inliers)
+# is held to the source's own tolerance.
 LOGIT_TOLERANCE = 0.75
 
 
@@ -93,11 +100,11 @@ def activation_quantisation(lo: float, hi: float) -> tuple[float, int]:
 
 
 def weight_quantisation(w: np.ndarray) -> tuple[np.ndarray, float]:
-    """Symmetric int8 levels of the whole matrix, stored as uint8 around WEIGHT_ZERO_POINT, and
+    """Symmetric 7-bit levels of the whole matrix, stored as uint8 around WEIGHT_ZERO_POINT, and
     their scale. One scale per matrix, not per row: a per-row scale makes MatMulIntegerToFloat
     rescale in a separate broadcast pass (~1.5x its time here) and bought no recall."""
-    scale = float(np.abs(w).max()) / 127.0 or 1.0
-    levels = np.clip(np.round(w / scale), -127, 127) + WEIGHT_ZERO_POINT
+    scale = float(np.abs(w).max()) / WEIGHT_LEVELS or 1.0
+    levels = np.clip(np.round(w / scale), -WEIGHT_LEVELS, WEIGHT_LEVELS) + WEIGHT_ZERO_POINT
     return levels.astype(np.uint8), scale
 
 
@@ -161,11 +168,8 @@ def main() -> None:
     ap.add_argument("--calibration-set", default="train5", help="training shards (never validation ones)")
     ap.add_argument("--calibration-pairs", type=int, default=64)
     ap.add_argument("--suffix", default="-int8", help="the variant is <fp32 name><suffix>")
-    ap.add_argument("--golden-dir", type=Path, default=Path("tests/golden"))
     ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
     args = ap.parse_args()
-
-    from training.evaluate import OnnxNetwork
 
     card = json.loads(args.onnx.with_suffix(".json").read_text())
     pairs = load_sets([args.calibration_set], limit=args.calibration_pairs)["correspondences"]
@@ -174,9 +178,6 @@ def main() -> None:
     name = card["name"] + args.suffix
     path = args.onnx.with_name(f"{name}.onnx")
     onnx.save(quantise(fp32, ranges), path)
-    golden = args.golden_dir / f"{name}.json"
-    net = OnnxNetwork(path, threads=1)
-    write_golden(net, name, card["input_centering"], golden, logit_tolerance=LOGIT_TOLERANCE)
     card |= {
         "name": name,
         "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -184,16 +185,17 @@ def main() -> None:
         "onnx_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "quantization": {
             "from": {"onnx": card["onnx"], "onnx_sha256": card["onnx_sha256"]},
-            "scheme": "static int8: weights uint8 per matrix (symmetric, zero point 128), "
-            "activations int8 per tensor (min/max), MatMulIntegerToFloat",
+            "scheme": "static int8: weights 7-bit in uint8 per matrix (symmetric, levels -63..63 "
+            "around zero point 64, so no kernel saturates), activations int8 per tensor (min/max), "
+            "MatMulIntegerToFloat",
             "quantized_matmuls": len(targets(fp32)),
             "calibration": {"set": args.calibration_set, "pairs": len(pairs)},
+            "logit_tolerance": LOGIT_TOLERANCE,
         },
         "validation": json.loads(args.metrics.read_text()) if args.metrics else None,
-        "golden": str(golden),
     }
     path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
-    print(f"wrote {path}, {path.with_suffix('.json')}, {golden}")
+    print(f"wrote {path}, {path.with_suffix('.json')}; its golden pair is {card['golden']}")
 
 
 if __name__ == "__main__":

@@ -69,11 +69,28 @@ pub fn golden() -> Golden {
     golden_of("detarnet-indoor")
 }
 
-/// `tests/golden/<model>.json`, written by training/export.py (fp32) or training/quantize.py.
+/// `tests/golden/<model>.json`, written by training/export.py.
 pub fn golden_of(model: &str) -> Golden {
     let path = repo_path(&format!("tests/golden/{model}.json"));
     let text = std::fs::read_to_string(&path).expect("golden file written by training/");
     serde_json::from_str(&text).expect("golden file format of ARCHITECTURE.md")
+}
+
+/// What a shipped model must answer on its card's golden pair. An fp32 export has its own
+/// golden file. A quantised variant is held to its fp32 source's file, never to one taken
+/// of itself on one CPU: the same inliers, R and t within the source's tolerance, and the
+/// logits within the looser tolerance its card states.
+pub fn golden_of_card(card: &serde_json::Value) -> Golden {
+    let golden = |path: &serde_json::Value| {
+        let path = repo_path(path.as_str().expect("card names its golden file"));
+        let text = std::fs::read_to_string(&path).expect("golden file written by training/");
+        serde_json::from_str::<Golden>(&text).expect("golden file format of ARCHITECTURE.md")
+    };
+    let mut found = golden(&card["golden"]);
+    if let Some(tolerance) = card["quantization"]["logit_tolerance"].as_f64() {
+        found.logit_tolerance = tolerance;
+    }
+    found
 }
 
 impl Golden {

@@ -3,6 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from training import evaluate
 from training.evaluate import open3d_pair
 from training.metrics import rotation_error_deg
 
@@ -30,3 +31,14 @@ def test_fgr_baseline_narrows_to_the_threshold_in_metres(seed):
     r_fgr, t_fgr, _ = open3d_pair("fgr", corr, threshold=0.1)
     assert rotation_error_deg(r, r_fgr) < 0.5
     assert np.linalg.norm(t_fgr - t) < 0.02
+
+
+def test_logit_sources_replace_the_networks_ranking():
+    logits = np.linspace(-3, 3, 50).astype(np.float32)
+    labels = (np.arange(50) % 7 == 0).astype(np.float32)
+    assert evaluate.replaced_logits("net", 3, logits, labels) is logits
+    noise = evaluate.replaced_logits("noise", 3, logits, labels)
+    np.testing.assert_array_equal(noise, evaluate.replaced_logits("noise", 3, -logits, None))  # ignores the net
+    assert not np.array_equal(noise, evaluate.replaced_logits("noise", 4, logits, None))  # per pair
+    perfect = evaluate.replaced_logits("labels", 3, logits, labels)
+    np.testing.assert_array_equal(perfect > 0, labels > 0)

@@ -28,8 +28,15 @@ def test_weight_levels_are_symmetric_around_the_zero_point():
     w = np.array([[0.5, -1.0], [0.25, 0.0]])
     levels, scale = quantize.weight_quantisation(w)
     assert levels.dtype == np.uint8
-    assert scale == pytest.approx(1.0 / 127)
+    assert scale == pytest.approx(1.0 / quantize.WEIGHT_LEVELS)
     np.testing.assert_allclose((levels.astype(float) - quantize.WEIGHT_ZERO_POINT) * scale, w, atol=scale / 2)
+
+
+def test_weight_bytes_cannot_saturate_a_16_bit_pair_sum():
+    # vpmaddubsw (x86 without VNNI) adds two uint8 x int8 products in a signed 16-bit lane.
+    w = np.random.default_rng(0).normal(size=(64, 64))
+    levels, _ = quantize.weight_quantisation(w)
+    assert levels.max() <= 127 and 2 * int(levels.max()) * 128 <= 32767
 
 
 @pytest.fixture(scope="module")
@@ -77,15 +84,16 @@ INT8_CARDS = sorted(p for p in Path("model").glob("*.json") if "quantization" in
 
 
 @pytest.mark.parametrize("card_path", INT8_CARDS, ids=lambda p: p.stem)
-def test_shipped_int8_variant_reproduces_its_golden(card_path):
+def test_shipped_int8_variant_follows_its_fp32_source_on_the_golden_pair(card_path):
+    # The golden file is the fp32 source's; the answer (R, t, inliers) is checked against it by
+    # the Rust integration test, through the service.
     card = json.loads(card_path.read_text())
-    golden = json.loads(Path(card["golden"]).read_text())
     source = card["quantization"]["from"]
-    assert (
-        source["onnx_sha256"]
-        == json.loads((card_path.parent / source["onnx"]).with_suffix(".json").read_text())["onnx_sha256"]
-    )
+    source_card = json.loads((card_path.parent / source["onnx"]).with_suffix(".json").read_text())
+    assert source["onnx_sha256"] == source_card["onnx_sha256"]
+    assert card["golden"] == source_card["golden"]
+    golden = json.loads(Path(card["golden"]).read_text())
     session = ort.InferenceSession(str(card_path.parent / card["onnx"]), providers=["CPUExecutionProvider"])
     t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
-    assert np.abs(logits[0] - golden["logits"]).max() <= golden["logit_tolerance"]
-    assert np.abs(t[0] - golden["network_translation"]).max() < 0.05  # 7 mm seen (quantize.py)
+    assert np.abs(logits[0] - golden["logits"]).max() <= card["quantization"]["logit_tolerance"]
+    assert np.abs(t[0] - golden["network_translation"]).max() < 0.05
