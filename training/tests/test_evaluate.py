@@ -38,7 +38,9 @@ def test_logit_sources_replace_the_networks_ranking():
     labels = (np.arange(50) % 7 == 0).astype(np.float32)
     assert evaluate.replaced_logits("net", 3, logits, labels) is logits
     noise = evaluate.replaced_logits("noise", 3, logits, labels)
-    np.testing.assert_array_equal(noise, evaluate.replaced_logits("noise", 3, -logits, None))  # ignores the net
+    np.testing.assert_array_equal(
+        noise, evaluate.replaced_logits("noise", 3, -logits, None)
+    )  # ignores the net
     assert not np.array_equal(noise, evaluate.replaced_logits("noise", 4, logits, None))  # per pair
     perfect = evaluate.replaced_logits("labels", 3, logits, labels)
     np.testing.assert_array_equal(perfect > 0, labels > 0)
