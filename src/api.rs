@@ -180,6 +180,8 @@ pub struct JsonRegisterResponse {
     pub rmse: Option<f64>,
     pub valid: bool,
     pub reason: Option<&'static str>,
+    /// `network` or `consensus`: the hypothesis the answer came from.
+    pub source: &'static str,
     pub model: ModelRef,
     pub timing_ms: TimingMs,
 }
@@ -223,6 +225,7 @@ pub fn to_json(
         rmse: s.rmse,
         valid: s.invalid.is_none(),
         reason: s.invalid.map(|r| r.as_str()),
+        source: s.source.as_str(),
         model: ModelRef {
             name: model.name.clone(),
             version: model.version.clone(),
@@ -251,6 +254,7 @@ pub fn to_pb(
         rmse: s.rmse,
         valid: s.invalid.is_none(),
         reason: s.invalid.map(|r| r.as_str().to_owned()).unwrap_or_default(),
+        source: s.source.as_str().to_owned(),
         model: Some(pb::ModelRef {
             name: model.name.clone(),
             version: model.version.clone(),

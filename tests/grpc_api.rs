@@ -39,9 +39,11 @@ async fn golden_pair_through_register_and_register_batch() {
         &answer.logits,
         &answer.inliers,
     );
+    assert_eq!(answer.source, golden.source);
     let mut network = req.clone();
     network.estimator = "network".into();
     let answer_network = client.register(network).await.unwrap().into_inner();
+    assert_eq!(answer_network.source, "network");
     golden.check_network(
         &answer_network.rotation,
         &answer_network.translation,
@@ -67,6 +69,7 @@ async fn golden_pair_through_register_and_register_batch() {
     assert_eq!(results.len(), 4);
     for r in [&results[0], &results[2]] {
         golden.check(&r.rotation, &r.translation, &r.logits, &r.inliers);
+        assert_eq!(r.source, golden.source);
     }
     assert_eq!(results[1].logits, results[3].logits);
     assert_ne!(results[0].logits, results[1].logits);

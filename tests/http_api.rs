@@ -104,6 +104,7 @@ async fn every_shipped_variant_answers_its_own_golden_pair() {
         let (rotation, translation, logits) = transform_and_logits(&answer);
         let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
         golden.check(&rotation, &translation, &logits, &inliers);
+        assert_eq!(answer["source"], json!(golden.source), "{name}");
         // Its logits are not the default model's: the variant really ran.
         let moved = logits
             .iter()
@@ -134,6 +135,7 @@ async fn golden_pair_through_json_and_protobuf_bodies() {
     let (rotation, translation, logits) = transform_and_logits(&answer);
     let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
     golden.check(&rotation, &translation, &logits, &inliers);
+    assert_eq!(answer["source"], json!(golden.source));
     let probability: Vec<f32> =
         serde_json::from_value(answer["inlier_probability"].clone()).unwrap();
     for (p, l) in probability.iter().zip(&golden.logits) {
@@ -181,6 +183,7 @@ async fn golden_pair_through_json_and_protobuf_bodies() {
         .unwrap();
     let (rotation, translation, logits) = transform_and_logits(&answer);
     golden.check_network(&rotation, &translation, &logits);
+    assert_eq!(answer["source"], json!("network"));
     let positive = golden.logits.iter().filter(|&&l| l > 0.0).count();
     let inliers = answer["inliers"].as_array().unwrap().len();
     // A logit within the tolerance of 0 may fall either way.
@@ -448,6 +451,7 @@ async fn responses_conform_to_the_openapi_document() {
         json!({"estimator": "network", "refine": true}),
         json!({"estimator": "consensus", "inlier_threshold": 0.05}),
     ];
+    let mut by_source = std::collections::BTreeMap::<String, usize>::new();
     for extra in options.iter() {
         let mut body = json!({"correspondences": common::synthetic(300)});
         body.as_object_mut()
@@ -459,6 +463,9 @@ async fn responses_conform_to_the_openapi_document() {
         assert_eq!(status, StatusCode::OK, "{answer}");
         assert_conforms(&doc, "/register", "post", status, &answer);
         assert_eq!(answer["inlier_probability"].as_array().unwrap().len(), 300);
+        *by_source
+            .entry(answer["source"].as_str().unwrap().to_owned())
+            .or_default() += 1;
     }
 
     let metrics = reqwest::get(format!("{url}/metrics")).await.unwrap();
@@ -483,6 +490,10 @@ async fn responses_conform_to_the_openapi_document() {
         "detarnet_queue_depth",
     ] {
         assert!(text.contains(needle), "metrics lack {needle}:\n{text}");
+    }
+    for (source, count) in by_source {
+        let needle = format!(r#"detarnet_answers_total{{source="{source}"}} {count}"#);
+        assert!(text.contains(&needle), "metrics lack {needle}:\n{text}");
     }
 
     server.engine().begin_drain();

@@ -15,7 +15,9 @@ two fits explaining the same points. On val4 this took recall from 0.889 (500 ra
 the top 256, counted support) to 0.945.
 
 The best `RERANKED` distinct hypotheses are then polished on a shrinking inlier radius and
-re-ranked by MSAC times the *overlap* of the two point sets they imply. The correspondences'
+re-ranked by MSAC times the *overlap* of the two point sets they imply, together with the
+network's own estimate (the paper's, when the caller passes it), polished the same way and
+ranked last, so that a tie goes to the search and a pair the network solves keeps its answer. The correspondences'
 endpoints sample both scans, and under the true motion the scans coincide where they overlap,
 while a motion that is wrong but well supported (a box matched to its twin, a symmetric room
 turned by 90 or 180 degrees) leaves the rest of the scene apart. The overlap is the share of
@@ -169,8 +171,16 @@ def candidates_of(logits: np.ndarray) -> np.ndarray:
     return np.array(order, dtype=np.int64)
 
 
-def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float):
-    """correspondences [N, 6] (caller's frame), logits [N] -> (R [3, 3], t [3]) or None."""
+def consensus(
+    correspondences: np.ndarray,
+    logits: np.ndarray,
+    threshold: float,
+    network: tuple[np.ndarray, np.ndarray] | None = None,
+):
+    """correspondences [N, 6] (caller's frame), logits [N], and the network's own estimate
+    (R, t) in the caller's frame when it has one -> (R [3, 3], t [3], source) or None, where
+    `source` is "network" when the network's estimate, polished like the search's picks and
+    re-ranked last beside them (so a tie goes to the search), won, else "consensus"."""
     x, y = _split(correspondences)
     candidates = candidates_of(logits)
     compatible = compatibility(correspondences[candidates, :3], correspondences[candidates, 3:], threshold)
@@ -194,9 +204,12 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
             picked.append(fitted)
             if len(picked) == RERANKED:
                 break
+    searched = len(picked)
+    if network is not None:
+        picked.append((np.asarray(network[0], np.float64), np.asarray(network[1], np.float64)))
     overlap = Overlap(x, y, OVERLAP_RADIUS * threshold) if picked else None
     best, best_score = None, -1.0
-    for fitted in picked:
+    for index, fitted in enumerate(picked):
         r, t = _polish(x, y, *fitted, threshold)
         # Each share of the overlap is at most 1: a fit that cannot win is measured no further.
         support = msac(x, y, r, t, threshold)
@@ -207,14 +220,15 @@ def consensus(correspondences: np.ndarray, logits: np.ndarray, threshold: float)
             continue
         score = support * (forward + overlap.backward(r, t))
         if score > best_score:
-            best, best_score = (r, t), score
+            best, best_score = (r, t, "consensus" if index < searched else "network"), score
     return best
 
 
 def consensus_or(
     correspondences: np.ndarray, logits: np.ndarray, threshold: float, r: np.ndarray, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The consensus answer, or (r, t) (the network estimator's) where no seed yields a proper
-    hypothesis: the service then answers `valid: false`, and evaluation scores the other."""
-    found = consensus(correspondences, logits, threshold)
-    return found if found is not None else (r, t)
+    """The service's default answer with (r, t), the network estimator's, as the network's
+    hypothesis; (r, t) itself where no hypothesis at all is proper (the service then answers
+    `valid: false`, and evaluation scores the network's)."""
+    found = consensus(correspondences, logits, threshold, network=(r, t))
+    return found[:2] if found is not None else (r, t)

@@ -243,16 +243,21 @@ def twin_box_pair(seed: int):
     return np.concatenate([scene, target[match]], 1).astype(np.float32), r, t
 
 
-def consensus_answer(correspondences: np.ndarray, logits: np.ndarray) -> dict:
-    """The service's default answer (the consensus estimator) for one pair, with its inliers."""
-    found = consensus(correspondences, logits, INLIER_THRESHOLD_M)
+def consensus_answer(correspondences: np.ndarray, logits: np.ndarray, network: dict | None) -> dict:
+    """The service's default answer (the consensus estimator, with `network`'s rotation and
+    translation as the network's hypothesis) for one pair, with its inliers and its source."""
+    hypothesis = (
+        None if network is None else (np.array(network["rotation"]), np.array(network["translation"]))
+    )
+    found = consensus(correspondences, logits, INLIER_THRESHOLD_M, network=hypothesis)
     if found is None:
         raise ValueError("the pair has no proper triangle among its best correspondences")
-    r, t = found
+    r, t, source = found
     return {
         "rotation": r.tolist(),
         "translation": t.tolist(),
         "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
+        "source": source,
     }
 
 
@@ -265,12 +270,13 @@ def solve(net, correspondences: np.ndarray, centering: str) -> dict:
     with torch.no_grad():
         out = register(net, torch.from_numpy(correspondences)[None], centering)
     logits = out["logits"][0].numpy()
+    network = {"rotation": out["rotation"][0].tolist(), "translation": out["translation"][0].tolist()}
     return {
         "network_input": out["network_input"][0].tolist(),
         "network_translation": out["network_translation"][0].tolist(),
         "logits": logits.tolist(),
-        **consensus_answer(correspondences, logits),
-        "network": {"rotation": out["rotation"][0].tolist(), "translation": out["translation"][0].tolist()},
+        **consensus_answer(correspondences, logits, network),
+        "network": network,
     }
 
 
@@ -281,7 +287,7 @@ def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
     for path in paths:
         golden = json.loads(path.read_text())
         corr = np.array(golden["correspondences"], np.float32)
-        golden.update(consensus_answer(corr, np.array(golden["logits"], np.float32)))
+        golden.update(consensus_answer(corr, np.array(golden["logits"], np.float32), golden["network"]))
         path.write_text(json.dumps(golden))
     return [*paths, write_consensus_golden(golden_dir)]
 
@@ -307,13 +313,29 @@ def consensus_case() -> dict:
     """Hard pairs for the consensus estimator alone. The model's golden pair is easy enough that
     most estimators agree on it; these pin the answers (R, t, the exact inliers) of the Rust twin
     and `training/consensus.py` to each other where the estimator has real work to do: 6%
-    inliers with logits that only lean towards them, and the twin-box scene with uninformative
-    logits. Polishing converges, so they pin answers, not every intermediate step."""
+    inliers with logits that only lean towards them and no network hypothesis; the twin-box
+    scene with uninformative logits, where the network's hypothesis is the twin motion (well
+    supported, wrong: the search's answer must win); and 7 inliers among 2560 that the logits
+    rank last, so that the search never holds three of them and only the network's hypothesis
+    (the truth, 3 cm off) can find them. Polishing converges, so they pin answers, not every
+    intermediate step."""
     corr, r, t, labels = synthetic_pair(1024, seed=11, inlier_ratio=0.06)
     logits = (np.random.default_rng(11).normal(size=len(labels)) + labels).astype(np.float32)
     twins, r_twins, t_twins = twin_box_pair(seed=12)
     twin_logits = np.random.default_rng(12).normal(size=len(twins)).astype(np.float32)
-    cases = [(corr, logits, r, t), (twins, twin_logits, r_twins, t_twins)]
+    twin_motion = {
+        "rotation": r_twins.tolist(),
+        "translation": (t_twins + r_twins @ [2.0, 0.0, 0.0]).tolist(),
+    }
+    few, r_few, t_few, few_labels = synthetic_pair(2560, seed=13, inlier_ratio=0.003)
+    few_logits = np.random.default_rng(13).normal(size=len(few_labels)).astype(np.float32)
+    few_logits[few_labels > 0] = -10.0
+    near_truth = {"rotation": r_few.tolist(), "translation": (t_few + [0.03, 0.0, 0.0]).tolist()}
+    cases = [
+        (corr, logits, r, t, None),
+        (twins, twin_logits, r_twins, t_twins, twin_motion),
+        (few, few_logits, r_few, t_few, near_truth),
+    ]
     return {
         "inlier_threshold_m": INLIER_THRESHOLD_M,
         "tolerance": 1e-6,
@@ -321,10 +343,11 @@ def consensus_case() -> dict:
             {
                 "correspondences": c.tolist(),
                 "logits": lg.tolist(),
-                **consensus_answer(c, lg),
+                "network": network,
+                **consensus_answer(c, lg, network),
                 "truth": {"rotation": rr.tolist(), "translation": tt.tolist()},
             }
-            for c, lg, rr, tt in cases
+            for c, lg, rr, tt, network in cases
         ],
     }
 

@@ -140,6 +140,28 @@ impl Invalid {
     }
 }
 
+/// A rigid motion `y = R x + t`.
+type Motion = (Matrix3<f64>, Vector3<f64>);
+
+/// Which hypothesis gave the answer: the network's own estimate (the paper's), or one of the
+/// consensus search's. The consensus re-ranks the network's, polished on its inliers, beside
+/// its own under the same MSAC x overlap rule, so a pair the network solves keeps its answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Source {
+    Network,
+    Consensus,
+}
+
+impl Source {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::Network => "network",
+            Source::Consensus => "consensus",
+        }
+    }
+}
+
 /// The rigid transform `y ≈ R x + t` and the labels that come with it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Solution {
@@ -151,6 +173,8 @@ pub struct Solution {
     pub rmse: Option<f64>,
     /// `None` when the answer is valid.
     pub invalid: Option<Invalid>,
+    /// The hypothesis the answer came from.
+    pub source: Source,
 }
 
 /// Solves the rotation for one pair.
@@ -172,17 +196,29 @@ pub fn solve(
     let estimate = if pair.len() < MIN_INLIERS {
         Err(Invalid::TooFewCorrespondences)
     } else {
+        let network = network_estimate(pair, centre, net_translation, logits);
         match options.estimator {
-            Estimator::Network => network_estimate(pair, centre, net_translation, logits),
-            Estimator::Consensus => consensus(pair, logits, residual_threshold, options.threads),
+            Estimator::Network => network.map(|fit| (fit, Source::Network)),
+            Estimator::Consensus => consensus(
+                pair,
+                logits,
+                residual_threshold,
+                options.threads,
+                network.ok(),
+            ),
         }
     };
-    let (mut rotation, mut translation, mut invalid) = match estimate {
-        Ok((r, t)) => (r, t, None),
+    let fallback_source = match options.estimator {
+        Estimator::Network => Source::Network,
+        Estimator::Consensus => Source::Consensus,
+    };
+    let (mut rotation, mut translation, mut invalid, source) = match estimate {
+        Ok(((r, t), source)) => (r, t, None, source),
         Err(reason) => (
             Matrix3::identity(),
             net_translation + centre.target - centre.source,
             Some(reason),
+            fallback_source,
         ),
     };
     if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
@@ -218,6 +254,7 @@ pub fn solve(
             inliers: Vec::new(),
             rmse: None,
             invalid: Some(Invalid::NonFinite),
+            source,
         };
     }
     Solution {
@@ -226,6 +263,7 @@ pub fn solve(
         inliers,
         rmse,
         invalid,
+        source,
     }
 }
 
@@ -291,10 +329,11 @@ fn consensus(
     logits: &[f32],
     threshold: f64,
     threads: usize,
-) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    network: Option<Motion>,
+) -> Result<(Motion, Source), Invalid> {
     with_fastest_instructions(
         #[inline(always)]
-        || consensus_portable(pair, logits, threshold, threads),
+        || consensus_portable(pair, logits, threshold, threads, network),
     )
 }
 
@@ -371,7 +410,8 @@ fn consensus_portable(
     logits: &[f32],
     threshold: f64,
     threads: usize,
-) -> Result<(Matrix3<f64>, Vector3<f64>), Invalid> {
+    network: Option<Motion>,
+) -> Result<(Motion, Source), Invalid> {
     let parts = threads.max(1);
     let candidates = &candidates_of(logits);
     let columns = &Columns::of(pair);
@@ -411,6 +451,9 @@ fn consensus_portable(
             }
         }
     }
+    // The network's own estimate competes last, so that a tie goes to the search's.
+    let searched = picked.len();
+    picked.extend(network);
     if picked.is_empty() {
         return Err(if degenerate {
             Invalid::DegenerateGeometry
@@ -440,14 +483,19 @@ fn consensus_portable(
     // Each part's winner is the first of its best; the first of theirs is one thread's winner.
     let mut winners: Vec<_> = winners.into_iter().flatten().collect();
     winners.sort_by_key(|(index, ..)| *index);
-    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
-    for (_, score, r, t) in winners {
-        if best.as_ref().is_none_or(|(most, _, _)| score > *most) {
-            best = Some((score, r, t));
+    let mut best: Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for (index, score, r, t) in winners {
+        if best.as_ref().is_none_or(|(_, most, ..)| score > *most) {
+            best = Some((index, score, r, t));
         }
     }
-    let (_, rotation, translation) = best.expect("at least one hypothesis was picked");
-    Ok((rotation, translation))
+    let (index, _, rotation, translation) = best.expect("at least one hypothesis was picked");
+    let source = if index < searched {
+        Source::Consensus
+    } else {
+        Source::Network
+    };
+    Ok(((rotation, translation), source))
 }
 
 /// The hypotheses of seeds `part`, `part + parts`, ...: each seed fitted with its best-ranked
@@ -1256,7 +1304,9 @@ mod tests {
     #[test]
     fn consensus_matches_its_python_twin_on_hard_pairs() {
         // Written by training/export.py (consensus_case); pytest checks the Python side. The
-        // second case is the twin-box scene, where MSAC alone picks a motion 2 m off.
+        // second case is the twin-box scene, where MSAC alone picks a motion 2 m off and the
+        // network's hypothesis is that motion; in the third only the network's hypothesis can
+        // find the inliers.
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/consensus.json");
         let golden: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
@@ -1268,13 +1318,10 @@ mod tests {
             })
             .collect()
         };
-        let options = SolveOptions {
-            inlier_threshold: Some(golden["inlier_threshold_m"].as_f64().unwrap() as f32),
-            ..SolveOptions::default()
-        };
+        let threshold = golden["inlier_threshold_m"].as_f64().unwrap() as f32;
         let tolerance = golden["tolerance"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
-        assert_eq!(cases.len(), 2);
+        assert_eq!(cases.len(), 3);
         for (case, threads) in cases.iter().flat_map(|case| [(case, 1), (case, 2)]) {
             let values = numbers(&case["correspondences"])
                 .iter()
@@ -1282,20 +1329,30 @@ mod tests {
                 .collect();
             let pair = Correspondences::new(values).unwrap();
             let logits: Vec<f32> = numbers(&case["logits"]).iter().map(|&v| v as f32).collect();
-            let c = pair.centre(Centering::None);
-            let options = SolveOptions { threads, ..options };
-            let s = solve(&pair, &c, &Vector3::zeros(), &logits, &options);
+            let network = (!case["network"].is_null()).then(|| {
+                (
+                    Matrix3::from_row_slice(&numbers(&case["network"]["rotation"])),
+                    Vector3::from_column_slice(&numbers(&case["network"]["translation"])),
+                )
+            });
+            let ((r, t), source) =
+                consensus(&pair, &logits, threshold.into(), threads, network).unwrap();
+            assert_eq!(source.as_str(), case["source"].as_str().unwrap());
             let rotation = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let translation = Vector3::from_column_slice(&numbers(&case["translation"]));
-            assert!((s.rotation - rotation).abs().max() < tolerance);
-            assert!((s.translation - translation).abs().max() < tolerance);
+            assert!((r - rotation).abs().max() < tolerance);
+            assert!((t - translation).abs().max() < tolerance);
             let inliers: Vec<u32> = numbers(&case["inliers"])
                 .iter()
                 .map(|&i| i as u32)
                 .collect();
-            assert_eq!(s.inliers, inliers);
+            let found: Vec<u32> = inliers_of(&pair, &r, &t, threshold.into())
+                .into_iter()
+                .map(|i| i as u32)
+                .collect();
+            assert_eq!(found, inliers);
             let truth = Matrix3::from_row_slice(&numbers(&case["truth"]["rotation"]));
-            assert!((s.rotation - truth).abs().max() < 1e-2);
+            assert!((r - truth).abs().max() < 1e-2);
         }
     }
 
@@ -1346,9 +1403,12 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(31);
         for (n, outliers) in [(600, 400), (2560, 2400)] {
             let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.2);
-            let dispatched = consensus(&case.pair, &logits, 0.1, 1);
+            let dispatched = consensus(&case.pair, &logits, 0.1, 1, None);
             assert!(dispatched.is_ok());
-            assert_eq!(dispatched, consensus_portable(&case.pair, &logits, 0.1, 1));
+            assert_eq!(
+                dispatched,
+                consensus_portable(&case.pair, &logits, 0.1, 1, None)
+            );
         }
     }
 
@@ -1359,12 +1419,72 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(37);
         for (n, outliers) in [(5, 0), (600, 500), (2560, 2460)] {
             let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.1);
-            let alone = consensus(&case.pair, &logits, 0.1, 1);
-            assert!(alone.is_ok());
-            for threads in [2, 3, 8] {
-                assert_eq!(consensus(&case.pair, &logits, 0.1, threads), alone);
+            // With and without the network's hypothesis (here the truth, a little off).
+            let network = Some((case.rotation, case.translation + Vector3::repeat(0.01)));
+            for network in [None, network] {
+                let alone = consensus(&case.pair, &logits, 0.1, 1, network);
+                assert!(alone.is_ok());
+                for threads in [2, 3, 8] {
+                    assert_eq!(consensus(&case.pair, &logits, 0.1, threads, network), alone);
+                }
             }
         }
+    }
+
+    #[test]
+    fn the_networks_estimate_wins_where_only_it_is_right() {
+        // 7 inliers among 2560 (indices 0-6), ranked last by the classifier: the candidates'
+        // even spread over the low-ranked takes every 4th of them by index, so the search holds
+        // two inliers, never the three a fit needs, while the network's own estimate (here the
+        // truth, 3 cm off) is polished onto all seven.
+        let mut rng = StdRng::seed_from_u64(41);
+        let case = case(&mut rng, 2560, 2553);
+        let logits: Vec<f32> = case
+            .logits
+            .iter()
+            .map(|&l| {
+                if l > 0.0 {
+                    -10.0
+                } else {
+                    rng.random_range(-1.0..1.0)
+                }
+            })
+            .collect();
+        let right = |(r, t): &(Matrix3<f64>, Vector3<f64>)| {
+            (r - case.rotation).abs().max() < 1e-6 && (t - case.translation).norm() < 1e-6
+        };
+        let alone = consensus(&case.pair, &logits, 0.1, 1, None);
+        assert!(alone.as_ref().is_ok_and(|(fit, _)| !right(fit)) || alone.is_err());
+        let network = (
+            case.rotation,
+            case.translation + Vector3::new(0.03, 0.0, 0.0),
+        );
+        let (fit, source) = consensus(&case.pair, &logits, 0.1, 1, Some(network)).unwrap();
+        assert_eq!(source, Source::Network);
+        assert!(right(&fit), "polished onto its inliers: {fit:?}");
+    }
+
+    #[test]
+    fn the_searchs_answer_wins_where_the_networks_is_wrong() {
+        let mut rng = StdRng::seed_from_u64(43);
+        let case = case(&mut rng, 600, 400);
+        let wrong = (Matrix3::identity(), Vector3::zeros());
+        let (fit, source) = consensus(&case.pair, &case.logits, 0.1, 1, Some(wrong)).unwrap();
+        assert_eq!(source, Source::Consensus);
+        assert!((fit.0 - case.rotation).abs().max() < 1e-6);
+        // Through `solve`, with the network estimator the answer is always the network's.
+        let c = case.pair.centre(Centering::PerCloudMean);
+        let t = Vector3::zeros();
+        let network = solve(&case.pair, &c, &t, &case.logits, &with(Estimator::Network));
+        assert_eq!(network.source, Source::Network);
+        let default = solve(
+            &case.pair,
+            &c,
+            &t,
+            &case.logits,
+            &with(Estimator::Consensus),
+        );
+        assert_eq!(default.source, Source::Consensus);
     }
 
     #[test]

@@ -3,6 +3,8 @@
 
 use std::time::Duration;
 
+use crate::core::solver::Source;
+
 use prometheus::{
     Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry,
     TextEncoder,
@@ -36,6 +38,7 @@ pub struct Metrics {
     stages: HistogramVec,
     batch_size: Histogram,
     queue_depth: IntGauge,
+    sources: IntCounterVec,
 }
 
 impl Metrics {
@@ -68,12 +71,21 @@ impl Metrics {
             "Pairs waiting for an inference thread",
         )
         .expect("valid metric");
+        let sources = IntCounterVec::new(
+            Opts::new(
+                "detarnet_answers_total",
+                "Answers, by the hypothesis they came from (network or consensus)",
+            ),
+            &["source"],
+        )
+        .expect("valid metric");
         let registry = Registry::new();
         for collector in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(stages.clone()),
             Box::new(batch_size.clone()),
             Box::new(queue_depth.clone()),
+            Box::new(sources.clone()),
         ] {
             registry
                 .register(collector)
@@ -85,6 +97,7 @@ impl Metrics {
             stages,
             batch_size,
             queue_depth,
+            sources,
         }
     }
 
@@ -98,6 +111,10 @@ impl Metrics {
         self.stages
             .with_label_values(&[stage.label()])
             .observe(elapsed.as_secs_f64());
+    }
+
+    pub fn answer(&self, source: Source) {
+        self.sources.with_label_values(&[source.as_str()]).inc();
     }
 
     pub fn batch(&self, size: usize) {

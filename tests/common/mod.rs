@@ -56,6 +56,8 @@ pub struct Golden {
     #[serde(flatten)]
     pub consensus: Transform,
     pub inliers: Vec<u32>,
+    /// Which hypothesis the default answer came from (`network` or `consensus`).
+    pub source: String,
     pub network: Transform,
     /// For the transforms.
     pub tolerance: f64,

@@ -26,7 +26,7 @@ def test_recovers_the_transform_from_weakly_informative_logits():
         logits = rng.normal(size=len(labels)) + labels  # leans towards inliers, no more
         found = consensus(corr, logits.astype(np.float32), 0.1)
         assert found is not None
-        r_est, t_est = found
+        r_est, t_est, _ = found
         assert np.abs(r_est - r).max() < 5e-3
         assert np.abs(t_est - t).max() < 5e-3
 
@@ -34,7 +34,7 @@ def test_recovers_the_transform_from_weakly_informative_logits():
 def test_rigidity_finds_a_few_inliers_that_the_logits_do_not_rank():
     corr, r, t, labels = synthetic_pair(1000, seed=7, inlier_ratio=0.04)
     logits = np.random.default_rng(7).normal(size=len(labels)).astype(np.float32)  # no information
-    r_est, t_est = consensus(corr, logits, 0.1)
+    r_est, t_est, _ = consensus(corr, logits, 0.1)
     # ~35 inliers with 1 cm noise, 3 m from the origin: a few millimetres is what they determine.
     assert np.abs(r_est - r).max() < 1e-2
     assert np.abs(t_est - t).max() < 3e-2
@@ -53,10 +53,12 @@ def test_the_committed_consensus_golden_file_is_what_this_estimator_answers():
     committed = json.loads(CONSENSUS_GOLDEN.read_text())
     fresh = consensus_case()
     for old, new in zip(committed["cases"], fresh["cases"], strict=True):
-        assert old["inliers"] == new["inliers"]
-        for key in ("rotation", "translation"):
+        assert old["inliers"] == new["inliers"] and old["source"] == new["source"]
+        # Near the truth by what the inliers determine: 11 of them with 1 cm noise, 3 m from the
+        # origin, fix the translation to a few centimetres (the third case).
+        for key, near in (("rotation", 1e-2), ("translation", 3e-2)):
             assert np.abs(np.array(old[key]) - np.array(new[key])).max() < committed["tolerance"]
-            assert np.abs(np.array(new[key]) - np.array(new["truth"][key])).max() < 1e-2
+            assert np.abs(np.array(new[key]) - np.array(new["truth"][key])).max() < near
 
 
 def test_overlap_overrules_the_better_supported_twin_motion():
@@ -67,7 +69,7 @@ def test_overlap_overrules_the_better_supported_twin_motion():
     overlap = Overlap(x, y, 0.03)
     assert overlap(r, t) == 2.0 and overlap(r, twin_t) < 0.5
     logits = np.random.default_rng(3).normal(size=len(corr)).astype(np.float32)
-    r_est, t_est = consensus(corr, logits, 0.1)
+    r_est, t_est, _ = consensus(corr, logits, 0.1)
     assert np.abs(r_est - r).max() < 1e-2 and np.abs(t_est - t).max() < 1e-2
 
 
@@ -88,3 +90,15 @@ def test_candidates_interleave_the_best_with_a_spread_over_the_rest():
     small = candidates_of(logits[:600])
     assert len(small) == 600 and small[:3].tolist() == [599, 0, 598]
     assert (small[176], small[599]) == (511, 88)  # the spread (0..88) runs out first
+
+
+def test_the_networks_hypothesis_wins_only_where_it_is_right():
+    cases = consensus_case()["cases"]
+    assert [case["source"] for case in cases] == ["consensus", "consensus", "network"]
+    # Where only the network's hypothesis holds the inliers, the search alone misses them.
+    few = cases[2]
+    corr, logits = np.array(few["correspondences"], np.float32), np.array(few["logits"], np.float32)
+    alone = consensus(corr, logits, 0.1)
+    truth = np.array(few["truth"]["rotation"])
+    assert alone is None or np.abs(alone[0] - truth).max() > 1e-2
+    assert np.abs(np.array(few["rotation"]) - truth).max() < 1e-2
