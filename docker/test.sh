@@ -30,7 +30,7 @@ cd "$root"
 cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
 ort_version=1.31.1
 grpcio_version=1.85.1
-model=${DETARNET_TEST_MODEL:-detarnet-indoor}
+model=${DETARNET_TEST_MODEL:-detarnet-indoor-small}
 golden=tests/golden/$model.json
 image=${DETARNET_TEST_IMAGE:-localhost/detarnet:test}
 name=detarnet-test-$$

@@ -43,11 +43,12 @@ pub struct ServeArgs {
     /// `<executable>/../../model`, `/opt/detarnet/model` that exists.
     #[arg(long, env = "DETARNET_MODEL_DIR")]
     pub model_dir: Option<PathBuf>,
-    /// Model used when a request names none.
+    /// Model used when a request names none: the C = 48 network, level in accuracy with the
+    /// C = 128 one at a third of its latency (README.md, "Two commands").
     #[arg(
         long,
         env = "DETARNET_DEFAULT_MODEL",
-        default_value = "detarnet-indoor"
+        default_value = "detarnet-indoor-small"
     )]
     pub default_model: String,
     /// The onnxruntime shared library. Default: the first of
@@ -194,7 +195,7 @@ mod tests {
     #[test]
     fn every_flag_has_a_default() {
         let Command::Serve(args) = Cli::try_parse_from(["detarnet", "serve"]).unwrap().command;
-        assert_eq!(args.default_model, "detarnet-indoor");
+        assert_eq!(args.default_model, "detarnet-indoor-small");
         let (workers, intra_op) = args.inference_threads();
         assert!(args.max_in_flight > 0 && workers > 0 && intra_op > 0);
     }

@@ -438,7 +438,7 @@ async fn responses_conform_to_the_openapi_document() {
         .json()
         .await
         .unwrap();
-    assert_eq!(info["default_model"], json!("detarnet-indoor"));
+    assert_eq!(info["default_model"], json!("detarnet-indoor-small"));
     assert_eq!(info["models"][0]["card"]["name"], json!("detarnet-indoor"));
     assert!(info["limits"]["max_correspondences"].as_u64().unwrap() >= 10_000);
 

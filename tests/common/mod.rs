@@ -68,7 +68,7 @@ pub struct Golden {
 
 /// The default model's golden file.
 pub fn golden() -> Golden {
-    golden_of("detarnet-indoor")
+    golden_of("detarnet-indoor-small")
 }
 
 /// `tests/golden/<model>.json`, written by training/export.py.
