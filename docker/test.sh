@@ -97,10 +97,11 @@ t0=$(date +%s.%N)
 if [ "$target" = runtime-prebuilt ]; then
   say "image build (target runtime-prebuilt, base $base)"
   ctx=$tmp/context
-  mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/model"
+  mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/model" "$ctx/tests/golden"
   cp "$bin" "$ctx/bin/detarnet"
   cp "$lib" "$ctx/lib/libonnxruntime.so.$ort_version"
   cp model/*.onnx model/*.json "$ctx/model/"
+  cp tests/golden/detarnet-*.json "$ctx/tests/golden/"
   # --network none: this build needs nothing from outside (the base has curl). RUST_IMAGE
   # points at the local base too, so that nothing ever asks a registry for the unused stage.
   podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --network none \

@@ -5,6 +5,9 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 bash scripts/setup.sh all
+# Kernel paths (onnxruntime's, the consensus's) depend on these; the tests must pass on any.
+echo "== cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)," \
+  "$(grep -m1 '^flags' /proc/cpuinfo | grep -oE 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_tile' | sort -u | xargs)"
 venv=${DETARNET_CACHE:-$HOME/.cache/detarnet}/venv
 
 echo "== rust: fmt, clippy, tests"

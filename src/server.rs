@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::grpc::GrpcService;
 use crate::service::metrics::Metrics;
 use crate::service::queue::Batching;
-use crate::service::{Engine, EngineConfig};
+use crate::service::{Engine, EngineConfig, self_checked};
 
 /// Connections still open this long after shutdown began are dropped.
 const DRAIN_GRACE: Duration = Duration::from_secs(5);
@@ -64,6 +64,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     };
     let default_model = args.default_model.clone();
     let engine = tokio::task::spawn_blocking(move || {
+        let files = self_checked(&environment, files, &default_model, config.threads)?;
         Engine::start(
             &environment,
             &files,
@@ -77,6 +78,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let models: Vec<&str> = engine.models().iter().map(|m| m.name.as_str()).collect();
     tracing::info!(
         library = %library.display(), model_dir = %model_dir.display(), ?models,
+        cpu = %crate::service::cpu_features(),
         workers, intra_op_threads = intra_op, intra_op_spinning = args.intra_op_spinning,
         max_batch = args.max_batch, "models loaded"
     );

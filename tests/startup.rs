@@ -19,6 +19,9 @@ fn model_dir_with(test: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf 
     .unwrap();
     let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
     let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
+    // The golden pair stays where the repository keeps it (an absolute path wins the join).
+    let golden = common::repo_path(card["golden"].as_str().unwrap());
+    card["golden"] = golden.to_str().unwrap().into();
     edit(&mut card);
     std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
     dir
@@ -113,4 +116,47 @@ fn a_missing_onnxruntime_library_is_refused() {
         &["--onnxruntime-lib", "/nonexistent/libonnxruntime.so"],
     );
     assert_refused(&output, "onnxruntime library");
+}
+
+#[test]
+fn a_default_model_that_fails_its_self_check_is_refused() {
+    // The card names another model's golden pair: the answers cannot agree.
+    let dir = model_dir_with("self-check", |card| {
+        let other = common::repo_path("tests/golden/detarnet-indoor.json");
+        card["golden"] = other.to_str().unwrap().into();
+    });
+    let output = serve(&dir, &[]);
+    assert_refused(&output, "fails its self-check on this CPU");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("logits differ"), "{stderr}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[tokio::test]
+async fn a_variant_that_fails_its_self_check_is_left_out() {
+    let dir = model_dir_with("left-out", |_| {});
+    let name = "detarnet-indoor-small";
+    std::fs::copy(dir.join(format!("{name}.onnx")), dir.join("wrong.onnx")).unwrap();
+    let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
+    let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
+    card["name"] = "wrong".into();
+    let other = common::repo_path("tests/golden/detarnet-indoor.json");
+    card["golden"] = other.to_str().unwrap().into();
+    std::fs::write(dir.join("wrong.json"), card.to_string()).unwrap();
+    let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
+    let info: serde_json::Value = reqwest::get(format!("{}/info", common::base_url(&server)))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let names: Vec<&str> = info["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["card"]["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, [name]);
+    server.shutdown().await.unwrap();
+    std::fs::remove_dir_all(dir).unwrap();
 }

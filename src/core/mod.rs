@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use nalgebra::Vector3;
 
 use crate::error::Result;
-use model::Network;
+use model::{Network, SelfCheck};
 use pair::{Centre, Correspondences};
 use solver::{Solution, SolveOptions};
 
@@ -91,4 +91,64 @@ pub fn register_batch(
         })
         .collect();
     Ok((results, inference_time))
+}
+
+/// Runs `check`'s golden pair through `network` and the default estimator, as a request would
+/// be; `None` when the answer agrees with the golden one within its tolerances (the same
+/// inliers, R and t, and the logits), else how it disagrees.
+pub fn disagreement(network: &mut Network, check: &SelfCheck) -> Result<Option<String>> {
+    let request = PairRequest {
+        pair: Correspondences::new(check.correspondences.clone())?,
+        options: Default::default(),
+    };
+    let (results, _) = register_batch(network, &[&request])?;
+    let answer = &results[0];
+    let mut found = Vec::new();
+    let logits = answer
+        .logits
+        .iter()
+        .zip(&check.logits)
+        .map(|(a, b)| f64::from((a - b).abs()))
+        .fold(0.0, worst);
+    if !within(logits, check.logit_tolerance) {
+        found.push(format!(
+            "logits differ by up to {logits:.3} (tolerance {})",
+            check.logit_tolerance
+        ));
+    }
+    let s = &answer.solution;
+    let rotation = (0..9)
+        .map(|k| (s.rotation[(k / 3, k % 3)] - check.rotation[k / 3][k % 3]).abs())
+        .chain((0..3).map(|k| (s.translation[k] - check.translation[k]).abs()))
+        .fold(0.0, worst);
+    if !within(rotation, check.tolerance) {
+        found.push(format!(
+            "R and t differ by up to {rotation:.2e} (tolerance {:.0e})",
+            check.tolerance
+        ));
+    }
+    if s.inliers != check.inliers {
+        found.push(format!(
+            "{} inliers against {}",
+            s.inliers.len(),
+            check.inliers.len()
+        ));
+    }
+    Ok((!found.is_empty()).then(|| found.join("; ")))
+}
+
+/// The larger of two differences, NaN once either is NaN (`f64::max` would drop it).
+fn worst(most: f64, difference: f64) -> f64 {
+    if difference > most || difference.is_nan() {
+        difference
+    } else {
+        most
+    }
+}
+
+/// `difference <= tolerance`, false for NaN.
+fn within(difference: f64, tolerance: f64) -> bool {
+    difference
+        .partial_cmp(&tolerance)
+        .is_some_and(|o| o.is_le())
 }

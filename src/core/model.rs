@@ -82,11 +82,57 @@ impl ModelCard {
     }
 }
 
-/// A model found on disk: its graph file and its card.
+/// A model found on disk: its graph file, its card, and the golden pair its card names.
 #[derive(Debug, Clone)]
 pub struct ModelFile {
     pub onnx: PathBuf,
     pub card: Arc<ModelCard>,
+    pub self_check: Option<Arc<SelfCheck>>,
+}
+
+/// The answer a model must give on its card's golden pair (`"golden"`, a path relative to the
+/// directory above the model directory, as `model/` and `tests/golden/` sit in the repository;
+/// written by `training/export.py`): the service's default answer and the logits, within the
+/// file's tolerances. A quantised variant names its fp32 source's file and states its own,
+/// looser logit tolerance (`quantization.logit_tolerance`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct SelfCheck {
+    #[serde(deserialize_with = "rows")]
+    pub correspondences: Vec<f32>,
+    pub logits: Vec<f32>,
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+    pub inliers: Vec<u32>,
+    pub tolerance: f64,
+    pub logit_tolerance: f64,
+}
+
+fn rows<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Vec<f32>, D::Error> {
+    let rows = Vec::<[f32; 6]>::deserialize(d)?;
+    Ok(rows.into_iter().flatten().collect())
+}
+
+impl SelfCheck {
+    fn load(model_dir: &Path, card: &ModelCard) -> Result<Option<Self>> {
+        let Some(relative) = card.raw.get("golden").and_then(|g| g.as_str()) else {
+            return Ok(None);
+        };
+        let base = model_dir.parent().unwrap_or(model_dir);
+        let path = base.join(relative);
+        let fail = |message: String| Error::ModelLoad {
+            path: path.clone(),
+            message: format!("the golden pair of model {:?}: {message}", card.name),
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| fail(e.to_string()))?;
+        let mut check: SelfCheck = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
+        if check.logits.len() * 6 != check.correspondences.len() {
+            return Err(fail("logits and correspondences differ in number".into()));
+        }
+        if let Some(looser) = card.raw["quantization"]["logit_tolerance"].as_f64() {
+            check.logit_tolerance = looser;
+        }
+        Ok(Some(check))
+    }
 }
 
 /// Finds every `<name>.onnx` in `dir` that has a `<name>.json` card, sorted by name.
@@ -110,9 +156,11 @@ pub fn discover(dir: &Path) -> Result<Vec<ModelFile>> {
             std::fs::read_to_string(&card_path).map_err(|e| load_err(&card_path, e.to_string()))?;
         let raw = serde_json::from_str(&text).map_err(|e| load_err(&card_path, e.to_string()))?;
         let card = ModelCard::from_json(raw).map_err(|e| load_err(&card_path, e.to_string()))?;
+        let self_check = SelfCheck::load(dir, &card)?.map(Arc::new);
         found.push(ModelFile {
             onnx,
             card: Arc::new(card),
+            self_check,
         });
     }
     found.sort_by(|a, b| a.card.name.cmp(&b.card.name));

@@ -20,7 +20,7 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 
 use crate::core::model::{ModelCard, ModelFile, Network, SessionThreads};
 use crate::core::pair::Correspondences;
-use crate::core::{PairRequest, PairResult, register_batch};
+use crate::core::{PairRequest, PairResult, disagreement, register_batch};
 use crate::error::{Error, Result};
 use metrics::{Metrics, Stage};
 use queue::{Batchable, Batching, JobQueue};
@@ -120,6 +120,66 @@ pub struct Engine {
     /// Inference threads still pulling work; readiness needs every one of them.
     alive: Arc<AtomicUsize>,
     draining: AtomicBool,
+}
+
+/// The x86 vector features that decide which onnxruntime kernels run, for the log.
+pub fn cpu_features() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let features = [
+            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+            ("fma", std::arch::is_x86_feature_detected!("fma")),
+            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+            (
+                "avx512vnni",
+                std::arch::is_x86_feature_detected!("avx512vnni"),
+            ),
+            ("avxvnni", std::arch::is_x86_feature_detected!("avxvnni")),
+        ];
+        let present: Vec<&str> = features.iter().filter(|f| f.1).map(|f| f.0).collect();
+        if present.is_empty() {
+            "x86-64 baseline".into()
+        } else {
+            present.join(" ")
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        std::env::consts::ARCH.into()
+    }
+}
+
+/// The models whose answer on their card's golden pair agrees with the card on this CPU. A
+/// model that disagrees is not served: it is left out, with an error in the log naming it,
+/// the CPU's features and the disagreement; if it is the default model, start-up fails.
+pub fn self_checked(
+    environment: &Environment,
+    files: Vec<ModelFile>,
+    default_model: &str,
+    threads: SessionThreads,
+) -> Result<Vec<ModelFile>> {
+    let mut served = Vec::with_capacity(files.len());
+    for file in files {
+        let Some(check) = file.self_check.clone() else {
+            served.push(file);
+            continue;
+        };
+        let mut network = Network::load(environment, &file, threads)?;
+        let name = file.card.name.clone();
+        match guarded(&name, || disagreement(&mut network, &check))? {
+            None => served.push(file),
+            Some(how) => {
+                let cpu = cpu_features();
+                tracing::error!(model = %name, cpu, disagreement = %how, "model fails its self-check on this CPU; not served");
+                if name == default_model {
+                    return Err(Error::Config(format!(
+                        "default model {name:?} fails its self-check on this CPU ({cpu}): {how}"
+                    )));
+                }
+            }
+        }
+    }
+    Ok(served)
 }
 
 impl Engine {
