@@ -97,6 +97,16 @@ pub struct ServeArgs {
     /// 408 and its connection's buffer back.
     #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub body_timeout_ms: u64,
+    /// Most HTTP connections open at once; one more is closed as soon as it is accepted, so
+    /// that idle clients cannot exhaust the process's file descriptors (keep it well below
+    /// `ulimit -n`, which also has to cover gRPC connections and the model files).
+    #[arg(long, env = "DETARNET_MAX_CONNECTIONS", default_value_t = 512, value_parser = at_least_one())]
+    pub max_connections: usize,
+    /// Longest the request headers may take to arrive on an HTTP connection, in milliseconds,
+    /// from its opening or from the previous response on it; a slower (or idle) client is
+    /// disconnected.
+    #[arg(long, env = "DETARNET_HEADER_TIMEOUT_MS", default_value_t = 5_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub header_timeout_ms: u64,
     /// Log format: `text` or `json`. Levels come from `RUST_LOG` (default `info`).
     #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
     pub log_format: String,
@@ -116,6 +126,8 @@ impl ServeArgs {
             max_in_flight: self.max_in_flight,
             request_timeout_ms: self.request_timeout_ms,
             body_timeout_ms: self.body_timeout_ms,
+            max_connections: self.max_connections,
+            header_timeout_ms: self.header_timeout_ms,
         }
     }
 
@@ -212,6 +224,8 @@ mod tests {
             "--max-body-bytes",
             "--request-timeout-ms",
             "--body-timeout-ms",
+            "--max-connections",
+            "--header-timeout-ms",
         ] {
             let parsed = Cli::try_parse_from(["detarnet", "serve", flag, "0"]);
             assert!(parsed.is_err(), "{flag} 0 accepted");

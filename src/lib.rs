@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod cli;
+pub mod connections;
 pub mod core;
 pub mod error;
 pub mod grpc;

@@ -13,6 +13,7 @@ use tonic_health::server::HealthReporter;
 
 use crate::api::pb::registration_server::RegistrationServer;
 use crate::cli::{self, ServeArgs};
+use crate::connections::{self, ConnectionLimits};
 use crate::core::model;
 use crate::error::{Error, Result};
 use crate::grpc::GrpcService;
@@ -30,7 +31,7 @@ pub struct Running {
     engine: Arc<Engine>,
     health: HealthReporter,
     stop: CancellationToken,
-    http: JoinHandle<std::io::Result<()>>,
+    http: JoinHandle<()>,
     grpc: JoinHandle<std::result::Result<(), tonic::transport::Error>>,
 }
 
@@ -89,11 +90,16 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let stop = CancellationToken::new();
 
     let router = crate::http::router(engine.clone());
-    let http = tokio::spawn(
-        axum::serve(http_listener, router)
-            .with_graceful_shutdown(stop.clone().cancelled_owned())
-            .into_future(),
-    );
+    let connection_limits = ConnectionLimits {
+        max_connections: limits.max_connections,
+        header_timeout: limits.header_timeout(),
+    };
+    let http = tokio::spawn(connections::serve(
+        http_listener,
+        router,
+        connection_limits,
+        stop.clone(),
+    ));
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health
@@ -164,7 +170,7 @@ impl Running {
         match tokio::time::timeout(grace, servers).await {
             Err(_) => tracing::warn!("connections still open after the drain period; closing"),
             Ok((http, grpc)) => {
-                if let Ok(Err(e)) = http {
+                if let Err(e) = http {
                     tracing::error!(error = %e, "http server failed");
                 }
                 if let Ok(Err(e)) = grpc {

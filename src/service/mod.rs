@@ -40,11 +40,20 @@ pub struct Limits {
     pub request_timeout_ms: u64,
     /// Longest the whole request body may take to arrive (HTTP).
     pub body_timeout_ms: u64,
+    /// Most HTTP connections open at once; one more is closed as soon as it is accepted.
+    pub max_connections: usize,
+    /// Longest the request headers may take to arrive on an HTTP connection, from its opening
+    /// or from the previous response on it; a slower (or idle) client is disconnected.
+    pub header_timeout_ms: u64,
 }
 
 impl Limits {
     pub fn request_timeout(&self) -> Duration {
         Duration::from_millis(self.request_timeout_ms)
+    }
+
+    pub fn header_timeout(&self) -> Duration {
+        Duration::from_millis(self.header_timeout_ms)
     }
 
     pub fn body_timeout(&self) -> Duration {
