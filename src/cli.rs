@@ -97,6 +97,11 @@ pub struct ServeArgs {
     /// 408 and its connection's buffer back.
     #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub body_timeout_ms: u64,
+    /// Most bytes of HTTP request bodies held at once, over all requests: each reserves its
+    /// declared length (else `--max-body-bytes`) before it is read; a request that finds no
+    /// room is shed (503). At least `--max-body-bytes`.
+    #[arg(long, env = "DETARNET_BODY_BUDGET_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = at_least_one())]
+    pub body_budget_bytes: usize,
     /// Most HTTP connections open at once; one more is closed as soon as it is accepted, so
     /// that idle clients cannot exhaust the process's file descriptors (keep it well below
     /// `ulimit -n`, which also has to cover gRPC connections and the model files).
@@ -126,6 +131,7 @@ impl ServeArgs {
             max_in_flight: self.max_in_flight,
             request_timeout_ms: self.request_timeout_ms,
             body_timeout_ms: self.body_timeout_ms,
+            body_budget_bytes: self.body_budget_bytes,
             max_connections: self.max_connections,
             header_timeout_ms: self.header_timeout_ms,
         }
@@ -225,6 +231,7 @@ mod tests {
             "--request-timeout-ms",
             "--body-timeout-ms",
             "--max-connections",
+            "--body-budget-bytes",
             "--header-timeout-ms",
         ] {
             let parsed = Cli::try_parse_from(["detarnet", "serve", flag, "0"]);

@@ -12,6 +12,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
+use http_body_util::BodyExt;
 use prost::Message;
 use serde_json::json;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnFailure, DefaultOnResponse, TraceLayer};
@@ -85,27 +86,45 @@ fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
 
 /// The whole body, within the byte limit and the body deadline. The deadline covers the
 /// whole body, not each read: a client trickling a byte at a time would otherwise hold its
-/// connection and buffer for as long as it likes.
+/// connection and buffer for as long as it likes. A body over the limit is read to its end
+/// and dropped (within the same deadline) before the 413, so that a client that sends it
+/// whole, without waiting for `100 Continue`, reads the answer rather than a broken pipe.
 async fn read_body(body: Body, limits: &Limits) -> Result<Bytes> {
-    let read = axum::body::to_bytes(body, limits.max_body_bytes);
+    let mut body = body;
+    let read = async {
+        let mut kept = Vec::new();
+        let mut over = false;
+        while let Some(frame) = body.frame().await {
+            let frame = frame.map_err(|e| Error::Malformed(format!("reading the body: {e}")))?;
+            if let Ok(data) = frame.into_data() {
+                over |= kept.len() + data.len() > limits.max_body_bytes;
+                if !over {
+                    kept.extend_from_slice(&data);
+                }
+            }
+        }
+        if over {
+            return Err(Error::BodyTooLarge {
+                limit: limits.max_body_bytes,
+            });
+        }
+        Ok(Bytes::from(kept))
+    };
     match tokio::time::timeout(limits.body_timeout(), read).await {
         Err(_) => Err(Error::BodyTimeout(limits.body_timeout_ms)),
-        Ok(Ok(bytes)) => Ok(bytes),
-        Ok(Err(e)) => {
-            let over_limit =
-                std::iter::successors(Some(&e as &(dyn std::error::Error + 'static)), |e| {
-                    e.source()
-                })
-                .any(|e| e.is::<http_body_util::LengthLimitError>());
-            Err(if over_limit {
-                Error::BodyTooLarge {
-                    limit: limits.max_body_bytes,
-                }
-            } else {
-                Error::Malformed(format!("reading the body: {e}"))
-            })
-        }
+        Ok(result) => result,
     }
+}
+
+/// `refusal`, once a body declared too large has been read to its end and dropped (see
+/// `read_body`); any other refusal at once, the body unread.
+async fn refuse(body: Body, refusal: Error, limits: &Limits) -> Error {
+    if matches!(refusal, Error::BodyTooLarge { .. })
+        && let Err(e @ Error::BodyTimeout(_)) = read_body(body, limits).await
+    {
+        return e;
+    }
+    refusal
 }
 
 async fn register(
@@ -113,6 +132,15 @@ async fn register(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    // The body's room in the budget is taken before it is read and held until it is decoded.
+    let reservation = match engine.reserve_body(declared) {
+        Ok(reservation) => reservation,
+        Err(e) => return Err(refuse(body, e, engine.limits()).await),
+    };
     let body = read_body(body, engine.limits()).await?;
     let started = Instant::now();
     // Before decoding: shedding must stay cheap for the server to recover from overload.
@@ -127,6 +155,7 @@ async fn register(
         }
         other => return Err(Error::UnsupportedMediaType(other.to_owned())),
     };
+    drop(reservation);
     let wants_protobuf = headers
         .get(header::ACCEPT)
         .and_then(|v| v.to_str().ok())

@@ -45,6 +45,12 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let files = model::discover(&model_dir)?;
     let limits = args.limits();
     let (workers, intra_op) = args.inference_threads();
+    if limits.body_budget_bytes < limits.max_body_bytes {
+        return Err(Error::Config(format!(
+            "--body-budget-bytes {} is below --max-body-bytes {}: a body that large could never be read",
+            limits.body_budget_bytes, limits.max_body_bytes
+        )));
+    }
     if limits.max_pairs > limits.max_in_flight {
         return Err(Error::Config(format!(
             "--max-pairs {} is above --max-in-flight {}: a batch that large could never be admitted",

@@ -543,6 +543,96 @@ async fn a_request_past_its_deadline_gets_504() {
     server.shutdown().await.unwrap();
 }
 
+// The server's own runtime is multi-threaded; the client's 64 MiB must not have to share one
+// thread with the server that reads it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_far_over_the_limit_sent_whole_gets_a_readable_413() {
+    let server =
+        common::start(&["--max-body-bytes", "65536", "--body-budget-bytes", "65536"]).await;
+    let url = common::base_url(&server);
+    // 64 MiB sent at once, without waiting for 100 Continue, with and without a length.
+    let response = post(&url, JSON, vec![b' '; 64 << 20]).await;
+    assert_eq!(response.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    let body: Value = response.json().await.unwrap();
+    assert_register_error(&body, StatusCode::PAYLOAD_TOO_LARGE, "body_too_large");
+    let stream = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    let (mut reader, mut writer) = stream.into_split();
+    let sender = tokio::spawn(async move {
+        use tokio::io::AsyncWriteExt;
+        let head = b"POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+                     transfer-encoding: chunked\r\nconnection: close\r\n\r\n";
+        writer.write_all(head).await?;
+        let chunk = [b"10000\r\n".as_slice(), &[b' '; 1 << 16], b"\r\n"].concat();
+        for _ in 0..1024 {
+            writer.write_all(&chunk).await?;
+        }
+        writer.write_all(b"0\r\n\r\n").await?;
+        // Kept open: the server takes a client that shuts its sending side as gone.
+        Ok::<_, std::io::Error>(writer)
+    });
+    let mut answer = Vec::new();
+    tokio::io::AsyncReadExt::read_to_end(&mut reader, &mut answer)
+        .await
+        .unwrap();
+    drop(sender.await.unwrap().unwrap());
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+    // Neither held its room in the budget: a normal request still gets in.
+    let ok = post(
+        &url,
+        JSON,
+        json!({"correspondences": common::synthetic(64)}).to_string(),
+    )
+    .await;
+    assert_eq!(ok.status(), StatusCode::OK);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn stalled_uploads_hold_no_more_than_the_body_budget() {
+    use tokio::io::AsyncWriteExt;
+    let server = common::start(&[
+        "--max-body-bytes",
+        "65536",
+        "--body-budget-bytes",
+        "131072",
+        "--body-timeout-ms",
+        "1500",
+    ])
+    .await;
+    let url = common::base_url(&server);
+    // Two uploads declare the largest body and stall: together they hold the whole budget.
+    let mut stalled = Vec::new();
+    for _ in 0..2 {
+        let mut stream = tokio::net::TcpStream::connect(server.http_addr)
+            .await
+            .unwrap();
+        stream
+            .write_all(
+                b"POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+                  content-length: 65536\r\n\r\n{",
+            )
+            .await
+            .unwrap();
+        stalled.push(stream);
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let pair = json!({"correspondences": common::synthetic(64)}).to_string();
+    let shed = post(&url, JSON, pair.clone()).await;
+    assert_eq!(shed.status(), StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(shed.headers()["retry-after"], "1");
+    let body: Value = shed.json().await.unwrap();
+    assert_register_error(&body, StatusCode::SERVICE_UNAVAILABLE, "overloaded");
+    // Once their body deadline has passed, their room is back.
+    tokio::time::sleep(std::time::Duration::from_millis(1800)).await;
+    let ok = post(&url, JSON, pair).await;
+    assert_eq!(ok.status(), StatusCode::OK);
+    drop(stalled);
+    server.shutdown().await.unwrap();
+}
+
 #[tokio::test]
 async fn a_body_trickling_past_the_body_deadline_gets_408() {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};

@@ -40,6 +40,10 @@ pub struct Limits {
     pub request_timeout_ms: u64,
     /// Longest the whole request body may take to arrive (HTTP).
     pub body_timeout_ms: u64,
+    /// Most bytes of HTTP request bodies held at once, over all requests: each reserves its
+    /// declared length (or `max_body_bytes` when it declares none) before it is read, and a
+    /// request that finds no room is shed. Stalled uploads can hold no more than this.
+    pub body_budget_bytes: usize,
     /// Most HTTP connections open at once; one more is closed as soon as it is accepted.
     pub max_connections: usize,
     /// Longest the request headers may take to arrive on an HTTP connection, from its opening
@@ -112,6 +116,11 @@ impl Batchable for Job {
 /// Warm-up input size: big enough to touch every kernel, small enough to start fast.
 const WARMUP_N: usize = 256;
 
+/// Room in the body budget, held while a request body is read and decoded.
+pub struct BodyReservation {
+    _room: OwnedSemaphorePermit,
+}
+
 /// Room for some pairs in the engine, held from before decoding until the answer.
 pub struct Admission {
     _permit: OwnedSemaphorePermit,
@@ -123,6 +132,8 @@ pub struct Engine {
     default_model: usize,
     config: EngineConfig,
     in_flight: Arc<Semaphore>,
+    /// `body_budget_bytes` in KiB.
+    body_budget: Arc<Semaphore>,
     queue: Arc<JobQueue<Job>>,
     metrics: Arc<Metrics>,
     workers: Mutex<Vec<JoinHandle<()>>>,
@@ -214,6 +225,9 @@ impl Engine {
             })?;
         let queue = Arc::new(JobQueue::new());
         let in_flight = Arc::new(Semaphore::new(config.limits.max_in_flight));
+        let body_budget = Arc::new(Semaphore::new(
+            config.limits.body_budget_bytes.div_ceil(1024),
+        ));
         let alive = Arc::new(AtomicUsize::new(0));
         let mut workers = Vec::with_capacity(config.workers);
         for index in 0..config.workers {
@@ -245,6 +259,7 @@ impl Engine {
             default_model,
             config,
             in_flight,
+            body_budget,
             queue,
             metrics,
             workers: Mutex::new(workers),
@@ -290,6 +305,24 @@ impl Engine {
                 tracing::error!("an inference thread panicked");
             }
         }
+    }
+
+    /// Reserves room in the body budget for a body of `declared` bytes (`None`: not declared,
+    /// so the most a body may be), or refuses at once: 413 above the body limit, shed when the
+    /// budget is taken. Called before the body is read; the room is held until it is dropped.
+    pub fn reserve_body(&self, declared: Option<u64>) -> Result<BodyReservation> {
+        let limit = self.config.limits.max_body_bytes;
+        let bytes = match declared {
+            Some(n) if n > limit as u64 => return Err(Error::BodyTooLarge { limit }),
+            Some(n) => n as usize,
+            None => limit,
+        };
+        let kib = u32::try_from(bytes.div_ceil(1024).max(1)).map_err(|_| Error::Overloaded)?;
+        self.body_budget
+            .clone()
+            .try_acquire_many_owned(kib)
+            .map(|room| BodyReservation { _room: room })
+            .map_err(|_| Error::Overloaded)
     }
 
     /// Reserves room for `pairs`, or sheds the request at once. Called before decoding, so
