@@ -68,6 +68,30 @@ fn transform_and_logits(answer: &Value) -> (Vec<f64>, Vec<f64>, Vec<f32>) {
 }
 
 /// A `/register` error body: the expected `error_type`, and the shape OpenAPI documents.
+/// A connection that has sent a `/register` head declaring `declared` body bytes and then
+/// only `sent` of them.
+async fn stalled_upload(
+    addr: std::net::SocketAddr,
+    declared: usize,
+    sent: &[u8],
+) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let head = format!(
+        "POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+         content-length: {declared}\r\n\r\n"
+    );
+    stream.write_all(head.as_bytes()).await.unwrap();
+    stream.write_all(sent).await.unwrap();
+    stream
+}
+
+/// A normal registration on a new request is answered.
+async fn assert_still_serving(url: &str) {
+    let pair = json!({"correspondences": common::synthetic(64)}).to_string();
+    assert_eq!(post(url, JSON, pair).await.status(), StatusCode::OK);
+}
+
 fn assert_register_error(body: &Value, status: StatusCode, error_type: &str) {
     assert_eq!(body["error_type"], json!(error_type), "{body}");
     let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
@@ -407,9 +431,7 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
     assert_eq!(body["reason"], json!("too_few_correspondences"));
     assert_conforms(&doc, "/register", "post", StatusCode::OK, &body);
 
-    let pair = common::synthetic(64);
-    let response = post(&url, JSON, json!({"correspondences": pair}).to_string()).await;
-    assert_eq!(response.status(), StatusCode::OK, "still serving");
+    assert_still_serving(&url).await;
     server.shutdown().await.unwrap();
 }
 
@@ -580,19 +602,12 @@ async fn a_body_far_over_the_limit_sent_whole_gets_a_readable_413() {
     let answer = String::from_utf8_lossy(&answer);
     assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
     // Neither held its room in the budget: a normal request still gets in.
-    let ok = post(
-        &url,
-        JSON,
-        json!({"correspondences": common::synthetic(64)}).to_string(),
-    )
-    .await;
-    assert_eq!(ok.status(), StatusCode::OK);
+    assert_still_serving(&url).await;
     server.shutdown().await.unwrap();
 }
 
 #[tokio::test]
 async fn stalled_uploads_hold_no_more_than_the_body_budget() {
-    use tokio::io::AsyncWriteExt;
     let server = common::start(&[
         "--max-body-bytes",
         "65536",
@@ -606,48 +621,28 @@ async fn stalled_uploads_hold_no_more_than_the_body_budget() {
     // Two uploads declare the largest body and stall: together they hold the whole budget.
     let mut stalled = Vec::new();
     for _ in 0..2 {
-        let mut stream = tokio::net::TcpStream::connect(server.http_addr)
-            .await
-            .unwrap();
-        stream
-            .write_all(
-                b"POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
-                  content-length: 65536\r\n\r\n{",
-            )
-            .await
-            .unwrap();
-        stalled.push(stream);
+        stalled.push(stalled_upload(server.http_addr, 65536, b"{").await);
     }
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
     let pair = json!({"correspondences": common::synthetic(64)}).to_string();
-    let shed = post(&url, JSON, pair.clone()).await;
+    let shed = post(&url, JSON, pair).await;
     assert_eq!(shed.status(), StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(shed.headers()["retry-after"], "1");
     let body: Value = shed.json().await.unwrap();
     assert_register_error(&body, StatusCode::SERVICE_UNAVAILABLE, "overloaded");
     // Once their body deadline has passed, their room is back.
     tokio::time::sleep(std::time::Duration::from_millis(1800)).await;
-    let ok = post(&url, JSON, pair).await;
-    assert_eq!(ok.status(), StatusCode::OK);
+    assert_still_serving(&url).await;
     drop(stalled);
     server.shutdown().await.unwrap();
 }
 
 #[tokio::test]
 async fn a_body_trickling_past_the_body_deadline_gets_408() {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::io::AsyncReadExt;
     let server = common::start(&["--body-timeout-ms", "300"]).await;
-    let mut stream = tokio::net::TcpStream::connect(server.http_addr)
-        .await
-        .unwrap();
     // Promise 1000 bytes, send 10, then keep the connection open without sending the rest.
-    stream
-        .write_all(
-            b"POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
-              content-length: 1000\r\n\r\n{\"correspon",
-        )
-        .await
-        .unwrap();
+    let mut stream = stalled_upload(server.http_addr, 1000, b"{\"correspon").await;
     let mut answer = Vec::new();
     let read = tokio::time::timeout(
         std::time::Duration::from_secs(10),
@@ -664,13 +659,7 @@ async fn a_body_trickling_past_the_body_deadline_gets_408() {
 
     // Nothing else broke: a normal request on a new connection is answered.
     let url = common::base_url(&server);
-    let ok = post(
-        &url,
-        JSON,
-        json!({"correspondences": common::synthetic(64)}).to_string(),
-    )
-    .await;
-    assert_eq!(ok.status(), StatusCode::OK);
+    assert_still_serving(&url).await;
     server.shutdown().await.unwrap();
 }
 
