@@ -73,9 +73,11 @@ async fn sigterm_drains_in_flight_requests_and_exits_zero() {
     // Keep reading logs so the child never blocks on a full pipe.
     std::thread::spawn(move || lines.for_each(drop));
 
-    // One worker and 12 pairs of N=2000: about a second of work in flight when the signal lands.
+    // One worker and 12 pairs of N=2000 through the C = 128 model: about a second of work in
+    // flight when the signal lands.
     let pair = pb::RegisterRequest {
         correspondences: common::synthetic(2000).into_iter().flatten().collect(),
+        model: "detarnet-indoor".into(),
         ..Default::default()
     };
     let batch = pb::RegisterBatchRequest {
