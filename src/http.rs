@@ -90,6 +90,12 @@ fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
 /// and dropped (within the same deadline) before the 413, so that a client that sends it
 /// whole, without waiting for `100 Continue`, reads the answer rather than a broken pipe.
 async fn read_body(body: Body, limits: &Limits) -> Result<Bytes> {
+    read_keeping(body, limits.max_body_bytes, limits).await
+}
+
+/// `read_body` keeping at most `keep` bytes: beyond them the rest is read and dropped, and
+/// the answer is 413 (`max_body_bytes` is the limit reported).
+async fn read_keeping(body: Body, keep: usize, limits: &Limits) -> Result<Bytes> {
     let mut body = body;
     let read = async {
         let mut kept = Vec::new();
@@ -97,7 +103,7 @@ async fn read_body(body: Body, limits: &Limits) -> Result<Bytes> {
         while let Some(frame) = body.frame().await {
             let frame = frame.map_err(|e| Error::Malformed(format!("reading the body: {e}")))?;
             if let Ok(data) = frame.into_data() {
-                over |= kept.len() + data.len() > limits.max_body_bytes;
+                over |= kept.len() + data.len() > keep;
                 if !over {
                     kept.extend_from_slice(&data);
                 }
@@ -116,11 +122,12 @@ async fn read_body(body: Body, limits: &Limits) -> Result<Bytes> {
     }
 }
 
-/// `refusal`, once a body declared too large has been read to its end and dropped (see
-/// `read_body`); any other refusal at once, the body unread.
+/// `refusal`, once a body declared too large has been read to its end and dropped, none of it
+/// kept, since it holds no room in the body budget (see `read_body`); any other refusal at
+/// once, the body unread.
 async fn refuse(body: Body, refusal: Error, limits: &Limits) -> Error {
     if matches!(refusal, Error::BodyTooLarge { .. })
-        && let Err(e @ Error::BodyTimeout(_)) = read_body(body, limits).await
+        && let Err(e @ Error::BodyTimeout(_)) = read_keeping(body, 0, limits).await
     {
         return e;
     }
