@@ -1,8 +1,9 @@
 //! Accepting HTTP connections within stated bounds: at most `max_connections` open at once
 //! (one more is closed as soon as it is accepted, so idle clients cannot use up the process's
 //! file descriptors), request headers within `header_timeout` of the connection's opening or
-//! of its previous response (so an idle keep-alive connection closes after it too), and accept failures (file descriptors exhausted) waited out while
-//! the connections already open are served. On `stop` the listener closes and every
+//! of its previous response (so an idle keep-alive connection closes after it too), and
+//! accept failures (file descriptors exhausted) waited out while the connections already open
+//! are served. On `stop` the listener closes and every
 //! connection finishes its request in flight, then closes; the caller bounds that wait.
 
 use std::sync::Arc;
@@ -17,23 +18,14 @@ use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 
+use crate::service::Limits;
+
 /// Pause after a failed accept: long enough not to spin while descriptors are exhausted,
 /// short enough to resume within a request's time once they are back.
 const ACCEPT_BACKOFF: Duration = Duration::from_millis(50);
 
-#[derive(Debug, Clone, Copy)]
-pub struct ConnectionLimits {
-    pub max_connections: usize,
-    pub header_timeout: Duration,
-}
-
 /// Serves `router` on `listener` until `stop`, then drains (see the module docs).
-pub async fn serve(
-    listener: TcpListener,
-    router: Router,
-    limits: ConnectionLimits,
-    stop: CancellationToken,
-) {
+pub async fn serve(listener: TcpListener, router: Router, limits: Limits, stop: CancellationToken) {
     let open = Arc::new(Semaphore::new(limits.max_connections));
     let graceful = GracefulShutdown::new();
     // HTTP/1.1 only (gRPC has its own port): a version sniff before the first request would
@@ -41,7 +33,7 @@ pub async fn serve(
     let mut builder = http1::Builder::new();
     builder
         .timer(TokioTimer::new())
-        .header_read_timeout(limits.header_timeout);
+        .header_read_timeout(limits.header_timeout());
     loop {
         let accepted = tokio::select! {
             _ = stop.cancelled() => break,

@@ -13,7 +13,7 @@ use tonic_health::server::HealthReporter;
 
 use crate::api::pb::registration_server::RegistrationServer;
 use crate::cli::{self, ServeArgs};
-use crate::connections::{self, ConnectionLimits};
+use crate::connections;
 use crate::core::model;
 use crate::error::{Error, Result};
 use crate::grpc::GrpcService;
@@ -96,14 +96,10 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let stop = CancellationToken::new();
 
     let router = crate::http::router(engine.clone());
-    let connection_limits = ConnectionLimits {
-        max_connections: limits.max_connections,
-        header_timeout: limits.header_timeout(),
-    };
     let http = tokio::spawn(connections::serve(
         http_listener,
         router,
-        connection_limits,
+        limits,
         stop.clone(),
     ));
 

@@ -461,13 +461,11 @@ async fn responses_conform_to_the_openapi_document() {
         .await
         .unwrap();
     assert_eq!(info["default_model"], json!("detarnet-indoor-small"));
-    let names: Vec<&str> = info["models"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| m["card"]["name"].as_str().unwrap())
-        .collect();
-    assert!(names.contains(&"detarnet-indoor-small"), "{names:?}");
+    let names = common::model_names(&info);
+    assert!(
+        names.iter().any(|n| n == "detarnet-indoor-small"),
+        "{names:?}"
+    );
     assert!(names.is_sorted(), "{names:?}");
     assert!(info["limits"]["max_correspondences"].as_u64().unwrap() >= 10_000);
 

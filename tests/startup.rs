@@ -150,13 +150,7 @@ async fn a_variant_that_fails_its_self_check_is_left_out() {
         .json()
         .await
         .unwrap();
-    let names: Vec<&str> = info["models"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| m["card"]["name"].as_str().unwrap())
-        .collect();
-    assert_eq!(names, [name]);
+    assert_eq!(common::model_names(&info), [name]);
     server.shutdown().await.unwrap();
     std::fs::remove_dir_all(dir).unwrap();
 }

@@ -34,6 +34,15 @@ pub async fn start(extra: &[&str]) -> Running {
     server::start(&args).await.expect("server starts")
 }
 
+/// The names of the models `/info` lists, in its order.
+pub fn model_names(info: &serde_json::Value) -> Vec<String> {
+    let models = info["models"].as_array().expect("/info lists models");
+    models
+        .iter()
+        .map(|m| m["card"]["name"].as_str().unwrap().to_owned())
+        .collect()
+}
+
 pub fn base_url(running: &Running) -> String {
     format!("http://{}", running.http_addr)
 }
