@@ -91,11 +91,11 @@ pub struct ServeArgs {
     #[arg(long, env = "DETARNET_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024, value_parser = at_least_one())]
     pub max_body_bytes: usize,
     /// Per-request deadline in milliseconds, queueing included.
-    #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000, value_parser = deadline_ms())]
     pub request_timeout_ms: u64,
     /// Longest an HTTP request body may take to arrive, in milliseconds; a slower client gets
     /// 408 and its connection's buffer back.
-    #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = deadline_ms())]
     pub body_timeout_ms: u64,
     /// Most bytes of HTTP request bodies held at once, over all requests: each reserves its
     /// declared length (else `--max-body-bytes`) before it is read; a request that finds no
@@ -110,17 +110,26 @@ pub struct ServeArgs {
     /// Longest the request headers may take to arrive on an HTTP connection, in milliseconds,
     /// from its opening or from the previous response on it; a slower (or idle) client is
     /// disconnected.
-    #[arg(long, env = "DETARNET_HEADER_TIMEOUT_MS", default_value_t = 5_000, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, env = "DETARNET_HEADER_TIMEOUT_MS", default_value_t = 5_000, value_parser = deadline_ms())]
     pub header_timeout_ms: u64,
     /// Log format: `text` or `json`. Levels come from `RUST_LOG` (default `info`).
     #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
     pub log_format: String,
 }
 
-/// Counts and sizes of which zero would leave a server that answers nothing.
+/// Counts and sizes: zero would leave a server that answers nothing, and beyond 2^32 - 1 they
+/// no longer fit the admission counters (semaphores, u32 permits).
 fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
-    clap::builder::RangedU64ValueParser::new().range(1..)
+    clap::builder::RangedU64ValueParser::new().range(1..=u64::from(u32::MAX))
 }
+
+/// Deadlines in milliseconds: at least 1, at most a day, so that every deadline computed from
+/// them stays a representable instant.
+fn deadline_ms() -> clap::builder::RangedU64ValueParser<u64> {
+    clap::builder::RangedU64ValueParser::new().range(1..=MAX_DEADLINE_MS)
+}
+
+const MAX_DEADLINE_MS: u64 = 24 * 60 * 60 * 1000;
 
 impl ServeArgs {
     pub fn limits(&self) -> Limits {
@@ -219,7 +228,7 @@ mod tests {
     }
 
     #[test]
-    fn counts_and_deadlines_of_zero_are_refused() {
+    fn counts_and_deadlines_out_of_range_are_refused() {
         for flag in [
             "--workers",
             "--intra-op-threads",
@@ -234,8 +243,10 @@ mod tests {
             "--body-budget-bytes",
             "--header-timeout-ms",
         ] {
-            let parsed = Cli::try_parse_from(["detarnet", "serve", flag, "0"]);
-            assert!(parsed.is_err(), "{flag} 0 accepted");
+            for refused in ["0", "18446744073709551615"] {
+                let parsed = Cli::try_parse_from(["detarnet", "serve", flag, refused]);
+                assert!(parsed.is_err(), "{flag} {refused} accepted");
+            }
             assert!(Cli::try_parse_from(["detarnet", "serve", flag, "1"]).is_ok());
         }
     }
