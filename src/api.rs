@@ -4,6 +4,7 @@
 
 use std::time::Duration;
 
+use prost::Message;
 use serde::{Deserialize, Serialize};
 
 use crate::core::PairRequest;
@@ -95,6 +96,12 @@ fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairReq
         pair: limits.check_pair(request.correspondences)?,
         options: options(request.inlier_threshold, request.refine, &request.estimator)?,
     })
+}
+
+/// Parses and validates a protobuf `RegisterRequest` body (HTTP with a protobuf content type).
+pub fn decode_protobuf(body: &[u8], limits: &Limits) -> Result<Decoded> {
+    let request = pb::RegisterRequest::decode(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    decode_pb(request, limits)
 }
 
 pub fn decode_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<Decoded> {
@@ -201,7 +208,7 @@ fn transform(registered: &Registered) -> [[f64; 4]; 4] {
 }
 
 fn inlier_ratio(registered: &Registered) -> f64 {
-    registered.result.solution.inliers.len() as f64 / registered.result.logits.len() as f64
+    registered.result.solution.inliers.len() as f64 / registered.result.correspondences as f64
 }
 
 pub fn to_json(

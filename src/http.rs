@@ -18,7 +18,7 @@ use serde_json::json;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnFailure, DefaultOnResponse, TraceLayer};
 use tracing::Level;
 
-use crate::api::{self, ErrorBody, TimingMs, pb};
+use crate::api::{self, ErrorBody, TimingMs};
 use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
 use crate::service::{Engine, Limits};
@@ -155,11 +155,7 @@ async fn register(
     let content_type = media_type(&headers, header::CONTENT_TYPE).unwrap_or_default();
     let decoded = match content_type.as_str() {
         "application/json" => api::decode_json(&body, engine.limits())?,
-        PROTOBUF | "application/protobuf" => {
-            let request =
-                pb::RegisterRequest::decode(body).map_err(|e| Error::Malformed(e.to_string()))?;
-            api::decode_pb(request, engine.limits())?
-        }
+        PROTOBUF | "application/protobuf" => api::decode_protobuf(&body, engine.limits())?,
         other => return Err(Error::UnsupportedMediaType(other.to_owned())),
     };
     drop(reservation);

@@ -724,3 +724,43 @@ async fn several_models_are_served_by_name() {
     server.shutdown().await.unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[tokio::test]
+async fn a_nan_inside_the_network_is_an_invalid_answer_and_never_nan_on_the_wire() {
+    // The fixture's logits are log(x0 + 1000): NaN for a source x below -1000 m.
+    let model_dir = common::repo_path("tests/fixtures/nan-network");
+    let server = common::start(&[
+        "--model-dir",
+        model_dir.to_str().unwrap(),
+        "--default-model",
+        "nan-network",
+    ])
+    .await;
+    let url = common::base_url(&server);
+    let doc: Value = serde_json::from_str(include_str!("../src/openapi.json")).unwrap();
+    let mut rows = common::synthetic(64);
+    for (poisoned, reason) in [(false, None), (true, Some("network_non_finite"))] {
+        if poisoned {
+            rows[5][0] = -5000.0;
+        }
+        let body = json!({"correspondences": rows, "return_logits": true}).to_string();
+        let response = post(&url, JSON, body).await;
+        assert_eq!(response.status(), StatusCode::OK);
+        let text = response.text().await.unwrap();
+        assert!(!text.contains("NaN"), "{text}");
+        // serde_json writes a NaN as null, which the schema's numbers refuse.
+        let answer: Value = serde_json::from_str(&text).unwrap();
+        assert_conforms(&doc, "/register", "post", StatusCode::OK, &answer);
+        let reported = answer["reason"].as_str();
+        if let Some(reason) = reason {
+            assert_eq!(reported, Some(reason), "{answer}");
+            assert_eq!(answer["valid"], json!(false));
+            assert_eq!(answer["logits"], json!([]));
+            assert_eq!(answer["num_inliers"], json!(0));
+        } else {
+            assert_ne!(reported, Some("network_non_finite"), "{answer}");
+            assert_eq!(answer["logits"].as_array().unwrap().len(), 64);
+        }
+    }
+    server.shutdown().await.unwrap();
+}

@@ -28,8 +28,11 @@ pub struct PairRequest {
 #[derive(Debug, Clone)]
 pub struct PairResult {
     pub solution: Solution,
+    /// How many correspondences the pair had.
+    pub correspondences: usize,
+    /// One per correspondence, or none when the network's output was not finite.
     pub logits: Vec<f32>,
-    /// `sigmoid(logit)` per correspondence.
+    /// `sigmoid(logit)` per correspondence, or none with the logits.
     pub inlier_probability: Vec<f32>,
     pub solve_time: Duration,
 }
@@ -70,27 +73,52 @@ pub fn register_batch(
         .zip(&centres)
         .enumerate()
         .map(|(b, (request, c))| {
-            let started = Instant::now();
-            let t = &output.translation[3 * b..3 * b + 3];
-            let net_translation = Vector3::new(t[0].into(), t[1].into(), t[2].into());
-            let logits = output.logits[b * n..(b + 1) * n].to_vec();
-            let solution = solver::solve(
-                &request.pair,
+            answer(
+                request,
                 c,
-                &net_translation,
-                &logits,
+                &output.translation[3 * b..3 * b + 3],
+                &output.logits[b * n..(b + 1) * n],
                 &options(request),
-            );
-            let inlier_probability = logits.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect();
-            PairResult {
-                solution,
-                logits,
-                inlier_probability,
-                solve_time: started.elapsed(),
-            }
+            )
         })
         .collect();
     Ok((results, inference_time))
+}
+
+/// Solves one pair from the network's output for it. An output holding NaN or infinity (a
+/// fault of the graph on this input) answers `network_non_finite` with no logits, so that no
+/// NaN reaches the wire.
+fn answer(
+    request: &PairRequest,
+    centre: &Centre,
+    translation: &[f32],
+    logits: &[f32],
+    options: &SolveOptions,
+) -> PairResult {
+    let started = Instant::now();
+    let correspondences = request.pair.len();
+    if !logits.iter().chain(translation).all(|v| v.is_finite()) {
+        return PairResult {
+            solution: Solution::network_non_finite(options),
+            correspondences,
+            logits: Vec::new(),
+            inlier_probability: Vec::new(),
+            solve_time: started.elapsed(),
+        };
+    }
+    let t = Vector3::new(
+        translation[0].into(),
+        translation[1].into(),
+        translation[2].into(),
+    );
+    let solution = solver::solve(&request.pair, centre, &t, logits, options);
+    PairResult {
+        solution,
+        correspondences,
+        logits: logits.to_vec(),
+        inlier_probability: logits.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect(),
+        solve_time: started.elapsed(),
+    }
 }
 
 /// Runs `check`'s golden pair through `network` and the default estimator, as a request would
@@ -151,4 +179,52 @@ fn within(difference: f64, tolerance: f64) -> bool {
     difference
         .partial_cmp(&tolerance)
         .is_some_and(|o| o.is_le())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::model::Centering;
+    use crate::core::solver::Estimator;
+
+    fn request(estimator: Estimator) -> PairRequest {
+        let values = (0..60)
+            .map(|k| (k % 7) as f32 * 0.3 + k as f32 * 0.01)
+            .collect();
+        PairRequest {
+            pair: Correspondences::new(values).unwrap(),
+            options: SolveOptions {
+                estimator,
+                ..SolveOptions::default()
+            },
+        }
+    }
+
+    #[test]
+    fn a_non_finite_network_output_is_an_invalid_answer_without_nan() {
+        for estimator in [Estimator::Consensus, Estimator::Network] {
+            let request = request(estimator);
+            let centre = request.pair.centre(Centering::PerCloudMean);
+            let finite_logits = vec![1.0; 10];
+            let mut nan_logits = finite_logits.clone();
+            nan_logits[3] = f32::NAN;
+            for (translation, logits) in [
+                ([0.0, f32::INFINITY, 0.0], &finite_logits),
+                ([0.0, 0.0, 0.0], &nan_logits),
+            ] {
+                let result = answer(&request, &centre, &translation, logits, &request.options);
+                let s = &result.solution;
+                assert_eq!(s.invalid.map(|r| r.as_str()), Some("network_non_finite"));
+                assert!(
+                    s.rotation
+                        .iter()
+                        .chain(s.translation.iter())
+                        .all(|v| v.is_finite())
+                );
+                assert!(s.inliers.is_empty() && s.rmse.is_none());
+                assert!(result.logits.is_empty() && result.inlier_probability.is_empty());
+                assert_eq!(result.correspondences, 10);
+            }
+        }
+    }
 }

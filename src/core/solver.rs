@@ -78,6 +78,14 @@ impl Estimator {
             _ => None,
         }
     }
+
+    /// The source an answer of this estimator names when no hypothesis was found.
+    fn source(self) -> Source {
+        match self {
+            Estimator::Network => Source::Network,
+            Estimator::Consensus => Source::Consensus,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -125,6 +133,8 @@ pub enum Invalid {
     RankDeficient,
     TooFewInliers,
     NonFinite,
+    /// The network's output for the pair holds NaN or infinity: nothing it said is usable.
+    NetworkNonFinite,
 }
 
 impl Invalid {
@@ -136,6 +146,7 @@ impl Invalid {
             Invalid::RankDeficient => "rank_deficient",
             Invalid::TooFewInliers => "too_few_inliers",
             Invalid::NonFinite => "non_finite",
+            Invalid::NetworkNonFinite => "network_non_finite",
         }
     }
 }
@@ -177,6 +188,25 @@ pub struct Solution {
     pub source: Source,
 }
 
+impl Solution {
+    /// No answer: the identity, no inliers, and why.
+    fn unanswered(reason: Invalid, source: Source) -> Self {
+        Solution {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+            inliers: Vec::new(),
+            rmse: None,
+            invalid: Some(reason),
+            source,
+        }
+    }
+
+    /// The answer for a pair whose network output is not finite (see `Invalid`).
+    pub fn network_non_finite(options: &SolveOptions) -> Self {
+        Self::unanswered(Invalid::NetworkNonFinite, options.estimator.source())
+    }
+}
+
 /// Solves the rotation for one pair.
 ///
 /// `centre` is what the network input was shifted by, `net_translation` the network's `t'`
@@ -208,17 +238,13 @@ pub fn solve(
             ),
         }
     };
-    let fallback_source = match options.estimator {
-        Estimator::Network => Source::Network,
-        Estimator::Consensus => Source::Consensus,
-    };
     let (mut rotation, mut translation, mut invalid, source) = match estimate {
         Ok(((r, t), source)) => (r, t, None, source),
         Err(reason) => (
             Matrix3::identity(),
             net_translation + centre.target - centre.source,
             Some(reason),
-            fallback_source,
+            options.estimator.source(),
         ),
     };
     if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
@@ -248,14 +274,7 @@ pub fn solve(
         .all(|v| v.is_finite())
         && rmse.is_none_or(f64::is_finite);
     if !finite {
-        return Solution {
-            rotation: Matrix3::identity(),
-            translation: Vector3::zeros(),
-            inliers: Vec::new(),
-            rmse: None,
-            invalid: Some(Invalid::NonFinite),
-            source,
-        };
+        return Solution::unanswered(Invalid::NonFinite, source);
     }
     Solution {
         rotation,

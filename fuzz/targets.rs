@@ -1,0 +1,76 @@
+//! The request decoders' contract, checked on arbitrary bytes: a body either decodes into pairs
+//! within the service's limits, every coordinate finite and in range, or is refused with an
+//! error that answers 4xx (gRPC: a client-side code). Never a panic, never a 5xx.
+//!
+//! Shared by the libFuzzer targets (`fuzz/fuzz_targets/`, nightly `cargo fuzz`) and by the
+//! stable test `tests/decoders.rs`, which replays the committed corpus and mutates it with a
+//! fixed budget on every test run.
+
+use detarnet::api::{self, Decoded, pb};
+use detarnet::cli::{Cli, Command};
+use detarnet::core::pair::MAX_ABS_COORDINATE;
+use detarnet::error::Result;
+use detarnet::service::Limits;
+use prost::Message;
+
+/// A decoder under test: its name (the corpus folder) and the check it runs on one input.
+pub type Target = (&'static str, fn(&Limits, &[u8]));
+
+pub const TARGETS: [Target; 3] = [
+    ("json_request", json_request),
+    ("protobuf_request", protobuf_request),
+    ("protobuf_batch", protobuf_batch),
+];
+
+/// The limits a server started with no flags applies.
+pub fn default_limits() -> Limits {
+    use clap::Parser;
+    let Command::Serve(args) = Cli::parse_from(["detarnet", "serve"]).command;
+    args.limits()
+}
+
+/// `POST /register` with `Content-Type: application/json`.
+pub fn json_request(limits: &Limits, data: &[u8]) {
+    check(limits, api::decode_json(data, limits));
+}
+
+/// `POST /register` with a protobuf body, and gRPC `Register`.
+pub fn protobuf_request(limits: &Limits, data: &[u8]) {
+    check(limits, api::decode_protobuf(data, limits));
+}
+
+/// gRPC `RegisterBatch`: tonic's prost decoding, then the batch's validation.
+pub fn protobuf_batch(limits: &Limits, data: &[u8]) {
+    if let Ok(request) = pb::RegisterBatchRequest::decode(data) {
+        check(limits, api::decode_pb_batch(request, limits));
+    }
+}
+
+fn check(limits: &Limits, decoded: Result<Decoded>) {
+    match decoded {
+        Ok(decoded) => {
+            assert!(!decoded.pairs.is_empty() && decoded.pairs.len() <= limits.max_pairs);
+            for request in &decoded.pairs {
+                let pair = &request.pair;
+                assert!(pair.len() <= limits.max_correspondences);
+                for i in 0..pair.len() {
+                    for v in pair.source(i).iter().chain(pair.target(i).iter()) {
+                        assert!(v.is_finite() && v.abs() <= f64::from(MAX_ABS_COORDINATE));
+                    }
+                }
+            }
+        }
+        Err(e) => {
+            let status = e.http_status();
+            assert!(status.is_client_error(), "{e} answered {status}");
+            let code = e.grpc_code();
+            assert!(
+                matches!(
+                    code,
+                    tonic::Code::InvalidArgument | tonic::Code::OutOfRange | tonic::Code::NotFound
+                ),
+                "{e} answered gRPC {code:?}"
+            );
+        }
+    }
+}
