@@ -9,7 +9,7 @@ Each point is closed-loop: `c` clients, each with its own keep-alive connection 
 Latency percentiles are over successful requests. A shed request (HTTP 503 / RESOURCE_EXHAUSTED)
 is counted and the client backs off --shed-backoff-ms (100 ms; the server's Retry-After says 1 s)
 before its next one, so shedding does not turn into a busy loop that steals the server's cores. Bodies are the golden pair's correspondences tiled to N.
-Needs grpcio (the docker venv has it); everything else is the standard library.
+The gRPC points need grpcio (the docker venv has it); everything else is the standard library.
 """
 
 from __future__ import annotations
@@ -25,8 +25,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-
-import grpc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server import ROOT, Server, proc_kib
@@ -68,6 +66,8 @@ def http_client(port: int, body: bytes, ctype: str):
 
 
 def grpc_client(port: int, body: bytes):
+    import grpc  # only the gRPC points need it: the HTTP ones run on the standard library
+
     channel = grpc.insecure_channel(f"127.0.0.1:{port}")
     register = channel.unary_unary("/detarnet.v1.Registration/Register")  # raw bytes both ways
 

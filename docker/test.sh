@@ -150,8 +150,9 @@ say "run"
 t_run=$(date +%s.%N)
 podman run -d --name "$name" "${podman_opts[@]}" "${limits[@]}" \
   --read-only --cap-drop ALL --security-opt no-new-privileges --memory 1g \
-  -e DETARNET_DEFAULT_MODEL="$model" -p 127.0.0.1::8080 -p 127.0.0.1::50051 "$image" > /dev/null 2> "$tmp/run.err" \
+  -e DETARNET_DEFAULT_MODEL="$model" -e DETARNET_MAX_IN_FLIGHT=8 -p 127.0.0.1::8080 -p 127.0.0.1::50051 "$image" > /dev/null 2> "$tmp/run.err" \
   || { cat "$tmp/run.err"; exit 1; }
+# (Eight in flight: the drain test's eight clients are all admitted, none shed.)
 # (podman schedules HEALTHCHECKs with systemd timers; without systemd it says so on stderr and
 # runs them on demand only: `podman healthcheck run` below.)
 grep -v 'systemd' "$tmp/run.err" || true

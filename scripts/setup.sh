@@ -4,6 +4,7 @@
 #
 #   scripts/setup.sh serve   system packages, the onnxruntime library, release build
 #   scripts/setup.sh all     the above plus the pinned Python environment (training, tests)
+#                            and cargo-deny (the dependency check of the test command)
 set -euo pipefail
 mode=${1:-all}
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -49,6 +50,13 @@ if [ "$mode" = all ]; then
     echo "$want" > "$stamp"
   fi
   echo "setup: python environment at $venv"
+
+  deny_version=0.22.2
+  tools="$cache/cargo-tools"
+  if [ "$("$tools/bin/cargo-deny" --version 2>/dev/null)" != "cargo-deny $deny_version" ]; then
+    cargo install -q --locked --root "$tools" cargo-deny --version "$deny_version"
+  fi
+  echo "setup: cargo-deny at $tools/bin"
 fi
 
 cd "$root"

@@ -8,11 +8,14 @@ bash scripts/setup.sh all
 # Kernel paths (onnxruntime's, the consensus's) depend on these; the tests must pass on any.
 echo "== cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)," \
   "$(grep -m1 '^flags' /proc/cpuinfo | grep -oE 'avx2|fma|avx512f|avx512_vnni|avx_vnni|amx_tile' | sort -u | xargs)"
-venv=${DETARNET_CACHE:-$HOME/.cache/detarnet}/venv
+cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
+venv=$cache/venv
 
-echo "== rust: fmt, clippy, tests"
+echo "== rust: fmt, clippy, dependencies, tests (the decoders' fuzz corpus replayed in tests/decoders.rs)"
 cargo fmt --all --check
 cargo clippy --release --locked --all-targets -- -D warnings
+# Licences, duplicate versions and sources (deny.toml says why advisories are not among them).
+"$cache/cargo-tools/bin/cargo-deny" check licenses bans sources
 cargo test --release --locked
 
 echo "== python: ruff, pytest"

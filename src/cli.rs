@@ -77,10 +77,12 @@ pub struct ServeArgs {
     #[arg(long, env = "DETARNET_BATCH_WINDOW_US", default_value_t = 0)]
     pub batch_window_us: u64,
     /// Most pairs admitted at once, queued or running; beyond it requests are shed at once
-    /// (503 + Retry-After / RESOURCE_EXHAUSTED). At least `--max-pairs`, so that the largest
-    /// batch can be admitted.
-    #[arg(long, env = "DETARNET_MAX_IN_FLIGHT", default_value_t = 8, value_parser = at_least_one())]
-    pub max_in_flight: usize,
+    /// (503 + Retry-After / RESOURCE_EXHAUSTED), so that an admitted request waits for at most
+    /// this many others. Default: two batches per inference worker (one running, one ready),
+    /// which keeps the cores busy and an admitted request's latency near the unloaded one. A
+    /// `RegisterBatch` above it is admitted alone, when nothing else is in flight.
+    #[arg(long, env = "DETARNET_MAX_IN_FLIGHT", value_parser = at_least_one())]
+    pub max_in_flight: Option<usize>,
     /// Most correspondences in one pair.
     #[arg(long, env = "DETARNET_MAX_CORRESPONDENCES", default_value_t = 20_000, value_parser = at_least_one())]
     pub max_correspondences: usize,
@@ -97,14 +99,15 @@ pub struct ServeArgs {
     /// 408 and its connection's buffer back.
     #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = deadline_ms())]
     pub body_timeout_ms: u64,
-    /// Most bytes of HTTP request bodies held at once, over all requests: each reserves its
-    /// declared length (else `--max-body-bytes`) before it is read; a request that finds no
-    /// room is shed (503). At least `--max-body-bytes`.
+    /// Most bytes of request bodies held at once, over all requests of both transports: an
+    /// HTTP body reserves its declared length (else `--max-body-bytes`) before it is read, a
+    /// gRPC message takes room as it arrives; a request that finds no room is shed (503,
+    /// `RESOURCE_EXHAUSTED`). At least `--max-body-bytes`.
     #[arg(long, env = "DETARNET_BODY_BUDGET_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = at_least_one())]
     pub body_budget_bytes: usize,
-    /// Most HTTP connections open at once; one more is closed as soon as it is accepted, so
-    /// that idle clients cannot exhaust the process's file descriptors (keep it well below
-    /// `ulimit -n`, which also has to cover gRPC connections and the model files).
+    /// Most connections open at once, HTTP and gRPC together; one more is closed as soon as it
+    /// is accepted, so that idle clients cannot exhaust the process's file descriptors (keep
+    /// it below `ulimit -n`, which also has to cover the model files and the runtime).
     #[arg(long, env = "DETARNET_MAX_CONNECTIONS", default_value_t = 512, value_parser = at_least_one())]
     pub max_connections: usize,
     /// Longest the request headers may take to arrive on an HTTP connection, in milliseconds,
@@ -137,7 +140,10 @@ impl ServeArgs {
             max_correspondences: self.max_correspondences,
             max_pairs: self.max_pairs,
             max_body_bytes: self.max_body_bytes,
-            max_in_flight: self.max_in_flight,
+            max_in_flight: self.max_in_flight.unwrap_or_else(|| {
+                let (workers, _) = self.inference_threads();
+                2 * workers * self.max_batch
+            }),
             request_timeout_ms: self.request_timeout_ms,
             body_timeout_ms: self.body_timeout_ms,
             body_budget_bytes: self.body_budget_bytes,
@@ -224,7 +230,7 @@ mod tests {
         let Command::Serve(args) = Cli::try_parse_from(["detarnet", "serve"]).unwrap().command;
         assert_eq!(args.default_model, "detarnet-indoor-small");
         let (workers, intra_op) = args.inference_threads();
-        assert!(args.max_in_flight > 0 && workers > 0 && intra_op > 0);
+        assert!(args.limits().max_in_flight > 0 && workers > 0 && intra_op > 0);
     }
 
     #[test]

@@ -1,15 +1,20 @@
 //! gRPC adapter: `detarnet.v1.Registration` over tonic. Decoding and encoding only; limits,
 //! scheduling and the error mapping are shared with HTTP.
 
+use std::pin::Pin;
 use std::sync::Arc;
+use std::task::{Context, Poll, ready};
 use std::time::Instant;
 
+use axum::body::Bytes;
+use http_body::{Frame, SizeHint};
+use tonic::body::Body;
 use tonic::{Request, Response, Status};
 
 use crate::api::{self, Decoded, TimingMs, pb};
 use crate::error::Result;
 use crate::service::metrics::Stage;
-use crate::service::{Engine, Limits};
+use crate::service::{BodyMeter, Engine, Limits};
 
 pub struct GrpcService {
     engine: Arc<Engine>,
@@ -21,6 +26,51 @@ pub fn service(engine: Arc<Engine>) -> pb::registration_server::RegistrationServ
     pb::registration_server::RegistrationServer::new(GrpcService { engine })
         .max_decoding_message_size(limit)
         .max_encoding_message_size(usize::MAX)
+}
+
+/// Every gRPC request body, counted against the engine's body budget as it arrives (HTTP/2
+/// declares no length up front): stalled uploads can hold no more than the budget over both
+/// transports, and a call that finds no room ends `RESOURCE_EXHAUSTED`.
+pub fn meter_bodies(
+    engine: Arc<Engine>,
+) -> impl Fn(http::Request<Body>) -> http::Request<Body> + Clone {
+    move |request| {
+        let meter = engine.meter_body();
+        request.map(|inner| Body::new(Metered { inner, meter }))
+    }
+}
+
+struct Metered {
+    inner: Body,
+    meter: BodyMeter,
+}
+
+impl http_body::Body for Metered {
+    type Data = Bytes;
+    type Error = Status;
+
+    fn poll_frame(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<std::result::Result<Frame<Bytes>, Status>>> {
+        let this = self.get_mut();
+        let frame = ready!(Pin::new(&mut this.inner).poll_frame(cx));
+        if let Some(Ok(f)) = &frame
+            && let Some(data) = f.data_ref()
+            && let Err(e) = this.meter.count(data.len())
+        {
+            return Poll::Ready(Some(Err(e.into())));
+        }
+        Poll::Ready(frame)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
+    }
 }
 
 impl GrpcService {

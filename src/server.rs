@@ -51,12 +51,6 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
             limits.body_budget_bytes, limits.max_body_bytes
         )));
     }
-    if limits.max_pairs > limits.max_in_flight {
-        return Err(Error::Config(format!(
-            "--max-pairs {} is above --max-in-flight {}: a batch that large could never be admitted",
-            limits.max_pairs, limits.max_in_flight
-        )));
-    }
     let config = EngineConfig {
         limits,
         workers,
@@ -95,11 +89,13 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let (http_addr, grpc_addr) = (http_listener.local_addr()?, grpc_listener.local_addr()?);
     let stop = CancellationToken::new();
 
+    let cap = connections::Cap::new(limits.max_connections);
     let router = crate::http::router(engine.clone());
     let http = tokio::spawn(connections::serve(
         http_listener,
         router,
         limits,
+        cap.clone(),
         stop.clone(),
     ));
 
@@ -117,11 +113,14 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
             // Bounds a whole call, message upload included (slow clients); tonic also ends a
             // call at the client's `grpc-timeout` when that is sooner.
             .timeout(limits.request_timeout() + limits.body_timeout())
+            .layer(tower::util::MapRequestLayer::new(
+                crate::grpc::meter_bodies(engine.clone()),
+            ))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(crate::grpc::service(engine.clone()))
             .serve_with_incoming_shutdown(
-                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
+                connections::incoming(grpc_listener, cap),
                 stop.clone().cancelled_owned(),
             ),
     );

@@ -159,6 +159,29 @@ async fn overload_is_resource_exhausted() {
 }
 
 #[tokio::test]
+async fn a_batch_above_max_in_flight_is_admitted_alone() {
+    let server = common::start(&["--max-in-flight", "2", "--max-pairs", "6"]).await;
+    let mut client = client(&server).await;
+    let pair = || request(common::synthetic(64).into_iter().flatten().collect());
+    let batch = pb::RegisterBatchRequest {
+        pairs: (0..6).map(|_| pair()).collect(),
+    };
+    // On an idle engine the whole batch is admitted and answered...
+    let results = client.register_batch(batch.clone()).await.unwrap();
+    assert_eq!(results.into_inner().results.len(), 6);
+    // ...but not beside any other pair in flight, nor is a pair beside it.
+    let taken = server.engine().try_admit(1).unwrap();
+    let status = client.register_batch(batch).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted);
+    drop(taken);
+    let alone = server.engine().try_admit(6).unwrap();
+    let status = client.register(pair()).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted);
+    drop(alone);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
 async fn a_client_deadline_shorter_than_the_servers_is_honoured() {
     let server = common::start(&[]).await;
     let mut client = client(&server).await;
@@ -231,5 +254,125 @@ async fn health_and_reflection() {
         "{names:?}"
     );
 
+    server.shutdown().await.unwrap();
+}
+
+/// Opens a gRPC `Register` call on its own HTTP/2 connection and sends the first `sent` bytes
+/// of a message declared `declared` bytes long, then stalls; the call's answer, once it comes.
+async fn stalled_call(
+    server: &detarnet::server::Running,
+    declared: u32,
+    sent: usize,
+) -> (
+    h2::client::ResponseFuture,
+    h2::SendStream<axum::body::Bytes>,
+) {
+    let tcp = tokio::net::TcpStream::connect(server.grpc_addr)
+        .await
+        .unwrap();
+    let (client, connection) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(connection);
+    let mut client = client.ready().await.unwrap();
+    let request = http::Request::post(format!(
+        "http://{}/detarnet.v1.Registration/Register",
+        server.grpc_addr
+    ))
+    .header("content-type", "application/grpc")
+    .header("te", "trailers")
+    .body(())
+    .unwrap();
+    let (answer, mut upload) = client.send_request(request, false).unwrap();
+    let mut message = vec![0u8];
+    message.extend_from_slice(&declared.to_be_bytes());
+    message.resize(5 + sent, 0);
+    upload.send_data(message.into(), false).unwrap();
+    (answer, upload)
+}
+
+#[tokio::test]
+async fn stalled_grpc_uploads_hold_no_more_than_the_body_budget() {
+    let server = common::start(&[
+        "--max-body-bytes",
+        "1048576",
+        "--body-budget-bytes",
+        "2097152",
+    ])
+    .await;
+    let wait = std::time::Duration::from_millis(1500);
+    // Two uploads of 900 KiB fit the 2 MiB budget and wait for the rest of their message...
+    let mut stalled = Vec::new();
+    for _ in 0..2 {
+        let (answer, upload) = stalled_call(&server, 1_000_000, 900 << 10).await;
+        stalled.push((answer, upload));
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    for (answer, _) in &mut stalled {
+        assert!(
+            tokio::time::timeout(std::time::Duration::from_millis(200), answer)
+                .await
+                .is_err()
+        );
+    }
+    // ...a third finds no room and is refused as overload, while it uploads.
+    let (answer, _upload) = stalled_call(&server, 1_000_000, 900 << 10).await;
+    let answer = tokio::time::timeout(wait, answer).await.unwrap().unwrap();
+    assert_eq!(
+        answer.headers()["grpc-status"],
+        "8",
+        "{:?}",
+        answer.headers()
+    );
+    // Once the stalled clients go, their room is back.
+    drop(stalled);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let answer = client(&server)
+        .await
+        .register(request(common::golden().flat()))
+        .await
+        .unwrap();
+    assert!(answer.into_inner().valid);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn the_connection_cap_counts_http_and_grpc_together() {
+    let server = common::start(&["--max-connections", "2"]).await;
+    let mut http_idle = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    let grpc = client(&server).await;
+    // Both places are taken: one more connection, on either port, is closed at once.
+    for addr in [server.grpc_addr, server.http_addr] {
+        let mut extra = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let mut buffer = [0u8; 64];
+        let read = tokio::time::timeout(
+            std::time::Duration::from_secs(2),
+            tokio::io::AsyncReadExt::read(&mut extra, &mut buffer),
+        )
+        .await
+        .expect("the connection over the cap is closed");
+        assert!(matches!(read, Ok(0) | Err(_)), "{read:?}");
+    }
+    // Those already open are served.
+    let answer = grpc
+        .clone()
+        .register(request(common::golden().flat()))
+        .await;
+    assert!(answer.unwrap().into_inner().valid);
+    tokio::io::AsyncWriteExt::write_all(
+        &mut http_idle,
+        b"GET /health HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n",
+    )
+    .await
+    .unwrap();
+    let mut reply = Vec::new();
+    tokio::io::AsyncReadExt::read_to_end(&mut http_idle, &mut reply)
+        .await
+        .unwrap();
+    assert!(
+        reply.starts_with(b"HTTP/1.1 200"),
+        "{}",
+        String::from_utf8_lossy(&reply)
+    );
     server.shutdown().await.unwrap();
 }

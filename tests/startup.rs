@@ -95,10 +95,6 @@ fn flags_out_of_range_are_refused() {
     for flag in ["--workers", "--max-in-flight", "--max-pairs", "--max-batch"] {
         assert_refused(&serve(&dir, &[flag, "0"]), flag);
     }
-    assert_refused(
-        &serve(&dir, &["--max-pairs", "9", "--max-in-flight", "8"]),
-        "--max-pairs 9",
-    );
 }
 
 #[test]

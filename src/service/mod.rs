@@ -34,17 +34,21 @@ pub struct Limits {
     pub max_pairs: usize,
     /// Most bytes in one request body or gRPC message.
     pub max_body_bytes: usize,
-    /// Most pairs admitted at once, queued or running; beyond it requests are shed.
+    /// Most pairs admitted at once, queued or running; beyond it requests are shed. It bounds
+    /// an admitted request's wait, so its latency under overload. A batch above it is admitted
+    /// alone.
     pub max_in_flight: usize,
     /// Longest a request may take once its body is in, queueing included.
     pub request_timeout_ms: u64,
     /// Longest the whole request body may take to arrive (HTTP).
     pub body_timeout_ms: u64,
-    /// Most bytes of HTTP request bodies held at once, over all requests: each reserves its
-    /// declared length (or `max_body_bytes` when it declares none) before it is read, and a
-    /// request that finds no room is shed. Stalled uploads can hold no more than this.
+    /// Most bytes of request bodies held at once, over all requests of both transports: an
+    /// HTTP body reserves its declared length (or `max_body_bytes` when it declares none)
+    /// before it is read, a gRPC message takes room as it arrives (`BodyMeter`), and a request
+    /// that finds no room is shed. Stalled uploads can hold no more than this.
     pub body_budget_bytes: usize,
-    /// Most HTTP connections open at once; one more is closed as soon as it is accepted.
+    /// Most connections open at once, HTTP and gRPC together; one more is closed as soon as
+    /// it is accepted.
     pub max_connections: usize,
     /// Longest the request headers may take to arrive on an HTTP connection, from its opening
     /// or from the previous response on it; a slower (or idle) client is disconnected.
@@ -119,6 +123,36 @@ const WARMUP_N: usize = 256;
 /// Room in the body budget, held while a request body is read and decoded.
 pub struct BodyReservation {
     _room: OwnedSemaphorePermit,
+}
+
+/// Room in the body budget taken as a body arrives, for bodies whose length is known only
+/// then (gRPC messages): each byte read is counted, in whole KiB, until it is dropped.
+pub struct BodyMeter {
+    budget: Arc<Semaphore>,
+    bytes: usize,
+    room: Option<OwnedSemaphorePermit>,
+}
+
+impl BodyMeter {
+    /// Counts `n` more bytes of the body; `Overloaded` once the budget has no room for them
+    /// (the body is then refused, and what it held is given back when it is dropped).
+    pub fn count(&mut self, n: usize) -> Result<()> {
+        self.bytes = self.bytes.saturating_add(n);
+        let held = self.room.as_ref().map_or(0, |r| r.num_permits());
+        let more = self.bytes.div_ceil(1024).saturating_sub(held);
+        if more == 0 {
+            return Ok(());
+        }
+        let room = u32::try_from(more)
+            .ok()
+            .and_then(|kib| self.budget.clone().try_acquire_many_owned(kib).ok())
+            .ok_or(Error::Overloaded)?;
+        match &mut self.room {
+            Some(held) => held.merge(room),
+            None => self.room = Some(room),
+        }
+        Ok(())
+    }
 }
 
 /// Room for some pairs in the engine, held from before decoding until the answer.
@@ -325,8 +359,18 @@ impl Engine {
             .map_err(|_| Error::Overloaded)
     }
 
+    /// A meter taking room in the body budget as a body arrives (see `BodyMeter`).
+    pub fn meter_body(&self) -> BodyMeter {
+        BodyMeter {
+            budget: self.body_budget.clone(),
+            bytes: 0,
+            room: None,
+        }
+    }
+
     /// Reserves room for `pairs`, or sheds the request at once. Called before decoding, so
-    /// that an overloaded server spends next to nothing on requests it refuses.
+    /// that an overloaded server spends next to nothing on requests it refuses. A batch larger
+    /// than `max_in_flight` takes every place: it is admitted alone, on an idle engine.
     pub fn try_admit(&self, pairs: usize) -> Result<Admission> {
         if self.draining.load(Ordering::Acquire) {
             return Err(Error::ShuttingDown);
@@ -339,7 +383,7 @@ impl Engine {
                 limit,
             });
         }
-        let permit = u32::try_from(pairs.max(1))
+        let permit = u32::try_from(pairs.clamp(1, self.config.limits.max_in_flight))
             .ok()
             .and_then(|n| self.in_flight.clone().try_acquire_many_owned(n).ok())
             .ok_or(Error::Overloaded)?;
@@ -512,6 +556,28 @@ impl Worker {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_body_meter_takes_whole_kib_as_bytes_arrive_and_gives_them_back_when_dropped() {
+        let budget = Arc::new(Semaphore::new(4));
+        let meter = || BodyMeter {
+            budget: budget.clone(),
+            bytes: 0,
+            room: None,
+        };
+        let mut first = meter();
+        first.count(1).unwrap();
+        first.count(1023).unwrap();
+        assert_eq!(budget.available_permits(), 3);
+        first.count(1).unwrap();
+        assert_eq!(budget.available_permits(), 2);
+        let mut second = meter();
+        second.count(2048).unwrap();
+        assert!(matches!(second.count(1), Err(Error::Overloaded)));
+        assert!(matches!(meter().count(usize::MAX), Err(Error::Overloaded)));
+        drop((first, second));
+        assert_eq!(budget.available_permits(), 4);
+    }
 
     #[test]
     fn a_panic_becomes_the_calls_internal_error_and_the_thread_goes_on() {

@@ -1,0 +1,204 @@
+"""Overload and soak on the release server: HTTP JSON at N = 2560.
+
+    python bench/overload.py                       # ~18 min, writes bench/results/overload.json
+    python bench/overload.py --soak-s 20 --overload-s 10 --baseline-s 5   # smoke
+    python bench/overload.py -- --max-in-flight 2  # flags after -- go to `detarnet serve`
+
+Four phases against one instance:
+1. baseline: one closed-loop client, the unloaded latency (p50, p99);
+2. capacity: eight closed-loop clients, the most answers per second the server gives;
+3. overload: `--clients` (256) closed-loop clients, each honouring `Retry-After` (1 s) when shed:
+   shed answers must be 503 with `Retry-After`, admitted ones keep their latency, nothing fails;
+4. soak: an open-loop arrival rate of `--soak-fraction` (0.8) of capacity for `--soak-s` (900 s),
+   RSS sampled every 10 s: zero errors, RSS flat.
+Every answer other than 200 / 503-with-Retry-After counts as an error, connection failures too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import http.client
+import json
+import os
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from server import ROOT, Server, proc_kib
+
+from load import percentile, rows
+
+
+def client(port: int, body: bytes):
+    """One keep-alive connection; each call -> (outcome, ms, retry_after_s)."""
+    conn = [http.client.HTTPConnection("127.0.0.1", port, timeout=60)]
+
+    def call() -> tuple[str, float, float]:
+        t0 = time.perf_counter()
+        try:
+            conn[0].request("POST", "/register", body=body, headers={"Content-Type": "application/json"})
+            resp = conn[0].getresponse()
+            resp.read()
+        except (OSError, http.client.HTTPException):
+            conn[0].close()
+            conn[0] = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+            return "error", 1e3 * (time.perf_counter() - t0), 0.0
+        ms = 1e3 * (time.perf_counter() - t0)
+        if resp.status == 200:
+            return "ok", ms, 0.0
+        retry = resp.getheader("Retry-After")
+        if resp.status == 503 and retry is not None:
+            return "shed", ms, float(retry)
+        return "error", ms, 0.0
+
+    return call
+
+
+def summary(records: list[tuple[str, float]], seconds: float) -> dict:
+    ok = sorted(ms for outcome, ms in records if outcome == "ok")
+    return {
+        "seconds": round(seconds, 2),
+        "requests": len(records),
+        "ok": len(ok),
+        "shed": sum(o == "shed" for o, _ in records),
+        "errors": sum(o == "error" for o, _ in records),
+        "ok_per_s": round(len(ok) / seconds, 2),
+        **{f"{name}_ms": percentile(ok, q) for name, q in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99))},
+        "max_ms": ok[-1] if ok else None,
+    }
+
+
+def closed_loop(port: int, body: bytes, clients: int, seconds: float, pid: int) -> dict:
+    records: list[tuple[str, float]] = []
+    lock = threading.Lock()
+    deadline = time.perf_counter() + seconds
+
+    def loop() -> None:
+        call = client(port, body)
+        while time.perf_counter() < deadline:
+            outcome, ms, retry_after = call()
+            with lock:
+                records.append((outcome, ms))
+            if outcome == "shed":
+                time.sleep(retry_after)
+
+    start = time.perf_counter()
+    threads = [threading.Thread(target=loop) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    peak = 0
+    while any(t.is_alive() for t in threads):
+        peak = max(peak, proc_kib(pid, "VmRSS"))
+        time.sleep(0.5)
+    return {
+        "clients": clients,
+        **summary(records, time.perf_counter() - start),
+        "rss_peak_mib": round(peak / 1024, 1),
+    }
+
+
+def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, connections: int = 16) -> dict:
+    """Arrivals every 1/rate s, served by a pool of `connections` keep-alive clients; a request
+    that waits for a free client counts its wait in its latency."""
+    arrivals: queue.Queue[float | None] = queue.Queue()
+    records: list[tuple[str, float]] = []
+    lock = threading.Lock()
+
+    def worker() -> None:
+        call = client(port, body)
+        while (arrived := arrivals.get()) is not None:
+            outcome, _, _ = call()
+            with lock:
+                records.append((outcome, 1e3 * (time.perf_counter() - arrived)))
+
+    threads = [threading.Thread(target=worker) for _ in range(connections)]
+    for t in threads:
+        t.start()
+    rss = []
+    start = time.perf_counter()
+    next_sample = start
+    k = 0
+    while (now := time.perf_counter()) < start + seconds:
+        due = start + k / rate
+        if now >= due:
+            arrivals.put(due)
+            k += 1
+        if now >= next_sample:
+            rss.append([round(now - start), round(proc_kib(pid, "VmRSS") / 1024, 1)])
+            next_sample += 10
+        time.sleep(max(0.0, min(due, next_sample) - time.perf_counter()))
+    for _ in threads:
+        arrivals.put(None)
+    for t in threads:
+        t.join()
+    return {"rate_per_s": round(rate, 2), **summary(records, time.perf_counter() - start), "rss_mib": rss}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=2560)
+    ap.add_argument("--baseline-s", type=float, default=30)
+    ap.add_argument("--capacity-s", type=float, default=20)
+    ap.add_argument("--overload-s", type=float, default=60)
+    ap.add_argument("--clients", type=int, default=256)
+    ap.add_argument("--soak-s", type=float, default=900)
+    ap.add_argument("--soak-fraction", type=float, default=0.8)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "overload.json")
+    ap.add_argument("serve_flags", nargs=argparse.REMAINDER, help="after --: flags for `detarnet serve`")
+    args = ap.parse_args()
+    flags = [f for f in args.serve_flags if f != "--"]
+    body = json.dumps({"correspondences": rows(args.n)}).encode()
+    result = {
+        "meta": {
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "serve_flags": flags,
+            "cores": os.cpu_count(),
+            "cpu": next(
+                (
+                    line.split(":", 1)[1].strip()
+                    for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")
+                ),
+                "",
+            ),
+            "n": args.n,
+        }
+    }
+    with Server(flags) as server:
+        result["meta"]["rss_after_ready_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
+        phases = [
+            ("baseline", lambda: closed_loop(server.http, body, 1, args.baseline_s, server.pid)),
+            ("capacity", lambda: closed_loop(server.http, body, 8, args.capacity_s, server.pid)),
+            ("overload", lambda: closed_loop(server.http, body, args.clients, args.overload_s, server.pid)),
+            (
+                "soak",
+                lambda: open_loop(
+                    server.http,
+                    body,
+                    args.soak_fraction * result["capacity"]["ok_per_s"],
+                    args.soak_s,
+                    server.pid,
+                ),
+            ),
+        ]
+        for name, run in phases:
+            result[name] = run()
+            shown = {k: v for k, v in result[name].items() if k != "rss_mib"}
+            print(name, json.dumps(shown), flush=True)
+        result["meta"]["rss_end_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
+        result["meta"]["rss_peak_mib"] = round(proc_kib(server.pid, "VmHWM") / 1024, 1)
+    base, over = result["baseline"], result["overload"]
+    result["overload_p99_over_baseline_p99"] = (
+        round(over["p99_ms"] / base["p99_ms"], 2) if over["p99_ms"] else None
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}; overload p99 / baseline p99 = {result['overload_p99_over_baseline_p99']}")
+
+
+if __name__ == "__main__":
+    main()
