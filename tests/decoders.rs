@@ -11,7 +11,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 /// Mutated inputs per decoder on each test run.
-const CASES: usize = 20_000;
+const CASES: usize = 100_000;
 /// Tokens that probe the numeric ranges and the formats' edge cases.
 const TOKENS: [&[u8]; 16] = [
     b"1e39",
