@@ -6,12 +6,16 @@
 
 Four phases against one instance:
 1. baseline: one closed-loop client, the unloaded latency (p50, p99);
-2. capacity: eight closed-loop clients, the most answers per second the server gives;
+2. capacity: eight closed-loop clients; the capacity is the most answers per second of this
+   phase and the baseline (one client may already keep every core busy);
 3. overload: `--clients` (256) closed-loop clients, each honouring `Retry-After` (1 s) when shed:
    shed answers must be 503 with `Retry-After`, admitted ones keep their latency, nothing fails;
 4. soak: an open-loop arrival rate of `--soak-fraction` (0.8) of capacity for `--soak-s` (900 s),
    RSS sampled every 10 s: zero errors, RSS flat.
 Every answer other than 200 / 503-with-Retry-After counts as an error, connection failures too.
+Beside the client's view, each phase reports the server's own mean time per admitted request by
+stage (queue, inference, solve, total; from `/metrics`), since the load generator shares the
+machine's cores with the server.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import queue
 import sys
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -56,6 +61,36 @@ def client(port: int, body: bytes):
         return "error", ms, 0.0
 
     return call
+
+
+STAGES = ("queue", "inference", "solve", "total")
+
+
+def stage_totals(port: int) -> dict[str, tuple[float, float]]:
+    """(sum of seconds, count) per stage of `detarnet_stage_seconds`, as `/metrics` has them now."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    totals = {}
+    for stage in STAGES:
+        values = []
+        for kind in ("sum", "count"):
+            prefix = f'detarnet_stage_seconds_{kind}{{stage="{stage}"}} '
+            values.append(
+                next(
+                    (float(line[len(prefix) :]) for line in text.splitlines() if line.startswith(prefix)), 0.0
+                )
+            )
+        totals[stage] = (values[0], values[1])
+    return totals
+
+
+def server_means_ms(before: dict, after: dict) -> dict:
+    """The server's mean milliseconds per admitted request and stage between two snapshots."""
+    means = {}
+    for stage in STAGES:
+        seconds, count = (after[stage][i] - before[stage][i] for i in (0, 1))
+        means[stage] = round(1e3 * seconds / count, 2) if count else None
+    return means
 
 
 def summary(records: list[tuple[str, float]], seconds: float) -> dict:
@@ -138,6 +173,10 @@ def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, con
     return {"rate_per_s": round(rate, 2), **summary(records, time.perf_counter() - start), "rss_mib": rss}
 
 
+def capacity(result: dict) -> float:
+    return max(result["baseline"]["ok_per_s"], result["capacity"]["ok_per_s"])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=2560)
@@ -186,7 +225,9 @@ def main() -> None:
             ),
         ]
         for name, run in phases:
+            before = stage_totals(server.http)
             result[name] = run()
+            result[name]["server_mean_ms"] = server_means_ms(before, stage_totals(server.http))
             shown = {k: v for k, v in result[name].items() if k != "rss_mib"}
             print(name, json.dumps(shown), flush=True)
         result["meta"]["rss_end_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)

@@ -21,6 +21,8 @@
 
 ARG RUST_IMAGE=rust:1.95-bookworm
 ARG RUNTIME_IMAGE=debian:bookworm-slim
+# The default must equal ONNXRUNTIME_VERSION (training/tests/test_pins.py checks it);
+# docker/test.sh passes that file's value.
 ARG ORT_VERSION=1.31.1
 
 # ---------------------------------------------------------------------------------------------

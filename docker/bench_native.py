@@ -20,6 +20,8 @@ import threading
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+with open(os.path.join(ROOT, "ONNXRUNTIME_VERSION")) as f:
+    ORT_VERSION = f.read().strip()
 HTTP_PORT, GRPC_PORT = 28431, 28432
 with open(os.path.join(ROOT, "tests/golden/detarnet-indoor.json")) as f:
     golden = json.load(f)
@@ -27,7 +29,7 @@ body = json.dumps({"correspondences": golden["correspondences"]}).encode()
 cache = os.environ.get("DETARNET_CACHE", os.path.expanduser("~/.cache/detarnet"))
 env = dict(
     os.environ,
-    ORT_DYLIB_PATH=os.path.join(cache, "lib/libonnxruntime.so.1.31.1"),
+    ORT_DYLIB_PATH=os.path.join(cache, "lib/libonnxruntime.so." + ORT_VERSION),
     DETARNET_MODEL_DIR=os.path.join(ROOT, "model"),
     RUST_LOG="warn",
 )

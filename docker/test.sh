@@ -28,7 +28,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
-ort_version=1.31.1
+ort_version=$(cat ONNXRUNTIME_VERSION)
 grpcio_version=1.85.1
 model=${DETARNET_TEST_MODEL:-detarnet-indoor-small}
 golden=tests/golden/$model.json
@@ -105,7 +105,7 @@ if [ "$target" = runtime-prebuilt ]; then
   # --network none: this build needs nothing from outside (the base has curl). RUST_IMAGE
   # points at the local base too, so that nothing ever asks a registry for the unused stage.
   podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --network none \
-    --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$base" \
+    --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$base" --build-arg "ORT_VERSION=$ort_version" \
     -f docker/Dockerfile --target runtime-prebuilt -t "$image" "$ctx" > "$tmp/build.log" 2>&1 \
     || { tail -n 30 "$tmp/build.log"; exit 1; }
 else
@@ -117,7 +117,7 @@ else
   # cache mounts persist anyway, so a rerun compiles incrementally.
   podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --layers=false \
     -v "$(rustc --print sysroot):/usr/local/rustup/toolchains/host:ro" \
-    --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$rust_image" \
+    --build-arg "RUNTIME_IMAGE=$base" --build-arg "RUST_IMAGE=$rust_image" --build-arg "ORT_VERSION=$ort_version" \
     -f docker/Dockerfile --target runtime -t "$image" . > "$tmp/build.log" 2>&1 \
     || { tail -n 30 "$tmp/build.log"; exit 1; }
   podman create --name "$name-x" "$image" > /dev/null

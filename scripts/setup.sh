@@ -9,7 +9,7 @@ set -euo pipefail
 mode=${1:-all}
 root=$(cd "$(dirname "$0")/.." && pwd)
 cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
-ort_version=1.31.1
+ort_version=$(cat "$root/ONNXRUNTIME_VERSION")
 mkdir -p "$cache/lib"
 
 need_apt=()

@@ -29,7 +29,7 @@ pub struct Decoded {
     pub return_logits: bool,
 }
 
-/// `POST /register` JSON body (DESIGN.md section 5).
+/// `POST /register` JSON body (docs/design.md#contracts, `src/openapi.json`).
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JsonRegisterRequest {
@@ -172,7 +172,7 @@ pub struct ModelRef {
     pub version: String,
 }
 
-/// `POST /register` JSON answer (DESIGN.md section 5).
+/// `POST /register` JSON answer (docs/design.md#contracts, `src/openapi.json`).
 #[derive(Debug, Serialize)]
 pub struct JsonRegisterResponse {
     pub rotation: [[f64; 3]; 3],

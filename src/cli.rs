@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::service::Limits;
 
 /// File name of the onnxruntime build this binary is made for (`ort` 2.0.0-rc.15, API 31).
-pub const ONNXRUNTIME_LIBRARY: &str = "libonnxruntime.so.1.31.1";
+pub const ONNXRUNTIME_LIBRARY: &str = concat!("libonnxruntime.so.", env!("ONNXRUNTIME_VERSION"));
 
 #[derive(Debug, Parser)]
 #[command(
@@ -53,7 +53,7 @@ pub struct ServeArgs {
     pub default_model: String,
     /// The onnxruntime shared library. Default: the first of
     /// `$DETARNET_CACHE/lib/`, `$HOME/.cache/detarnet/lib/`, the executable's directory,
-    /// `/usr/local/lib/` that holds `libonnxruntime.so.1.31.1`.
+    /// `/usr/local/lib/` that holds `libonnxruntime.so.<ONNXRUNTIME_VERSION>`.
     #[arg(long, env = "ORT_DYLIB_PATH")]
     pub onnxruntime_lib: Option<PathBuf>,
     /// Inference threads, each with its own onnxruntime session per model.

@@ -1,33 +1,12 @@
-"""The service's default estimator, mirrored exactly from `src/core/solver.rs` (`consensus`).
+"""The service's default estimator in numpy: a pinned behavioural twin of `consensus` in
+`src/core/solver.rs`, whose module docs are the one description of the algorithm.
 
-The network's translation generalises poorly on the generated validation pairs while its logits
-still rank inliers well above their base rate, so serving estimates R and t by
-hypothesise-and-verify over the highest-scored correspondences instead of trusting `t'`.
-
-Hypotheses come from rigidity, not from random triples: a rigid motion keeps distances, so two
-inliers are *compatible* (`| |x_a - x_b| - |y_a - y_b| | < threshold`) and the inliers form a
-clique in the compatibility graph while outliers are compatible only by chance. The candidates
-are half the network's best-scored and half an even spread over the rest (`candidates_of`). For
-each of the first `SEEDS` candidates, its `NEIGHBOURS` compatible candidates sharing the most
-compatible candidates with it (second-order compatibility, as SC^2-PCR) give one least-squares
-hypothesis. Hypotheses are scored by a truncated quadratic (MSAC), which prefers the tighter of
-two fits explaining the same points. On val4 this took recall from 0.889 (500 random triples of
-the top 256, counted support) to 0.945.
-
-The best `RERANKED` distinct hypotheses are then polished on a shrinking inlier radius and
-re-ranked by MSAC times the *overlap* of the two point sets they imply, together with the
-network's own estimate (the paper's, when the caller passes it), polished the same way and
-ranked last, so that a tie goes to the search and a pair the network solves keeps its answer. The correspondences'
-endpoints sample both scans, and under the true motion the scans coincide where they overlap,
-while a motion that is wrong but well supported (a box matched to its twin, a symmetric room
-turned by 90 or 180 degrees) leaves the rest of the scene apart. The overlap is the share of
-distinct source points that land within `OVERLAP_RADIUS` x threshold of a distinct target point,
-plus the same share the other way. Chosen on val3, val4 and val5 (training/README.md): recall
-0.836 / 0.945 / 0.703 -> 0.883 / 0.955 / 0.733.
-
-Evaluation must score what serving answers, and the golden file pins the two implementations to
-each other, so this is a line-for-line twin: the same candidates, the same tie-breaks (by rank),
-the same degeneracy tests, f64 throughout but for the float32 compatibility test.
+Evaluation must score what serving answers, so this mirrors the Rust line for line: the same
+candidates, the same tie-breaks (by rank), the same degeneracy tests, f64 throughout but for the
+float32 compatibility test. The golden files (`tests/golden/consensus.json` and each model's)
+are written from it by the export and checked against the Rust answer bit for bit, which is what
+keeps the two the same. How each constant was chosen is measured in training/README.md
+("Choices the paper leaves open").
 """
 
 from __future__ import annotations
@@ -155,10 +134,7 @@ def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
 def candidates_of(logits: np.ndarray) -> np.ndarray:
     """Candidate indices in seed order: the CANDIDATES / 2 best-scored (ties by index)
     interleaved with an even spread over the others (ascending index, every (L-1)/(M-1)-th).
-
-    The spread keeps the inliers that the network ranks low within reach: on val4 the top 1024
-    alone reached recall 0.941, random logits 0.949, this mix 0.945 (val3: 0.832, 0.809,
-    0.836; training/README.md)."""
+    The spread keeps the inliers that the network ranks low within reach."""
     ranked = np.lexsort((np.arange(len(logits)), -logits.astype(np.float64)))
     top = ranked[: CANDIDATES // 2]
     rest = np.sort(ranked[CANDIDATES // 2 :])

@@ -1,4 +1,4 @@
-"""Export a DetarNet checkpoint to the ONNX contract of DESIGN.md section 5, with its card and golden file.
+"""Export a DetarNet checkpoint to the ONNX contract of docs/design.md#contracts, with its card and golden file.
 
 The card is the single place where serving learns how the model expects its input (centring,
 thresholds) and how well it did on validation; the golden file pins the whole serving stack
@@ -25,7 +25,7 @@ from training.model import DEFAULT_CENTERING, DetarNet, ModelConfig, batch_norms
 OPSET = 18
 GOLDEN_N = 512
 CONSENSUS_GOLDEN = Path("tests/golden/consensus.json")
-INLIER_THRESHOLD_M = 0.1  # DESIGN.md section 3: labels at 0.1 m
+INLIER_THRESHOLD_M = 0.1  # docs/design.md#data-protocol: labels at 0.1 m
 
 
 def export_onnx(net: DetarNet, path: Path) -> None:

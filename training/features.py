@@ -1,4 +1,4 @@
-"""FPFH features and FPFH-space correspondences, exactly as DESIGN.md section 3 defines them.
+"""FPFH features and FPFH-space correspondences, exactly as docs/design.md#data-protocol defines them.
 
 Every source of pairs (the generator, the real-data loaders, evaluation on real scans) goes
 through these functions, so synthetic and real pairs are preprocessed identically: voxel

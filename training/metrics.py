@@ -1,4 +1,4 @@
-"""The paper's registration metrics, exactly as DESIGN.md section 4 (numpy, batch-first)."""
+"""The paper's registration metrics, exactly as docs/design.md#metrics defines them (numpy, batch-first)."""
 
 from __future__ import annotations
 

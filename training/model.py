@@ -1,4 +1,4 @@
-"""DetarNet (AAAI 2022) as fixed by DESIGN.md section 1, plus the weighted SVD and the losses.
+"""DetarNet (AAAI 2022) as docs/design.md#network describes it, plus the weighted SVD and the losses.
 
 Layout choice: features are [batch, channels, N] with N innermost, so every 1x1 convolution is
 a MatMul over a contiguous N axis and every reduction over N (context normalisation, weighted
@@ -318,7 +318,7 @@ def losses(
     logits: torch.Tensor,
     drift: torch.Tensor,
 ) -> dict[str, torch.Tensor]:
-    """The paper's four losses (DESIGN.md section 2), each averaged over the batch.
+    """The paper's four losses (docs/design.md#training), each averaged over the batch.
 
     All inputs are in the network's (centred) frame; labels [B, N] in {0, 1}.
     """

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::solver::INLIER_THRESHOLD_RANGE;
 use crate::error::{Error, Result};
 
-/// Name of the graph input and outputs fixed by the ONNX contract (DESIGN.md section 5).
+/// Name of the graph input and outputs fixed by the ONNX contract (docs/design.md#contracts).
 const INPUT: &str = "correspondences";
 const OUTPUT_TRANSLATION: &str = "translation";
 const OUTPUT_LOGITS: &str = "logits";

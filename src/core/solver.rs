@@ -1,6 +1,6 @@
 //! R and t from the network's outputs, inlier labels, and the optional refinement.
 //!
-//! Two estimators. `Network` is the paper's (DESIGN.md section 1): the network gives the
+//! Two estimators. `Network` is the paper's (docs/design.md#network): the network gives the
 //! translation, the rotation is the weighted SVD of the centred coordinates with weights
 //! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c_y - R c_x`). `Consensus`
 //! (the default) uses the network's ranking rather than its translation. On the generated
@@ -30,7 +30,7 @@ use crate::core::overlap::Overlap;
 use crate::core::pair::{Centre, Correspondences};
 
 /// Consensus and refinement label by residual; without a threshold in the request or the
-/// model card they use the indoor inlier label distance (DESIGN.md section 3).
+/// model card they use the indoor inlier label distance (docs/design.md#data-protocol).
 pub const DEFAULT_INLIER_THRESHOLD: f32 = 0.1;
 /// The inlier thresholds accepted from a request or a model card, in metres: from a
 /// millimetre-scale object scan to a coarse outdoor one. Beyond it every row of a room-sized

@@ -26,7 +26,7 @@ def test_shapes_for_any_batch_and_n(b, n, variant):
 
 def test_default_size_matches_design():
     params = sum(p.numel() for p in DetarNet().parameters())
-    assert 0.8e6 < params < 1.2e6  # DESIGN.md: about 1 M parameters
+    assert 0.8e6 < params < 1.2e6  # the paper's network: about 1 M parameters
 
 
 def test_weighted_svd_recovers_rotation_from_clean_weighted_data():
