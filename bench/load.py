@@ -109,16 +109,19 @@ def run_point(make_client, concurrency: int, duration: float, backoff_s: float) 
         t.start()
     for t in threads:
         t.join()
-    elapsed = time.perf_counter() - start
+    return {"concurrency": concurrency, **summary(records, time.perf_counter() - start)}
+
+
+def summary(records: list[tuple[float, str]], seconds: float) -> dict:
+    """Counts and latency percentiles of successful requests, from (milliseconds, outcome)."""
     ok = sorted(ms for ms, outcome in records if outcome == "ok")
     return {
-        "concurrency": concurrency,
-        "seconds": round(elapsed, 3),
+        "seconds": round(seconds, 3),
         "requests": len(records),
         "ok": len(ok),
         "shed": sum(outcome == "shed" for _, outcome in records),
         "errors": sum(outcome == "error" for _, outcome in records),
-        "throughput_rps": round(len(ok) / elapsed, 2),
+        "throughput_rps": round(len(ok) / seconds, 2),
         **{f"{name}_ms": percentile(ok, q) for name, q in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99))},
         "max_ms": ok[-1] if ok else None,
         "loadavg_1m": os.getloadavg()[0],

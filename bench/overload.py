@@ -35,7 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server import ROOT, Server, proc_kib
 
-from load import percentile, rows
+from load import rows, summary
 
 
 def client(port: int, body: bytes):
@@ -93,22 +93,8 @@ def server_means_ms(before: dict, after: dict) -> dict:
     return means
 
 
-def summary(records: list[tuple[str, float]], seconds: float) -> dict:
-    ok = sorted(ms for outcome, ms in records if outcome == "ok")
-    return {
-        "seconds": round(seconds, 2),
-        "requests": len(records),
-        "ok": len(ok),
-        "shed": sum(o == "shed" for o, _ in records),
-        "errors": sum(o == "error" for o, _ in records),
-        "ok_per_s": round(len(ok) / seconds, 2),
-        **{f"{name}_ms": percentile(ok, q) for name, q in (("p50", 0.5), ("p90", 0.9), ("p99", 0.99))},
-        "max_ms": ok[-1] if ok else None,
-    }
-
-
 def closed_loop(port: int, body: bytes, clients: int, seconds: float, pid: int) -> dict:
-    records: list[tuple[str, float]] = []
+    records: list[tuple[float, str]] = []
     lock = threading.Lock()
     deadline = time.perf_counter() + seconds
 
@@ -117,7 +103,7 @@ def closed_loop(port: int, body: bytes, clients: int, seconds: float, pid: int) 
         while time.perf_counter() < deadline:
             outcome, ms, retry_after = call()
             with lock:
-                records.append((outcome, ms))
+                records.append((ms, outcome))
             if outcome == "shed":
                 time.sleep(retry_after)
 
@@ -140,7 +126,7 @@ def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, con
     """Arrivals every 1/rate s, served by a pool of `connections` keep-alive clients; a request
     that waits for a free client counts its wait in its latency."""
     arrivals: queue.Queue[float | None] = queue.Queue()
-    records: list[tuple[str, float]] = []
+    records: list[tuple[float, str]] = []
     lock = threading.Lock()
 
     def worker() -> None:
@@ -148,7 +134,7 @@ def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, con
         while (arrived := arrivals.get()) is not None:
             outcome, _, _ = call()
             with lock:
-                records.append((outcome, 1e3 * (time.perf_counter() - arrived)))
+                records.append((1e3 * (time.perf_counter() - arrived), outcome))
 
     threads = [threading.Thread(target=worker) for _ in range(connections)]
     for t in threads:
@@ -174,7 +160,7 @@ def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, con
 
 
 def capacity(result: dict) -> float:
-    return max(result["baseline"]["ok_per_s"], result["capacity"]["ok_per_s"])
+    return max(result["baseline"]["throughput_rps"], result["capacity"]["throughput_rps"])
 
 
 def main() -> None:
@@ -216,11 +202,7 @@ def main() -> None:
             (
                 "soak",
                 lambda: open_loop(
-                    server.http,
-                    body,
-                    args.soak_fraction * result["capacity"]["ok_per_s"],
-                    args.soak_s,
-                    server.pid,
+                    server.http, body, args.soak_fraction * capacity(result), args.soak_s, server.pid
                 ),
             ),
         ]

@@ -5,6 +5,10 @@
 //! flow back as the one [`error::Error`]. `server` wires the parts together; `cli` is the
 //! command line and the search for the model and the onnxruntime library.
 
+// The one `unsafe` block is the AVX2 dispatch of the consensus (`core::solver`), allowed there
+// with its safety argument; anywhere else it does not compile.
+#![deny(unsafe_code)]
+
 pub mod api;
 pub mod cli;
 pub mod connections;

@@ -90,6 +90,40 @@ fn a_corrupt_model_file_is_refused() {
 }
 
 #[test]
+fn a_graph_that_its_card_does_not_describe_is_refused() {
+    // Another model's graph under this card's name: its hash is not the card's.
+    let dir = model_dir_with("swapped", |_| {});
+    std::fs::copy(
+        common::repo_path("model/detarnet-adjacent.onnx"),
+        dir.join("detarnet-indoor-small.onnx"),
+    )
+    .unwrap();
+    assert_refused(&serve(&dir, &[]), "does not describe this graph");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_missing_model_is_refused() {
+    // No model at all, and no default model among those present.
+    let empty = std::env::temp_dir().join(format!("detarnet-empty-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    assert_refused(
+        &serve(&empty, &[]),
+        "no <name>.onnx with a <name>.json card",
+    );
+    std::fs::remove_dir_all(empty).unwrap();
+    let dir = model_dir_with("other-default", |card| card["name"] = "other".into());
+    let output = serve(&dir, &[]);
+    assert_refused(
+        &output,
+        "default model \"detarnet-indoor-small\" is not among",
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+    let missing = std::env::temp_dir().join("detarnet-no-such-model-dir");
+    assert_refused(&serve(&missing, &[]), "does not exist");
+}
+
+#[test]
 fn flags_out_of_range_are_refused() {
     let dir = common::repo_path("model");
     for flag in ["--workers", "--max-in-flight", "--max-pairs", "--max-batch"] {

@@ -32,6 +32,8 @@ from training.train import load_sets
 INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
 # `kind` of a pair in the shards (features.Pair): the issue's real-data bars are per kind.
 KINDS = {0: "frame pairs", 1: "fragment pairs"}
+# Pairs below this share of true inliers are reported apart: where a ranking is needed most.
+LOW_INLIER_RATIO = 0.05
 
 
 class OnnxNetwork:
@@ -83,9 +85,13 @@ LOGIT_SOURCES = ("net", "noise", "labels")
 
 
 def replaced_logits(source: str, index: int, logits: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
-    """The logits the consensus ranks by for `source` (LOGIT_SOURCES), for pair `index`."""
-    if source == "noise":
-        return np.random.default_rng(index).normal(size=len(logits)).astype(np.float32)
+    """The logits the consensus ranks by for `source` (LOGIT_SOURCES), for pair `index`.
+    `noiseK` (K = 1, 2, ...) is noise of another seed: which pairs move between `noise` and it
+    is the noise of the set's figures."""
+    if source.startswith("noise"):
+        seed = int(source[len("noise") :] or 0)
+        rng = np.random.default_rng(index if seed == 0 else [seed, index])
+        return rng.normal(size=len(logits)).astype(np.float32)
     if source == "labels":
         return np.where(labels > 0, 5.0, -5.0).astype(np.float32)
     return logits
@@ -276,7 +282,7 @@ def main() -> None:
         "--logits",
         default="net",
         help="comma-separated sources the consensus ranks by, each scored as its own row: net (the "
-        "network's logits), noise, labels (LOGIT_SOURCES)",
+        "network's logits), noise (or noise1, noise2, ...: other seeds), labels (LOGIT_SOURCES)",
     )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, help="metrics JSON")
@@ -311,6 +317,14 @@ def main() -> None:
                 for k, name in KINDS.items()
                 if (kind == k).any()
             },
+            "by_inlier_ratio": {
+                name: metrics.summarize(re[part], te[part])
+                for name, part in (
+                    (f"under {LOW_INLIER_RATIO:.0%}", inlier_ratio[idx] < LOW_INLIER_RATIO),
+                    (f"{LOW_INLIER_RATIO:.0%} and over", inlier_ratio[idx] >= LOW_INLIER_RATIO),
+                )
+                if part.any()
+            },
             "re": re.tolist(),
             "te": te.tolist(),
         }
@@ -321,7 +335,7 @@ def main() -> None:
         for e in ESTIMATORS
     }
     for source in args.logits.split(","):
-        if source not in LOGIT_SOURCES:
+        if source not in LOGIT_SOURCES and not (source.startswith("noise") and source[5:].isdigit()):
             ap.error(f"--logits: {source!r} is not one of {LOGIT_SOURCES}")
         if source != "net":
             run = run_network(net, corr, centering, "consensus", args.threshold, source, data["labels"])
@@ -351,8 +365,8 @@ def main() -> None:
         print(
             f"{name:28s} "
             + "  ".join(
-                f"{kind}: {k['pairs']} pairs, recall {k['recall']:.3f}, mAP {k['map']:.1f}"
-                for kind, k in r["by_kind"].items()
+                f"{part}: {k['pairs']} pairs, recall {k['recall']:.3f}, mAP {k['map']:.1f}"
+                for part, k in [*r["by_kind"].items(), *r["by_inlier_ratio"].items()]
             )
         )
     full_set = [f"detarnet-{e}" for e in ESTIMATORS] + [

@@ -17,6 +17,7 @@ use ort::session::Session;
 use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use crate::core::solver::INLIER_THRESHOLD_RANGE;
 use crate::error::{Error, Result};
@@ -135,6 +136,27 @@ impl SelfCheck {
     }
 }
 
+/// A card that states `onnx_sha256` must describe the very graph beside it: a model file
+/// replaced or truncated without its card is refused rather than served under the card's name.
+fn check_graph_hash(onnx: &Path, card: &ModelCard) -> std::result::Result<(), String> {
+    let Some(expected) = card.raw.get("onnx_sha256").and_then(|v| v.as_str()) else {
+        return Ok(());
+    };
+    let bytes = std::fs::read(onnx).map_err(|e| format!("{}: {e}", onnx.display()))?;
+    let found: String = Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    if found.eq_ignore_ascii_case(expected) {
+        Ok(())
+    } else {
+        Err(format!(
+            "its onnx_sha256 is {expected} but {} hashes to {found}: the card does not describe this graph",
+            onnx.display()
+        ))
+    }
+}
+
 /// Finds every `<name>.onnx` in `dir` that has a `<name>.json` card, sorted by name.
 pub fn discover(dir: &Path) -> Result<Vec<ModelFile>> {
     let load_err = |path: &Path, message: String| Error::ModelLoad {
@@ -156,6 +178,7 @@ pub fn discover(dir: &Path) -> Result<Vec<ModelFile>> {
             std::fs::read_to_string(&card_path).map_err(|e| load_err(&card_path, e.to_string()))?;
         let raw = serde_json::from_str(&text).map_err(|e| load_err(&card_path, e.to_string()))?;
         let card = ModelCard::from_json(raw).map_err(|e| load_err(&card_path, e.to_string()))?;
+        check_graph_hash(&onnx, &card).map_err(|message| load_err(&card_path, message))?;
         let self_check = SelfCheck::load(dir, &card)?.map(Arc::new);
         found.push(ModelFile {
             onnx,

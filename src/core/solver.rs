@@ -364,6 +364,7 @@ fn consensus(
 /// independent IEEE operations in a fixed order, and Rust never fuses a multiply and an add on
 /// its own, so both give the same bits (`consensus_is_the_same_on_every_cpu`).
 #[inline(always)]
+#[allow(unsafe_code)]
 fn with_fastest_instructions<T>(work: impl FnOnce() -> T) -> T {
     #[cfg(target_arch = "x86_64")]
     if avx2_available() {

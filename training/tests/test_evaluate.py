@@ -42,5 +42,8 @@ def test_logit_sources_replace_the_networks_ranking():
         noise, evaluate.replaced_logits("noise", 3, -logits, None)
     )  # ignores the net
     assert not np.array_equal(noise, evaluate.replaced_logits("noise", 4, logits, None))  # per pair
+    other_seed = evaluate.replaced_logits("noise1", 3, logits, None)
+    assert not np.array_equal(noise, other_seed)
+    np.testing.assert_array_equal(other_seed, evaluate.replaced_logits("noise1", 3, logits, None))
     perfect = evaluate.replaced_logits("labels", 3, logits, labels)
     np.testing.assert_array_equal(perfect > 0, labels > 0)

@@ -11,6 +11,6 @@ def test_every_pin_of_onnxruntime_is_the_one_in_onnxruntime_version():
     version = (ROOT / "ONNXRUNTIME_VERSION").read_text().strip()
     assert re.fullmatch(r"\d+\.\d+\.\d+", version)
     requirements = (ROOT / "training" / "requirements.txt").read_text()
-    assert re.findall(r"^onnxruntime==(\S+)$", requirements, re.M) == [version]
+    assert re.findall(r"^onnxruntime==(\S+)$", requirements, re.MULTILINE) == [version]
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
-    assert re.findall(r"^ARG ORT_VERSION=(\S+)$", dockerfile, re.M) == [version]
+    assert re.findall(r"^ARG ORT_VERSION=(\S+)$", dockerfile, re.MULTILINE) == [version]
