@@ -1,5 +1,6 @@
 """The service's default estimator in numpy: a pinned behavioural twin of `consensus` in
-`src/core/solver.rs`, whose module docs are the one description of the algorithm.
+`src/core/solver/` (`consensus.rs`), whose module docs (`mod.rs`) are the one description of
+the algorithm.
 
 Evaluation must score what serving answers, so this mirrors the Rust line for line: the same
 candidates, the same tie-breaks (by rank), the same degeneracy tests, f64 throughout but for the

@@ -1,0 +1,287 @@
+//! The consensus estimator (the algorithm is described in the module docs of `solver`):
+//! candidates, seeded hypotheses, MSAC, and the re-ranking by the scans' overlap.
+
+use super::*;
+
+/// Consensus: seeds and their neighbours come from this many candidates, half of them the
+/// highest logits and half spread over the rest...
+pub const CONSENSUS_CANDIDATES: usize = 1024;
+/// ...the first this many of them (half of each kind) each seed one hypothesis...
+pub const CONSENSUS_SEEDS: usize = 256;
+/// ...fitted to the seed and up to this many compatible candidates...
+pub(super) const CONSENSUS_NEIGHBOURS: usize = 20;
+/// ...the best this many distinct ones (`distinct`) are re-fitted to their inliers within
+/// these fractions of the threshold...
+pub(super) const CONSENSUS_RERANKED: usize = 10;
+pub(super) const CONSENSUS_DISTINCT_DEGREES: f64 = 2.0;
+pub(super) const CONSENSUS_POLISH_RADII: [f64; 6] = [1.0, 1.0, 0.8, 0.6, 0.5, 0.5];
+/// ...and re-ranked by MSAC times the scans' overlap within this fraction of the threshold.
+pub(super) const CONSENSUS_OVERLAP_RADIUS: f64 = 0.3;
+/// Hypothesise-and-verify over the highest logits, hypotheses from rigidity (see the module
+/// docs). Fails when no seed has two compatible neighbours (too few inliers at this threshold)
+/// or none of their sets is a proper triangle (degenerate geometry).
+///
+/// The three loops that dominate its time (compatibility rows, seeds, re-ranking) split over
+/// `threads` threads, the caller's and scoped helpers; the parts are merged in the order one
+/// thread would have visited them, so every thread count gives the same answer.
+pub(super) fn consensus(
+    pair: &Correspondences,
+    logits: &[f32],
+    threshold: f64,
+    threads: usize,
+    network: Option<Motion>,
+) -> Result<(Motion, Source), Invalid> {
+    with_fastest_instructions(
+        #[inline(always)]
+        || consensus_portable(pair, logits, threshold, threads, network),
+    )
+}
+
+/// One seed's hypothesis: its MSAC score, the seed's rank, the fit.
+pub(super) struct Hypothesis {
+    pub(super) score: f64,
+    pub(super) seed: usize,
+    pub(super) rotation: Matrix3<f64>,
+    pub(super) translation: Vector3<f64>,
+}
+
+#[inline(always)]
+pub(super) fn consensus_portable(
+    pair: &Correspondences,
+    logits: &[f32],
+    threshold: f64,
+    threads: usize,
+    network: Option<Motion>,
+) -> Result<(Motion, Source), Invalid> {
+    let parts = threads.max(1);
+    let candidates = &candidates_of(logits);
+    let columns = &Columns::of(pair);
+    let compatible = &Compatibility::new(pair, candidates, threshold, parts);
+    let shares = in_parts(
+        parts,
+        #[inline(always)]
+        |part| {
+            seed_hypotheses(
+                pair,
+                columns,
+                compatible,
+                candidates,
+                threshold,
+                (part, parts),
+            )
+        },
+    );
+    let degenerate = shares.iter().any(|(_, degenerate)| *degenerate);
+    let mut hypotheses: Vec<Hypothesis> = shares.into_iter().flat_map(|(h, _)| h).collect();
+    // Equal scores keep seed order, as one thread's stable sort would.
+    hypotheses.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.seed.cmp(&b.seed)));
+    let mut picked: Vec<(Matrix3<f64>, Vector3<f64>)> = Vec::with_capacity(CONSENSUS_RERANKED);
+    for Hypothesis {
+        rotation: r,
+        translation: t,
+        ..
+    } in hypotheses
+    {
+        if picked
+            .iter()
+            .all(|(r_b, t_b)| distinct((&r, &t), (r_b, t_b), threshold))
+        {
+            picked.push((r, t));
+            if picked.len() == CONSENSUS_RERANKED {
+                break;
+            }
+        }
+    }
+    // The network's own estimate competes last, so that a tie goes to the search's.
+    let searched = picked.len();
+    picked.extend(network);
+    if picked.is_empty() {
+        return Err(if degenerate {
+            Invalid::DegenerateGeometry
+        } else {
+            Invalid::TooFewInliers
+        });
+    }
+    let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
+    let picked = &picked;
+    let reached = &AtomicU64::new(0.0f64.to_bits());
+    let reranking_parts = parts.min(picked.len());
+    let winners = in_parts(
+        reranking_parts,
+        #[inline(always)]
+        |part| {
+            best_by_overlap(
+                pair,
+                columns,
+                overlap,
+                picked,
+                threshold,
+                (part, reranking_parts),
+                reached,
+            )
+        },
+    );
+    // Each part's winner is the first of its best; the first of theirs is one thread's winner.
+    let mut winners: Vec<_> = winners.into_iter().flatten().collect();
+    winners.sort_by_key(|(index, ..)| *index);
+    let mut best: Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for (index, score, r, t) in winners {
+        if best.as_ref().is_none_or(|(_, most, ..)| score > *most) {
+            best = Some((index, score, r, t));
+        }
+    }
+    let (index, _, rotation, translation) = best.expect("at least one hypothesis was picked");
+    let source = if index < searched {
+        Source::Consensus
+    } else {
+        Source::Network
+    };
+    Ok(((rotation, translation), source))
+}
+
+/// The hypotheses of seeds `part`, `part + parts`, ...: each seed fitted with its best-ranked
+/// compatible neighbours, scored by MSAC. Also whether any of their sets was degenerate.
+#[inline(always)]
+pub(super) fn seed_hypotheses(
+    pair: &Correspondences,
+    columns: &Columns,
+    compatible: &Compatibility,
+    candidates: &[usize],
+    threshold: f64,
+    (part, parts): (usize, usize),
+) -> (Vec<Hypothesis>, bool) {
+    let seeds = candidates.len().min(CONSENSUS_SEEDS);
+    let mut hypotheses = Vec::with_capacity(seeds.div_ceil(parts));
+    let mut degenerate = false;
+    let mut ranked = Vec::with_capacity(candidates.len());
+    let mut members = Vec::with_capacity(CONSENSUS_NEIGHBOURS + 1);
+    for seed in (part..seeds).step_by(parts) {
+        compatible.rank_neighbours(seed, &mut ranked);
+        let top = ranked.len().min(CONSENSUS_NEIGHBOURS);
+        if top > 0 && top < ranked.len() {
+            ranked.select_nth_unstable_by(top - 1, |a, b| b.cmp(a));
+        }
+        ranked[..top].sort_unstable_by(|a, b| b.cmp(a));
+        members.clear();
+        members.push(candidates[seed]);
+        members.extend(
+            ranked[..top]
+                .iter()
+                .map(|&key| candidates[!(key as u32) as usize]),
+        );
+        if members.len() < MIN_INLIERS {
+            continue;
+        }
+        match fit(pair, &members) {
+            Ok((rotation, translation)) => hypotheses.push(Hypothesis {
+                score: columns.msac(&rotation, &translation, threshold),
+                seed,
+                rotation,
+                translation,
+            }),
+            Err(_) => degenerate = true,
+        }
+    }
+    (hypotheses, degenerate)
+}
+
+/// Of the picked hypotheses `part`, `part + parts`, ..., each polished, the first with the
+/// highest MSAC x overlap: its index among the picked, its score and its fit.
+///
+/// Each share of the overlap is at most 1, so a fit whose bound cannot beat a score already
+/// reached is measured no further: this part's earlier fits (ties go to them) and any part's
+/// score so far, `reached` (the bits of a non-negative f64, ordered like the values), which
+/// must be beaten outright, since a tie with a later fit must still go to an earlier one.
+/// Which fits the shared bound skips depends on timing; the winner does not.
+#[inline(always)]
+pub(super) fn best_by_overlap(
+    pair: &Correspondences,
+    columns: &Columns,
+    overlap: &Overlap,
+    picked: &[(Matrix3<f64>, Vector3<f64>)],
+    threshold: f64,
+    (part, parts): (usize, usize),
+    reached: &AtomicU64,
+) -> Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> {
+    let mut best: Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for (index, &(r, t)) in picked.iter().enumerate().skip(part).step_by(parts) {
+        let (r, t) = polish(pair, columns, r, t, threshold);
+        let cannot_win = |bound: f64| {
+            bound < f64::from_bits(reached.load(Ordering::Relaxed))
+                || best.as_ref().is_some_and(|(_, most, ..)| bound <= *most)
+        };
+        let support = columns.msac(&r, &t, threshold);
+        if cannot_win(2.0 * support) {
+            continue;
+        }
+        let forward = overlap.forward(&r, &t);
+        if cannot_win(support * (forward + 1.0)) {
+            continue;
+        }
+        let score = support * (forward + overlap.backward(&r, &t));
+        reached.fetch_max(score.to_bits(), Ordering::Relaxed);
+        if best.as_ref().is_none_or(|(_, most, ..)| score > *most) {
+            best = Some((index, score, r, t));
+        }
+    }
+    best
+}
+
+/// Two hypotheses are distinct if their rotations are over 2 degrees apart or their
+/// translations over half the threshold.
+pub(super) fn distinct(
+    a: (&Matrix3<f64>, &Vector3<f64>),
+    b: (&Matrix3<f64>, &Vector3<f64>),
+    threshold: f64,
+) -> bool {
+    // trace(R_a^T R_b) = 1 + 2 cos(angle between them)
+    let trace = a.0.component_mul(b.0).sum();
+    trace < 1.0 + 2.0 * CONSENSUS_DISTINCT_DEGREES.to_radians().cos()
+        || (a.1 - b.1).norm_squared() > (0.5 * threshold).powi(2)
+}
+
+/// Re-fits to the inliers within shrinking fractions of the threshold; keeps the last proper fit.
+#[inline(always)]
+pub(super) fn polish(
+    pair: &Correspondences,
+    columns: &Columns,
+    mut rotation: Matrix3<f64>,
+    mut translation: Vector3<f64>,
+    threshold: f64,
+) -> (Matrix3<f64>, Vector3<f64>) {
+    for radius in CONSENSUS_POLISH_RADII {
+        let inliers = columns.within(&rotation, &translation, radius * threshold);
+        if inliers.len() < MIN_INLIERS {
+            break;
+        }
+        match fit(pair, &inliers) {
+            Ok((r, t)) => (rotation, translation) = (r, t),
+            Err(_) => break,
+        }
+    }
+    (rotation, translation)
+}
+
+/// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
+/// index) interleaved with an even spread over the others (ascending index, every
+/// `(L-1)/(M-1)`-th). The spread keeps inliers the network ranks low within reach (on val4 the
+/// top 1024 alone gave recall 0.941, this mix 0.945; training/README.md).
+pub(super) fn candidates_of(logits: &[f32]) -> Vec<usize> {
+    let mut ranked: Vec<usize> = (0..logits.len()).collect();
+    ranked.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
+    let (top, rest) = ranked.split_at_mut(logits.len().min(CONSENSUS_CANDIDATES / 2));
+    rest.sort_unstable();
+    let room = CONSENSUS_CANDIDATES - top.len();
+    let spread: Vec<usize> = if rest.len() > room {
+        (0..room)
+            .map(|k| rest[k * (rest.len() - 1) / (room - 1)])
+            .collect()
+    } else {
+        rest.to_vec()
+    };
+    let mut order = Vec::with_capacity(top.len() + spread.len());
+    for i in 0..top.len().max(spread.len()) {
+        order.extend(top.get(i).into_iter().chain(spread.get(i)));
+    }
+    order
+}
