@@ -84,8 +84,13 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         max_batch = args.max_batch, "models loaded"
     );
 
-    let http_listener = TcpListener::bind(args.http).await?;
-    let grpc_listener = TcpListener::bind(args.grpc).await?;
+    let listen = |addr: std::net::SocketAddr| async move {
+        TcpListener::bind(addr)
+            .await
+            .map_err(|e| Error::Config(format!("cannot listen on {addr}: {e}")))
+    };
+    let http_listener = listen(args.http).await?;
+    let grpc_listener = listen(args.grpc).await?;
     let (http_addr, grpc_addr) = (http_listener.local_addr()?, grpc_listener.local_addr()?);
     let stop = CancellationToken::new();
 
