@@ -21,7 +21,9 @@ async fn main() -> ExitCode {
     match serve(&args).await {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("detarnet: {e:#}");
+            // `{e}`, not the chain `{e:#}`: each error's own message already names its cause
+            // (`i/o: {0}`), so the chain would print the cause twice.
+            eprintln!("detarnet: {e}");
             ExitCode::FAILURE
         }
     }
