@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Parser, Subcommand};
 
-use crate::error::{Error, Result};
+use crate::error::StartError;
+
+type Result<T> = std::result::Result<T, StartError>;
 use crate::service::Limits;
 
 /// File name of the onnxruntime build this binary is made for (`ort` 2.0.0-rc.15, API 31).
@@ -181,7 +183,7 @@ fn first_existing(
         return if exists(path) {
             Ok(path.to_owned())
         } else {
-            Err(Error::Config(format!(
+            Err(StartError::Config(format!(
                 "{what} {} does not exist",
                 path.display()
             )))
@@ -193,7 +195,7 @@ fn first_existing(
         .cloned()
         .ok_or_else(|| {
             let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
-            Error::Config(format!("no {what} found; tried {}", tried.join(", ")))
+            StartError::Config(format!("no {what} found; tried {}", tried.join(", ")))
         })
 }
 

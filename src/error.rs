@@ -1,10 +1,12 @@
-//! The one error type of the service.
+//! The service's two error types: [`Error`], what a request can fail with, and
+//! [`StartError`], what can keep the server from starting.
 //!
-//! HTTP and gRPC answer the same failures, so each failure is named once here and mapped once
-//! to an HTTP status and once to a gRPC code; the adapters never choose codes themselves.
-//! `error_type` is the stable, machine-readable name that clients branch on.
+//! HTTP and gRPC answer the same failures, so each request failure is named once here and
+//! mapped once to an HTTP status and once to a gRPC code; the adapters never choose codes
+//! themselves. `error_type` is the stable, machine-readable name that clients branch on. The
+//! core's own failures (`crate::core::error`) arrive here through `From`.
 
-use std::path::PathBuf;
+use crate::core::error as core;
 
 /// Everything that can go wrong between a request arriving and its answer leaving.
 #[derive(Debug, thiserror::Error)]
@@ -51,19 +53,32 @@ pub enum Error {
     /// the server's log, not in the answer.
     #[error("internal error while registering; the server logged the details")]
     Internal,
-    /// A model or its card could not be loaded at start-up.
-    #[error("cannot load model {path}: {message}")]
-    ModelLoad { path: PathBuf, message: String },
-    /// The onnxruntime shared library could not be found or loaded.
-    #[error("onnxruntime library: {0}")]
-    Runtime(String),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl From<core::Error> for Error {
+    fn from(err: core::Error) -> Self {
+        match err {
+            core::Error::InvalidInput(message) => Error::InvalidInput(message),
+            core::Error::Inference(message) => Error::Inference(message),
+        }
+    }
+}
+
+/// Everything that can keep the server from starting (or from shutting down cleanly); printed
+/// by `main` and never sent to a client.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    #[error(transparent)]
+    Load(#[from] core::LoadError),
+    /// Settings that contradict each other or the models found, a listener that cannot bind,
+    /// a model that fails its self-check.
     #[error("{0}")]
     Config(String),
     #[error("i/o: {0}")]
     Io(#[from] std::io::Error),
 }
-
-pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     /// Stable snake_case name of the failure, returned as `error_type`.
@@ -81,11 +96,7 @@ impl Error {
             Error::DeadlineExceeded(_) => "deadline_exceeded",
             Error::ShuttingDown => "shutting_down",
             Error::Inference(_) => "inference_failed",
-            Error::Internal
-            | Error::ModelLoad { .. }
-            | Error::Runtime(_)
-            | Error::Config(_)
-            | Error::Io(_) => "internal",
+            Error::Internal => "internal",
         }
     }
 
@@ -101,12 +112,7 @@ impl Error {
             Error::Overloaded | Error::ShuttingDown => S::SERVICE_UNAVAILABLE,
             Error::BodyTimeout(_) => S::REQUEST_TIMEOUT,
             Error::DeadlineExceeded(_) => S::GATEWAY_TIMEOUT,
-            Error::Inference(_)
-            | Error::Internal
-            | Error::ModelLoad { .. }
-            | Error::Runtime(_)
-            | Error::Config(_)
-            | Error::Io(_) => S::INTERNAL_SERVER_ERROR,
+            Error::Inference(_) | Error::Internal => S::INTERNAL_SERVER_ERROR,
         }
     }
 
@@ -122,12 +128,7 @@ impl Error {
             Error::Overloaded => C::ResourceExhausted,
             Error::ShuttingDown => C::Unavailable,
             Error::BodyTimeout(_) | Error::DeadlineExceeded(_) => C::DeadlineExceeded,
-            Error::Inference(_)
-            | Error::Internal
-            | Error::ModelLoad { .. }
-            | Error::Runtime(_)
-            | Error::Config(_)
-            | Error::Io(_) => C::Internal,
+            Error::Inference(_) | Error::Internal => C::Internal,
         }
     }
 
@@ -187,5 +188,20 @@ mod tests {
         }
         assert_eq!(Error::Overloaded.retry_after_secs(), Some(1));
         assert_eq!(Error::InvalidInput("x".into()).retry_after_secs(), None);
+    }
+
+    #[test]
+    fn core_failures_keep_their_message_and_get_the_request_codes() {
+        let invalid = Error::from(core::Error::InvalidInput(
+            "correspondences are empty".into(),
+        ));
+        assert_eq!(
+            invalid.to_string(),
+            "invalid input: correspondences are empty"
+        );
+        assert_eq!(invalid.http_status().as_u16(), 400);
+        let inference = Error::from(core::Error::Inference("run".into()));
+        assert_eq!(inference.error_type(), "inference_failed");
+        assert_eq!(inference.grpc_code(), tonic::Code::Internal);
     }
 }

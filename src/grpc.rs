@@ -12,7 +12,7 @@ use tonic::body::Body;
 use tonic::{Request, Response, Status};
 
 use crate::api::{self, Decoded, TimingMs, pb};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
 use crate::service::{BodyMeter, Engine, Limits};
 
@@ -104,7 +104,7 @@ impl GrpcService {
         }
         .await;
         let status: std::result::Result<Vec<pb::RegisterResponse>, Status> =
-            outcome.map_err(|e: crate::error::Error| {
+            outcome.map_err(|e: Error| {
                 tracing::debug!(method, error = %e, "request failed");
                 e.into()
             });
@@ -129,7 +129,7 @@ impl pb::registration_server::Registration for GrpcService {
         let mut results = self
             .run("Register", 1, |limits| api::decode_pb(request, limits))
             .await?;
-        let result = results.pop().ok_or_else(|| Status::internal("no result"))?;
+        let result = results.pop().ok_or(Error::Internal)?;
         Ok(Response::new(result))
     }
 

@@ -171,7 +171,7 @@ async fn register(
         .register(admission, decoded.model.as_deref(), decoded.pairs)
         .await?
         .pop()
-        .ok_or_else(|| Error::Inference("no result".into()))?;
+        .ok_or(Error::Internal)?;
     let total = started.elapsed();
     metrics.stage(Stage::Total, total);
     let timing = TimingMs::new(&registered, decode_time, total);

@@ -15,7 +15,9 @@ use crate::api::pb::registration_server::RegistrationServer;
 use crate::cli::{self, ServeArgs};
 use crate::connections;
 use crate::core::model;
-use crate::error::{Error, Result};
+use crate::error::StartError;
+
+type Result<T> = std::result::Result<T, StartError>;
 use crate::grpc::GrpcService;
 use crate::service::metrics::Metrics;
 use crate::service::queue::Batching;
@@ -46,7 +48,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let limits = args.limits();
     let (workers, intra_op) = args.inference_threads();
     if limits.body_budget_bytes < limits.max_body_bytes {
-        return Err(Error::Config(format!(
+        return Err(StartError::Config(format!(
             "--body-budget-bytes {} is below --max-body-bytes {}: a body that large could never be read",
             limits.body_budget_bytes, limits.max_body_bytes
         )));
@@ -75,7 +77,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         )
     })
     .await
-    .map_err(|e| Error::Config(format!("engine start-up panicked: {e}")))??;
+    .map_err(|e| StartError::Config(format!("engine start-up panicked: {e}")))??;
     let models: Vec<&str> = engine.models().iter().map(|m| m.name.as_str()).collect();
     tracing::info!(
         library = %library.display(), model_dir = %model_dir.display(), ?models,
@@ -87,7 +89,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let listen = |addr: std::net::SocketAddr| async move {
         TcpListener::bind(addr)
             .await
-            .map_err(|e| Error::Config(format!("cannot listen on {addr}: {e}")))
+            .map_err(|e| StartError::Config(format!("cannot listen on {addr}: {e}")))
     };
     let http_listener = listen(args.http).await?;
     let grpc_listener = listen(args.grpc).await?;
@@ -112,7 +114,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
         .register_encoded_file_descriptor_set(crate::api::pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
-        .map_err(|e| Error::Config(format!("gRPC reflection: {e}")))?;
+        .map_err(|e| StartError::Config(format!("gRPC reflection: {e}")))?;
     let grpc = tokio::spawn(
         tonic::transport::Server::builder()
             // Bounds a whole call, message upload included (slow clients); tonic also ends a
@@ -187,7 +189,7 @@ impl Running {
         let engine = self.engine.clone();
         tokio::task::spawn_blocking(move || engine.shutdown())
             .await
-            .map_err(|e| Error::Config(format!("engine shutdown panicked: {e}")))?;
+            .map_err(|e| StartError::Config(format!("engine shutdown panicked: {e}")))?;
         tracing::info!("shut down");
         Ok(())
     }

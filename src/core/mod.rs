@@ -3,6 +3,7 @@
 //! scoped helpers for the length of a call, as many as its options allow), so the service layer
 //! decides where it runs and on how many cores, and benches call it directly.
 
+pub mod error;
 pub mod model;
 mod overlap;
 pub mod pair;
@@ -12,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 
-use crate::error::Result;
+use error::Result;
 use model::{Network, SelfCheck};
 use pair::{Centre, Correspondences};
 use solver::{Solution, SolveOptions};

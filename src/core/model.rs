@@ -19,8 +19,8 @@ use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::error::{Error, LoadError, Result};
 use crate::core::solver::INLIER_THRESHOLD_RANGE;
-use crate::error::{Error, Result};
 
 /// Name of the graph input and outputs fixed by the ONNX contract (docs/design.md#contracts).
 const INPUT: &str = "correspondences";
@@ -114,13 +114,13 @@ fn rows<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Vec<f32>,
 }
 
 impl SelfCheck {
-    fn load(model_dir: &Path, card: &ModelCard) -> Result<Option<Self>> {
+    fn load(model_dir: &Path, card: &ModelCard) -> Result<Option<Self>, LoadError> {
         let Some(relative) = card.raw.get("golden").and_then(|g| g.as_str()) else {
             return Ok(None);
         };
         let base = model_dir.parent().unwrap_or(model_dir);
         let path = base.join(relative);
-        let fail = |message: String| Error::ModelLoad {
+        let fail = |message: String| LoadError::Model {
             path: path.clone(),
             message: format!("the golden pair of model {:?}: {message}", card.name),
         };
@@ -158,14 +158,14 @@ fn check_graph_hash(onnx: &Path, card: &ModelCard) -> std::result::Result<(), St
 }
 
 /// Finds every `<name>.onnx` in `dir` that has a `<name>.json` card, sorted by name.
-pub fn discover(dir: &Path) -> Result<Vec<ModelFile>> {
-    let load_err = |path: &Path, message: String| Error::ModelLoad {
+pub fn discover(dir: &Path) -> Result<Vec<ModelFile>, LoadError> {
+    let load_err = |path: &Path, message: String| LoadError::Model {
         path: path.to_owned(),
         message,
     };
     let mut found = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| load_err(dir, e.to_string()))? {
-        let onnx = entry?.path();
+        let onnx = entry.map_err(|e| load_err(dir, e.to_string()))?.path();
         if onnx.extension().and_then(|e| e.to_str()) != Some("onnx") {
             continue;
         }
@@ -210,15 +210,15 @@ static ENVIRONMENT: Mutex<Option<Environment>> = Mutex::new(None);
 
 /// Loads the onnxruntime shared library and creates the process's environment, once; later
 /// calls return the same environment whatever `library` they name.
-pub fn init_runtime(library: &Path) -> Result<Environment> {
+pub fn init_runtime(library: &Path) -> Result<Environment, LoadError> {
     let mut slot = ENVIRONMENT.lock().unwrap_or_else(|p| p.into_inner());
     if slot.is_none() {
         let builder = ort::init_from(library)
-            .map_err(|e| Error::Runtime(format!("{}: {e}", library.display())))?;
+            .map_err(|e| LoadError::Runtime(format!("{}: {e}", library.display())))?;
         let env = builder
             .with_name("detarnet")
             .build()
-            .map_err(|e| Error::Runtime(e.to_string()))?;
+            .map_err(|e| LoadError::Runtime(e.to_string()))?;
         *slot = Some(env);
     }
     Ok(slot.clone().expect("set above"))
@@ -255,8 +255,8 @@ impl Network {
         environment: &Environment,
         file: &ModelFile,
         threads: SessionThreads,
-    ) -> Result<Self> {
-        let err = |message: String| Error::ModelLoad {
+    ) -> Result<Self, LoadError> {
+        let err = |message: String| LoadError::Model {
             path: file.onnx.clone(),
             message,
         };

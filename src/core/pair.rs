@@ -5,8 +5,8 @@
 
 use nalgebra::Vector3;
 
+use super::error::{Error, Result};
 use crate::core::model::Centering;
-use crate::error::{Error, Result};
 
 /// The largest coordinate magnitude accepted, in metres. float32 resolves 8 mm at 100 km, so
 /// beyond it the input can no longer carry a registration at indoor thresholds; clouds in

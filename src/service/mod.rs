@@ -21,7 +21,7 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 use crate::core::model::{ModelCard, ModelFile, Network, SessionThreads};
 use crate::core::pair::Correspondences;
 use crate::core::{PairRequest, PairResult, disagreement, register_batch};
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, StartError};
 use metrics::{Metrics, Stage};
 use queue::{Batchable, Batching, JobQueue};
 
@@ -78,7 +78,7 @@ impl Limits {
                 limit,
             });
         }
-        Correspondences::new(values)
+        Ok(Correspondences::new(values)?)
     }
 }
 
@@ -211,7 +211,7 @@ pub fn self_checked(
     files: Vec<ModelFile>,
     default_model: &str,
     threads: SessionThreads,
-) -> Result<Vec<ModelFile>> {
+) -> Result<Vec<ModelFile>, StartError> {
     let mut served = Vec::with_capacity(files.len());
     for file in files {
         let Some(check) = file.self_check.clone() else {
@@ -220,13 +220,16 @@ pub fn self_checked(
         };
         let mut network = Network::load(environment, &file, threads)?;
         let name = file.card.name.clone();
-        match guarded(&name, || disagreement(&mut network, &check))? {
+        let checked = guarded(&name, || disagreement(&mut network, &check));
+        match checked
+            .map_err(|e| StartError::Config(format!("self-check of model {name:?}: {e}")))?
+        {
             None => served.push(file),
             Some(how) => {
                 let cpu = cpu_features();
                 tracing::error!(model = %name, cpu, disagreement = %how, "model fails its self-check on this CPU; not served");
                 if name == default_model {
-                    return Err(Error::Config(format!(
+                    return Err(StartError::Config(format!(
                         "default model {name:?} fails its self-check on this CPU ({cpu}): {how}"
                     )));
                 }
@@ -246,14 +249,14 @@ impl Engine {
         default_model: &str,
         config: EngineConfig,
         metrics: Arc<Metrics>,
-    ) -> Result<Arc<Engine>> {
+    ) -> Result<Arc<Engine>, StartError> {
         let models: Vec<Arc<ModelCard>> = files.iter().map(|f| f.card.clone()).collect();
         let default_model = models
             .iter()
             .position(|m| m.name == default_model)
             .ok_or_else(|| {
                 let names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
-                Error::Config(format!(
+                StartError::Config(format!(
                     "default model {default_model:?} is not among {names:?}"
                 ))
             })?;
@@ -268,7 +271,7 @@ impl Engine {
             let mut networks = files
                 .iter()
                 .map(|f| Network::load(environment, f, config.threads))
-                .collect::<Result<Vec<_>>>()?;
+                .collect::<Result<Vec<_>, _>>()?;
             for network in &mut networks {
                 warm_up(network)?;
             }
@@ -474,17 +477,20 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
 /// `work`, with a panic turned into `Error::Internal`: no input may take an inference thread
 /// down. The sessions stay usable: onnxruntime reports its failures as errors, not panics, so
 /// a panic can only come from the solver, which keeps no state between calls.
-fn guarded<T>(model: &str, work: impl FnOnce() -> Result<T>) -> Result<T> {
-    catch_unwind(AssertUnwindSafe(work)).unwrap_or_else(|payload| {
-        let message = panic_message(payload.as_ref());
-        tracing::error!(model, panic = message, "registration panicked");
-        Err(Error::Internal)
-    })
+fn guarded<T, E: Into<Error>>(model: &str, work: impl FnOnce() -> Result<T, E>) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(work)) {
+        Ok(answer) => answer.map_err(Into::into),
+        Err(payload) => {
+            let message = panic_message(payload.as_ref());
+            tracing::error!(model, panic = message, "registration panicked");
+            Err(Error::Internal)
+        }
+    }
 }
 
 /// One run of a network and the solver on a fixed input, so that the first request does not
 /// pay for session initialisation, and a model or card that cannot answer fails start-up.
-fn warm_up(network: &mut Network) -> Result<()> {
+fn warm_up(network: &mut Network) -> Result<(), StartError> {
     let values: Vec<f32> = (0..WARMUP_N * 6)
         .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
         .collect();
@@ -496,7 +502,7 @@ fn warm_up(network: &mut Network) -> Result<()> {
     guarded(&name, || register_batch(network, &[&request]))
         .map(|_| ())
         .map_err(|e| {
-            Error::Config(format!(
+            StartError::Config(format!(
                 "model {:?} failed its warm-up run: {e}",
                 network.card().name
             ))
@@ -556,6 +562,7 @@ impl Worker {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::error::Error as CoreError;
 
     #[test]
     fn a_body_meter_takes_whole_kib_as_bytes_arrive_and_gives_them_back_when_dropped() {
@@ -581,12 +588,13 @@ mod tests {
 
     #[test]
     fn a_panic_becomes_the_calls_internal_error_and_the_thread_goes_on() {
-        let answer: Result<u32> = guarded("m", || panic!("index out of bounds"));
+        let answer = guarded::<u32, Error>("m", || panic!("index out of bounds"));
         assert!(matches!(answer, Err(Error::Internal)));
-        let answer: Result<u32> = guarded("m", || panic!("{}", String::from("formatted")));
+        let answer = guarded::<u32, Error>("m", || panic!("{}", String::from("formatted")));
         assert!(matches!(answer, Err(Error::Internal)));
-        assert_eq!(guarded("m", || Ok(7)).unwrap(), 7);
-        let failed: Result<u32> = guarded("m", || Err(Error::Inference("run".into())));
-        assert!(matches!(failed, Err(Error::Inference(_))));
+        assert_eq!(guarded::<_, Error>("m", || Ok(7)).unwrap(), 7);
+        // The core's own failure reaches the request as the same failure.
+        let failed = guarded::<u32, _>("m", || Err(CoreError::Inference("run".into())));
+        assert!(matches!(failed, Err(Error::Inference(m)) if m == "run"));
     }
 }
