@@ -2,29 +2,44 @@
 # Every benchmark of BENCHMARKS.md in order, then the plots: ~25 min on the quiet 2-core machine.
 #
 #   bench/all.sh            # the real run, into bench/results/
-#   SMOKE=1 bench/all.sh    # seconds-long smoke of every script under nice, into /tmp/bench-smoke/
+#   SMOKE=1 bench/all.sh    # every script for a second or a few pairs, into $BENCH_OUT
+#                           # (default /tmp/bench-smoke); the test command runs it, so the
+#                           # scripts cannot rot unseen. Its numbers mean nothing.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
-py=$HOME/.cache/detarnet/venv/bin/python
+cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
+py=${PYTHON:-$cache/venv/bin/python}
 export PYTHONPATH=$root
+cargo build --release --locked 2>&1 | tail -n 1  # a no-op when target/release/detarnet is up to date
 if [ "${SMOKE:-0}" = 1 ]; then
-  out=/tmp/bench-smoke
+  out=${BENCH_OUT:-/tmp/bench-smoke}
   mkdir -p "$out"
-  nice -n 15 bench/load.sh --duration 1 --concurrency 1 16 --sizes 512 --out "$out/load.json"
-  nice -n 15 "$py" bench/limit.py --sizes 512 --repeats 3 --budget-s 0.5 --load "$out/load.json" --out "$out/limit.json"
-  nice -n 15 "$py" bench/quant.py --pairs 2 --rounds 3 --budget-s 5 --out "$out/quant.json"
-  nice -n 15 "$py" bench/peers.py --pairs 2 --ransac-pairs 1 --eager-pairs 1 --ransac-budget-s 1 --out "$out/peers.json"
+  # Four generated pairs (~80 s once, then cached) stand in for val4, which a fresh machine lacks.
+  [ -n "$(ls "$cache/data/bench-smoke" 2>/dev/null)" ] ||
+    "$py" -m training.generate --set bench-smoke --seed 9000 --pairs 4 --pairs-per-shard 4 > "$out/generate.log"
+  set -x
+  "$py" bench/load.py --duration 0.5 --concurrency 1 4 --sizes 512 --out "$out/load.json"
+  "$py" bench/limit.py --sizes 512 --repeats 3 --budget-s 0.5 --load "$out/load.json" --out "$out/limit.json"
+  "$py" bench/quant.py --set bench-smoke --pairs 2 --rounds 3 --budget-s 2 --out "$out/quant.json"
+  "$py" bench/peers.py --set bench-smoke --pairs 2 --ransac-pairs 1 --eager-pairs 1 --ransac-budget-s 1 \
+    --out "$out/peers.json"
+  "$py" bench/overload.py --n 512 --baseline-s 1 --capacity-s 1 --overload-s 2 --clients 16 --soak-s 3 \
+    --out "$out/overload.json"
+  "$py" bench/slow_clients.py --out "$out/slow_clients.json" -- --header-timeout-ms 1000 --body-timeout-ms 1000
+  "$py" bench/binaries.py target/release/detarnet target/release/detarnet --rounds 1 --requests 3 --clients 1 --n 512
+  LOAD_ARGS="--duration 0.5 --concurrency 1 --sizes 512" OUT=$out/models-paired bench/models_paired.sh 1 detarnet-indoor-small
+  "$py" bench/plots.py "$out"
+  "$py" bench/tables.py "$out" > "$out/tables.md"
   exit 0
 fi
-cargo build --release --locked  # a no-op when target/release/detarnet is up to date with src/
-bench/load.sh
+"$py" bench/load.py
 small=model/detarnet-indoor-small.onnx  # the model that meets the latency target, measured alike
-bench/load.sh --out bench/results/load-small.json -- --default-model detarnet-indoor-small
+"$py" bench/load.py --out bench/results/load-small.json -- --default-model detarnet-indoor-small
 # Two other server configurations at c = 1 and 8 (the c=8 scaling target), protobuf only.
-bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-workers2.json \
+"$py" bench/load.py --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-workers2.json \
   -- --workers 2 --intra-op-threads 1
-bench/load.sh --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-batch8.json \
+"$py" bench/load.py --concurrency 1 8 --sizes --protocols http-protobuf --out bench/results/load-batch8.json \
   -- --max-batch 8 --batch-window-us 2000
 bench/models_paired.sh  # every shipped model as the default, in turn
 "$py" bench/limit.py

@@ -1,26 +1,24 @@
 """Loopback load on the release server: HTTP JSON, HTTP protobuf and gRPC, by concurrency and by N.
 
-    bench/load.sh                                   # full sweep, ~8 min, writes bench/results/load.json
-    bench/load.sh --duration 1 --concurrency 1 8 --sizes 512   # smoke
-    bench/load.sh -- --workers 2 --intra-op-threads 1           # flags after -- go to `detarnet serve`
+    python bench/load.py                            # full sweep, ~8 min, writes bench/results/load.json
+    python bench/load.py --duration 1 --concurrency 1 8 --sizes 512   # smoke
+    python bench/load.py -- --workers 2 --intra-op-threads 1    # flags after -- go to `detarnet serve`
 
 Each point is closed-loop: `c` clients, each with its own keep-alive connection (HTTP) or channel
 (gRPC), send back-to-back requests for `--duration` seconds; every request they started is counted.
 Latency percentiles are over successful requests. A shed request (HTTP 503 / RESOURCE_EXHAUSTED)
 is counted and the client backs off --shed-backoff-ms (100 ms; the server's Retry-After says 1 s)
-before its next one, so shedding does not turn into a busy loop that steals the server's cores. Bodies are the golden pair's correspondences tiled to N.
-The gRPC points need grpcio (the docker venv has it); everything else is the standard library.
+before its next one, so shedding does not turn into a busy loop that steals the server's cores. Bodies are the golden pair's correspondences tiled to N
+(`requests.py`). Run with the project's Python (`~/.cache/detarnet/venv`), which has grpcio.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import http.client
 import itertools
 import json
 import os
-import struct
 import sys
 import threading
 import time
@@ -28,57 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server import ROOT, Server, proc_kib
-
-GOLDEN = ROOT / "tests" / "golden" / "detarnet-indoor.json"
-
-
-def rows(n: int) -> list[list[float]]:
-    golden = json.loads(GOLDEN.read_text())["correspondences"]
-    return list(itertools.islice(itertools.cycle(golden), n))
-
-
-def protobuf_body(r: list[list[float]]) -> bytes:
-    """RegisterRequest with only field 1 (packed repeated float), encoded by hand."""
-    packed = struct.pack(f"<{6 * len(r)}f", *(v for row in r for v in row))
-    length, varint = len(packed), b""
-    while True:
-        byte, length = length & 0x7F, length >> 7
-        varint += bytes([byte | (0x80 if length else 0)])
-        if not length:
-            return b"\x0a" + varint + packed
-
-
-def http_client(port: int, body: bytes, ctype: str):
-    conn = [http.client.HTTPConnection("127.0.0.1", port, timeout=60)]
-
-    def call() -> str:
-        try:
-            conn[0].request("POST", "/register", body=body, headers={"Content-Type": ctype})
-            resp = conn[0].getresponse()
-            resp.read()
-        except (OSError, http.client.HTTPException):
-            conn[0].close()
-            conn[0] = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
-            return "error"
-        return "ok" if resp.status == 200 else "shed" if resp.status == 503 else "error"
-
-    return call
-
-
-def grpc_client(port: int, body: bytes):
-    import grpc  # only the gRPC points need it: the HTTP ones run on the standard library
-
-    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-    register = channel.unary_unary("/detarnet.v1.Registration/Register")  # raw bytes both ways
-
-    def call() -> str:
-        try:
-            register(body, timeout=60)
-        except grpc.RpcError as e:
-            return "shed" if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED else "error"
-        return "ok"
-
-    return call
+from wire import JSON, PROTOBUF, body, grpc_client, http_client
 
 
 def percentile(sorted_ms: list[float], q: float) -> float | None:
@@ -97,10 +45,9 @@ def run_point(make_client, concurrency: int, duration: float, backoff_s: float) 
 
     def loop(call) -> None:
         while time.perf_counter() < deadline:
-            t0 = time.perf_counter()
-            outcome = call()
+            outcome, ms, _ = call()
             with lock:
-                records.append((1e3 * (time.perf_counter() - t0), outcome))
+                records.append((ms, outcome))
             if outcome == "shed":
                 time.sleep(backoff_s)
 
@@ -165,18 +112,12 @@ def main() -> None:
         points = [("concurrency", args.n, c) for c in args.concurrency]
         points += [("size", n, 1) for n in args.sizes]
         for (sweep, n, c), protocol in itertools.product(points, args.protocols):
-            r = rows(n)
+            ctype = JSON if protocol == "http-json" else PROTOBUF
+            payload = body(n, ctype)
             if protocol == "grpc":
-                body = protobuf_body(r)
-                make = lambda body=body: grpc_client(server.grpc, body)
+                make = lambda payload=payload: grpc_client(server.grpc, payload)
             else:
-                body = (
-                    json.dumps({"correspondences": r}).encode()
-                    if protocol == "http-json"
-                    else protobuf_body(r)
-                )
-                ctype = "application/json" if protocol == "http-json" else "application/x-protobuf"
-                make = lambda body=body, ctype=ctype: http_client(server.http, body, ctype)
+                make = lambda payload=payload, ctype=ctype: http_client(server.http, payload, ctype)
             point = {
                 "sweep": sweep,
                 "protocol": protocol,

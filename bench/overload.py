@@ -22,84 +22,27 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import http.client
 import json
 import os
 import queue
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from server import ROOT, Server, proc_kib
-
-from load import rows, summary
-
-
-def client(port: int, body: bytes):
-    """One keep-alive connection; each call -> (outcome, ms, retry_after_s)."""
-    conn = [http.client.HTTPConnection("127.0.0.1", port, timeout=60)]
-
-    def call() -> tuple[str, float, float]:
-        t0 = time.perf_counter()
-        try:
-            conn[0].request("POST", "/register", body=body, headers={"Content-Type": "application/json"})
-            resp = conn[0].getresponse()
-            resp.read()
-        except (OSError, http.client.HTTPException):
-            conn[0].close()
-            conn[0] = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
-            return "error", 1e3 * (time.perf_counter() - t0), 0.0
-        ms = 1e3 * (time.perf_counter() - t0)
-        if resp.status == 200:
-            return "ok", ms, 0.0
-        retry = resp.getheader("Retry-After")
-        if resp.status == 503 and retry is not None:
-            return "shed", ms, float(retry)
-        return "error", ms, 0.0
-
-    return call
+from load import summary
+from server import ROOT, Server, proc_kib, server_means_ms, stage_totals
+from wire import JSON, body, http_client
 
 
-STAGES = ("queue", "inference", "solve", "total")
-
-
-def stage_totals(port: int) -> dict[str, tuple[float, float]]:
-    """(sum of seconds, count) per stage of `detarnet_stage_seconds`, as `/metrics` has them now."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
-        text = r.read().decode()
-    totals = {}
-    for stage in STAGES:
-        values = []
-        for kind in ("sum", "count"):
-            prefix = f'detarnet_stage_seconds_{kind}{{stage="{stage}"}} '
-            values.append(
-                next(
-                    (float(line[len(prefix) :]) for line in text.splitlines() if line.startswith(prefix)), 0.0
-                )
-            )
-        totals[stage] = (values[0], values[1])
-    return totals
-
-
-def server_means_ms(before: dict, after: dict) -> dict:
-    """The server's mean milliseconds per admitted request and stage between two snapshots."""
-    means = {}
-    for stage in STAGES:
-        seconds, count = (after[stage][i] - before[stage][i] for i in (0, 1))
-        means[stage] = round(1e3 * seconds / count, 2) if count else None
-    return means
-
-
-def closed_loop(port: int, body: bytes, clients: int, seconds: float, pid: int) -> dict:
+def closed_loop(port: int, payload: bytes, clients: int, seconds: float, pid: int) -> dict:
     records: list[tuple[float, str]] = []
     lock = threading.Lock()
     deadline = time.perf_counter() + seconds
 
     def loop() -> None:
-        call = client(port, body)
+        call = http_client(port, payload)
         while time.perf_counter() < deadline:
             outcome, ms, retry_after = call()
             with lock:
@@ -122,7 +65,9 @@ def closed_loop(port: int, body: bytes, clients: int, seconds: float, pid: int) 
     }
 
 
-def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, connections: int = 16) -> dict:
+def open_loop(
+    port: int, payload: bytes, rate: float, seconds: float, pid: int, connections: int = 16
+) -> dict:
     """Arrivals every 1/rate s, served by a pool of `connections` keep-alive clients; a request
     that waits for a free client counts its wait in its latency."""
     arrivals: queue.Queue[float | None] = queue.Queue()
@@ -130,7 +75,7 @@ def open_loop(port: int, body: bytes, rate: float, seconds: float, pid: int, con
     lock = threading.Lock()
 
     def worker() -> None:
-        call = client(port, body)
+        call = http_client(port, payload)
         while (arrived := arrivals.get()) is not None:
             outcome, _, _ = call()
             with lock:
@@ -176,7 +121,7 @@ def main() -> None:
     ap.add_argument("serve_flags", nargs=argparse.REMAINDER, help="after --: flags for `detarnet serve`")
     args = ap.parse_args()
     flags = [f for f in args.serve_flags if f != "--"]
-    body = json.dumps({"correspondences": rows(args.n)}).encode()
+    payload = body(args.n, JSON)
     result = {
         "meta": {
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -196,13 +141,16 @@ def main() -> None:
     with Server(flags) as server:
         result["meta"]["rss_after_ready_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
         phases = [
-            ("baseline", lambda: closed_loop(server.http, body, 1, args.baseline_s, server.pid)),
-            ("capacity", lambda: closed_loop(server.http, body, 8, args.capacity_s, server.pid)),
-            ("overload", lambda: closed_loop(server.http, body, args.clients, args.overload_s, server.pid)),
+            ("baseline", lambda: closed_loop(server.http, payload, 1, args.baseline_s, server.pid)),
+            ("capacity", lambda: closed_loop(server.http, payload, 8, args.capacity_s, server.pid)),
+            (
+                "overload",
+                lambda: closed_loop(server.http, payload, args.clients, args.overload_s, server.pid),
+            ),
             (
                 "soak",
                 lambda: open_loop(
-                    server.http, body, args.soak_fraction * capacity(result), args.soak_s, server.pid
+                    server.http, payload, args.soak_fraction * capacity(result), args.soak_s, server.pid
                 ),
             ),
         ]

@@ -1,12 +1,13 @@
 """The PNGs of BENCHMARKS.md from bench/results/{load,peers,limit}[-small].json (each plot skipped if
 its input is missing): the default model's, and `detarnet-indoor-small`'s beside it.
 
-~/.cache/detarnet/venv/bin/python bench/plots.py
+~/.cache/detarnet/venv/bin/python bench/plots.py [RESULTS_DIR]
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import matplotlib
@@ -14,7 +15,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).resolve().parent / "results"
 PROTOCOLS = ("http-json", "http-protobuf", "grpc")
 
 

@@ -1,4 +1,5 @@
-"""Start and stop the release `detarnet serve` on loopback for the bench scripts (stdlib only)."""
+"""The bench suite's one server launcher: `detarnet serve` on free loopback ports, ready before
+use, stopped with SIGTERM; and the server's own stage timings from `/metrics` (stdlib only)."""
 
 from __future__ import annotations
 
@@ -28,22 +29,24 @@ def proc_kib(pid: int, field: str) -> int:
 
 
 class Server:
-    """`with Server(extra_flags) as s:` -> s.http, s.grpc ports; s.pid; SIGTERM and wait on exit."""
+    """`with Server(extra_flags) as s:` -> s.http, s.grpc ports; s.pid; SIGTERM and wait on exit.
+    `binary` runs another build of detarnet than the release one (built first if missing)."""
 
     def __init__(
         self,
         flags: list[str] | None = None,
         model_dir: Path = ROOT / "model",
         log: Path = Path("/tmp/detarnet-bench.log"),
+        binary: Path = BIN,
     ):
-        self.flags, self.model_dir, self.log = flags or [], model_dir, log
+        self.flags, self.model_dir, self.log, self.binary = flags or [], model_dir, log, binary
         self.http, self.grpc = free_port(), free_port()
 
     def __enter__(self) -> Self:
-        if not BIN.exists():
+        if self.binary == BIN and not BIN.exists():
             subprocess.run(["cargo", "build", "--release", "--locked"], cwd=ROOT, check=True)
         cmd = [
-            str(BIN),
+            str(self.binary),
             "serve",
             "--http",
             f"127.0.0.1:{self.http}",
@@ -75,3 +78,33 @@ class Server:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+
+STAGES = ("decode", "queue", "inference", "solve", "total")
+
+
+def stage_totals(port: int) -> dict[str, tuple[float, float]]:
+    """(sum of seconds, count) per stage of `detarnet_stage_seconds`, as `/metrics` has them now."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    totals = {}
+    for stage in STAGES:
+        values = []
+        for kind in ("sum", "count"):
+            prefix = f'detarnet_stage_seconds_{kind}{{stage="{stage}"}} '
+            values.append(
+                next(
+                    (float(line[len(prefix) :]) for line in text.splitlines() if line.startswith(prefix)), 0.0
+                )
+            )
+        totals[stage] = (values[0], values[1])
+    return totals
+
+
+def server_means_ms(before: dict, after: dict) -> dict:
+    """The server's mean milliseconds per admitted request and stage between two snapshots."""
+    means = {}
+    for stage in STAGES:
+        seconds, count = (after[stage][i] - before[stage][i] for i in (0, 1))
+        means[stage] = round(1e3 * seconds / count, 2) if count else None
+    return means

@@ -14,7 +14,7 @@
 #    memory limit, ports published on ephemeral 127.0.0.1 ports; waits for /ready.
 # 4. checks: image metadata (user, ports, healthcheck, stop signal, exec-form entrypoint), PID 1
 #    is detarnet as uid 10001, HEALTHCHECK passes, a golden registration over HTTP (JSON) and
-#    gRPC (python grpcio in $DETARNET_CACHE/docker-venv) matches tests/golden to 1e-3, health and
+#    gRPC (python grpcio from the project's environment) matches tests/golden to 1e-3, health and
 #    reflection over gRPC, then SIGTERM in the middle of a burst: every in-flight request must
 #    complete and the container must exit 0.
 # 5. prints image size, start-to-ready time, memory, drain time; removes container and image
@@ -29,7 +29,6 @@ root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
 ort_version=$(cat ONNXRUNTIME_VERSION)
-grpcio_version=1.85.1
 model=${DETARNET_TEST_MODEL:-detarnet-indoor-small}
 golden=tests/golden/$model.json
 image=${DETARNET_TEST_IMAGE:-localhost/detarnet:test}
@@ -76,15 +75,9 @@ bin=target/release/detarnet
 { [ "$target" = runtime ] || [ -x "$bin" ]; } && [ -f "$lib" ] && [ -f "model/$model.onnx" ] && [ -f "$golden" ] || {
   echo "docker/test.sh: need $bin, $lib, model/$model.onnx and $golden" >&2; exit 1; }
 
-venv=$cache/docker-venv
-want="grpcio==$grpcio_version grpcio-tools==$grpcio_version grpcio-health-checking==$grpcio_version grpcio-reflection==$grpcio_version"
-if [ "$(cat "$venv/.stamp" 2>/dev/null)" != "$want" ]; then
-  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-  # shellcheck disable=SC2086
-  "$venv/bin/python" -m pip install -q $want
-  echo "$want" > "$venv/.stamp"
-fi
-py=$venv/bin/python
+# The gRPC client's packages (grpcio, tools, health, reflection) are in the project's lock.
+py=$cache/venv/bin/python
+[ -x "$py" ] || bash scripts/setup.sh all
 mkdir -p "$tmp/stubs"
 "$py" -m grpc_tools.protoc -Iproto --python_out="$tmp/stubs" --grpc_python_out="$tmp/stubs" proto/detarnet.proto
 

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Every test and check, from a fresh machine: set-up, Rust lint and tests, Python lint and tests.
+# Every test and check, from a fresh machine: set-up, Rust lint and tests, Python lint and tests,
+# a smoke run of the benchmark suite.
 # DETARNET_DOCKER_TEST=1 also runs the container test (docker/test.sh).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -22,6 +23,11 @@ echo "== python: ruff, pytest"
 "$venv/bin/ruff" check .
 "$venv/bin/ruff" format --check .
 "$venv/bin/python" -m pytest -q training/tests
+
+echo "== bench: every script once, for seconds (bench/all.sh smoke; its numbers mean nothing)"
+smoke=$(mktemp -d)
+SMOKE=1 BENCH_OUT=$smoke bash bench/all.sh > "$smoke/all.log" 2>&1 || { tail -n 40 "$smoke/all.log"; exit 1; }
+echo "bench smoke: ok ($smoke)"
 
 if [ "${DETARNET_DOCKER_TEST:-0}" = 1 ]; then
   echo "== container"
