@@ -25,6 +25,11 @@ from training.model import DEFAULT_CENTERING, DetarNet, ModelConfig, batch_norms
 OPSET = 18
 GOLDEN_N = 512
 CONSENSUS_GOLDEN = Path("tests/golden/consensus.json")
+TWIN_GOLDEN = Path("tests/golden/twin-pairs.json")
+# The held-out generated sets the twin check draws from (training/README.md says how each is made),
+# how many pairs of each, and how many correspondences of each pair.
+TWIN_SETS = {"hard-fragments": 10, "hard-gap50": 10, "paper-test": 10}
+TWIN_N = 1280  # above the consensus's 1024 candidates, so that their selection is pinned too
 INLIER_THRESHOLD_M = 0.1  # docs/design.md#data-protocol: labels at 0.1 m
 
 
@@ -283,13 +288,69 @@ def solve(net, correspondences: np.ndarray, centering: str) -> dict:
 def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
     """Re-derives every golden file's consensus answer from the logits it stores, for a change
     of the estimator alone: the network's outputs, and so the models, stay as they are."""
-    paths = sorted(p for p in golden_dir.glob("*.json") if p.name != CONSENSUS_GOLDEN.name)
+    fixed = (CONSENSUS_GOLDEN.name, TWIN_GOLDEN.name)
+    paths = sorted(p for p in golden_dir.glob("*.json") if p.name not in fixed)
     for path in paths:
         golden = json.loads(path.read_text())
-        corr = np.array(golden["correspondences"], np.float32)
-        golden.update(consensus_answer(corr, np.array(golden["logits"], np.float32), golden["network"]))
+        golden.update(stored_consensus_answer(golden))
         path.write_text(json.dumps(golden))
+    twin = golden_dir / TWIN_GOLDEN.name
+    if twin.exists():
+        golden = json.loads(twin.read_text())
+        for case in golden["cases"]:
+            case.update(stored_consensus_answer(case))
+        twin.write_text(json.dumps(golden))
+        paths.append(twin)
     return [*paths, write_consensus_golden(golden_dir)]
+
+
+def stored_consensus_answer(stored: dict) -> dict:
+    """`consensus_answer` for a golden pair from its stored correspondences, logits and network."""
+    corr = np.array(stored["correspondences"], np.float32)
+    return consensus_answer(corr, np.array(stored["logits"], np.float32), stored["network"])
+
+
+def twin_pairs(onnx_path: Path, sets: dict[str, int] = TWIN_SETS, n: int = TWIN_N) -> dict:
+    """Generated held-out pairs, each with the logits and the network's own estimate that the
+    model at `onnx_path` gives it under onnxruntime, as serving computes them, and the consensus
+    answer: the Rust estimator must give the same answer on every one (`solver::tests`). The
+    pairs are spread over each set, `n` correspondences of each taken by a seeded draw, so the
+    file stays small while the pairs keep their real structure (fragments, wide gaps, few
+    inliers); for the same reason coordinates are kept to 0.1 mm and the logits the estimator
+    ranks by to 0.001 (ties then occur, and must break alike). Correctness is not asked: a pair
+    the estimator gets wrong pins its answer too."""
+    from training.evaluate import OnnxNetwork  # evaluate imports this module
+    from training.train import load_sets
+
+    net = OnnxNetwork(onnx_path, threads=1)
+    card = json.loads(onnx_path.with_suffix(".json").read_text())
+    cases = []
+    for name, count in sets.items():
+        data = load_sets([name])
+        for index in np.linspace(0, len(data["labels"]) - 1, count).round().astype(int):
+            rng = np.random.default_rng([n, int(index)])
+            keep = np.sort(rng.choice(data["correspondences"].shape[1], size=n, replace=False))
+            corr = data["correspondences"][index, keep].astype(np.float64).round(4).astype(np.float32)
+            with torch.no_grad():
+                out = register(net, torch.from_numpy(corr)[None], card["input_centering"])
+            logits = out["logits"][0].numpy().astype(np.float64).round(3).astype(np.float32)
+            network = {"rotation": out["rotation"][0].tolist(), "translation": out["translation"][0].tolist()}
+            cases.append(
+                {
+                    "set": name,
+                    "index": int(index),
+                    "correspondences": [[round(float(v), 4) for v in row] for row in corr],
+                    "logits": [round(float(v), 3) for v in logits],
+                    "network": network,
+                    **consensus_answer(corr, logits, network),
+                }
+            )
+    return {
+        "model": card["name"],
+        "inlier_threshold_m": INLIER_THRESHOLD_M,
+        "tolerance": 1e-6,
+        "cases": cases,
+    }
 
 
 def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: float = 1e-4) -> None:
@@ -371,6 +432,12 @@ def main() -> None:
     src.add_argument("--checkpoint", type=Path)
     src.add_argument("--random-init", type=int, metavar="SEED", help="fixed random weights (for tests)")
     src.add_argument(
+        "--twin-pairs",
+        type=Path,
+        metavar="ONNX",
+        help=f"only write {TWIN_GOLDEN} from the held-out sets {sorted(TWIN_SETS)} and this model",
+    )
+    src.add_argument(
         "--refresh-consensus",
         action="store_true",
         help="only re-derive the golden files' consensus answers from their logits (estimator changes)",
@@ -382,6 +449,11 @@ def main() -> None:
     ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
     args = ap.parse_args()
 
+    if args.twin_pairs:
+        path = args.golden_dir / TWIN_GOLDEN.name
+        path.write_text(json.dumps(twin_pairs(args.twin_pairs)))
+        print("wrote", path)
+        return
     if args.refresh_consensus:
         print("rewrote", ", ".join(map(str, refresh_consensus_answers(args.golden_dir))))
         return

@@ -5,7 +5,14 @@ import json
 import numpy as np
 
 from training.consensus import CANDIDATES, Overlap, candidates_of, compatibility, consensus, msac
-from training.export import CONSENSUS_GOLDEN, consensus_case, synthetic_pair, twin_box_pair
+from training.export import (
+    CONSENSUS_GOLDEN,
+    TWIN_GOLDEN,
+    consensus_case,
+    stored_consensus_answer,
+    synthetic_pair,
+    twin_box_pair,
+)
 
 
 def test_compatibility_is_distance_preservation():
@@ -47,6 +54,19 @@ def test_is_deterministic_and_reports_degenerate_input():
     assert np.array_equal(first[0], second[0]) and np.array_equal(first[1], second[1])
     line = np.repeat(np.linspace(0, 1, 50)[:, None], 6, 1).astype(np.float32)  # collinear points
     assert consensus(line, np.ones(50, np.float32), 0.1) is None
+
+
+def test_the_committed_twin_pairs_are_what_this_estimator_answers():
+    # The generated held-out pairs with the shipped model's logits; the Rust side is
+    # solver::tests::consensus_matches_its_python_twin_on_generated_held_out_pairs.
+    committed = json.loads(TWIN_GOLDEN.read_text())
+    assert len(committed["cases"]) >= 24
+    assert {case["set"] for case in committed["cases"]} == {"hard-fragments", "hard-gap50", "paper-test"}
+    for case in committed["cases"]:
+        fresh = stored_consensus_answer(case)
+        assert fresh["inliers"] == case["inliers"] and fresh["source"] == case["source"]
+        for key in ("rotation", "translation"):
+            assert np.abs(np.array(fresh[key]) - np.array(case[key])).max() < committed["tolerance"]
 
 
 def test_the_committed_consensus_golden_file_is_what_this_estimator_answers():

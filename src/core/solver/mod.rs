@@ -685,7 +685,23 @@ mod tests {
         // second case is the twin-box scene, where MSAC alone picks a motion 2 m off and the
         // network's hypothesis is that motion; in the third only the network's hypothesis can
         // find the inliers.
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/consensus.json");
+        let cases = assert_same_as_python_twin("consensus.json");
+        assert_eq!(cases, 3);
+    }
+
+    #[test]
+    fn consensus_matches_its_python_twin_on_generated_held_out_pairs() {
+        // Written by `training.export --twin-pairs` (twin_pairs): fragment pairs, pairs 50
+        // frames apart and adjacent frames, with the shipped model's logits and its own estimate.
+        let cases = assert_same_as_python_twin("twin-pairs.json");
+        assert!(cases >= 24, "{cases} pairs");
+    }
+
+    /// Runs every case of the golden file `name` through `consensus` on 1 and 2 threads and
+    /// asserts the file's answer: the source, R and t within its tolerance, the very inliers,
+    /// and, where the file states the truth, an answer near it. Returns the number of cases.
+    fn assert_same_as_python_twin(name: &str) -> usize {
+        let path = format!("{}/tests/golden/{name}", env!("CARGO_MANIFEST_DIR"));
         let golden: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
         let numbers = |value: &serde_json::Value| -> Vec<f64> {
@@ -699,7 +715,6 @@ mod tests {
         let threshold = golden["inlier_threshold_m"].as_f64().unwrap() as f32;
         let tolerance = golden["tolerance"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
-        assert_eq!(cases.len(), 3);
         for (case, threads) in cases.iter().flat_map(|case| [(case, 1), (case, 2)]) {
             let values = numbers(&case["correspondences"])
                 .iter()
@@ -729,9 +744,12 @@ mod tests {
                 .map(|i| i as u32)
                 .collect();
             assert_eq!(found, inliers);
-            let truth = Matrix3::from_row_slice(&numbers(&case["truth"]["rotation"]));
-            assert!((r - truth).abs().max() < 1e-2);
+            if !case["truth"].is_null() {
+                let truth = Matrix3::from_row_slice(&numbers(&case["truth"]["rotation"]));
+                assert!((r - truth).abs().max() < 1e-2);
+            }
         }
+        cases.len()
     }
 
     #[test]
