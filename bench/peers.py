@@ -35,9 +35,9 @@ import numpy as np
 import torch
 
 from training import metrics
+from training.datasets import load_sets
 from training.evaluate import OnnxNetwork, open3d_pair, run_network
 from training.model import DetarNet, ModelConfig
-from training.train import load_sets
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server import ROOT, Server

@@ -25,9 +25,9 @@ import onnx
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from training import metrics
+from training.datasets import load_sets
 from training.evaluate import OnnxNetwork, run_network
 from training.quantize import centred
-from training.train import load_sets
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training import datasets, metrics
+from training import datasets, metrics, realscans
 from training import features as F
 from training.consensus import consensus_or, fit
+from training.datasets import load_sets
 from training.model import register
-from training.train import load_sets
 
 INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
 # `kind` of a pair in the shards (features.Pair): the issue's real-data bars are per kind.
@@ -61,8 +61,8 @@ def write_real_sets(min_overlap: float = 0.3) -> list[str]:
     RANSAC's 0.1 m) means the same number of voxels. Rotation errors are scale-free.
     """
     made = []
-    scans = [("real-bunny", 0.003, datasets.load_bunny_pairs(min_overlap=min_overlap))]
-    src, tgt, t_tgt_src = datasets.load_lidar_pair()
+    scans = [("real-bunny", 0.003, realscans.load_bunny_pairs(min_overlap=min_overlap))]
+    src, tgt, t_tgt_src = realscans.load_lidar_pair()
     scans.append(("real-lidar", 0.3, [("lidar", src, tgt, t_tgt_src, None)]))
     for name, voxel, pairs in scans:
         real = [F.real_pair(s, t, tr, voxel=voxel, seed=i) for i, (_, s, t, tr, _) in enumerate(pairs)]

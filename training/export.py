@@ -20,6 +20,7 @@ import onnx.numpy_helper
 import torch
 
 from training.consensus import consensus, inliers
+from training.constructed import synthetic_pair, twin_box_pair
 from training.model import DEFAULT_CENTERING, DetarNet, ModelConfig, batch_norms, register
 
 OPSET = 18
@@ -190,64 +191,6 @@ def load_onnx_weights(net: DetarNet, path: Path) -> float:
     return float(gap)
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    a, b, c, d = q
-    return np.array(
-        [
-            [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
-            [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
-            [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
-        ]
-    )
-
-
-def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):
-    """A pair far from the origin (so centring matters), inliers with 1 cm noise, uniform outliers.
-
-    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t), labels [N] uint8.
-    """
-    rng = np.random.default_rng(seed)
-    r = random_rotation(rng)
-    x = rng.uniform(-1.5, 1.5, size=(n, 3)) + np.array([2.0, -1.0, 3.0])
-    t = rng.uniform(-0.5, 0.5, size=3)
-    y = x @ r.T + t + rng.normal(scale=0.01, size=(n, 3))
-    outliers = rng.random(n) >= inlier_ratio
-    y[outliers] = rng.uniform(-1.5, 1.5, size=(outliers.sum(), 3)) + y.mean(0)
-    labels = (np.linalg.norm(x @ r.T + t - y, axis=1) < 0.1).astype(np.uint8)
-    return np.concatenate([x, y], 1).astype(np.float32), r, t, labels
-
-
-def twin_box_pair(seed: int):
-    """A scene where the best-supported motion is wrong: a floor, clutter and two identical boxes
-    2 m apart. Every point of the first box is matched to its twin in the second (100
-    correspondences that agree on a motion 2 m off), 35 floor and clutter points to themselves
-    (the true motion), the rest to other scene points at random; each scene point is a target
-    once, so the endpoints sample both scans. MSAC alone prefers the twin motion; the scans'
-    overlap does not (`training/consensus.py`).
-
-    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t).
-    """
-    rng = np.random.default_rng(seed)
-    floor = np.c_[rng.uniform(0, 4, size=(300, 2)), np.zeros(300)]
-    clutter = rng.uniform([0, 0, 0], [4, 4, 2], size=(100, 3))
-    faces = rng.integers(0, 3, size=100)  # a point on one of three faces of a 0.5 m cube
-    box = rng.uniform(0, 0.5, size=(100, 3))
-    box[np.arange(100), faces] = 0.5
-    box_a = box + [1.0, 1.0, 0.0]
-    scene = np.concatenate([floor, clutter, box_a, box_a + [2.0, 0.0, 0.0]])
-    r, t = random_rotation(rng), rng.uniform(-0.5, 0.5, size=3)
-    target = scene @ r.T + t + rng.normal(scale=0.003, size=scene.shape)
-    a, b = np.arange(400, 500), np.arange(500, 600)
-    match = np.arange(len(scene))
-    match[a] = b
-    true = rng.choice(400, size=35, replace=False)
-    rest = np.setdiff1d(np.arange(len(scene)), np.concatenate([a, true]))
-    match[rest] = rng.permutation(np.setdiff1d(np.arange(len(scene)), np.concatenate([b, true])))
-    return np.concatenate([scene, target[match]], 1).astype(np.float32), r, t
-
-
 def consensus_answer(correspondences: np.ndarray, logits: np.ndarray, network: dict | None) -> dict:
     """The service's default answer (the consensus estimator, with `network`'s rotation and
     translation as the network's hypothesis) for one pair, with its inliers and its source."""
@@ -319,8 +262,8 @@ def twin_pairs(onnx_path: Path, sets: dict[str, int] = TWIN_SETS, n: int = TWIN_
     inliers); for the same reason coordinates are kept to 0.1 mm and the logits the estimator
     ranks by to 0.001 (ties then occur, and must break alike). Correctness is not asked: a pair
     the estimator gets wrong pins its answer too."""
+    from training.datasets import load_sets
     from training.evaluate import OnnxNetwork  # evaluate imports this module
-    from training.train import load_sets
 
     net = OnnxNetwork(onnx_path, threads=1)
     card = json.loads(onnx_path.with_suffix(".json").read_text())

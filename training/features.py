@@ -17,7 +17,6 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 N_CORR = 2560
-INDOOR = {"voxel": 0.05, "inlier": 0.1}
 OUTDOOR = {"voxel": 0.30, "inlier": 0.6}
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import converters, realscans
 from . import datasets as D
 from . import features as F
 from . import synth as S
@@ -237,12 +238,12 @@ def print_stats(directory: Path) -> dict:
 
 def real_check(directory: str | None = None) -> dict:
     """Print the FPFH inlier ratios of the shared real scans (same pipeline as training)."""
-    res = D.real_scan_check(directory)
+    res = realscans.real_scan_check(directory)
     b = res["bunny"]
     if b:
         ir = np.array([x[2] for x in b])
         ov = np.array([x[1] for x in b])
-        print(f"stanford bunny (voxel {D.BUNNY['voxel']} m, inlier {D.BUNNY['inlier']} m):")
+        print(f"stanford bunny (voxel {realscans.BUNNY['voxel']} m, inlier {realscans.BUNNY['inlier']} m):")
         for lo in (0.3, 0.1):
             print(f"  pairs with GT overlap >= {lo}: inlier ratio {_pct(ir[ov >= lo])}")
     for name, _, ir_, ov_ in res["lidar"]:
@@ -283,10 +284,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.from_3dmatch or a.from_frames or a.from_kitti:
         t0 = time.time()
         if a.from_3dmatch:
-            n = D.convert_3dmatch(a.from_3dmatch, out, seed=a.seed, per_shard=a.pairs_per_shard)
+            n = converters.convert_3dmatch(a.from_3dmatch, out, seed=a.seed, per_shard=a.pairs_per_shard)
         elif a.from_frames:
             intr = (a.fx, a.fy, a.cx, a.cy)
-            n = D.convert_frames(
+            n = converters.convert_frames(
                 a.from_frames,
                 out,
                 intrinsics=intr,
@@ -296,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                 per_shard=a.pairs_per_shard,
             )
         else:
-            n = D.convert_kitti(a.from_kitti, out, seed=a.seed, per_shard=a.pairs_per_shard)
+            n = converters.convert_kitti(a.from_kitti, out, seed=a.seed, per_shard=a.pairs_per_shard)
         print(f"wrote {n} pairs to {out} in {time.time() - t0:.0f}s")
         print_stats(out)
         return 0

@@ -42,8 +42,8 @@ import onnx
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
+from training.datasets import load_sets
 from training.model import centre
-from training.train import load_sets
 
 MIN_SIDE = 32  # quantise W @ x only where W is at least this many rows and columns
 WEIGHT_ZERO_POINT = 64

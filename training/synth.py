@@ -91,6 +91,21 @@ def random_rotation(rng: np.random.Generator, max_angle: float = np.pi) -> np.nd
     return axis_angle(rng.normal(size=3), rng.uniform(0, max_angle))
 
 
+def uniform_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform over all rotations: a normalised Gaussian quaternion. (random_rotation with
+    max_angle = pi is not: its angle is uniform, not the angle of a uniform rotation.)"""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    a, b, c, d = q
+    return np.array(
+        [
+            [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+            [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+            [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
+        ]
+    )
+
+
 class MeshBuilder:
     """Collects objects (vertices, triangles, how often the sensor misses them)."""
 

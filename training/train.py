@@ -34,6 +34,7 @@ from training.model import (
     register,
     total_loss,
 )
+from training.synth import random_rotation
 
 
 @dataclass
@@ -72,36 +73,6 @@ class TrainConfig:
     freeze_batch_norm: bool = False
 
 
-def load_sets(names: list[str], limit: int | None = None) -> dict[str, np.ndarray]:
-    """The sets' shards concatenated (the first `limit` pairs when given)."""
-    keys = ("correspondences", "labels", "rotation", "translation", "kind")
-    parts = {k: [] for k in keys}
-    count = 0
-    for name in names:
-        for shard in datasets.list_shards(datasets.set_dir(name)):
-            arrays = datasets.read_shard(shard)
-            for k in keys:
-                parts[k].append(arrays[k])
-            count += len(arrays["labels"])
-            if limit and count >= limit:
-                break
-    if not parts["labels"]:
-        raise FileNotFoundError(f"no shards for {names} under {datasets.set_dir('')}")
-    out = {k: np.concatenate(v) for k, v in parts.items()}
-    return {k: v[:limit] for k, v in out.items()} if limit else out
-
-
-def random_rotations(rng: np.random.Generator, n: int, max_deg: float) -> np.ndarray:
-    axis = rng.normal(size=(n, 3))
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    angle = np.radians(rng.uniform(0, max_deg, size=n))
-    k = np.zeros((n, 3, 3))
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    k = k - k.transpose(0, 2, 1)
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
-
-
 def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """A training batch in the network's centred frame, with the GT mapped into that frame."""
     idx = rng.integers(len(data["labels"]), size=cfg.batch_size)
@@ -112,7 +83,7 @@ def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict
     r = data["rotation"][idx].astype(np.float64)
     t = data["translation"][idx].astype(np.float64)
 
-    q = random_rotations(rng, len(idx), cfg.rotate_max_deg)
+    q = np.stack([random_rotation(rng, np.radians(cfg.rotate_max_deg)) for _ in idx])
     q[rng.random(len(idx)) >= cfg.rotate_prob] = np.eye(3)
     corr[..., :3] = np.einsum("bij,bnj->bni", q, corr[..., :3])
     r = r @ q.transpose(0, 2, 1)  # y = R x = (R Q^T)(Q x)
@@ -217,8 +188,8 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         rng.bit_generator.state = ckpt["rng"]
         print(f"resumed from {last} at step {step}")
 
-    val = load_sets([cfg.val_set], limit=cfg.val_pairs)
-    train_data, shards = load_sets(cfg.train_sets), shard_count(cfg.train_sets)
+    val = datasets.load_sets([cfg.val_set], limit=cfg.val_pairs)
+    train_data, shards = datasets.load_sets(cfg.train_sets), shard_count(cfg.train_sets)
     log = (out / "log.jsonl").open("a")
     records = []
     started = time.time() - elapsed
@@ -258,7 +229,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         torch.save(state, out / "last.tmp")
         os.replace(out / "last.tmp", last)
         if (count := shard_count(cfg.train_sets)) != shards:  # a running generator has added shards
-            train_data, shards = load_sets(cfg.train_sets), count
+            train_data, shards = datasets.load_sets(cfg.train_sets), count
 
     if fine_tune_start:  # the starting model competes for best.pt like any later step
         validate_and_checkpoint()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from training.export import synthetic_pair
+from training.constructed import synthetic_pair
 
 
 def write_synthetic_set(root, name: str, pairs: int, n: int, seed: int) -> None:

@@ -5,13 +5,12 @@ import json
 import numpy as np
 
 from training.consensus import CANDIDATES, Overlap, candidates_of, compatibility, consensus, msac
+from training.constructed import synthetic_pair, twin_box_pair
 from training.export import (
     CONSENSUS_GOLDEN,
     TWIN_GOLDEN,
     consensus_case,
     stored_consensus_answer,
-    synthetic_pair,
-    twin_box_pair,
 )
 
 

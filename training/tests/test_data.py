@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import pytest
 
+from training import converters as C
 from training import datasets as D
 from training import features as F
 from training import generate as G
+from training import realscans as R
 from training import synth as S
 
 TINY = G.GenConfig(
@@ -52,6 +55,15 @@ def _check_labels(a: dict, thr: float) -> None:
     assert np.allclose(a["labels"].mean(axis=1), a["inlier_ratio"], atol=1e-6)
 
 
+def write_log(path: Path | str, entries: list[tuple[int, int, np.ndarray]], n: int) -> None:
+    """A 3DMatch `gt.log`, as converters.read_log reads it."""
+    lines = []
+    for i, j, t in entries:
+        lines.append(f"{i}\t{j}\t{n}")
+        lines += ["\t".join(f"{v:.8e}" for v in row) for row in np.asarray(t)]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
 def test_generation_deterministic_and_contract(tiny_shard):
     a = tiny_shard
     b = G.generate_shard(7, 0, TINY)
@@ -87,14 +99,6 @@ def test_shard_roundtrip_and_resume(tmp_path, tiny_shard):
     assert D.shard_path(d, 0).stat().st_mtime_ns == mtime
     assert len(D.list_shards(d)) == 2
     assert not list(d.glob(".*tmp*"))
-
-
-def test_augment_rigid_keeps_labels(tiny_shard):
-    one = {k: v[0] for k, v in tiny_shard.items()}
-    aug = D.augment_rigid(one, np.random.default_rng(0))
-    batch = {k: v[None] for k, v in aug.items()}
-    _check_labels(batch, TINY.inlier)
-    assert not np.allclose(aug["correspondences"], one["correspondences"])
 
 
 def test_voxel_average_and_fuse():
@@ -158,9 +162,9 @@ def test_3dmatch_loader_roundtrip(tmp_path):
     o3d.io.write_point_cloud(str(scene / "cloud_bin_0.ply"), F.to_pcd(pts))
     inv = np.linalg.inv(t)
     o3d.io.write_point_cloud(str(scene / "cloud_bin_1.ply"), F.to_pcd(pts @ inv[:3, :3].T + inv[:3, 3]))
-    D.write_log(scene / "gt.log", [(0, 1, t)], 2)
-    assert D.read_log(scene / "gt.log")[0][:2] == (0, 1)
-    n = D.convert_3dmatch(tmp_path / "3dm", tmp_path / "out", per_shard=4)
+    write_log(scene / "gt.log", [(0, 1, t)], 2)
+    assert C.read_log(scene / "gt.log")[0][:2] == (0, 1)
+    n = C.convert_3dmatch(tmp_path / "3dm", tmp_path / "out", per_shard=4)
     assert n == 1
     a = D.read_shard(D.shard_path(tmp_path / "out", 0))
     _check_contract(a)
@@ -183,8 +187,8 @@ def test_frames_loader_roundtrip(tmp_path):
         mm = np.round(depth * 1000).astype(np.uint16)
         o3d.io.write_image(str(seq / f"frame-{k:06d}.depth.png"), o3d.geometry.Image(mm))
         np.savetxt(seq / f"frame-{k:06d}.pose.txt", poses[k])
-    assert len(D.find_frame_sequences(tmp_path / "frames")[seq]) == 4
-    n = D.convert_frames(
+    assert len(C.find_frame_sequences(tmp_path / "frames")[seq]) == 4
+    n = C.convert_frames(
         tmp_path / "frames", tmp_path / "out", n_pairs=3, per_shard=8, gap=(1, 2), min_overlap=0.1
     )
     assert n >= 1
@@ -214,7 +218,7 @@ def test_kitti_loader_roundtrip(tmp_path):
             seq / "velodyne" / f"{k:06d}.bin"
         )
     np.savetxt(tmp_path / "kitti" / "poses" / "00.txt", np.array([p[:3].ravel() for p in poses]))
-    n = D.convert_kitti(tmp_path / "kitti", tmp_path / "out", min_dist=10.0)
+    n = C.convert_kitti(tmp_path / "kitti", tmp_path / "out", min_dist=10.0)
     assert n == 1  # scans 0 and 2 are 12 m apart
     a = D.read_shard(D.shard_path(tmp_path / "out", 0))
     _check_contract(a)
@@ -227,17 +231,17 @@ def test_kitti_loader_roundtrip(tmp_path):
 def test_pcd_and_ply_readers(tmp_path):
     pts = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
     o3d.io.write_point_cloud(str(tmp_path / "a.pcd"), F.to_pcd(pts), write_ascii=False)
-    assert np.allclose(D.read_pcd_points(tmp_path / "a.pcd"), pts, atol=1e-6)
+    assert np.allclose(C.read_pcd_points(tmp_path / "a.pcd"), pts, atol=1e-6)
     o3d.io.write_point_cloud(str(tmp_path / "a.ply"), F.to_pcd(pts), write_ascii=True)
-    assert np.allclose(D.read_ply_points(tmp_path / "a.ply"), pts, atol=1e-5)
+    assert np.allclose(C.read_ply_points(tmp_path / "a.ply"), pts, atol=1e-5)
 
 
-SHARED = D.shared_data_dir()
+SHARED = R.shared_data_dir()
 
 
 @pytest.mark.skipif(not (SHARED / "lidar_pair").is_dir(), reason=f"{SHARED} absent")
 def test_real_lidar_pair():
-    s, t, tr = D.load_lidar_pair()
+    s, t, tr = R.load_lidar_pair()
     p = F.real_pair(s, t, tr, voxel=0.3, inlier=0.6)
     assert p.correspondences.shape == (F.N_CORR, 6)
     assert p.overlap > 0.6
@@ -246,8 +250,8 @@ def test_real_lidar_pair():
 
 @pytest.mark.skipif(not (SHARED / "stanford_bunny").is_dir(), reason=f"{SHARED} absent")
 def test_real_bunny_pair():
-    name, s, t, tr, _ = D.load_bunny_pairs(min_overlap=0.85)[0]
-    b = D.BUNNY
+    name, s, t, tr, _ = R.load_bunny_pairs(min_overlap=0.85)[0]
+    b = R.BUNNY
     fs = F.compute_features(s, b["voxel"], (0, 0, 1), b["normal_radius"], b["fpfh_radius"])
     ft = F.compute_features(t, b["voxel"], (0, 0, 1), b["normal_radius"], b["fpfh_radius"])
     p = F.make_pair(fs, ft, tr[:3, :3], tr[:3, 3], np.random.default_rng(0), inlier=b["inlier"])

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from training.metrics import rotation_error_deg, summarize, translation_error
-from training.train import random_rotations
+from training.synth import random_rotation
 
 
 def test_rotation_error_of_a_known_angle():
-    r = random_rotations(np.random.default_rng(0), 1, 0.0)[0]
+    r = random_rotation(np.random.default_rng(0), 0.0)
     assert rotation_error_deg(r, r) == pytest.approx(0.0, abs=1e-5)
     c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
     rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from training.export import synthetic_pair
+from training.constructed import synthetic_pair
 from training.model import CENTERINGS, DetarNet, ModelConfig, losses, register, weighted_rotation
-from training.train import random_rotations
+from training.synth import random_rotation
 
 SMALL = ModelConfig(channels=32, cfd_layers=3, sca_blocks=2)
 
@@ -31,7 +31,7 @@ def test_default_size_matches_design():
 
 def test_weighted_svd_recovers_rotation_from_clean_weighted_data():
     rng = np.random.default_rng(0)
-    r = torch.from_numpy(random_rotations(rng, 4, 180.0)).float()
+    r = torch.from_numpy(np.stack([random_rotation(rng) for _ in range(4)])).float()
     x = torch.randn(4, 50, 3)
     y = torch.einsum("bij,bnj->bni", r, x)
     w = torch.rand(4, 50)

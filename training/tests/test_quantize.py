@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from training import export, quantize
+from training.constructed import synthetic_pair
 from training.model import DetarNet
 
 
@@ -45,7 +46,7 @@ def both(tmp_path_factory):
     path = tmp_path_factory.mktemp("int8") / "m.onnx"
     export.export_onnx(DetarNet().eval(), path)
     fp32 = onnx.load(path)
-    pairs = np.stack([export.synthetic_pair(512, seed=s)[0] for s in range(4)])
+    pairs = np.stack([synthetic_pair(512, seed=s)[0] for s in range(4)])
     int8 = quantize.quantise(fp32, quantize.calibrate(fp32, pairs, "per_cloud_mean"))
     return fp32, int8
 
@@ -68,7 +69,7 @@ def test_every_large_weight_product_is_quantised_and_nothing_else(both):
 
 def test_int8_outputs_follow_fp32(both):
     fp32, int8 = both
-    x = quantize.centred(export.synthetic_pair(1000, seed=9)[0], "per_cloud_mean")
+    x = quantize.centred(synthetic_pair(1000, seed=9)[0], "per_cloud_mean")
     run = [
         ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
             None, {"correspondences": x}
