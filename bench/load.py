@@ -35,7 +35,12 @@ def percentile(sorted_ms: list[float], q: float) -> float | None:
     return sorted_ms[min(len(sorted_ms) - 1, int(q * len(sorted_ms)))]
 
 
-def run_point(make_client, concurrency: int, duration: float, backoff_s: float) -> dict:
+def run_point(
+    make_client, concurrency: int, duration: float, backoff_s: float | None, pid: int | None = None
+) -> dict:
+    """`concurrency` closed-loop clients from `make_client` for `duration` seconds, after one
+    uncounted warm-up call. A shed client waits `backoff_s`, or the server's Retry-After where
+    that is None; with the server's `pid`, its peak RSS over the run is sampled too."""
     records: list[tuple[float, str]] = []
     lock = threading.Lock()
     clients = [make_client() for _ in range(concurrency)]
@@ -45,18 +50,26 @@ def run_point(make_client, concurrency: int, duration: float, backoff_s: float) 
 
     def loop(call) -> None:
         while time.perf_counter() < deadline:
-            outcome, ms, _ = call()
+            outcome, ms, retry_after = call()
             with lock:
                 records.append((ms, outcome))
             if outcome == "shed":
-                time.sleep(backoff_s)
+                time.sleep(retry_after if backoff_s is None else backoff_s)
 
     threads = [threading.Thread(target=loop, args=(c,)) for c in clients]
     for t in threads:
         t.start()
+    peak = 0
+    while any(t.is_alive() for t in threads):
+        if pid is not None:
+            peak = max(peak, proc_kib(pid, "VmRSS"))
+        time.sleep(0.05 if pid is None else 0.5)
     for t in threads:
         t.join()
-    return {"concurrency": concurrency, **summary(records, time.perf_counter() - start)}
+    point = {"concurrency": concurrency, **summary(records, time.perf_counter() - start)}
+    if pid is not None:
+        point["rss_peak_mib"] = round(peak / 1024, 1)
+    return point
 
 
 def summary(records: list[tuple[float, str]], seconds: float) -> dict:

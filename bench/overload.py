@@ -31,38 +31,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load import summary
+from load import run_point, summary
 from server import ROOT, Server, proc_kib, server_means_ms, stage_totals
 from wire import JSON, body, http_client
 
 
 def closed_loop(port: int, payload: bytes, clients: int, seconds: float, pid: int) -> dict:
-    records: list[tuple[float, str]] = []
-    lock = threading.Lock()
-    deadline = time.perf_counter() + seconds
-
-    def loop() -> None:
-        call = http_client(port, payload)
-        while time.perf_counter() < deadline:
-            outcome, ms, retry_after = call()
-            with lock:
-                records.append((ms, outcome))
-            if outcome == "shed":
-                time.sleep(retry_after)
-
-    start = time.perf_counter()
-    threads = [threading.Thread(target=loop) for _ in range(clients)]
-    for t in threads:
-        t.start()
-    peak = 0
-    while any(t.is_alive() for t in threads):
-        peak = max(peak, proc_kib(pid, "VmRSS"))
-        time.sleep(0.5)
-    return {
-        "clients": clients,
-        **summary(records, time.perf_counter() - start),
-        "rss_peak_mib": round(peak / 1024, 1),
-    }
+    """Closed-loop clients that honour Retry-After when shed (`load.run_point`)."""
+    return run_point(lambda: http_client(port, payload), clients, seconds, None, pid)
 
 
 def open_loop(
