@@ -26,6 +26,11 @@ RERANKED = 10
 DISTINCT_TRACE = 1 + 2 * np.cos(np.radians(2.0))  # trace(R_a^T R_b) below this: > 2 degrees apart
 # ...by MSAC times their overlap at this fraction of the threshold.
 OVERLAP_RADIUS = 0.3
+# The network's estimate, polished like a pick, is the answer without any search where its MSAC
+# support is at least this share of the correspondences and the scans coincide under it at
+# least this much (the mean of the overlap's two shares).
+SKIP_SUPPORT = 0.1
+SKIP_OVERLAP = 0.4
 RANK_TOLERANCE = 1e-6
 
 
@@ -156,9 +161,20 @@ def consensus(
 ):
     """correspondences [N, 6] (caller's frame), logits [N], and the network's own estimate
     (R, t) in the caller's frame when it has one -> (R [3, 3], t [3], source) or None, where
-    `source` is "network" when the network's estimate, polished like the search's picks and
-    re-ranked last beside them (so a tie goes to the search), won, else "consensus"."""
+    `source` is "network" when the network's estimate, polished like the search's picks, either
+    verified on its own (then nothing is searched) or won re-ranked last beside them (so a tie
+    goes to the search), else "consensus"."""
     x, y = _split(correspondences)
+    overlap = Overlap(x, y, OVERLAP_RADIUS * threshold)
+    if network is not None:
+        r, t = _polish(
+            x, y, np.asarray(network[0], np.float64), np.asarray(network[1], np.float64), threshold
+        )
+        if (
+            msac(x, y, r, t, threshold) >= SKIP_SUPPORT * len(x)
+            and 0.5 * (overlap.forward(r, t) + overlap.backward(r, t)) >= SKIP_OVERLAP
+        ):
+            return r, t, "network"
     candidates = candidates_of(logits)
     compatible = compatibility(correspondences[candidates, :3], correspondences[candidates, 3:], threshold)
     seeds = min(SEEDS, len(candidates))
@@ -184,7 +200,6 @@ def consensus(
     searched = len(picked)
     if network is not None:
         picked.append((np.asarray(network[0], np.float64), np.asarray(network[1], np.float64)))
-    overlap = Overlap(x, y, OVERLAP_RADIUS * threshold) if picked else None
     best, best_score = None, -1.0
     for index, fitted in enumerate(picked):
         r, t = _polish(x, y, *fitted, threshold)

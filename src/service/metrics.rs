@@ -3,11 +3,11 @@
 
 use std::time::Duration;
 
-use crate::core::solver::Source;
+use crate::core::solver::Solution;
 
 use prometheus::{
-    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry,
-    TextEncoder,
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts,
+    Registry, TextEncoder,
 };
 
 /// The stages a registration passes through, each with its own latency histogram.
@@ -39,6 +39,7 @@ pub struct Metrics {
     batch_size: Histogram,
     queue_depth: IntGauge,
     sources: IntCounterVec,
+    searches_skipped: IntCounter,
 }
 
 impl Metrics {
@@ -79,6 +80,11 @@ impl Metrics {
             &["source"],
         )
         .expect("valid metric");
+        let searches_skipped = IntCounter::new(
+            "detarnet_consensus_searches_skipped_total",
+            "Answers taken from the network's estimate, which verified, without the consensus search",
+        )
+        .expect("valid metric");
         let registry = Registry::new();
         for collector in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
@@ -86,6 +92,7 @@ impl Metrics {
             Box::new(batch_size.clone()),
             Box::new(queue_depth.clone()),
             Box::new(sources.clone()),
+            Box::new(searches_skipped.clone()),
         ] {
             registry
                 .register(collector)
@@ -98,6 +105,7 @@ impl Metrics {
             batch_size,
             queue_depth,
             sources,
+            searches_skipped,
         }
     }
 
@@ -113,8 +121,13 @@ impl Metrics {
             .observe(elapsed.as_secs_f64());
     }
 
-    pub fn answer(&self, source: Source) {
-        self.sources.with_label_values(&[source.as_str()]).inc();
+    pub fn answer(&self, solution: &Solution) {
+        self.sources
+            .with_label_values(&[solution.source.as_str()])
+            .inc();
+        if solution.search_skipped {
+            self.searches_skipped.inc();
+        }
     }
 
     pub fn batch(&self, size: usize) {

@@ -536,7 +536,7 @@ impl Worker {
                     let queue_time = started - job.enqueued;
                     self.metrics.stage(Stage::Queue, queue_time);
                     self.metrics.stage(Stage::Solve, result.solve_time);
-                    self.metrics.answer(result.solution.source);
+                    self.metrics.answer(&result.solution);
                     // The receiver may have gone meanwhile; nothing is owed to it then.
                     let _ = job.reply.send(Ok(Registered {
                         result,

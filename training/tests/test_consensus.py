@@ -4,7 +4,16 @@ import json
 
 import numpy as np
 
-from training.consensus import CANDIDATES, Overlap, candidates_of, compatibility, consensus, msac
+from training.consensus import (
+    CANDIDATES,
+    SKIP_SUPPORT,
+    Overlap,
+    _polish,
+    candidates_of,
+    compatibility,
+    consensus,
+    msac,
+)
 from training.constructed import synthetic_pair, twin_box_pair
 from training.export import (
     CONSENSUS_GOLDEN,
@@ -44,6 +53,24 @@ def test_rigidity_finds_a_few_inliers_that_the_logits_do_not_rank():
     # ~35 inliers with 1 cm noise, 3 m from the origin: a few millimetres is what they determine.
     assert np.abs(r_est - r).max() < 1e-2
     assert np.abs(t_est - t).max() < 3e-2
+
+
+def test_a_network_estimate_that_verifies_is_taken_without_a_search():
+    corr, r, t, labels = synthetic_pair(1000, seed=5, inlier_ratio=0.5)
+    logits = np.random.default_rng(5).normal(size=len(labels)).astype(np.float32)  # no help
+    r_net, t_net = r, t + [0.02, 0.0, 0.0]
+    x, y = corr[:, :3].astype(np.float64), corr[:, 3:].astype(np.float64)
+    polished = _polish(x, y, r_net, t_net, 0.1)
+    assert msac(x, y, *polished, 0.1) >= SKIP_SUPPORT * len(x)
+    r_est, t_est, source = consensus(corr, logits, 0.1, network=(r_net, t_net))
+    assert source == "network"
+    assert np.array_equal(r_est, polished[0]) and np.array_equal(t_est, polished[1])
+    # A wrong estimate with the support but not the overlap (the twin box) goes to the search.
+    twins, r_twins, t_twins = twin_box_pair(seed=12)
+    noise = np.random.default_rng(12).normal(size=len(twins)).astype(np.float32)
+    twin_motion = (r_twins, t_twins + r_twins @ [2.0, 0.0, 0.0])
+    _, _, source = consensus(twins, noise, 0.1, network=twin_motion)
+    assert source == "consensus"
 
 
 def test_is_deterministic_and_reports_degenerate_input():

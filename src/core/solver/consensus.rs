@@ -17,9 +17,20 @@ pub(super) const CONSENSUS_DISTINCT_DEGREES: f64 = 2.0;
 pub(super) const CONSENSUS_POLISH_RADII: [f64; 6] = [1.0, 1.0, 0.8, 0.6, 0.5, 0.5];
 /// ...and re-ranked by MSAC times the scans' overlap within this fraction of the threshold.
 pub(super) const CONSENSUS_OVERLAP_RADIUS: f64 = 0.3;
+/// The network's own estimate, polished like a pick, is the answer without any search where
+/// its MSAC support is at least this share of the correspondences...
+pub(super) const CONSENSUS_SKIP_SUPPORT: f64 = 0.1;
+/// ...and the scans coincide under it at least this much (the mean of `overlap`'s two shares):
+/// a repeated object's motion can have the support, not the overlap.
+pub(super) const CONSENSUS_SKIP_OVERLAP: f64 = 0.4;
+
+/// The consensus's answer: the motion, the hypothesis it came from, and whether the search ran
+/// (false where the network's estimate verified first).
+pub(super) type Found = (Motion, Source, bool);
 /// Hypothesise-and-verify over the highest logits, hypotheses from rigidity (see the module
-/// docs). Fails when no seed has two compatible neighbours (too few inliers at this threshold)
-/// or none of their sets is a proper triangle (degenerate geometry).
+/// docs), unless the network's estimate verifies on its own. Fails when no seed has two
+/// compatible neighbours (too few inliers at this threshold) or none of their sets is a proper
+/// triangle (degenerate geometry).
 ///
 /// The three loops that dominate its time (compatibility rows, seeds, re-ranking) split over
 /// `threads` threads, the caller's and scoped helpers; the parts are merged in the order one
@@ -30,7 +41,7 @@ pub(super) fn consensus(
     threshold: f64,
     threads: usize,
     network: Option<Motion>,
-) -> Result<(Motion, Source), Invalid> {
+) -> Result<Found, Invalid> {
     with_fastest_instructions(
         #[inline(always)]
         || consensus_portable(pair, logits, threshold, threads, network),
@@ -52,10 +63,20 @@ pub(super) fn consensus_portable(
     threshold: f64,
     threads: usize,
     network: Option<Motion>,
-) -> Result<(Motion, Source), Invalid> {
+) -> Result<Found, Invalid> {
     let parts = threads.max(1);
-    let candidates = &candidates_of(logits);
     let columns = &Columns::of(pair);
+    let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
+    if let Some((r, t)) = network {
+        let (r, t) = polish(pair, columns, r, t, threshold);
+        let support = columns.msac(&r, &t, threshold);
+        if support >= CONSENSUS_SKIP_SUPPORT * pair.len() as f64
+            && 0.5 * (overlap.forward(&r, &t) + overlap.backward(&r, &t)) >= CONSENSUS_SKIP_OVERLAP
+        {
+            return Ok(((r, t), Source::Network, false));
+        }
+    }
+    let candidates = &candidates_of(logits);
     let compatible = &Compatibility::new(pair, candidates, threshold, parts);
     let shares = in_parts(
         parts,
@@ -102,7 +123,6 @@ pub(super) fn consensus_portable(
             Invalid::TooFewInliers
         });
     }
-    let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
     let picked = &picked;
     let reached = &AtomicU64::new(0.0f64.to_bits());
     let reranking_parts = parts.min(picked.len());
@@ -136,7 +156,7 @@ pub(super) fn consensus_portable(
     } else {
         Source::Network
     };
-    Ok(((rotation, translation), source))
+    Ok(((rotation, translation), source, true))
 }
 
 /// The hypotheses of seeds `part`, `part + parts`, ...: each seed fitted with its best-ranked
@@ -264,8 +284,8 @@ pub(super) fn polish(
 
 /// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
 /// index) interleaved with an even spread over the others (ascending index, every
-/// `(L-1)/(M-1)`-th). The spread keeps inliers the network ranks low within reach (on val4 the
-/// top 1024 alone gave recall 0.941, this mix 0.945; training/README.md).
+/// `(L-1)/(M-1)`-th). The spread keeps inliers the network ranks low within reach
+/// (training/README.md measures the mix against the best-scored alone).
 pub(super) fn candidates_of(logits: &[f32]) -> Vec<usize> {
     let mut ranked: Vec<usize> = (0..logits.len()).collect();
     ranked.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));

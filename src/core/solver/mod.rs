@@ -3,7 +3,11 @@
 //! Two estimators. `Network` is the paper's (docs/design.md#network): the network gives the
 //! translation, the rotation is the weighted SVD of the centred coordinates with weights
 //! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c_y - R c_x`). `Consensus`
-//! (the default) uses the network's ranking rather than its translation. On the generated
+//! (the default) first verifies that estimate: polished on its inliers (as below), it is the
+//! answer without any search where its MSAC support is at least a tenth of the correspondences
+//! and the scans' overlap under it at least 0.4 (a repeated object's motion has the support,
+//! not the overlap). Otherwise it searches, using the network's ranking rather than its
+//! translation. On the generated
 //! validation pairs the logits rank inliers several times above their base rate while the
 //! translation is often off by a metre (training/README.md). Hypotheses come from rigidity: a
 //! rigid motion keeps distances, so inliers are pairwise *compatible* and form a clique among
@@ -183,6 +187,8 @@ pub struct Solution {
     pub invalid: Option<Invalid>,
     /// The hypothesis the answer came from.
     pub source: Source,
+    /// The consensus took the network's estimate without searching (it verified on its own).
+    pub search_skipped: bool,
 }
 
 impl Solution {
@@ -195,6 +201,7 @@ impl Solution {
             rmse: None,
             invalid: Some(reason),
             source,
+            search_skipped: false,
         }
     }
 
@@ -225,7 +232,7 @@ pub fn solve(
     } else {
         let network = network_estimate(pair, centre, net_translation, logits);
         match options.estimator {
-            Estimator::Network => network.map(|fit| (fit, Source::Network)),
+            Estimator::Network => network.map(|fit| (fit, Source::Network, false)),
             Estimator::Consensus => consensus(
                 pair,
                 logits,
@@ -235,13 +242,20 @@ pub fn solve(
             ),
         }
     };
-    let (mut rotation, mut translation, mut invalid, source) = match estimate {
-        Ok(((r, t), source)) => (r, t, None, source),
+    let (mut rotation, mut translation, mut invalid, source, search_skipped) = match estimate {
+        Ok(((r, t), source, searched)) => (
+            r,
+            t,
+            None,
+            source,
+            options.estimator == Estimator::Consensus && !searched,
+        ),
         Err(reason) => (
             Matrix3::identity(),
             net_translation + centre.target - centre.source,
             Some(reason),
             options.estimator.source(),
+            false,
         ),
     };
     if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
@@ -280,6 +294,7 @@ pub fn solve(
         rmse,
         invalid,
         source,
+        search_skipped,
     }
 }
 
@@ -728,7 +743,7 @@ mod tests {
                     Vector3::from_column_slice(&numbers(&case["network"]["translation"])),
                 )
             });
-            let ((r, t), source) =
+            let ((r, t), source, _) =
                 consensus(&pair, &logits, threshold.into(), threads, network).unwrap();
             assert_eq!(source.as_str(), case["source"].as_str().unwrap());
             let rotation = Matrix3::from_row_slice(&numbers(&case["rotation"]));
@@ -850,14 +865,57 @@ mod tests {
             (r - case.rotation).abs().max() < 1e-6 && (t - case.translation).norm() < 1e-6
         };
         let alone = consensus(&case.pair, &logits, 0.1, 1, None);
-        assert!(alone.as_ref().is_ok_and(|(fit, _)| !right(fit)) || alone.is_err());
+        assert!(alone.as_ref().is_ok_and(|(fit, ..)| !right(fit)) || alone.is_err());
         let network = (
             case.rotation,
             case.translation + Vector3::new(0.03, 0.0, 0.0),
         );
-        let (fit, source) = consensus(&case.pair, &logits, 0.1, 1, Some(network)).unwrap();
+        let (fit, source, _) = consensus(&case.pair, &logits, 0.1, 1, Some(network)).unwrap();
         assert_eq!(source, Source::Network);
         assert!(right(&fit), "polished onto its inliers: {fit:?}");
+    }
+
+    #[test]
+    fn the_networks_estimate_that_verifies_is_the_answer_without_a_search() {
+        // Half the pair inliers, and the network's estimate the truth 2 cm off: polished onto
+        // its inliers it has the support and the overlap, so nothing is searched.
+        let mut rng = StdRng::seed_from_u64(47);
+        let case = case(&mut rng, 600, 300);
+        let network = (
+            case.rotation,
+            case.translation + Vector3::new(0.02, 0.0, 0.0),
+        );
+        let ((r, t), source, searched) =
+            consensus(&case.pair, &case.logits, 0.1, 1, Some(network)).unwrap();
+        assert_eq!((source, searched), (Source::Network, false));
+        assert!((r - case.rotation).abs().max() < 1e-6 && (t - case.translation).norm() < 1e-6);
+        // Without the network's estimate the search runs and finds the same motion.
+        let ((r_s, _), source, searched) =
+            consensus(&case.pair, &case.logits, 0.1, 1, None).unwrap();
+        assert_eq!((source, searched), (Source::Consensus, true));
+        assert!((r_s - r).abs().max() < 1e-6);
+        // Through `solve`, with the network's translation exact in the centred frame.
+        let c = case.pair.centre(Centering::PerCloudMean);
+        let t_centred = case.translation - c.target + case.rotation * c.source;
+        let default = solve(
+            &case.pair,
+            &c,
+            &t_centred,
+            &case.logits,
+            &with(Estimator::Consensus),
+        );
+        assert_eq!(
+            (default.source, default.search_skipped),
+            (Source::Network, true)
+        );
+        let network = solve(
+            &case.pair,
+            &c,
+            &t_centred,
+            &case.logits,
+            &with(Estimator::Network),
+        );
+        assert!(!network.search_skipped);
     }
 
     #[test]
@@ -865,7 +923,9 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(43);
         let case = case(&mut rng, 600, 400);
         let wrong = (Matrix3::identity(), Vector3::zeros());
-        let (fit, source) = consensus(&case.pair, &case.logits, 0.1, 1, Some(wrong)).unwrap();
+        let (fit, source, searched) =
+            consensus(&case.pair, &case.logits, 0.1, 1, Some(wrong)).unwrap();
+        assert!(searched);
         assert_eq!(source, Source::Consensus);
         assert!((fit.0 - case.rotation).abs().max() < 1e-6);
         // Through `solve`, with the network estimator the answer is always the network's.
@@ -881,6 +941,7 @@ mod tests {
             &with(Estimator::Consensus),
         );
         assert_eq!(default.source, Source::Consensus);
+        assert!(!default.search_skipped);
     }
 
     #[test]
