@@ -29,7 +29,7 @@ OVERLAP_RADIUS = 0.3
 # The network's estimate, polished like a pick, is the answer without any search where its MSAC
 # support is at least this share of the correspondences and the scans coincide under it at
 # least this much (the mean of the overlap's two shares).
-SKIP_SUPPORT = 0.1
+SKIP_SUPPORT = 0.15
 SKIP_OVERLAP = 0.4
 RANK_TOLERANCE = 1e-6
 

@@ -19,7 +19,7 @@ pub(super) const CONSENSUS_POLISH_RADII: [f64; 6] = [1.0, 1.0, 0.8, 0.6, 0.5, 0.
 pub(super) const CONSENSUS_OVERLAP_RADIUS: f64 = 0.3;
 /// The network's own estimate, polished like a pick, is the answer without any search where
 /// its MSAC support is at least this share of the correspondences...
-pub(super) const CONSENSUS_SKIP_SUPPORT: f64 = 0.1;
+pub(super) const CONSENSUS_SKIP_SUPPORT: f64 = 0.15;
 /// ...and the scans coincide under it at least this much (the mean of `overlap`'s two shares):
 /// a repeated object's motion can have the support, not the overlap.
 pub(super) const CONSENSUS_SKIP_OVERLAP: f64 = 0.4;

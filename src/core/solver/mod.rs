@@ -4,7 +4,7 @@
 //! translation, the rotation is the weighted SVD of the centred coordinates with weights
 //! `tanh(ReLU(L))`, then the translation is mapped back (`t = t' + c_y - R c_x`). `Consensus`
 //! (the default) first verifies that estimate: polished on its inliers (as below), it is the
-//! answer without any search where its MSAC support is at least a tenth of the correspondences
+//! answer without any search where its MSAC support is at least 15% of the correspondences
 //! and the scans' overlap under it at least 0.4 (a repeated object's motion has the support,
 //! not the overlap). Otherwise it searches, using the network's ranking rather than its
 //! translation. On the generated
