@@ -896,26 +896,14 @@ mod tests {
         assert!((r_s - r).abs().max() < 1e-6);
         // Through `solve`, with the network's translation exact in the centred frame.
         let c = case.pair.centre(Centering::PerCloudMean);
-        let t_centred = case.translation - c.target + case.rotation * c.source;
-        let default = solve(
-            &case.pair,
-            &c,
-            &t_centred,
-            &case.logits,
-            &with(Estimator::Consensus),
-        );
+        let t = perfect_net_translation(&case, &c);
+        let run = |estimator| solve(&case.pair, &c, &t, &case.logits, &with(estimator));
+        let default = run(Estimator::Consensus);
         assert_eq!(
             (default.source, default.search_skipped),
             (Source::Network, true)
         );
-        let network = solve(
-            &case.pair,
-            &c,
-            &t_centred,
-            &case.logits,
-            &with(Estimator::Network),
-        );
-        assert!(!network.search_skipped);
+        assert!(!run(Estimator::Network).search_skipped);
     }
 
     #[test]
