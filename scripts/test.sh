@@ -22,7 +22,7 @@ cargo test --release --locked
 echo "== python: ruff, pytest"
 "$venv/bin/ruff" check .
 "$venv/bin/ruff" format --check .
-"$venv/bin/python" -m pytest -q training/tests
+"$venv/bin/python" -m pytest -q training/tests clients/python/tests
 
 echo "== bench: every script once, for seconds (bench/all.sh smoke; its numbers mean nothing)"
 smoke=$(mktemp -d)
