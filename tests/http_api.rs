@@ -515,6 +515,7 @@ async fn responses_conform_to_the_openapi_document() {
         &format!(r#"detarnet_stage_seconds_count{{stage="total"}} {answered}"#),
         "detarnet_batch_size_count",
         "detarnet_queue_depth",
+        "detarnet_consensus_searches_skipped_total",
     ] {
         assert!(text.contains(needle), "metrics lack {needle}:\n{text}");
     }
