@@ -166,15 +166,17 @@ def consensus(
     goes to the search), else "consensus"."""
     x, y = _split(correspondences)
     overlap = Overlap(x, y, OVERLAP_RADIUS * threshold)
+    # The network's estimate, polished and scored once: the answer at once where it verifies on
+    # its own, else the last contender of the re-ranking (so that a tie goes to the search's).
+    contender = None
     if network is not None:
         r, t = _polish(
             x, y, np.asarray(network[0], np.float64), np.asarray(network[1], np.float64), threshold
         )
-        if (
-            msac(x, y, r, t, threshold) >= SKIP_SUPPORT * len(x)
-            and 0.5 * (overlap.forward(r, t) + overlap.backward(r, t)) >= SKIP_OVERLAP
-        ):
+        support, shares = msac(x, y, r, t, threshold), overlap.forward(r, t) + overlap.backward(r, t)
+        if support >= SKIP_SUPPORT * len(x) and 0.5 * shares >= SKIP_OVERLAP:
             return r, t, "network"
+        contender = (r, t, support * shares)
     candidates = candidates_of(logits)
     compatible = compatibility(correspondences[candidates, :3], correspondences[candidates, 3:], threshold)
     seeds = min(SEEDS, len(candidates))
@@ -197,11 +199,8 @@ def consensus(
             picked.append(fitted)
             if len(picked) == RERANKED:
                 break
-    searched = len(picked)
-    if network is not None:
-        picked.append((np.asarray(network[0], np.float64), np.asarray(network[1], np.float64)))
     best, best_score = None, -1.0
-    for index, fitted in enumerate(picked):
+    for fitted in picked:
         r, t = _polish(x, y, *fitted, threshold)
         # Each share of the overlap is at most 1: a fit that cannot win is measured no further.
         support = msac(x, y, r, t, threshold)
@@ -212,7 +211,9 @@ def consensus(
             continue
         score = support * (forward + overlap.backward(r, t))
         if score > best_score:
-            best, best_score = (r, t, "consensus" if index < searched else "network"), score
+            best, best_score = (r, t, "consensus"), score
+    if contender is not None and contender[2] > best_score:
+        best = (contender[0], contender[1], "network")
     return best
 
 

@@ -67,14 +67,19 @@ pub(super) fn consensus_portable(
     let parts = threads.max(1);
     let columns = &Columns::of(pair);
     let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
-    if let Some((r, t)) = network {
+    // The network's estimate, polished and scored once: the answer at once where it verifies
+    // on its own, else the last contender of the re-ranking (so that a tie goes to the search's).
+    let network = network.map(|(r, t)| {
         let (r, t) = polish(pair, columns, r, t, threshold);
         let support = columns.msac(&r, &t, threshold);
-        if support >= CONSENSUS_SKIP_SUPPORT * pair.len() as f64
-            && 0.5 * (overlap.forward(&r, &t) + overlap.backward(&r, &t)) >= CONSENSUS_SKIP_OVERLAP
-        {
-            return Ok(((r, t), Source::Network, false));
-        }
+        let shares = overlap.forward(&r, &t) + overlap.backward(&r, &t);
+        (r, t, support, shares)
+    });
+    if let Some((r, t, support, shares)) = network
+        && support >= CONSENSUS_SKIP_SUPPORT * pair.len() as f64
+        && 0.5 * shares >= CONSENSUS_SKIP_OVERLAP
+    {
+        return Ok(((r, t), Source::Network, false));
     }
     let candidates = &candidates_of(logits);
     let compatible = &Compatibility::new(pair, candidates, threshold, parts);
@@ -113,10 +118,7 @@ pub(super) fn consensus_portable(
             }
         }
     }
-    // The network's own estimate competes last, so that a tie goes to the search's.
-    let searched = picked.len();
-    picked.extend(network);
-    if picked.is_empty() {
+    if picked.is_empty() && network.is_none() {
         return Err(if degenerate {
             Invalid::DegenerateGeometry
         } else {
@@ -125,7 +127,8 @@ pub(super) fn consensus_portable(
     }
     let picked = &picked;
     let reached = &AtomicU64::new(0.0f64.to_bits());
-    let reranking_parts = parts.min(picked.len());
+    // At least one part even with no pick: the network's estimate may be all there is.
+    let reranking_parts = parts.min(picked.len()).max(1);
     let winners = in_parts(
         reranking_parts,
         #[inline(always)]
@@ -144,18 +147,18 @@ pub(super) fn consensus_portable(
     // Each part's winner is the first of its best; the first of theirs is one thread's winner.
     let mut winners: Vec<_> = winners.into_iter().flatten().collect();
     winners.sort_by_key(|(index, ..)| *index);
-    let mut best: Option<(usize, f64, Matrix3<f64>, Vector3<f64>)> = None;
-    for (index, score, r, t) in winners {
-        if best.as_ref().is_none_or(|(_, most, ..)| score > *most) {
-            best = Some((index, score, r, t));
+    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>, Source)> = None;
+    let network = network.map(|(r, t, support, shares)| (support * shares, r, t, Source::Network));
+    let contenders = winners
+        .into_iter()
+        .map(|(_, score, r, t)| (score, r, t, Source::Consensus));
+    for contender in contenders.chain(network) {
+        if best.as_ref().is_none_or(|(most, ..)| contender.0 > *most) {
+            best = Some(contender);
         }
     }
-    let (index, _, rotation, translation) = best.expect("at least one hypothesis was picked");
-    let source = if index < searched {
-        Source::Consensus
-    } else {
-        Source::Network
-    };
+    let (_, rotation, translation, source) =
+        best.expect("a search's pick or the network's estimate");
     Ok(((rotation, translation), source, true))
 }
 
