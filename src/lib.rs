@@ -5,7 +5,7 @@
 //! flow back as the one [`error::Error`]. `server` wires the parts together; `cli` is the
 //! command line and the search for the model and the onnxruntime library.
 
-// The one `unsafe` block is the AVX2 dispatch of the consensus (`core::solver`), allowed there
+// The one `unsafe` block is the AVX2 dispatch of the heavy loops (`core::dispatch`), allowed there
 // with its safety argument; anywhere else it does not compile.
 #![deny(unsafe_code)]
 
@@ -16,5 +16,6 @@ pub mod core;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod offline;
 pub mod server;
 pub mod service;

@@ -10,13 +10,17 @@ reused by every pair the cloud takes part in; a pair then costs only the feature
 
 from __future__ import annotations
 
+import subprocess
+import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
 N_CORR = 2560
+NATIVE_BINARY = Path(__file__).resolve().parent.parent / "target" / "release" / "detarnet"
 OUTDOOR = {"voxel": 0.30, "inlier": 0.6}
 
 
@@ -84,6 +88,27 @@ def compute_features(
         np.asarray(f.data, np.float32).T.copy(),
         voxel,
     )
+
+
+def native_features(
+    points: np.ndarray,
+    voxel: float = 0.05,
+    viewpoint: np.ndarray | None = (0.0, 0.0, 0.0),
+    binary: Path | str | None = None,
+) -> CloudFeatures:
+    """`compute_features` by the service's own preprocessing (`detarnet features`, Rust): the
+    same voxel grid, normals and FPFH as Open3D's (docs/design.md#scans-in), so data built with
+    it is what serving computes. Radii are the protocol's 2 and 5 voxels."""
+    binary = Path(binary) if binary is not None else NATIVE_BINARY
+    vp = (0.0, 0.0, 0.0) if viewpoint is None else viewpoint
+    with tempfile.TemporaryDirectory() as tmp:
+        src, out = Path(tmp) / "cloud.npy", Path(tmp) / "features.npy"
+        np.save(src, np.asarray(points, np.float64))
+        cmd = [str(binary), "features", str(src), "--voxel", str(voxel), "-o", str(out),
+               "--source-viewpoint", ",".join(str(float(v)) for v in vp)]  # fmt: skip
+        subprocess.run(cmd, check=True, capture_output=True)
+        rows = np.load(out)
+    return CloudFeatures(rows[:, :3].copy(), rows[:, 3:6].copy(), rows[:, 6:].copy(), voxel)
 
 
 def fpfh_nearest(query: np.ndarray, target: CloudFeatures, chunk: int = 1024) -> np.ndarray:

@@ -3,10 +3,13 @@
 //! scoped helpers for the length of a call, as many as its options allow), so the service layer
 //! decides where it runs and on how many cores, and benches call it directly.
 
+mod dispatch;
+pub mod clouds;
 pub mod error;
 pub mod model;
 mod overlap;
 pub mod pair;
+pub mod scan;
 pub mod solver;
 
 use std::time::{Duration, Instant};
@@ -45,8 +48,6 @@ pub fn register_batch(
     requests: &[&PairRequest],
 ) -> Result<(Vec<PairResult>, Duration)> {
     let n = requests.first().map_or(0, |r| r.pair.len());
-    debug_assert!(requests.iter().all(|r| r.pair.len() == n));
-    let centering = network.card().centering;
     // Labelling by residual without a threshold in the request uses the one the model was
     // trained with.
     let trained_threshold = network.card().inlier_threshold;
@@ -60,14 +61,8 @@ pub fn register_batch(
         threads,
         ..request.options
     };
-    let centres: Vec<Centre> = requests.iter().map(|r| r.pair.centre(centering)).collect();
-    let mut input = Vec::with_capacity(requests.len() * n * 6);
-    for (request, c) in requests.iter().zip(&centres) {
-        request.pair.write_centred(c, &mut input);
-    }
-    let started = Instant::now();
-    let output = network.run(&input, requests.len(), n)?;
-    let inference_time = started.elapsed();
+    let pairs: Vec<&Correspondences> = requests.iter().map(|r| &r.pair).collect();
+    let (centres, output, inference_time) = infer(network, &pairs)?;
 
     let results = requests
         .iter()
@@ -84,6 +79,25 @@ pub fn register_batch(
         })
         .collect();
     Ok((results, inference_time))
+}
+
+/// Runs pairs of one common `N` through `network` as one batch, each centred as its card says:
+/// the centres, the raw outputs, and the time the network took.
+fn infer(
+    network: &mut Network,
+    pairs: &[&Correspondences],
+) -> Result<(Vec<Centre>, model::NetworkOutput, Duration)> {
+    let n = pairs.first().map_or(0, |p| p.len());
+    debug_assert!(pairs.iter().all(|p| p.len() == n));
+    let centering = network.card().centering;
+    let centres: Vec<Centre> = pairs.iter().map(|p| p.centre(centering)).collect();
+    let mut input = Vec::with_capacity(pairs.len() * n * 6);
+    for (pair, c) in pairs.iter().zip(&centres) {
+        pair.write_centred(c, &mut input);
+    }
+    let started = Instant::now();
+    let output = network.run(&input, pairs.len(), n)?;
+    Ok((centres, output, started.elapsed()))
 }
 
 /// Solves one pair from the network's output for it. An output holding NaN or infinity (a

@@ -36,13 +36,12 @@ use crate::core::pair::{Centre, Correspondences};
 mod columns;
 mod compatibility;
 mod consensus;
-mod dispatch;
 mod fit;
 
 use columns::*;
 use compatibility::*;
 use consensus::*;
-use dispatch::*;
+use crate::core::dispatch::*;
 use fit::*;
 
 pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS};

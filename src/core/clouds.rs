@@ -1,0 +1,195 @@
+//! Registering two scans: preprocessing (`scan`), the network over the correspondences in
+//! chunks of its own N, the default estimator over all of them, then a refinement and a score
+//! on the scans themselves (`scan::icp`). docs/design.md#scans-in describes the pipeline.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion};
+
+use super::error::Result;
+use super::model::Network;
+use super::pair::{Centre, Correspondences};
+use super::scan::icp::{self, Alignment, IcpOptions};
+use super::scan::{self, Cloud, Matches, Matching, NETWORK_N, Preprocessing, Scan};
+use super::solver::{DEFAULT_INLIER_THRESHOLD, SolveOptions};
+use super::{PairRequest, PairResult, answer, infer};
+
+/// Two scans to register, and how.
+#[derive(Debug, Clone)]
+pub struct CloudsRequest {
+    pub source: Cloud,
+    pub target: Cloud,
+    /// Where each sensor was, in its cloud's frame (normals face it): the origin for a depth
+    /// frame in camera coordinates.
+    pub source_viewpoint: [f64; 3],
+    pub target_viewpoint: [f64; 3],
+    pub preprocessing: Preprocessing,
+    pub matching: Matching,
+    /// Most correspondences the consensus weighs (`Matching::Both`).
+    pub max_candidates: usize,
+    /// Refine the answer by point-to-plane ICP on the downsampled scans.
+    pub refine_on_scans: bool,
+    /// Return the correspondences (their indices are what `inliers` refers to).
+    pub return_correspondences: bool,
+    pub options: SolveOptions,
+}
+
+/// The answer for two scans: the pair's answer over the correspondences the scans gave, its
+/// score on the scans, and what the preprocessing found.
+#[derive(Debug, Clone)]
+pub struct CloudsResult {
+    /// R, t, inliers (indices into the correspondences), validity; after the scan refinement
+    /// when it ran.
+    pub pair: PairResult,
+    /// Rows `x, y, z, x', y', z'` when asked for.
+    pub correspondences: Option<Vec<f32>>,
+    /// Voxels of each scan after the grid.
+    pub source_voxels: usize,
+    pub target_voxels: usize,
+    /// How many correspondences, from the front, are the network's sampled input.
+    pub sampled: usize,
+    /// Source voxels with a target voxel within the inlier threshold under the answer.
+    pub alignment: Alignment,
+    /// Open3D's information matrix of the aligned scans, `[rx, ry, rz, tx, ty, tz]`.
+    pub information: Matrix6<f64>,
+    /// ICP's iterations, when it ran and its answer was kept.
+    pub refined_iterations: Option<usize>,
+    pub preprocessing_time: Duration,
+    pub inference_time: Duration,
+}
+
+/// Registers `request.source` onto `request.target` with `network`.
+pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result<CloudsResult> {
+    let threads = network.threads().intra_op;
+    let started = Instant::now();
+    let p = &request.preprocessing;
+    let source = Scan::new(&request.source, request.source_viewpoint, p, threads);
+    let target = Scan::new(&request.target, request.target_viewpoint, p, threads);
+    let matches = scan::correspondences(
+        &source,
+        &target,
+        request.matching,
+        request.max_candidates.max(NETWORK_N),
+        threads,
+    );
+    let rows = matches.rows(&source, &target);
+    let preprocessing_time = started.elapsed();
+
+    let (logits, centre, translation, inference_time) = score(network, &rows, &matches)?;
+    let options = SolveOptions {
+        threads,
+        inlier_threshold: Some(
+            request
+                .options
+                .inlier_threshold
+                .or(network.card().inlier_threshold)
+                .unwrap_or(DEFAULT_INLIER_THRESHOLD),
+        ),
+        ..request.options
+    };
+    let pair = PairRequest {
+        pair: Correspondences::new(rows)?,
+        options,
+    };
+    let mut result = answer(&pair, &centre, &translation, &logits, &options);
+    let threshold = f64::from(options.inlier_threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD));
+    let mut motion = isometry(&result);
+    let mut refined_iterations = None;
+    if result.solution.invalid.is_none() && request.refine_on_scans {
+        let before = icp::evaluate(source.points(), target.tree(), &motion, threshold);
+        let refined = icp::refine_point_to_plane(
+            source.points(),
+            target.tree(),
+            &target.normals,
+            &motion,
+            &IcpOptions::for_voxel(p.voxel),
+        );
+        // ICP answers a nearby minimum; where that aligns the scans less well than the
+        // consensus did (a wrong basin), the consensus's answer stands.
+        if refined.alignment.fitness >= before.fitness {
+            motion = refined.transform;
+            refined_iterations = Some(refined.iterations);
+            relabel(&mut result, &pair.pair, &motion, threshold);
+        }
+    }
+    let alignment = icp::evaluate(source.points(), target.tree(), &motion, threshold);
+    let information = icp::information_matrix(source.points(), target.tree(), &motion, threshold);
+    result.solve_time = started.elapsed() - preprocessing_time - inference_time;
+    Ok(CloudsResult {
+        correspondences: request.return_correspondences.then(|| {
+            (0..pair.pair.len())
+                .flat_map(|i| pair.pair.row(i).to_vec())
+                .collect()
+        }),
+        pair: result,
+        source_voxels: source.len(),
+        target_voxels: target.len(),
+        sampled: matches.sampled,
+        alignment,
+        information,
+        refined_iterations,
+        preprocessing_time,
+        inference_time,
+    })
+}
+
+/// The network's logits for every correspondence, scored in chunks of `NETWORK_N` run as one
+/// batch (the last chunk filled up with its own rows again), and the first chunk's centre and
+/// translation: that chunk is the sampled input, the one the network's own estimate is for.
+fn score(
+    network: &mut Network,
+    rows: &[f32],
+    matches: &Matches,
+) -> Result<(Vec<f32>, Centre, [f32; 3], Duration)> {
+    let k = matches.pairs.len();
+    let chunks: Vec<Correspondences> = (0..k.div_ceil(NETWORK_N))
+        .map(|c| {
+            let start = c * NETWORK_N;
+            let len = (k - start).min(NETWORK_N);
+            let chunk = (0..NETWORK_N)
+                .flat_map(|i| &rows[6 * (start + i % len)..6 * (start + i % len) + 6])
+                .copied()
+                .collect();
+            Correspondences::new(chunk)
+        })
+        .collect::<Result<_>>()?;
+    let refs: Vec<&Correspondences> = chunks.iter().collect();
+    let (centres, output, time) = infer(network, &refs)?;
+    let logits = (0..k)
+        .map(|i| output.logits[(i / NETWORK_N) * NETWORK_N + i % NETWORK_N])
+        .collect();
+    let t = [
+        output.translation[0],
+        output.translation[1],
+        output.translation[2],
+    ];
+    Ok((logits, centres[0], t, time))
+}
+
+fn isometry(result: &PairResult) -> Isometry3<f64> {
+    let s = &result.solution;
+    let rotation = UnitQuaternion::from_matrix(&s.rotation);
+    Isometry3::from_parts(Translation3::from(s.translation), rotation)
+}
+
+/// Takes the refined motion into the pair's answer: R, t, and the correspondences it makes
+/// inliers (residual below the threshold), with their RMS residual.
+fn relabel(result: &mut PairResult, pair: &Correspondences, motion: &Isometry3<f64>, threshold: f64) {
+    let s = &mut result.solution;
+    s.rotation = motion.rotation.to_rotation_matrix().into_inner();
+    s.translation = motion.translation.vector;
+    let residual = |i: usize| -> f64 {
+        let x = pair.source(i);
+        let y = pair.target(i);
+        (s.rotation * x + s.translation - y).norm()
+    };
+    let mut sum = 0.0;
+    s.inliers = (0..pair.len())
+        .filter(|&i| residual(i) < threshold)
+        .map(|i| i as u32)
+        .collect();
+    for &i in &s.inliers {
+        sum += residual(i as usize).powi(2);
+    }
+    s.rmse = (!s.inliers.is_empty()).then(|| (sum / s.inliers.len() as f64).sqrt());
+}

@@ -1,0 +1,447 @@
+//! PCD reader (PCL's Point Cloud Data, v0.7 and the older headers without COUNT): `DATA ascii`,
+//! `binary` and `binary_compressed`. Binary data is little endian, as PCL writes it on every
+//! platform it runs on. `VIEWPOINT` is ignored: points come back in the file's coordinates.
+
+use super::{FormatError, Scalar, capacity, clip, is_finite, next_line, parse_f64, tokens};
+
+const PCD: &str = "PCD";
+
+fn malformed(detail: impl Into<String>) -> FormatError {
+    FormatError::malformed(PCD, detail)
+}
+
+/// Where x, y and z are: for each, the byte offset of point 0, the byte distance from one
+/// point to the next, and the number type.
+type Layout = [(usize, usize, Scalar); 3];
+
+/// One header field: its name, the bytes of one value, its TYPE letter and COUNT.
+struct Field<'a> {
+    name: &'a str,
+    size: usize,
+    kind: &'a str,
+    count: usize,
+}
+
+fn numbers(key: &str, words: &[&str]) -> Result<Vec<usize>, FormatError> {
+    words
+        .iter()
+        .map(|w| {
+            w.parse()
+                .map_err(|_| malformed(format!("{key}: bad number `{}`", clip(w))))
+        })
+        .collect()
+}
+
+fn one_number(key: &str, words: &[&str]) -> Result<u64, FormatError> {
+    match words {
+        [w] => w
+            .parse()
+            .map_err(|_| malformed(format!("{key}: bad number `{}`", clip(w)))),
+        _ => Err(malformed(format!("{key} takes one number"))),
+    }
+}
+
+/// Parses the header; returns its fields, the point count, the DATA kind and where the data
+/// starts.
+fn header(bytes: &[u8]) -> Result<(Vec<Field<'_>>, u64, &str, usize), FormatError> {
+    let mut pos = 0;
+    let (mut names, mut sizes, mut kinds, mut counts) = (None, None, None, None);
+    let (mut width, mut height, mut points) = (None, None, None);
+    let data = loop {
+        let line = next_line(bytes, &mut pos)
+            .ok_or_else(|| FormatError::truncated(PCD, "header has no DATA line"))?;
+        // Comments are free text that need not be UTF-8.
+        if line.trim_ascii_start().starts_with(b"#") {
+            continue;
+        }
+        let line = std::str::from_utf8(line).map_err(|_| malformed("header is not text"))?;
+        let words: Vec<&str> = line.split_ascii_whitespace().collect();
+        let Some((&key, rest)) = words.split_first() else {
+            continue;
+        };
+        match key {
+            "VERSION" | "VIEWPOINT" => {}
+            "FIELDS" => names = Some(rest.to_vec()),
+            "SIZE" => sizes = Some(numbers(key, rest)?),
+            "TYPE" => kinds = Some(rest.to_vec()),
+            "COUNT" => counts = Some(numbers(key, rest)?),
+            "WIDTH" => width = Some(one_number(key, rest)?),
+            "HEIGHT" => height = Some(one_number(key, rest)?),
+            "POINTS" => points = Some(one_number(key, rest)?),
+            "DATA" => match rest {
+                [kind] => break *kind,
+                _ => return Err(malformed("DATA takes one word")),
+            },
+            _ => return Err(malformed(format!("unknown header line `{}`", clip(line)))),
+        }
+    };
+    let names = names.ok_or_else(|| malformed("header has no FIELDS line"))?;
+    let sizes = sizes.ok_or_else(|| malformed("header has no SIZE line"))?;
+    let kinds = kinds.ok_or_else(|| malformed("header has no TYPE line"))?;
+    let counts = counts.unwrap_or_else(|| vec![1; names.len()]);
+    if [sizes.len(), kinds.len(), counts.len()] != [names.len(); 3] {
+        return Err(malformed("FIELDS, SIZE, TYPE and COUNT differ in length"));
+    }
+    let fields: Vec<Field> = (0..names.len())
+        .map(|i| Field {
+            name: names[i],
+            size: sizes[i],
+            kind: kinds[i],
+            count: counts[i],
+        })
+        .collect();
+    let points = match (points, width, height) {
+        (Some(n), ..) => Some(n),
+        (None, Some(w), Some(h)) => w.checked_mul(h),
+        _ => return Err(malformed("header has neither POINTS nor WIDTH and HEIGHT")),
+    }
+    .ok_or_else(|| malformed("WIDTH × HEIGHT overflows"))?;
+    Ok((fields, points, data, pos))
+}
+
+/// Reads the x, y, z fields of every point.
+pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
+    let (fields, points, data, body) = header(bytes)?;
+    // Byte offset of each field within a point, and the point's size.
+    let mut offsets = Vec::with_capacity(fields.len());
+    let mut stride = 0usize;
+    for f in &fields {
+        offsets.push(stride);
+        stride = f
+            .size
+            .checked_mul(f.count)
+            .and_then(|w| stride.checked_add(w))
+            .ok_or_else(|| malformed("point size overflows"))?;
+    }
+    let mut xyz = [(0, Scalar::F32); 3];
+    for (slot, axis) in xyz.iter_mut().zip(["x", "y", "z"]) {
+        let i = fields
+            .iter()
+            .position(|f| f.name == axis)
+            .ok_or_else(|| malformed(format!("no field {axis}")))?;
+        let f = &fields[i];
+        if f.count != 1 {
+            return Err(malformed(format!(
+                "field {axis} has COUNT {}, expected 1",
+                f.count
+            )));
+        }
+        let ty = match (f.kind, f.size) {
+            ("F", 4) => Scalar::F32,
+            ("F", 8) => Scalar::F64,
+            ("I", 1) => Scalar::I8,
+            ("I", 2) => Scalar::I16,
+            ("I", 4) => Scalar::I32,
+            ("I", 8) => Scalar::I64,
+            ("U", 1) => Scalar::U8,
+            ("U", 2) => Scalar::U16,
+            ("U", 4) => Scalar::U32,
+            ("U", 8) => Scalar::U64,
+            (kind, size) => {
+                let detail = format!(
+                    "field {axis}: TYPE {} SIZE {size} is not a number type",
+                    clip(kind)
+                );
+                return Err(malformed(detail));
+            }
+        };
+        *slot = (i, ty);
+    }
+
+    let body = &bytes[body..];
+    match data {
+        "ascii" => ascii(body, points, &fields, &xyz),
+        "binary" => {
+            let n = usize::try_from(points)
+                .ok()
+                .filter(|n| n.checked_mul(stride).is_some_and(|need| need <= body.len()))
+                .ok_or_else(|| {
+                    let detail = format!(
+                        "DATA binary: {points} points of {stride} bytes need more than the {} left",
+                        body.len()
+                    );
+                    FormatError::truncated(PCD, detail)
+                })?;
+            let layout = xyz.map(|(i, ty)| (offsets[i], stride, ty));
+            gather(body, n, &layout)
+        }
+        "binary_compressed" => {
+            let data = decompress(body, points, stride)?;
+            // The decompressed data is column-major: all values of field 0, then field 1, ...
+            let n = data.len() / stride;
+            let layout = xyz.map(|(i, ty)| (n * offsets[i], fields[i].size, ty));
+            gather(&data, n, &layout)
+        }
+        _ => Err(FormatError::unsupported(
+            PCD,
+            format!("DATA {} is not supported", clip(data)),
+        )),
+    }
+}
+
+/// Reads `n` points of `layout` from `data`, which the caller checked holds them.
+fn gather(data: &[u8], n: usize, layout: &Layout) -> Result<Vec<[f64; 3]>, FormatError> {
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n {
+        let mut p = [0.0; 3];
+        for (v, &(base, step, ty)) in p.iter_mut().zip(layout) {
+            *v = data
+                .get(base + i * step..)
+                .and_then(|b| ty.decode(b, false))
+                .ok_or_else(|| {
+                    FormatError::truncated(PCD, format!("point {} is cut off", i + 1))
+                })?;
+        }
+        if is_finite(&p) {
+            out.push(p);
+        }
+    }
+    Ok(out)
+}
+
+fn ascii(
+    body: &[u8],
+    points: u64,
+    fields: &[Field],
+    xyz: &[(usize, Scalar); 3],
+) -> Result<Vec<[f64; 3]>, FormatError> {
+    let slots: Vec<Option<usize>> = (0..fields.len())
+        .map(|i| xyz.iter().position(|&(j, _)| j == i))
+        .collect();
+    // Each value takes at least a digit and a separator.
+    let values = fields.iter().fold(0usize, |n, f| n.saturating_add(f.count));
+    let mut out = Vec::with_capacity(capacity(points, body.len(), values.saturating_mul(2)));
+    let mut tokens = tokens(body);
+    for point in 1..=points {
+        let mut p = [0.0; 3];
+        for (f, slot) in fields.iter().zip(&slots) {
+            // x, y and z have COUNT 1, so `slot` is set for a single value.
+            for _ in 0..f.count {
+                let token = tokens.next().ok_or_else(|| {
+                    FormatError::truncated(
+                        PCD,
+                        format!("DATA ascii ends in point {point} of {points}"),
+                    )
+                })?;
+                if let Some(axis) = *slot {
+                    p[axis] = parse_f64(token).ok_or_else(|| {
+                        let token = String::from_utf8_lossy(token);
+                        malformed(format!("bad number `{}` in point {point}", clip(&token)))
+                    })?;
+                }
+            }
+        }
+        if is_finite(&p) {
+            out.push(p);
+        }
+    }
+    Ok(out)
+}
+
+/// Unpacks `DATA binary_compressed`: a u32 compressed size, a u32 uncompressed size, then LZF.
+fn decompress(body: &[u8], points: u64, stride: usize) -> Result<Vec<u8>, FormatError> {
+    const WHAT: &str = "DATA binary_compressed";
+    let (sizes, rest) = body
+        .split_first_chunk::<8>()
+        .ok_or_else(|| FormatError::truncated(PCD, format!("{WHAT}: no size header")))?;
+    let [c0, c1, c2, c3, u0, u1, u2, u3] = *sizes;
+    let compressed = u32::from_le_bytes([c0, c1, c2, c3]) as usize;
+    let uncompressed = u32::from_le_bytes([u0, u1, u2, u3]) as usize;
+    let input = rest.get(..compressed).ok_or_else(|| {
+        let detail = format!(
+            "{WHAT}: compressed size {compressed} exceeds the {} bytes left",
+            rest.len()
+        );
+        FormatError::truncated(PCD, detail)
+    })?;
+    if u64::try_from(uncompressed).ok() != points.checked_mul(stride as u64) {
+        let detail = format!(
+            "{WHAT}: uncompressed size {uncompressed} is not {points} points of {stride} bytes"
+        );
+        return Err(malformed(detail));
+    }
+    // Three LZF bytes expand to at most 264, so a larger claim is corrupt; this bounds the
+    // buffer by the bytes actually present before allocating it.
+    if uncompressed / 88 > compressed {
+        let detail = format!("{WHAT}: {compressed} bytes cannot hold {uncompressed}");
+        return Err(malformed(detail));
+    }
+    lzf_decompress(input, uncompressed)
+        .ok_or_else(|| malformed(format!("{WHAT}: corrupt LZF data")))
+}
+
+/// Decompresses liblzf's format into exactly `len` bytes; None if the data is corrupt.
+///
+/// A control byte below 32 starts a literal run of control + 1 bytes; any other is a back
+/// reference: length (control >> 5) + 2, where 7 means a following byte adds to it, and
+/// distance ((control & 31) << 8) + next byte + 1 back from the end of the output.
+fn lzf_decompress(input: &[u8], len: usize) -> Option<Vec<u8>> {
+    let mut out = Vec::with_capacity(len);
+    let mut input = input.iter().copied();
+    while let Some(ctrl) = input.next() {
+        let ctrl = usize::from(ctrl);
+        if ctrl < 32 {
+            for _ in 0..=ctrl {
+                out.push(input.next()?);
+            }
+        } else {
+            let mut run = ctrl >> 5;
+            if run == 7 {
+                run += usize::from(input.next()?);
+            }
+            let distance = ((ctrl & 0x1f) << 8) + usize::from(input.next()?) + 1;
+            let start = out.len().checked_sub(distance)?;
+            // Byte by byte: a reference may overlap the bytes it produces (a repeating run).
+            for k in start..start + run + 2 {
+                out.push(out[k]);
+            }
+        }
+        if out.len() > len {
+            return None;
+        }
+    }
+    (out.len() == len).then_some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{FormatError, read_points};
+    use super::lzf_decompress;
+
+    const HEADER: &str = "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n\
+        FIELDS x y z normal intensity\nSIZE 4 8 4 4 1\nTYPE F F F F U\nCOUNT 1 1 1 3 1\n\
+        WIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\n";
+
+    const POINTS: [[f64; 3]; 3] = [[1.0, 2.0, 3.0], [f64::NAN, 0.0, 0.0], [-4.5, 5.25, -6.0]];
+
+    /// One point's fields as (little-endian bytes of each value), in field order.
+    fn fields(p: &[f64; 3]) -> [Vec<u8>; 5] {
+        [
+            (p[0] as f32).to_le_bytes().to_vec(),
+            p[1].to_le_bytes().to_vec(),
+            (p[2] as f32).to_le_bytes().to_vec(),
+            [0.5f32, 0.25, 0.125]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+            vec![77],
+        ]
+    }
+
+    /// LZF made only of literal runs (at most 32 bytes each), which is valid LZF.
+    fn lzf_literals(data: &[u8]) -> Vec<u8> {
+        data.chunks(32)
+            .flat_map(|c| [&[c.len() as u8 - 1][..], c].concat())
+            .collect()
+    }
+
+    fn file(data: &str, body: &[u8]) -> Vec<u8> {
+        [format!("{HEADER}DATA {data}\n").as_bytes(), body].concat()
+    }
+
+    fn binary() -> Vec<u8> {
+        POINTS.iter().flat_map(|p| fields(p).concat()).collect()
+    }
+
+    fn compressed(lzf: &[u8], uncompressed: usize) -> Vec<u8> {
+        let sizes = [
+            (lzf.len() as u32).to_le_bytes(),
+            (uncompressed as u32).to_le_bytes(),
+        ];
+        file("binary_compressed", &[&sizes.concat()[..], lzf].concat())
+    }
+
+    #[test]
+    fn reads_all_three_encodings() {
+        let ascii: String = POINTS
+            .iter()
+            .map(|p| format!("{} {} {} 0.5 0.25 0.125 77\n", p[0], p[1], p[2]))
+            .collect();
+        let columns: Vec<u8> = (0..5)
+            .flat_map(|f| POINTS.iter().flat_map(move |p| fields(p)[f].clone()))
+            .collect();
+        let files = [
+            file("ascii", ascii.as_bytes()),
+            file("binary", &binary()),
+            compressed(&lzf_literals(&columns), columns.len()),
+        ];
+        for bytes in files {
+            // The NaN point is dropped.
+            assert_eq!(read_points(&bytes, None).unwrap(), [POINTS[0], POINTS[2]]);
+        }
+    }
+
+    #[test]
+    fn lzf_back_reference() {
+        // "ab" as a literal, then a 7-byte reference 2 back, overlapping itself ("abababa");
+        // then a long one (length code 7, extra byte 3: 12 bytes) 1 back, repeating the "a".
+        let lzf = [1, b'a', b'b', 5 << 5, 1, 7 << 5, 3, 0];
+        let out = lzf_decompress(&lzf, 2 + 7 + 12).unwrap();
+        assert_eq!(out, [&b"ababababa"[..], &[b'a'; 12]].concat());
+        assert_eq!(lzf_decompress(&lzf, 20), None, "a wrong length is an error");
+        assert_eq!(
+            lzf_decompress(&[1 << 5, 0], 3),
+            None,
+            "a reference before the start"
+        );
+        assert_eq!(
+            lzf_decompress(&[4, b'a'], 5),
+            None,
+            "a literal run past the end"
+        );
+    }
+
+    fn error(bytes: &[u8]) -> FormatError {
+        read_points(bytes, None).unwrap_err()
+    }
+
+    #[test]
+    fn truncated_and_corrupt_files_are_errors() {
+        let full = binary();
+        assert!(matches!(
+            error(&file("binary", &full[..full.len() - 1])),
+            FormatError::Truncated { .. }
+        ));
+        let ascii = file("ascii", b"1 2 3 0.5 0.25 0.125 77\n1 2");
+        assert!(matches!(error(&ascii), FormatError::Truncated { .. }));
+        let cut = compressed(&[0; 20], 120);
+        let cut = &cut[..cut.len() - 1];
+        assert!(
+            error(cut)
+                .to_string()
+                .ends_with("compressed size 20 exceeds the 19 bytes left")
+        );
+        let wrong_size = compressed(&lzf_literals(&full), full.len() - 1);
+        assert!(matches!(error(&wrong_size), FormatError::Malformed { .. }));
+        let no_x = b"VERSION 0.7\nFIELDS a y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 0\nDATA ascii\n";
+        assert_eq!(error(no_x).to_string(), "PCD: no field x");
+        let latin1 =
+            b"# caf\xe9\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3";
+        assert_eq!(read_points(latin1, None).unwrap(), [[1.0, 2.0, 3.0]]);
+        let lzma = file("binary_lzma", b"");
+        assert!(matches!(error(&lzma), FormatError::Unsupported { .. }));
+    }
+
+    #[test]
+    fn huge_counts_do_not_allocate() {
+        let header = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1000000000000\n\
+                      HEIGHT 1000000\n";
+        for data in ["ascii", "binary", "binary_compressed"] {
+            let bytes = format!("{header}DATA {data}\n1 2 3 4 5 6 7 8 9 10 11 12");
+            let err = error(bytes.as_bytes());
+            assert!(
+                matches!(
+                    err,
+                    FormatError::Truncated { .. } | FormatError::Malformed { .. }
+                ),
+                "{err}"
+            );
+        }
+        let huge_count = "VERSION 0.7\nFIELDS x y z pad\nSIZE 4 4 4 4\nTYPE F F F F\n\
+                          COUNT 1 1 1 1000000000000\nPOINTS 1\nDATA ascii\n1 2 3 4 5\n";
+        assert!(matches!(
+            error(huge_count.as_bytes()),
+            FormatError::Truncated { .. }
+        ));
+    }
+}

@@ -1,0 +1,319 @@
+//! A static k-d tree: exact nearest-neighbour and hybrid (k nearest within a radius) searches
+//! over points that do not change once built: 3-D for the scans, 33-D for FPFH descriptors.
+//!
+//! Our own rather than a crate's: `kiddo` pulls a thread pool and a coroutine library, and the
+//! answer must be the same set *in the same order* on every CPU and thread count, which needs a
+//! total order on ties. Neighbours are ranked by `(squared distance, index)`, so a result never
+//! depends on how the tree happened to split: it is what a brute-force scan sorted the same way
+//! would return.
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// Points per leaf: small enough that leaves are scanned in a few cache lines.
+const LEAF: usize = 8;
+
+#[derive(Debug, Clone)]
+enum Node {
+    /// `order[start..end]` are the leaf's points.
+    Leaf { start: u32, end: u32 },
+    /// Points with `p[axis] <= value` are on the left (ties may sit on either side; searches
+    /// visit both sides whenever the splitting plane is within the current bound).
+    Split {
+        axis: u8,
+        value: f64,
+        left: u32,
+        right: u32,
+    },
+}
+
+/// A neighbour: the point's index in the cloud the tree was built on and its squared distance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Neighbour {
+    pub index: usize,
+    pub distance2: f64,
+}
+
+impl Neighbour {
+    fn rank(&self, other: &Self) -> Ordering {
+        self.distance2
+            .total_cmp(&other.distance2)
+            .then(self.index.cmp(&other.index))
+    }
+}
+
+/// Max-heap entry: the worst of the current best is on top.
+struct Ranked(Neighbour);
+
+impl PartialEq for Ranked {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.rank(&other.0) == Ordering::Equal
+    }
+}
+impl Eq for Ranked {}
+impl PartialOrd for Ranked {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for Ranked {
+    fn cmp(&self, other: &Self) -> Ordering {
+        self.0.rank(&other.0)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct KdTree<const D: usize = 3> {
+    points: Vec<[f64; D]>,
+    /// Indices into `points`, permuted so that each leaf's points are contiguous.
+    order: Vec<u32>,
+    nodes: Vec<Node>,
+}
+
+impl<const D: usize> KdTree<D> {
+    /// Builds the tree over `points` (finite coordinates; at most `u32::MAX` points).
+    pub fn new(points: &[[f64; D]]) -> Self {
+        let mut tree = Self {
+            points: points.to_vec(),
+            order: (0..points.len() as u32).collect(),
+            nodes: Vec::with_capacity(2 * points.len() / LEAF + 1),
+        };
+        if !points.is_empty() {
+            tree.build(0, points.len());
+        }
+        tree
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The points the tree was built on, in their original order.
+    pub fn points(&self) -> &[[f64; D]] {
+        &self.points
+    }
+
+    fn build(&mut self, start: usize, end: usize) -> u32 {
+        let id = self.nodes.len() as u32;
+        if end - start <= LEAF {
+            self.nodes.push(Node::Leaf {
+                start: start as u32,
+                end: end as u32,
+            });
+            return id;
+        }
+        let axis = self.widest_axis(start, end);
+        let mid = start + (end - start) / 2;
+        let points = &self.points;
+        // A total order (coordinate, then index) makes the split, and so the tree, the same
+        // on every run.
+        self.order[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
+            points[a as usize][axis]
+                .total_cmp(&points[b as usize][axis])
+                .then(a.cmp(&b))
+        });
+        let value = points[self.order[mid] as usize][axis];
+        self.nodes.push(Node::Leaf { start: 0, end: 0 });
+        let left = self.build(start, mid);
+        let right = self.build(mid, end);
+        self.nodes[id as usize] = Node::Split {
+            axis: axis as u8,
+            value,
+            left,
+            right,
+        };
+        id
+    }
+
+    fn widest_axis(&self, start: usize, end: usize) -> usize {
+        let mut lo = [f64::INFINITY; D];
+        let mut hi = [f64::NEG_INFINITY; D];
+        for &i in &self.order[start..end] {
+            let p = &self.points[i as usize];
+            for k in 0..D {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        (0..D)
+            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])).then(b.cmp(&a)))
+            .unwrap_or(0)
+    }
+
+    /// The nearest point strictly within `radius` of `query`, if any.
+    pub fn nearest(&self, query: &[f64; D], radius: f64) -> Option<Neighbour> {
+        let mut out = Vec::with_capacity(1);
+        self.hybrid(query, radius, 1, &mut out);
+        out.first().copied()
+    }
+
+    /// The at most `max_nn` nearest points strictly within `radius` of `query`, nearest first
+    /// (ties by index), into `out` (cleared first). `radius` may be infinite. The strict
+    /// bound and the order are those of Open3D's `KDTreeSearchParamHybrid`.
+    pub fn hybrid(&self, query: &[f64; D], radius: f64, max_nn: usize, out: &mut Vec<Neighbour>) {
+        out.clear();
+        if self.points.is_empty() || max_nn == 0 {
+            return;
+        }
+        let radius2 = radius * radius;
+        let mut heap: BinaryHeap<Ranked> = BinaryHeap::with_capacity(max_nn + 1);
+        self.search(0, query, radius2, max_nn, &mut heap);
+        out.extend(heap.into_sorted_vec().into_iter().map(|r| r.0));
+    }
+
+    fn search(
+        &self,
+        node: u32,
+        query: &[f64; D],
+        radius2: f64,
+        max_nn: usize,
+        heap: &mut BinaryHeap<Ranked>,
+    ) {
+        match self.nodes[node as usize] {
+            Node::Leaf { start, end } => {
+                for &i in &self.order[start as usize..end as usize] {
+                    let distance2 = distance2(&self.points[i as usize], query);
+                    if distance2 >= radius2 {
+                        continue;
+                    }
+                    let candidate = Ranked(Neighbour {
+                        index: i as usize,
+                        distance2,
+                    });
+                    if heap.len() < max_nn {
+                        heap.push(candidate);
+                    } else if heap.peek().is_some_and(|worst| candidate < *worst) {
+                        heap.pop();
+                        heap.push(candidate);
+                    }
+                }
+            }
+            Node::Split {
+                axis,
+                value,
+                left,
+                right,
+            } => {
+                let diff = query[axis as usize] - value;
+                let (near, far) = if diff <= 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
+                self.search(near, query, radius2, max_nn, heap);
+                // A point on the far side is at least |diff| away; with ties allowed on both
+                // sides of the plane the far side is visited even at equality.
+                let bound = if heap.len() < max_nn {
+                    radius2
+                } else {
+                    heap.peek().map_or(radius2, |w| w.0.distance2)
+                };
+                if diff * diff <= bound {
+                    self.search(far, query, radius2, max_nn, heap);
+                }
+            }
+        }
+    }
+}
+
+/// Squared Euclidean distance, summed in dimension order (the same rounding everywhere).
+fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
+    let mut sum = 0.0;
+    for k in 0..D {
+        let d = a[k] - b[k];
+        sum += d * d;
+    }
+    sum
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+
+    fn brute<const D: usize>(
+        points: &[[f64; D]],
+        q: &[f64; D],
+        radius: f64,
+        max_nn: usize,
+    ) -> Vec<Neighbour> {
+        let mut all: Vec<Neighbour> = points
+            .iter()
+            .enumerate()
+            .map(|(index, p)| Neighbour {
+                index,
+                distance2: distance2(p, q),
+            })
+            .filter(|n| n.distance2 < radius * radius)
+            .collect();
+        all.sort_by(|a, b| a.rank(b));
+        all.truncate(max_nn);
+        all
+    }
+
+    #[test]
+    fn hybrid_search_is_a_sorted_brute_force_scan_ties_included() {
+        let mut rng = StdRng::seed_from_u64(7);
+        // Points on a coarse lattice: many exact distance ties and coordinates equal to a split.
+        let points: Vec<[f64; 3]> = (0..3000)
+            .map(|_| {
+                [
+                    rng.random_range(0..20) as f64 * 0.1,
+                    rng.random_range(0..20) as f64 * 0.1,
+                    rng.random_range(0..5) as f64 * 0.1,
+                ]
+            })
+            .collect();
+        let tree = KdTree::new(&points);
+        let mut out = Vec::new();
+        for _ in 0..300 {
+            let q = [
+                rng.random_range(-0.2..2.2),
+                rng.random_range(-0.2..2.2),
+                rng.random_range(-0.2..0.7),
+            ];
+            for (radius, k) in [(0.25, 30), (0.5, 100), (f64::INFINITY, 1), (0.05, 5)] {
+                tree.hybrid(&q, radius, k, &mut out);
+                assert_eq!(out, brute(&points, &q, radius, k));
+            }
+        }
+        // A query on a point finds it first, at distance zero.
+        tree.hybrid(&points[17], 0.3, 10, &mut out);
+        assert_eq!(out[0].distance2, 0.0);
+    }
+
+    #[test]
+    fn nearest_in_many_dimensions_is_the_brute_force_answer() {
+        let mut rng = StdRng::seed_from_u64(3);
+        // Histogram-like descriptors: non-negative, mostly in a few bins.
+        let mut descriptor = || {
+            let mut d = [0.0f64; 33];
+            for _ in 0..6 {
+                d[rng.random_range(0..33)] += rng.random_range(0.0..50.0f64).round();
+            }
+            d
+        };
+        let points: Vec<[f64; 33]> = (0..2000).map(|_| descriptor()).collect();
+        let tree = KdTree::new(&points);
+        for _ in 0..200 {
+            let q = descriptor();
+            let got = tree.nearest(&q, f64::INFINITY);
+            assert_eq!(got, brute(&points, &q, f64::INFINITY, 1).first().copied());
+        }
+    }
+
+    #[test]
+    fn empty_and_degenerate_trees_answer_nothing_or_everything() {
+        let empty = KdTree::<3>::new(&[]);
+        assert!(empty.nearest(&[0.0; 3], f64::INFINITY).is_none());
+        let same = KdTree::new(&[[1.0, 2.0, 3.0]; 50]);
+        let mut out = Vec::new();
+        same.hybrid(&[1.0, 2.0, 3.0], 0.1, 100, &mut out);
+        assert_eq!(out.len(), 50);
+        assert!(out.windows(2).all(|w| w[0].index < w[1].index));
+    }
+}

@@ -1,0 +1,319 @@
+//! Two scans in, correspondences out: the paper's preprocessing (voxel grid, normals, FPFH,
+//! nearest neighbours in FPFH space, docs/design.md#data-protocol) natively, so that serving
+//! needs no Python and training can build its data with the very code that serves.
+//!
+//! Every stage is deterministic on any thread count and CPU: searches rank ties by index
+//! (`kdtree`), sums run in a fixed order, and the threads only split independent points.
+
+pub mod formats;
+mod fpfh;
+pub mod icp;
+pub mod kdtree;
+mod normals;
+mod voxel;
+
+use std::ops::Range;
+
+use super::error::{Error, Result};
+use super::pair::MAX_ABS_COORDINATE;
+use kdtree::KdTree;
+
+pub use fpfh::BINS as FPFH_BINS;
+
+/// Correspondences the network is given per pair: the shard contract's N, what it was trained
+/// on (docs/design.md#shards).
+pub const NETWORK_N: usize = 2560;
+/// Voxel sizes accepted, in metres: below it a 1e5 m cloud's grid outgrows any index; above
+/// it a room is a handful of voxels.
+pub const VOXEL_RANGE: std::ops::RangeInclusive<f64> = 1.0e-3..=10.0;
+
+/// A validated scan: at least one point, every coordinate finite and within
+/// `±MAX_ABS_COORDINATE`, as sent (the sensor's frame, in metres).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cloud {
+    points: Vec<[f64; 3]>,
+}
+
+impl Cloud {
+    /// `what` names the cloud in errors ("source", "target").
+    pub fn new(what: &str, points: Vec<[f64; 3]>) -> Result<Self> {
+        if points.is_empty() {
+            return Err(Error::InvalidInput(format!("the {what} cloud has no points")));
+        }
+        let bound = f64::from(MAX_ABS_COORDINATE);
+        if let Some(i) = points
+            .iter()
+            .position(|p| p.iter().any(|v| !v.is_finite() || v.abs() > bound))
+        {
+            return Err(Error::InvalidInput(format!(
+                "point {i} of the {what} cloud is {:?}: coordinates must be finite and within ±{bound} m",
+                points[i]
+            )));
+        }
+        Ok(Cloud { points })
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    pub fn points(&self) -> &[[f64; 3]] {
+        &self.points
+    }
+}
+
+/// The preprocessing's scales: the paper's multiples of the voxel size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Preprocessing {
+    pub voxel: f64,
+    /// Normals: neighbours within 2 voxels, at most 30.
+    pub normal_radius: f64,
+    pub normal_max_nn: usize,
+    /// FPFH: neighbours within 5 voxels, at most 100.
+    pub fpfh_radius: f64,
+    pub fpfh_max_nn: usize,
+}
+
+impl Preprocessing {
+    pub fn for_voxel(voxel: f64) -> Self {
+        Preprocessing {
+            voxel,
+            normal_radius: 2.0 * voxel,
+            normal_max_nn: 30,
+            fpfh_radius: 5.0 * voxel,
+            fpfh_max_nn: 100,
+        }
+    }
+}
+
+/// A downsampled scan with its normals, FPFH and search trees.
+#[derive(Debug, Clone)]
+pub struct Scan {
+    pub normals: Vec<[f64; 3]>,
+    pub fpfh: Vec<[f64; FPFH_BINS]>,
+    tree: KdTree,
+    fpfh_tree: KdTree<FPFH_BINS>,
+}
+
+impl Scan {
+    /// Voxel grid, normals oriented towards `viewpoint` (where the sensor was, in the cloud's
+    /// frame), FPFH; the per-point stages split over `threads` threads.
+    pub fn new(cloud: &Cloud, viewpoint: [f64; 3], p: &Preprocessing, threads: usize) -> Self {
+        let tree = KdTree::new(&voxel::downsample(cloud.points(), p.voxel));
+        let normals = normals::estimate(&tree, p.normal_radius, p.normal_max_nn, viewpoint, threads);
+        let fpfh = fpfh::compute(&tree, &normals, p.fpfh_radius, p.fpfh_max_nn, threads);
+        let fpfh_tree = KdTree::new(&fpfh);
+        Scan {
+            normals,
+            fpfh,
+            tree,
+            fpfh_tree,
+        }
+    }
+
+    /// The voxel centroids.
+    pub fn points(&self) -> &[[f64; 3]] {
+        self.tree.points()
+    }
+
+    pub fn tree(&self) -> &KdTree {
+        &self.tree
+    }
+
+    pub fn len(&self) -> usize {
+        self.points().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points().is_empty()
+    }
+
+    /// For each of `queries` (indices into this scan), the nearest point of `other` in FPFH
+    /// space (Euclidean in 33-D, ties to the lower index).
+    fn matches(&self, other: &Scan, queries: &[usize], threads: usize) -> Vec<usize> {
+        in_runs(queries.len(), threads, |range| {
+            range
+                .map(|q| {
+                    other
+                        .fpfh_tree
+                        .nearest(&self.fpfh[queries[q]], f64::INFINITY)
+                        .map_or(0, |n| n.index)
+                })
+                .collect()
+        })
+    }
+}
+
+/// Which correspondences a pair of scans yields.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Matching {
+    /// `NETWORK_N` source points, evenly strided over the voxel grid's order, each to its
+    /// nearest target in FPFH space: exactly what the network was trained on, and what
+    /// `/register` gets from a client that preprocesses the same way.
+    Sampled,
+    /// The sampled ones first, then every other source point's nearest target and every
+    /// target point's nearest source (mutual matches before one-sided ones), up to
+    /// `max_candidates`: more inliers for the consensus, scored by the network in chunks of
+    /// its own N.
+    #[default]
+    Both,
+}
+
+impl Matching {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "sampled" => Some(Matching::Sampled),
+            "both" => Some(Matching::Both),
+            _ => None,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Matching::Sampled => "sampled",
+            Matching::Both => "both",
+        }
+    }
+}
+
+/// Correspondences between two scans: index pairs (source voxel, target voxel).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Matches {
+    pub pairs: Vec<(u32, u32)>,
+    /// How many of `pairs`, from the front, are the network's sampled input.
+    pub sampled: usize,
+}
+
+impl Matches {
+    /// Rows `x, y, z, x', y', z'` in f32, as `/register` takes them.
+    pub fn rows(&self, source: &Scan, target: &Scan) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.pairs.len() * 6);
+        for &(s, t) in &self.pairs {
+            let (x, y) = (source.points()[s as usize], target.points()[t as usize]);
+            out.extend(x.iter().chain(&y).map(|&v| v as f32));
+        }
+        out
+    }
+}
+
+/// The correspondences `matching` picks between two non-empty scans.
+pub fn correspondences(
+    source: &Scan,
+    target: &Scan,
+    matching: Matching,
+    max_candidates: usize,
+    threads: usize,
+) -> Matches {
+    let m = source.len();
+    // Evenly strided, with repeats when the scan has fewer points than the network's N, as
+    // the training data repeats points of small scans.
+    let sampled: Vec<usize> = (0..NETWORK_N).map(|i| i * m / NETWORK_N).collect();
+    let forward = source.matches(target, &(0..m).collect::<Vec<_>>(), threads);
+    let mut pairs: Vec<(u32, u32)> = sampled
+        .iter()
+        .map(|&s| (s as u32, forward[s] as u32))
+        .collect();
+    let n_sampled = pairs.len();
+    if matching == Matching::Sampled {
+        return Matches {
+            pairs,
+            sampled: n_sampled,
+        };
+    }
+    let backward = target.matches(source, &(0..target.len()).collect::<Vec<_>>(), threads);
+    let mut taken = std::collections::HashSet::with_capacity(m + target.len());
+    taken.extend(pairs.iter().copied());
+    let mut mutual = Vec::new();
+    let mut one_sided = Vec::new();
+    let forward_pairs = forward.iter().enumerate().map(|(s, &t)| (s, t));
+    let backward_pairs = backward.iter().enumerate().map(|(t, &s)| (s, t));
+    for (s, t) in forward_pairs.chain(backward_pairs) {
+        let pair = (s as u32, t as u32);
+        if !taken.insert(pair) {
+            continue;
+        }
+        if forward[s] == t && backward[t] == s {
+            mutual.push(pair);
+        } else {
+            one_sided.push(pair);
+        }
+    }
+    let room = max_candidates.saturating_sub(pairs.len());
+    pairs.extend(mutual.into_iter().chain(one_sided).take(room));
+    Matches {
+        pairs,
+        sampled: n_sampled,
+    }
+}
+
+/// `work` over `0..n` split into `parts` contiguous runs, one per thread, the results
+/// concatenated in order: the same vector for any `parts`. Baseline instructions on every
+/// CPU: the scans' loops are searches and libm calls, which an AVX2 copy would not speed up,
+/// and one instruction set leaves no doubt that every CPU rounds alike.
+pub(super) fn in_runs<T: Send>(
+    n: usize,
+    parts: usize,
+    work: impl Fn(Range<usize>) -> Vec<T> + Sync,
+) -> Vec<T> {
+    let parts = parts.clamp(1, n.max(1));
+    let run = |part: usize| part * n / parts..(part + 1) * n / parts;
+    super::dispatch::in_threads(parts, |part| work(run(part)))
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A room corner: three walls, points every 2 cm.
+    fn corner() -> Vec<[f64; 3]> {
+        let mut points = Vec::new();
+        for i in 0..60 {
+            for j in 0..60 {
+                let (a, b) = (i as f64 * 0.02, j as f64 * 0.02);
+                points.push([a, b, 0.0]);
+                points.push([a, 0.0, b]);
+                points.push([0.0, a + 0.3 * b * b, b]);
+            }
+        }
+        points
+    }
+
+    #[test]
+    fn clouds_are_validated_once() {
+        assert!(Cloud::new("source", vec![]).is_err());
+        let err = Cloud::new("target", vec![[0.0; 3], [f64::NAN, 0.0, 0.0]]).unwrap_err();
+        assert!(err.to_string().contains("point 1 of the target cloud"), "{err}");
+        assert!(Cloud::new("source", vec![[2.0e5, 0.0, 0.0]]).is_err());
+    }
+
+    #[test]
+    fn a_scan_and_its_matches_are_the_same_on_any_number_of_threads() {
+        let cloud = Cloud::new("source", corner()).unwrap();
+        let p = Preprocessing::for_voxel(0.05);
+        let one = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1);
+        let three = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 3);
+        assert_eq!(one.points(), three.points());
+        assert_eq!(one.normals, three.normals);
+        assert_eq!(one.fpfh, three.fpfh);
+        let a = correspondences(&one, &one, Matching::Both, 10_000, 1);
+        let b = correspondences(&three, &three, Matching::Both, 10_000, 3);
+        assert_eq!(a, b);
+        assert_eq!(a.sampled, NETWORK_N);
+        // Matching a scan to itself: every point's nearest descriptor is its own (or a twin's).
+        let same = a.pairs[..a.sampled]
+            .iter()
+            .filter(|(s, t)| one.fpfh[*s as usize] == one.fpfh[*t as usize])
+            .count();
+        assert_eq!(same, a.sampled);
+        let sampled = correspondences(&one, &one, Matching::Sampled, 10_000, 2);
+        assert_eq!(sampled.pairs, a.pairs[..NETWORK_N]);
+        assert_eq!(sampled.rows(&one, &one).len(), NETWORK_N * 6);
+    }
+}
