@@ -4,6 +4,8 @@
 fn main() -> std::io::Result<()> {
     let version = std::fs::read_to_string("ONNXRUNTIME_VERSION")?;
     println!("cargo:rerun-if-changed=ONNXRUNTIME_VERSION");
+    // Naming any file turns off cargo's rerun on every change, so the schema is named too.
+    println!("cargo:rerun-if-changed=proto/detarnet.proto");
     println!("cargo:rustc-env=ONNXRUNTIME_VERSION={}", version.trim());
     let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
     tonic_prost_build::configure()

@@ -203,7 +203,9 @@ fn benches(c: &mut Criterion) {
 
 /// The limits `detarnet serve` runs with by default.
 fn default_limits() -> Limits {
-    let Command::Serve(args) = Cli::parse_from(["detarnet", "serve"]).command;
+    let Command::Serve(args) = Cli::parse_from(["detarnet", "serve"]).command else {
+        unreachable!("serve parses as serve")
+    };
     args.limits()
 }
 

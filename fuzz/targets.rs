@@ -25,7 +25,9 @@ pub const TARGETS: [Target; 3] = [
 /// The limits a server started with no flags applies.
 pub fn default_limits() -> Limits {
     use clap::Parser;
-    let Command::Serve(args) = Cli::parse_from(["detarnet", "serve"]).command;
+    let Command::Serve(args) = Cli::parse_from(["detarnet", "serve"]).command else {
+        unreachable!("serve parses as serve")
+    };
     args.limits()
 }
 

@@ -1,14 +1,22 @@
-//! Wire formats shared by both transports: the protobuf messages from `proto/`, the JSON body
-//! of `POST /register`, and the one mapping of each to and from the core's types. HTTP takes
-//! protobuf bodies too, so neither adapter owns a format.
+//! Wire formats shared by both transports: the protobuf messages from `proto/`, the JSON bodies
+//! of `POST /register` and `POST /register/clouds` (and the latter's multipart form), and the
+//! one mapping of each to and from the core's types. HTTP takes protobuf bodies too, so neither
+//! adapter owns a format.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use prost::Message;
+use serde::de::{self, IntoDeserializer, Visitor};
 use serde::{Deserialize, Serialize};
 
-use crate::core::PairRequest;
-use crate::core::solver::{Estimator, INLIER_THRESHOLD_RANGE, SolveOptions};
+use crate::core::clouds::{CloudsRequest, CloudsResult};
+use crate::core::model::ModelCard;
+use crate::core::pair::MAX_ABS_COORDINATE;
+use crate::core::scan::formats::{self, Format};
+use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
+use crate::core::solver::{Estimator, INLIER_THRESHOLD_RANGE, Solution, SolveOptions};
+use crate::core::{PairRequest, PairResult};
 use crate::error::{Error, Result};
 use crate::service::{Limits, Registered};
 
@@ -33,9 +41,10 @@ pub struct Decoded {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JsonRegisterRequest {
-    pub correspondences: Vec<[f32; 6]>,
+    /// Rounded to f32 by `single`, as the protobuf carries them.
+    pub correspondences: Vec<[f64; 6]>,
     pub model: Option<String>,
-    pub inlier_threshold: Option<f32>,
+    pub inlier_threshold: Option<f64>,
     #[serde(default)]
     pub refine: bool,
     /// `consensus` (default) or `network`.
@@ -44,7 +53,20 @@ pub struct JsonRegisterRequest {
     pub return_logits: bool,
 }
 
-fn options(inlier_threshold: Option<f32>, refine: bool, estimator: &str) -> Result<SolveOptions> {
+/// A JSON number as the f32 of a protobuf float field: read as the f64 it spells (serde_json's
+/// `float_roundtrip`) and rounded once, so that a number beyond f32 (`1e39`) becomes infinite
+/// and is refused as NaN is, rather than failing to parse.
+fn single(v: f64) -> f32 {
+    v as f32
+}
+
+/// The solver's options, range-checked; `estimator: None` is the default one (protobuf's
+/// empty string is `None`, a JSON `""` is not an estimator).
+fn options(
+    inlier_threshold: Option<f32>,
+    refine: bool,
+    estimator: Option<&str>,
+) -> Result<SolveOptions> {
     if let Some(t) = inlier_threshold
         && !INLIER_THRESHOLD_RANGE.contains(&t)
     {
@@ -55,8 +77,8 @@ fn options(inlier_threshold: Option<f32>, refine: bool, estimator: &str) -> Resu
         )));
     }
     let estimator = match estimator {
-        "" => Estimator::default(),
-        name => Estimator::parse(name).ok_or_else(|| {
+        None => Estimator::default(),
+        Some(name) => Estimator::parse(name).ok_or_else(|| {
             Error::InvalidInput(format!(
                 "estimator must be \"consensus\" or \"network\", got {name:?}"
             ))
@@ -75,13 +97,13 @@ fn options(inlier_threshold: Option<f32>, refine: bool, estimator: &str) -> Resu
 pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
     let request: JsonRegisterRequest =
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
-    let values = request.correspondences.into_iter().flatten().collect();
+    let values = request.correspondences.into_iter().flatten().map(single);
     let pair = PairRequest {
-        pair: limits.check_pair(values)?,
+        pair: limits.check_pair(values.collect())?,
         options: options(
-            request.inlier_threshold,
+            request.inlier_threshold.map(single),
             request.refine,
-            request.estimator.as_deref().unwrap_or_default(),
+            request.estimator.as_deref(),
         )?,
     };
     Ok(Decoded {
@@ -94,8 +116,17 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
 fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairRequest> {
     Ok(PairRequest {
         pair: limits.check_pair(request.correspondences)?,
-        options: options(request.inlier_threshold, request.refine, &request.estimator)?,
+        options: options(
+            request.inlier_threshold,
+            request.refine,
+            unset_if_empty(&request.estimator),
+        )?,
     })
+}
+
+/// A protobuf string field, `None` when empty (proto3's unset).
+fn unset_if_empty(text: &str) -> Option<&str> {
+    Some(text).filter(|t| !t.is_empty())
 }
 
 /// Parses and validates a protobuf `RegisterRequest` body (HTTP with a protobuf content type).
@@ -143,25 +174,340 @@ pub fn decode_pb_batch(request: pb::RegisterBatchRequest, limits: &Limits) -> Re
     })
 }
 
+/// The options of `POST /register/clouds`, all but the clouds themselves: the JSON body's other
+/// fields, and the multipart form's text parts (`src/openapi.json`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CloudsOptions {
+    /// Metres, within `scan::VOXEL_RANGE`; default `scan::DEFAULT_VOXEL`.
+    pub voxel_size: Option<f64>,
+    /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
+    pub source_viewpoint: Option<[f64; 3]>,
+    pub target_viewpoint: Option<[f64; 3]>,
+    /// `both` (default) or `sampled`.
+    pub matching: Option<String>,
+    /// Point-to-plane ICP on the scans after the consensus; default true.
+    pub refine_on_scans: Option<bool>,
+    #[serde(default)]
+    pub return_correspondences: bool,
+    pub model: Option<String>,
+    pub inlier_threshold: Option<f64>,
+    #[serde(default)]
+    pub refine: bool,
+    /// `consensus` (default) or `network`.
+    pub estimator: Option<String>,
+}
+
+/// `POST /register/clouds` JSON body (`src/openapi.json`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JsonCloudsRequest {
+    pub source: Vec<[f64; 3]>,
+    pub target: Vec<[f64; 3]>,
+    #[serde(flatten)]
+    pub options: CloudsOptions,
+}
+
+/// A decoded clouds request, whichever format it came in. Shared with the inference thread,
+/// which reads it, while the handler keeps it for the answer (`clouds_json`).
+#[derive(Debug)]
+pub struct DecodedClouds {
+    pub model: Option<String>,
+    pub request: Arc<CloudsRequest>,
+}
+
+/// One part of a `multipart/form-data` body, as the HTTP adapter read it.
+#[derive(Debug)]
+pub struct FormPart {
+    pub name: Option<String>,
+    pub file_name: Option<String>,
+    pub data: Vec<u8>,
+}
+
+/// A viewpoint: the origin when absent, else finite and within the coordinates' range.
+fn viewpoint(what: &str, given: Option<[f64; 3]>) -> Result<[f64; 3]> {
+    let v = given.unwrap_or_default();
+    let bound = f64::from(MAX_ABS_COORDINATE);
+    if v.iter().any(|c| !c.is_finite() || c.abs() > bound) {
+        return Err(Error::InvalidInput(format!(
+            "{what}_viewpoint must be 3 finite coordinates within ±{bound} m, got {v:?}"
+        )));
+    }
+    Ok(v)
+}
+
+impl CloudsOptions {
+    /// Checks the options and joins them to the two validated clouds.
+    fn with_clouds(self, source: Cloud, target: Cloud, limits: &Limits) -> Result<DecodedClouds> {
+        let voxel = self.voxel_size.unwrap_or(scan::DEFAULT_VOXEL);
+        if !VOXEL_RANGE.contains(&voxel) {
+            return Err(Error::InvalidInput(format!(
+                "voxel_size must be between {} and {} metres, got {voxel}",
+                VOXEL_RANGE.start(),
+                VOXEL_RANGE.end()
+            )));
+        }
+        let matching = match self.matching.as_deref() {
+            None => Matching::default(),
+            Some(name) => Matching::parse(name).ok_or_else(|| {
+                Error::InvalidInput(format!(
+                    "matching must be \"both\" or \"sampled\", got {name:?}"
+                ))
+            })?,
+        };
+        let request = CloudsRequest {
+            source,
+            target,
+            source_viewpoint: viewpoint("source", self.source_viewpoint)?,
+            target_viewpoint: viewpoint("target", self.target_viewpoint)?,
+            preprocessing: Preprocessing::for_voxel(voxel),
+            matching,
+            max_candidates: limits.max_candidates,
+            refine_on_scans: self.refine_on_scans.unwrap_or(true),
+            return_correspondences: self.return_correspondences,
+            options: options(
+                self.inlier_threshold.map(single),
+                self.refine,
+                self.estimator.as_deref(),
+            )?,
+        };
+        Ok(DecodedClouds {
+            model: self.model,
+            request: Arc::new(request),
+        })
+    }
+}
+
+/// Parses and validates a `POST /register/clouds` JSON body.
+pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds> {
+    let request: JsonCloudsRequest =
+        serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    let source = limits.check_cloud("source", request.source)?;
+    let target = limits.check_cloud("target", request.target)?;
+    request.options.with_clouds(source, target, limits)
+}
+
+/// Reads a `POST /register/clouds` multipart form: file parts `source` and `target` (PLY, PCD
+/// or NPY, by the file name's extension, else by their first bytes), and a text part per
+/// option, with the JSON body's names. A text part holds its option's value as JSON (`0.05`,
+/// `true`, `[0, 0, 1.5]`), a string option's as bare text (`sampled`); a name that is no option
+/// is refused, as the JSON body refuses an unknown field.
+pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<DecodedClouds> {
+    let mut clouds: [Option<Cloud>; 2] = [None, None];
+    let mut texts: Vec<(String, String)> = Vec::new();
+    for part in parts {
+        let name = part
+            .name
+            .ok_or_else(|| Error::InvalidInput("a form part has no name".into()))?;
+        let given_twice = || Error::InvalidInput(format!("form part {name:?} is given twice"));
+        if let Some(side) = ["source", "target"].iter().position(|s| *s == name) {
+            if clouds[side].is_some() {
+                return Err(given_twice());
+            }
+            let format = part.file_name.as_deref().and_then(Format::from_name);
+            let points = formats::read_points(&part.data, format)
+                .map_err(|e| Error::InvalidInput(format!("form part {name:?}: {e}")))?;
+            clouds[side] = Some(limits.check_cloud(&name, points)?);
+            continue;
+        }
+        if texts.iter().any(|(n, _)| *n == name) {
+            return Err(given_twice());
+        }
+        let text = String::from_utf8(part.data)
+            .map_err(|_| Error::InvalidInput(format!("form part {name:?} is not UTF-8 text")))?;
+        texts.push((name, text));
+    }
+    let fields = texts
+        .iter()
+        .map(|(name, text)| (name.as_str(), Text { name, text }));
+    let options = CloudsOptions::deserialize(de::value::MapDeserializer::new(fields))
+        .map_err(|e: serde_json::Error| Error::Malformed(format!("form: {e}")))?;
+    let [Some(source), Some(target)] = clouds else {
+        let missing = if clouds[0].is_none() {
+            "source"
+        } else {
+            "target"
+        };
+        return Err(Error::InvalidInput(format!(
+            "the form has no {missing:?} part: send both clouds as files"
+        )));
+    };
+    options.with_clouds(source, target, limits)
+}
+
+/// A form's text part as the value of its option: a string is the text as it is, anything
+/// else the text read as JSON.
+struct Text<'a> {
+    name: &'a str,
+    text: &'a str,
+}
+
+impl<'de> IntoDeserializer<'de, serde_json::Error> for Text<'de> {
+    type Deserializer = Self;
+    fn into_deserializer(self) -> Self {
+        self
+    }
+}
+
+impl<'de> de::Deserializer<'de> for Text<'de> {
+    type Error = serde_json::Error;
+
+    fn deserialize_any<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        let mut json = serde_json::Deserializer::from_str(self.text);
+        de::Deserializer::deserialize_any(&mut json, visitor)
+            .and_then(|value| json.end().map(|()| value))
+            .map_err(|e| de::Error::custom(format_args!("part {:?}: {e}", self.name)))
+    }
+
+    fn deserialize_str<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        visitor.visit_borrowed_str(self.text)
+    }
+
+    fn deserialize_string<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        visitor.visit_borrowed_str(self.text)
+    }
+
+    /// A part that is there is a value: a form has no null.
+    fn deserialize_option<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        visitor.visit_some(self)
+    }
+
+    serde::forward_to_deserialize_any! {
+        bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char bytes byte_buf unit
+        unit_struct newtype_struct seq tuple tuple_struct map struct enum identifier ignored_any
+    }
+}
+
+/// A protobuf cloud, flat `x, y, z` per point, as a validated cloud.
+fn cloud_from_pb(what: &str, values: Vec<f32>, limits: &Limits) -> Result<Cloud> {
+    if !values.len().is_multiple_of(3) {
+        return Err(Error::InvalidInput(format!(
+            "the {what} cloud has {} values, not x, y, z per point",
+            values.len()
+        )));
+    }
+    let points = values
+        .chunks_exact(3)
+        .map(|p| [p[0].into(), p[1].into(), p[2].into()])
+        .collect();
+    limits.check_cloud(what, points)
+}
+
+/// A protobuf viewpoint: empty is the origin, else exactly x, y, z.
+fn viewpoint_from_pb(what: &str, values: Vec<f64>) -> Result<Option<[f64; 3]>> {
+    if values.is_empty() {
+        return Ok(None);
+    }
+    let given = values.len();
+    let v: [f64; 3] = values.try_into().map_err(|_| {
+        Error::InvalidInput(format!(
+            "{what}_viewpoint has {given} values; send none (the origin) or x, y, z"
+        ))
+    })?;
+    Ok(Some(v))
+}
+
+/// Validates a protobuf `RegisterCloudsRequest` (gRPC `RegisterClouds`).
+pub fn decode_clouds_pb(
+    request: pb::RegisterCloudsRequest,
+    limits: &Limits,
+) -> Result<DecodedClouds> {
+    let source = cloud_from_pb("source", request.source, limits)?;
+    let target = cloud_from_pb("target", request.target, limits)?;
+    let options = CloudsOptions {
+        voxel_size: request.voxel_size,
+        source_viewpoint: viewpoint_from_pb("source", request.source_viewpoint)?,
+        target_viewpoint: viewpoint_from_pb("target", request.target_viewpoint)?,
+        matching: unset_if_empty(&request.matching).map(str::to_owned),
+        refine_on_scans: request.refine_on_scans,
+        return_correspondences: request.return_correspondences,
+        model: unset_if_empty(&request.model).map(str::to_owned),
+        inlier_threshold: request.inlier_threshold.map(f64::from),
+        refine: request.refine,
+        estimator: unset_if_empty(&request.estimator).map(str::to_owned),
+    };
+    options.with_clouds(source, target, limits)
+}
+
+/// Parses and validates a protobuf `RegisterCloudsRequest` body (HTTP with a protobuf content
+/// type).
+pub fn decode_clouds_protobuf(body: &[u8], limits: &Limits) -> Result<DecodedClouds> {
+    let request =
+        pb::RegisterCloudsRequest::decode(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    decode_clouds_pb(request, limits)
+}
+
 /// Milliseconds per stage, as in the response and the `server-timing` header.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct TimingMs {
     pub decode: f64,
     pub queue: f64,
+    /// Scans to correspondences: clouds answers only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preprocessing: Option<f64>,
     pub inference: f64,
     pub solve: f64,
     pub total: f64,
 }
 
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
 impl TimingMs {
     pub fn new(registered: &Registered, decode: Duration, total: Duration) -> Self {
-        let ms = |d: Duration| d.as_secs_f64() * 1e3;
         TimingMs {
             decode: ms(decode),
             queue: ms(registered.queue_time),
+            preprocessing: None,
             inference: ms(registered.inference_time),
             solve: ms(registered.result.solve_time),
             total: ms(total),
+        }
+    }
+
+    /// A clouds answer's: the result's own stages, and the caller's `decode`, `queue` (zero
+    /// where nothing queues, offline) and `total`.
+    pub fn clouds(
+        result: &CloudsResult,
+        decode: Duration,
+        queue: Duration,
+        total: Duration,
+    ) -> Self {
+        TimingMs {
+            decode: ms(decode),
+            queue: ms(queue),
+            preprocessing: Some(ms(result.preprocessing_time)),
+            inference: ms(result.inference_time),
+            solve: ms(result.pair.solve_time),
+            total: ms(total),
+        }
+    }
+
+    /// The `server-timing` header's value.
+    pub fn server_timing(&self) -> String {
+        let stages = [
+            ("decode", Some(self.decode)),
+            ("queue", Some(self.queue)),
+            ("preprocessing", self.preprocessing),
+            ("inference", Some(self.inference)),
+            ("solve", Some(self.solve)),
+            ("total", Some(self.total)),
+        ];
+        let timed = stages
+            .iter()
+            .filter_map(|(name, ms)| ms.map(|ms| format!("{name};dur={ms:.3}")));
+        timed.collect::<Vec<_>>().join(", ")
+    }
+
+    fn to_pb(self) -> pb::Timing {
+        pb::Timing {
+            decode: self.decode,
+            queue: self.queue,
+            preprocessing: self.preprocessing,
+            inference: self.inference,
+            solve: self.solve,
+            total: self.total,
         }
     }
 }
@@ -170,6 +516,15 @@ impl TimingMs {
 pub struct ModelRef {
     pub name: String,
     pub version: String,
+}
+
+impl ModelRef {
+    fn of(card: &ModelCard) -> Self {
+        ModelRef {
+            name: card.name.clone(),
+            version: card.version.clone(),
+        }
+    }
 }
 
 /// `POST /register` JSON answer (docs/design.md#contracts, `src/openapi.json`).
@@ -194,11 +549,8 @@ pub struct JsonRegisterResponse {
 }
 
 /// `[R t; 0 0 0 1]`, row-major.
-fn transform(registered: &Registered) -> [[f64; 4]; 4] {
-    let (r, t) = (
-        &registered.result.solution.rotation,
-        &registered.result.solution.translation,
-    );
+fn transform(solution: &Solution) -> [[f64; 4]; 4] {
+    let (r, t) = (&solution.rotation, &solution.translation);
     let mut m = [[0.0; 4]; 4];
     for (i, row) in m.iter_mut().take(3).enumerate() {
         *row = [r[(i, 0)], r[(i, 1)], r[(i, 2)], t[i]];
@@ -207,18 +559,19 @@ fn transform(registered: &Registered) -> [[f64; 4]; 4] {
     m
 }
 
-fn inlier_ratio(registered: &Registered) -> f64 {
-    registered.result.solution.inliers.len() as f64 / registered.result.correspondences as f64
+fn inlier_ratio(result: &PairResult) -> f64 {
+    result.solution.inliers.len() as f64 / result.correspondences as f64
 }
 
-pub fn to_json(
-    registered: Registered,
+/// A pair's answer in JSON, from the core's result.
+fn registration_json(
+    result: PairResult,
+    model: &ModelCard,
     timing: TimingMs,
     return_logits: bool,
 ) -> JsonRegisterResponse {
-    let m = transform(&registered);
-    let inlier_ratio = inlier_ratio(&registered);
-    let Registered { result, model, .. } = registered;
+    let m = transform(&result.solution);
+    let inlier_ratio = inlier_ratio(&result);
     let s = result.solution;
     JsonRegisterResponse {
         rotation: [0, 1, 2].map(|i| [m[i][0], m[i][1], m[i][2]]),
@@ -233,22 +586,28 @@ pub fn to_json(
         valid: s.invalid.is_none(),
         reason: s.invalid.map(|r| r.as_str()),
         source: s.source.as_str(),
-        model: ModelRef {
-            name: model.name.clone(),
-            version: model.version.clone(),
-        },
+        model: ModelRef::of(model),
         timing_ms: timing,
     }
 }
 
-pub fn to_pb(
+pub fn to_json(
     registered: Registered,
     timing: TimingMs,
     return_logits: bool,
+) -> JsonRegisterResponse {
+    registration_json(registered.result, &registered.model, timing, return_logits)
+}
+
+/// A pair's answer in protobuf, from the core's result.
+fn registration_pb(
+    result: PairResult,
+    model: &ModelCard,
+    timing: TimingMs,
+    return_logits: bool,
 ) -> pb::RegisterResponse {
-    let m = transform(&registered);
-    let inlier_ratio = inlier_ratio(&registered);
-    let Registered { result, model, .. } = registered;
+    let m = transform(&result.solution);
+    let inlier_ratio = inlier_ratio(&result);
     let s = result.solution;
     pb::RegisterResponse {
         rotation: m[..3].iter().flat_map(|row| row[..3].to_vec()).collect(),
@@ -266,18 +625,126 @@ pub fn to_pb(
             name: model.name.clone(),
             version: model.version.clone(),
         }),
-        timing_ms: Some(pb::Timing {
-            decode: timing.decode,
-            queue: timing.queue,
-            inference: timing.inference,
-            solve: timing.solve,
-            total: timing.total,
-        }),
+        timing_ms: Some(timing.to_pb()),
         logits: if return_logits {
             result.logits
         } else {
             Vec::new()
         },
+    }
+}
+
+pub fn to_pb(
+    registered: Registered,
+    timing: TimingMs,
+    return_logits: bool,
+) -> pb::RegisterResponse {
+    registration_pb(registered.result, &registered.model, timing, return_logits)
+}
+
+/// What the preprocessing made of the two scans, in a clouds answer.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Scans {
+    /// Points of each cloud as read (a file's non-finite points dropped).
+    pub source_points: usize,
+    pub target_points: usize,
+    /// Voxels of each scan after the grid.
+    pub source_voxels: usize,
+    pub target_voxels: usize,
+    /// Correspondences the scans gave, which `inliers` index.
+    pub correspondences: usize,
+    /// How many of them, from the front, were the network's sampled input.
+    pub sampled: usize,
+    pub matching: &'static str,
+    /// ICP's iterations when it ran and its answer was kept; else null.
+    pub refined_iterations: Option<usize>,
+}
+
+impl Scans {
+    fn of(request: &CloudsRequest, result: &CloudsResult) -> Self {
+        Scans {
+            source_points: request.source.len(),
+            target_points: request.target.len(),
+            source_voxels: result.source_voxels,
+            target_voxels: result.target_voxels,
+            correspondences: result.pair.correspondences,
+            sampled: result.sampled,
+            matching: request.matching.as_str(),
+            refined_iterations: result.refined_iterations,
+        }
+    }
+}
+
+/// `POST /register/clouds` JSON answer (`src/openapi.json`): the pair's answer over the
+/// correspondences the scans gave, and its score on the scans.
+#[derive(Debug, Serialize)]
+pub struct JsonCloudsResponse {
+    #[serde(flatten)]
+    pub registration: JsonRegisterResponse,
+    /// Source voxels with a target voxel within the inlier threshold under the answer, over
+    /// all source voxels (Open3D's `fitness`).
+    pub fitness: f64,
+    /// RMS distance of those pairs, 0 when there are none (Open3D's `inlier_rmse`).
+    pub inlier_rmse: f64,
+    /// Open3D's information matrix of the aligned scans, `[rx, ry, rz, tx, ty, tz]`.
+    pub information: [[f64; 6]; 6],
+    pub scans: Scans,
+    /// Rows `x, y, z, x', y', z'`, with `return_correspondences`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub correspondences: Option<Vec<[f32; 6]>>,
+}
+
+/// The JSON answer for two scans, from the request, the core's result and the model card: what
+/// `POST /register/clouds` sends, and what the offline `detarnet register --json` prints.
+pub fn clouds_json(
+    request: &CloudsRequest,
+    result: CloudsResult,
+    model: &ModelCard,
+    timing: TimingMs,
+) -> JsonCloudsResponse {
+    let scans = Scans::of(request, &result);
+    let information = std::array::from_fn(|i| std::array::from_fn(|j| result.information[(i, j)]));
+    let correspondences = result.correspondences.map(|rows| {
+        rows.chunks_exact(6)
+            .map(|r| std::array::from_fn(|k| r[k]))
+            .collect()
+    });
+    JsonCloudsResponse {
+        registration: registration_json(result.pair, model, timing, false),
+        fitness: result.alignment.fitness,
+        inlier_rmse: result.alignment.inlier_rmse,
+        information,
+        scans,
+        correspondences,
+    }
+}
+
+/// The protobuf answer for two scans (gRPC `RegisterClouds`, and HTTP asked for protobuf).
+pub fn clouds_pb(
+    request: &CloudsRequest,
+    result: CloudsResult,
+    model: &ModelCard,
+    timing: TimingMs,
+) -> pb::RegisterCloudsResponse {
+    let scans = Scans::of(request, &result);
+    // nalgebra is column-major; the wire is row-major.
+    let information = result.information.transpose().iter().copied().collect();
+    pb::RegisterCloudsResponse {
+        registration: Some(registration_pb(result.pair, model, timing, false)),
+        fitness: result.alignment.fitness,
+        inlier_rmse: result.alignment.inlier_rmse,
+        information,
+        scans: Some(pb::Scans {
+            source_points: scans.source_points as u32,
+            target_points: scans.target_points as u32,
+            source_voxels: scans.source_voxels as u32,
+            target_voxels: scans.target_voxels as u32,
+            correspondences: scans.correspondences as u32,
+            sampled: scans.sampled as u32,
+            matching: scans.matching.to_owned(),
+            refined_iterations: scans.refined_iterations.map(|n| n as u32),
+        }),
+        correspondences: result.correspondences.unwrap_or_default(),
     }
 }
 

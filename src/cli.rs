@@ -11,6 +11,7 @@ use clap::{Args, Parser, Subcommand};
 use crate::error::StartError;
 
 type Result<T> = std::result::Result<T, StartError>;
+use crate::core::scan::NETWORK_N;
 use crate::service::Limits;
 
 /// File name of the onnxruntime build this binary is made for (`ort` 2.0.0-rc.15, API 31).
@@ -31,6 +32,111 @@ pub struct Cli {
 pub enum Command {
     /// Serve registration over HTTP and gRPC until SIGTERM or Ctrl-C.
     Serve(ServeArgs),
+    /// Register two scan files offline, no server: prints the 4x4 source-to-target transform
+    /// (or, with --json, the answer `POST /register/clouds` would give).
+    Register(RegisterArgs),
+    /// Write the correspondences the service gives the network for two scans, as a float32
+    /// .npy of [N, 6] rows `x, y, z, x', y', z'` (what `training.generate --native` reads).
+    Correspondences(CorrespondencesArgs),
+    /// Write one scan's preprocessing, as a float32 .npy of [M, 39] rows: the voxel centroid,
+    /// its normal, its 33 FPFH bins.
+    Features(FeaturesArgs),
+}
+
+/// How a scan file is read and preprocessed (docs/design.md#scans-in).
+#[derive(Debug, Clone, Args)]
+pub struct ScanArgs {
+    /// Voxel size in metres; normals use 2 voxels, FPFH 5.
+    #[arg(long, default_value_t = crate::core::scan::DEFAULT_VOXEL)]
+    pub voxel: f64,
+    /// Where the source sensor was, `x,y,z` in the source file's frame (normals face it).
+    #[arg(long, default_value = "0,0,0", value_parser = parse_xyz)]
+    pub source_viewpoint: [f64; 3],
+    /// Where the target sensor was, in the target file's frame.
+    #[arg(long, default_value = "0,0,0", value_parser = parse_xyz)]
+    pub target_viewpoint: [f64; 3],
+    /// Pinhole intrinsics `fx,fy,cx,cy` for 16-bit depth PNGs (millimetres; see --depth-scale).
+    #[arg(long, value_parser = parse_floats::<4>)]
+    pub intrinsics: Option<[f64; 4]>,
+    /// Depth PNG units per metre.
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f64,
+    /// Depth beyond this many metres is dropped (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    pub depth_max: f64,
+    /// `both` (every match both ways, scored in chunks) or `sampled` (the network's N only).
+    #[arg(long, default_value = "both", value_parser = ["both", "sampled"])]
+    pub matching: String,
+    /// Most correspondences with `--matching both`.
+    #[arg(long, default_value_t = 4 * crate::core::scan::NETWORK_N)]
+    pub max_candidates: usize,
+    /// Threads for the preprocessing and the solver (and onnxruntime's intra-op threads).
+    #[arg(long, default_value_t = 2, value_parser = at_least_one())]
+    pub threads: usize,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct RegisterArgs {
+    /// Source scan: PLY, PCD, NPY [N, 3] or a 16-bit depth PNG (with --intrinsics).
+    pub source: PathBuf,
+    /// Target scan, the frame the answer maps the source into.
+    pub target: PathBuf,
+    #[command(flatten)]
+    pub scan: ScanArgs,
+    /// Skip the point-to-plane refinement on the scans.
+    #[arg(long)]
+    pub no_icp: bool,
+    /// Print the whole answer as JSON instead of the 4x4.
+    #[arg(long)]
+    pub json: bool,
+    /// Model to use (default: the service's default).
+    #[arg(long, default_value = "detarnet-indoor-small")]
+    pub model: String,
+    /// As for `serve`.
+    #[arg(long, env = "DETARNET_MODEL_DIR")]
+    pub model_dir: Option<PathBuf>,
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    pub onnxruntime_lib: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct CorrespondencesArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    #[command(flatten)]
+    pub scan: ScanArgs,
+    /// Output .npy.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct FeaturesArgs {
+    pub cloud: PathBuf,
+    #[command(flatten)]
+    pub scan: ScanArgs,
+    /// Output .npy.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+fn parse_floats<const K: usize>(text: &str) -> std::result::Result<[f64; K], String> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{v:?}: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    let values: [f64; K] = values
+        .try_into()
+        .map_err(|v: Vec<f64>| format!("expected {K} comma-separated numbers, got {}", v.len()))?;
+    if values.iter().all(|v| v.is_finite()) {
+        Ok(values)
+    } else {
+        Err("numbers must be finite".into())
+    }
+}
+
+fn parse_xyz(text: &str) -> std::result::Result<[f64; 3], String> {
+    parse_floats::<3>(text)
 }
 
 #[derive(Debug, Clone, Args)]
@@ -91,9 +197,21 @@ pub struct ServeArgs {
     /// Most pairs in one RegisterBatch call, admitted together.
     #[arg(long, env = "DETARNET_MAX_PAIRS", default_value_t = 8, value_parser = at_least_one())]
     pub max_pairs: usize,
-    /// Most bytes in a request body or gRPC message.
+    /// Most bytes in a request body or gRPC message, but for clouds requests.
     #[arg(long, env = "DETARNET_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024, value_parser = at_least_one())]
     pub max_body_bytes: usize,
+    /// Most points in one cloud of `/register/clouds` or `RegisterClouds`.
+    #[arg(long, env = "DETARNET_MAX_CLOUD_POINTS", default_value_t = 1_000_000, value_parser = at_least_one())]
+    pub max_cloud_points: usize,
+    /// Most correspondences two scans yield with matching `both`, each scored by the network
+    /// and weighed by the consensus; at least the network's N, 2560, which come first.
+    #[arg(long, env = "DETARNET_MAX_CANDIDATES", default_value_t = 4 * NETWORK_N, value_parser = at_least_the_networks_n())]
+    pub max_candidates: usize,
+    /// Most bytes in a `/register/clouds` body or `RegisterClouds` message: two float32 scans
+    /// of `--max-cloud-points` (see `Limits::max_cloud_body_bytes`). At most
+    /// `--body-budget-bytes`.
+    #[arg(long, env = "DETARNET_MAX_CLOUD_BODY_BYTES", default_value_t = 32 * 1024 * 1024, value_parser = at_least_one())]
+    pub max_cloud_body_bytes: usize,
     /// Per-request deadline in milliseconds, queueing included.
     #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000, value_parser = deadline_ms())]
     pub request_timeout_ms: u64,
@@ -104,7 +222,7 @@ pub struct ServeArgs {
     /// Most bytes of request bodies held at once, over all requests of both transports: an
     /// HTTP body reserves its declared length (else `--max-body-bytes`) before it is read, a
     /// gRPC message takes room as it arrives; a request that finds no room is shed (503,
-    /// `RESOURCE_EXHAUSTED`). At least `--max-body-bytes`.
+    /// `RESOURCE_EXHAUSTED`). At least `--max-body-bytes` and `--max-cloud-body-bytes`.
     #[arg(long, env = "DETARNET_BODY_BUDGET_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = at_least_one())]
     pub body_budget_bytes: usize,
     /// Most connections open at once, HTTP and gRPC together; one more is closed as soon as it
@@ -136,12 +254,20 @@ fn deadline_ms() -> clap::builder::RangedU64ValueParser<u64> {
 
 const MAX_DEADLINE_MS: u64 = 24 * 60 * 60 * 1000;
 
+/// The correspondences of two scans begin with the network's sampled N, whatever the cap.
+fn at_least_the_networks_n() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::new().range(NETWORK_N as u64..=u64::from(u32::MAX))
+}
+
 impl ServeArgs {
     pub fn limits(&self) -> Limits {
         Limits {
             max_correspondences: self.max_correspondences,
             max_pairs: self.max_pairs,
             max_body_bytes: self.max_body_bytes,
+            max_cloud_points: self.max_cloud_points,
+            max_candidates: self.max_candidates,
+            max_cloud_body_bytes: self.max_cloud_body_bytes,
             max_in_flight: self.max_in_flight.unwrap_or_else(|| {
                 let (workers, _) = self.inference_threads();
                 2 * workers * self.max_batch
@@ -229,7 +355,10 @@ mod tests {
 
     #[test]
     fn every_flag_has_a_default() {
-        let Command::Serve(args) = Cli::try_parse_from(["detarnet", "serve"]).unwrap().command;
+        let Command::Serve(args) = Cli::try_parse_from(["detarnet", "serve"]).unwrap().command
+        else {
+            unreachable!("serve parses as serve")
+        };
         assert_eq!(args.default_model, "detarnet-indoor-small");
         let (workers, intra_op) = args.inference_threads();
         assert!(args.limits().max_in_flight > 0 && workers > 0 && intra_op > 0);
@@ -245,6 +374,8 @@ mod tests {
             "--max-correspondences",
             "--max-pairs",
             "--max-body-bytes",
+            "--max-cloud-points",
+            "--max-cloud-body-bytes",
             "--request-timeout-ms",
             "--body-timeout-ms",
             "--max-connections",
@@ -257,6 +388,9 @@ mod tests {
             }
             assert!(Cli::try_parse_from(["detarnet", "serve", flag, "1"]).is_ok());
         }
+        let candidates =
+            |n: &str| Cli::try_parse_from(["detarnet", "serve", "--max-candidates", n]);
+        assert!(candidates("2559").is_err() && candidates("2560").is_ok());
     }
 
     #[test]

@@ -18,12 +18,15 @@ pub enum Error {
     #[error("malformed body: {0}")]
     Malformed(String),
     /// The request names a format this endpoint does not speak.
-    #[error("unsupported content type {0:?}; send application/json or application/x-protobuf")]
+    #[error(
+        "unsupported content type {0:?}; send application/json or application/x-protobuf \
+         (or multipart/form-data, to /register/clouds)"
+    )]
     UnsupportedMediaType(String),
-    /// Too many correspondences (or pairs) for one request.
+    /// Too many correspondences, pairs or points for one request.
     #[error("{what} is {got}, above the limit of {limit}")]
     TooLarge {
-        what: &'static str,
+        what: String,
         got: usize,
         limit: usize,
     },
@@ -168,7 +171,7 @@ mod tests {
             (Error::UnknownModel("m".into()), 404, tonic::Code::NotFound),
             (
                 Error::TooLarge {
-                    what: "N",
+                    what: "N".into(),
                     got: 2,
                     limit: 1,
                 },

@@ -1,12 +1,13 @@
 //! HTTP adapter (axum): content negotiation, the operational endpoints, and the one
-//! conversion of [`Error`] into a response. `/register` speaks JSON and, for clients that
-//! already have the gRPC messages, `application/x-protobuf`.
+//! conversion of [`Error`] into a response. `/register` and `/register/clouds` speak JSON and,
+//! for clients that already have the gRPC messages, `application/x-protobuf`;
+//! `/register/clouds` also takes a `multipart/form-data` form of scan files.
 
 use std::sync::Arc;
 use std::time::Instant;
 
 use axum::body::{Body, Bytes};
-use axum::extract::{MatchedPath, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -18,10 +19,10 @@ use serde_json::json;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnFailure, DefaultOnResponse, TraceLayer};
 use tracing::Level;
 
-use crate::api::{self, ErrorBody, TimingMs};
+use crate::api::{self, ErrorBody, FormPart, TimingMs};
 use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
-use crate::service::{Engine, Limits};
+use crate::service::{BodyReservation, Engine, Limits};
 
 const PROTOBUF: &str = "application/x-protobuf";
 /// The OpenAPI description of this router, checked against real responses by the tests.
@@ -30,6 +31,12 @@ pub const OPENAPI: &str = include_str!("openapi.json");
 pub fn router(engine: Arc<Engine>) -> Router {
     Router::new()
         .route("/register", post(register))
+        // The body is read within this route's own limit before the form is parsed, so axum's
+        // default limit on extracted forms does not apply.
+        .route(
+            "/register/clouds",
+            post(register_clouds).layer(DefaultBodyLimit::disable()),
+        )
         .route("/health", get(health))
         .route("/ready", get(ready))
         .route("/info", get(info))
@@ -84,18 +91,35 @@ fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
     Some(value.split(';').next()?.trim().to_ascii_lowercase())
 }
 
-/// The whole body, within the byte limit and the body deadline. The deadline covers the
-/// whole body, not each read: a client trickling a byte at a time would otherwise hold its
-/// connection and buffer for as long as it likes. A body over the limit is read to its end
-/// and dropped (within the same deadline) before the 413, so that a client that sends it
-/// whole, without waiting for `100 Continue`, reads the answer rather than a broken pipe.
-async fn read_body(body: Body, limits: &Limits) -> Result<Bytes> {
-    read_keeping(body, limits.max_body_bytes, limits).await
+/// The whole body, within the route's byte limit (`limit`) and the body deadline, and its room
+/// in the body budget, reserved before it is read and held until the reservation is dropped.
+/// The deadline covers the whole body, not each read: a client trickling a byte at a time
+/// would otherwise hold its connection and buffer for as long as it likes. A body over the
+/// limit is read to its end and dropped (within the same deadline) before the 413, so that a
+/// client that sends it whole, without waiting for `100 Continue`, reads the answer rather
+/// than a broken pipe.
+async fn receive(
+    engine: &Engine,
+    headers: &HeaderMap,
+    body: Body,
+    limit: usize,
+) -> Result<(Bytes, BodyReservation)> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    let limits = engine.limits();
+    let reservation = match engine.reserve_body(declared, limit) {
+        Ok(reservation) => reservation,
+        Err(e) => return Err(refuse(body, e, limits).await),
+    };
+    let body = read_keeping(body, limit, limit, limits).await?;
+    Ok((body, reservation))
 }
 
-/// `read_body` keeping at most `keep` bytes: beyond them the rest is read and dropped, and
-/// the answer is 413 (`max_body_bytes` is the limit reported).
-async fn read_keeping(body: Body, keep: usize, limits: &Limits) -> Result<Bytes> {
+/// The body, keeping at most `keep` bytes: beyond them the rest is read and dropped, and the
+/// answer is 413 (`limit` is the limit reported).
+async fn read_keeping(body: Body, keep: usize, limit: usize, limits: &Limits) -> Result<Bytes> {
     let mut body = body;
     let read = async {
         let mut kept = Vec::new();
@@ -110,9 +134,7 @@ async fn read_keeping(body: Body, keep: usize, limits: &Limits) -> Result<Bytes>
             }
         }
         if over {
-            return Err(Error::BodyTooLarge {
-                limit: limits.max_body_bytes,
-            });
+            return Err(Error::BodyTooLarge { limit });
         }
         Ok(Bytes::from(kept))
     };
@@ -123,15 +145,34 @@ async fn read_keeping(body: Body, keep: usize, limits: &Limits) -> Result<Bytes>
 }
 
 /// `refusal`, once a body declared too large has been read to its end and dropped, none of it
-/// kept, since it holds no room in the body budget (see `read_body`); any other refusal at
+/// kept, since it holds no room in the body budget (see `receive`); any other refusal at
 /// once, the body unread.
 async fn refuse(body: Body, refusal: Error, limits: &Limits) -> Error {
-    if matches!(refusal, Error::BodyTooLarge { .. })
-        && let Err(e @ Error::BodyTimeout(_)) = read_keeping(body, 0, limits).await
+    if let Error::BodyTooLarge { limit } = refusal
+        && let Err(e @ Error::BodyTimeout(_)) = read_keeping(body, 0, limit, limits).await
     {
         return e;
     }
     refusal
+}
+
+/// Whether the client asks for a protobuf answer.
+fn wants_protobuf(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.contains(PROTOBUF))
+}
+
+fn protobuf(message: impl Message) -> Response {
+    ([(header::CONTENT_TYPE, PROTOBUF)], message.encode_to_vec()).into_response()
+}
+
+fn with_server_timing(mut response: Response, timing: &TimingMs) -> Response {
+    if let Ok(value) = HeaderValue::from_str(&timing.server_timing()) {
+        response.headers_mut().insert("server-timing", value);
+    }
+    response
 }
 
 async fn register(
@@ -139,16 +180,8 @@ async fn register(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response> {
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    // The body's room in the budget is taken before it is read and held until it is decoded.
-    let reservation = match engine.reserve_body(declared) {
-        Ok(reservation) => reservation,
-        Err(e) => return Err(refuse(body, e, engine.limits()).await),
-    };
-    let body = read_body(body, engine.limits()).await?;
+    let limit = engine.limits().max_body_bytes;
+    let (body, reservation) = receive(&engine, &headers, body, limit).await?;
     let started = Instant::now();
     // Before decoding: shedding must stay cheap for the server to recover from overload.
     let admission = engine.try_admit(1)?;
@@ -159,10 +192,6 @@ async fn register(
         other => return Err(Error::UnsupportedMediaType(other.to_owned())),
     };
     drop(reservation);
-    let wants_protobuf = headers
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.contains(PROTOBUF));
     let decode_time = started.elapsed();
     let metrics = engine.metrics();
     metrics.stage(Stage::Decode, decode_time);
@@ -175,20 +204,73 @@ async fn register(
     let total = started.elapsed();
     metrics.stage(Stage::Total, total);
     let timing = TimingMs::new(&registered, decode_time, total);
-    let server_timing = format!(
-        "decode;dur={:.3}, queue;dur={:.3}, inference;dur={:.3}, solve;dur={:.3}, total;dur={:.3}",
-        timing.decode, timing.queue, timing.inference, timing.solve, timing.total
-    );
-    let mut response = if wants_protobuf {
-        let message = api::to_pb(registered, timing, decoded.return_logits);
-        ([(header::CONTENT_TYPE, PROTOBUF)], message.encode_to_vec()).into_response()
+    let response = if wants_protobuf(&headers) {
+        protobuf(api::to_pb(registered, timing, decoded.return_logits))
     } else {
         Json(api::to_json(registered, timing, decoded.return_logits)).into_response()
     };
-    if let Ok(value) = HeaderValue::from_str(&server_timing) {
-        response.headers_mut().insert("server-timing", value);
+    Ok(with_server_timing(response, &timing))
+}
+
+async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) -> Result<Response> {
+    let (head, body) = request.into_parts();
+    let limit = engine.limits().max_cloud_body_bytes;
+    let (body, reservation) = receive(&engine, &head.headers, body, limit).await?;
+    let started = Instant::now();
+    // Before decoding: shedding must stay cheap for the server to recover from overload.
+    let admission = engine.try_admit(1)?;
+    let content_type = media_type(&head.headers, header::CONTENT_TYPE).unwrap_or_default();
+    let answer_in_protobuf = wants_protobuf(&head.headers);
+    let limits = engine.limits();
+    let decoded = match content_type.as_str() {
+        "application/json" => api::decode_clouds_json(&body, limits)?,
+        "multipart/form-data" => api::decode_clouds_form(form_parts(head, body).await?, limits)?,
+        PROTOBUF | "application/protobuf" => api::decode_clouds_protobuf(&body, limits)?,
+        other => return Err(Error::UnsupportedMediaType(other.to_owned())),
+    };
+    drop(reservation);
+    let decode_time = started.elapsed();
+    let metrics = engine.metrics();
+    metrics.stage(Stage::Decode, decode_time);
+
+    let registered = engine
+        .register_clouds(admission, decoded.model.as_deref(), decoded.request.clone())
+        .await?;
+    let total = started.elapsed();
+    metrics.stage(Stage::Total, total);
+    let (result, model) = (registered.result, registered.model);
+    let timing = TimingMs::clouds(&result, decode_time, registered.queue_time, total);
+    let response = if answer_in_protobuf {
+        protobuf(api::clouds_pb(&decoded.request, result, &model, timing))
+    } else {
+        Json(api::clouds_json(&decoded.request, result, &model, timing)).into_response()
+    };
+    Ok(with_server_timing(response, &timing))
+}
+
+/// The parts of a `multipart/form-data` body already read whole.
+async fn form_parts(head: http::request::Parts, body: Bytes) -> Result<Vec<FormPart>> {
+    let malformed = |e: String| Error::Malformed(format!("form: {e}"));
+    let request = Request::from_parts(head, Body::from(body));
+    let mut form = Multipart::from_request(request, &())
+        .await
+        .map_err(|e| malformed(e.body_text()))?;
+    let mut parts = Vec::new();
+    while let Some(field) = form
+        .next_field()
+        .await
+        .map_err(|e| malformed(e.body_text()))?
+    {
+        let name = field.name().map(str::to_owned);
+        let file_name = field.file_name().map(str::to_owned);
+        let data = field.bytes().await.map_err(|e| malformed(e.body_text()))?;
+        parts.push(FormPart {
+            name,
+            file_name,
+            data: Vec::from(data),
+        });
     }
-    Ok(response)
+    Ok(parts)
 }
 
 async fn health() -> Json<serde_json::Value> {

@@ -1,4 +1,5 @@
-//! `detarnet` binary: parses the command line, sets up logging, and runs the library's server.
+//! `detarnet` binary: parses the command line, sets up logging, and runs the library's server
+//! or one of its offline commands.
 
 use std::process::ExitCode;
 
@@ -10,7 +11,14 @@ use tracing_subscriber::EnvFilter;
 /// backtrace, whatever `RUST_BACKTRACE` says: it is an operator's message, not a crash.
 #[tokio::main]
 async fn main() -> ExitCode {
-    let Command::Serve(args) = Cli::parse().command;
+    let args = match Cli::parse().command {
+        Command::Serve(args) => args,
+        Command::Register(args) => return offline(detarnet::offline::register(&args)),
+        Command::Correspondences(args) => {
+            return offline(detarnet::offline::correspondences(&args));
+        }
+        Command::Features(args) => return offline(detarnet::offline::features(&args)),
+    };
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let logs = tracing_subscriber::fmt().with_env_filter(filter);
     if args.log_format == "json" {
@@ -24,6 +32,17 @@ async fn main() -> ExitCode {
             // `{e}`, not the chain `{e:#}`: each error's own message already names its cause
             // (`i/o: {0}`), so the chain would print the cause twice.
             eprintln!("detarnet: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// An offline command's failure: its error chain on one line (which file, then why).
+fn offline(result: anyhow::Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("detarnet: {e:#}");
             ExitCode::FAILURE
         }
     }

@@ -47,12 +47,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let files = model::discover(&model_dir)?;
     let limits = args.limits();
     let (workers, intra_op) = args.inference_threads();
-    if limits.body_budget_bytes < limits.max_body_bytes {
-        return Err(StartError::Config(format!(
-            "--body-budget-bytes {} is below --max-body-bytes {}: a body that large could never be read",
-            limits.body_budget_bytes, limits.max_body_bytes
-        )));
-    }
+    limits.check()?;
     let config = EngineConfig {
         limits,
         workers,

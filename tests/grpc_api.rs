@@ -3,19 +3,11 @@
 mod common;
 
 use detarnet::api::pb;
-use detarnet::api::pb::registration_client::RegistrationClient;
 use tonic::Code;
 use tonic::transport::Channel;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
-
-async fn client(server: &detarnet::server::Running) -> RegistrationClient<Channel> {
-    RegistrationClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap()
-        .max_decoding_message_size(64 << 20)
-}
 
 fn request(values: Vec<f32>) -> pb::RegisterRequest {
     pb::RegisterRequest {
@@ -27,7 +19,7 @@ fn request(values: Vec<f32>) -> pb::RegisterRequest {
 #[tokio::test]
 async fn golden_pair_through_register_and_register_batch() {
     let server = common::start(&["--max-batch", "4", "--batch-window-us", "2000"]).await;
-    let mut client = client(&server).await;
+    let mut client = common::grpc_client(&server).await;
     let golden = common::golden();
     let mut req = request(golden.flat());
     req.return_logits = true;
@@ -79,7 +71,7 @@ async fn golden_pair_through_register_and_register_batch() {
 #[tokio::test]
 async fn errors_map_to_grpc_codes() {
     let server = common::start(&["--max-correspondences", "100", "--max-pairs", "2"]).await;
-    let mut client = client(&server).await;
+    let mut client = common::grpc_client(&server).await;
     let ok = || request(common::synthetic(8).into_iter().flatten().collect());
     let mut nan = ok();
     nan.correspondences[4] = f32::NAN;
@@ -143,11 +135,43 @@ async fn errors_map_to_grpc_codes() {
 }
 
 #[tokio::test]
+async fn each_method_has_its_routes_message_limit() {
+    let server = common::start(&[
+        "--max-body-bytes",
+        "65536",
+        "--max-cloud-body-bytes",
+        "1048576",
+    ])
+    .await;
+    let mut client = common::grpc_client(&server).await;
+    // 70 kB of correspondences: over the pair limit, though within the clouds one.
+    let pair = request(common::synthetic(2920).into_iter().flatten().collect());
+    let status = client.register(pair.clone()).await.unwrap_err();
+    assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
+    assert_eq!(
+        status.metadata().get("error-type").unwrap(),
+        "body_too_large"
+    );
+    let batch = pb::RegisterBatchRequest { pairs: vec![pair] };
+    let status = client.register_batch(batch).await.unwrap_err();
+    assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
+    // 120 kB of scans are within theirs.
+    let grid: Vec<f32> = (0..15_000).map(|i| (i % 97) as f32 * 0.01).collect();
+    let clouds = pb::RegisterCloudsRequest {
+        source: grid.clone(),
+        target: grid,
+        ..Default::default()
+    };
+    assert!(client.register_clouds(clouds).await.is_ok());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
 async fn overload_is_resource_exhausted() {
     let server = common::start(&["--max-in-flight", "1", "--max-pairs", "1"]).await;
     // The one admission slot is taken, as by a request still running.
     let _taken = server.engine().try_admit(1).unwrap();
-    let mut client = client(&server).await;
+    let mut client = common::grpc_client(&server).await;
     let status = client
         .register(request(
             common::synthetic(8).into_iter().flatten().collect(),
@@ -161,7 +185,7 @@ async fn overload_is_resource_exhausted() {
 #[tokio::test]
 async fn a_batch_above_max_in_flight_is_admitted_alone() {
     let server = common::start(&["--max-in-flight", "2", "--max-pairs", "6"]).await;
-    let mut client = client(&server).await;
+    let mut client = common::grpc_client(&server).await;
     let pair = || request(common::synthetic(64).into_iter().flatten().collect());
     let batch = pb::RegisterBatchRequest {
         pairs: (0..6).map(|_| pair()).collect(),
@@ -184,7 +208,7 @@ async fn a_batch_above_max_in_flight_is_admitted_alone() {
 #[tokio::test]
 async fn a_client_deadline_shorter_than_the_servers_is_honoured() {
     let server = common::start(&[]).await;
-    let mut client = client(&server).await;
+    let mut client = common::grpc_client(&server).await;
     let big = || request(common::synthetic(10_000).into_iter().flatten().collect());
     // No network run on N=10000 finishes within 5 ms; the server's own timeout is 10 s.
     // tonic's server enforces `grpc-timeout` by ending the call (CANCELLED, "Timeout expired").
@@ -294,6 +318,8 @@ async fn stalled_grpc_uploads_hold_no_more_than_the_body_budget() {
     let server = common::start(&[
         "--max-body-bytes",
         "1048576",
+        "--max-cloud-body-bytes",
+        "1048576",
         "--body-budget-bytes",
         "2097152",
     ])
@@ -325,7 +351,7 @@ async fn stalled_grpc_uploads_hold_no_more_than_the_body_budget() {
     // Once the stalled clients go, their room is back.
     drop(stalled);
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    let answer = client(&server)
+    let answer = common::grpc_client(&server)
         .await
         .register(request(common::golden().flat()))
         .await
@@ -340,7 +366,7 @@ async fn the_connection_cap_counts_http_and_grpc_together() {
     let mut http_idle = tokio::net::TcpStream::connect(server.http_addr)
         .await
         .unwrap();
-    let grpc = client(&server).await;
+    let grpc = common::grpc_client(&server).await;
     // Both places are taken: one more connection, on either port, is closed at once.
     for addr in [server.grpc_addr, server.http_addr] {
         let mut extra = tokio::net::TcpStream::connect(addr).await.unwrap();

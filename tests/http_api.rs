@@ -20,40 +20,6 @@ async fn post(url: &str, content_type: &str, body: impl Into<reqwest::Body>) -> 
         .unwrap()
 }
 
-/// The schema the OpenAPI document gives for `path`/`method` answering `status` with JSON.
-fn response_schema(doc: &Value, path: &str, method: &str, status: u16) -> Value {
-    let mut response = &doc["paths"][path][method]["responses"][status.to_string()];
-    if let Some(reference) = response["$ref"].as_str() {
-        let name = reference.rsplit('/').next().unwrap();
-        response = &doc["components"]["responses"][name];
-    }
-    let schema = &response["content"]["application/json"]["schema"];
-    assert!(
-        schema.is_object(),
-        "{method} {path} {status} is not documented"
-    );
-    // Resolve `#/components/...` references against the whole document.
-    let mut root = doc.clone();
-    root.as_object_mut()
-        .unwrap()
-        .insert("$ref".into(), json!("#/$defs/answer"));
-    root.as_object_mut()
-        .unwrap()
-        .insert("$defs".into(), json!({"answer": schema}));
-    root
-}
-
-/// Asserts `body` is what the OpenAPI document promises for this path, method and status.
-fn assert_conforms(doc: &Value, path: &str, method: &str, status: StatusCode, body: &Value) {
-    let schema = response_schema(doc, path, method, status.as_u16());
-    let validator = jsonschema::draft202012::new(&schema).expect("OpenAPI schema compiles");
-    let errors: Vec<String> = validator.iter_errors(body).map(|e| e.to_string()).collect();
-    assert!(
-        errors.is_empty(),
-        "{method} {path} {status}: {errors:?}\n{body}"
-    );
-}
-
 /// Rotation (row-major), translation and logits of a JSON answer.
 fn transform_and_logits(answer: &Value) -> (Vec<f64>, Vec<f64>, Vec<f32>) {
     let rotation = answer["rotation"]
@@ -95,7 +61,7 @@ async fn assert_still_serving(url: &str) {
 fn assert_register_error(body: &Value, status: StatusCode, error_type: &str) {
     assert_eq!(body["error_type"], json!(error_type), "{body}");
     let doc: Value = serde_json::from_str(detarnet::http::OPENAPI).unwrap();
-    assert_conforms(&doc, "/register", "post", status, body);
+    common::assert_conforms(&doc, "/register", "post", status, body);
 }
 
 #[tokio::test]
@@ -409,7 +375,7 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
         assert_eq!(response.status(), status, "{name}");
         let body: Value = response.json().await.unwrap();
         assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
-        assert_conforms(&doc, "/register", "post", status, &body);
+        common::assert_conforms(&doc, "/register", "post", status, &body);
     }
     let response = reqwest::get(format!("{url}/nowhere")).await.unwrap();
     assert_eq!(response.status(), StatusCode::NOT_FOUND);
@@ -429,7 +395,7 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
     let body: Value = response.json().await.unwrap();
     assert_eq!(body["valid"], json!(false));
     assert_eq!(body["reason"], json!("too_few_correspondences"));
-    assert_conforms(&doc, "/register", "post", StatusCode::OK, &body);
+    common::assert_conforms(&doc, "/register", "post", StatusCode::OK, &body);
 
     assert_still_serving(&url).await;
     server.shutdown().await.unwrap();
@@ -452,7 +418,7 @@ async fn responses_conform_to_the_openapi_document() {
         let status = response.status();
         assert_eq!(status, StatusCode::OK, "{path}");
         let body: Value = response.json().await.unwrap();
-        assert_conforms(&doc, path, "get", status, &body);
+        common::assert_conforms(&doc, path, "get", status, &body);
     }
     let info: Value = reqwest::get(format!("{url}/info"))
         .await
@@ -488,7 +454,7 @@ async fn responses_conform_to_the_openapi_document() {
         let status = response.status();
         let answer: Value = response.json().await.unwrap();
         assert_eq!(status, StatusCode::OK, "{answer}");
-        assert_conforms(&doc, "/register", "post", status, &answer);
+        common::assert_conforms(&doc, "/register", "post", status, &answer);
         assert_eq!(answer["inlier_probability"].as_array().unwrap().len(), 300);
         *by_source
             .entry(answer["source"].as_str().unwrap().to_owned())
@@ -529,7 +495,7 @@ async fn responses_conform_to_the_openapi_document() {
     assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
     let body: Value = response.json().await.unwrap();
     assert_eq!(body, json!({"ready": false}));
-    assert_conforms(
+    common::assert_conforms(
         &doc,
         "/ready",
         "get",
@@ -575,8 +541,15 @@ async fn a_request_past_its_deadline_gets_504() {
 // thread with the server that reads it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_body_far_over_the_limit_sent_whole_gets_a_readable_413() {
-    let server =
-        common::start(&["--max-body-bytes", "65536", "--body-budget-bytes", "65536"]).await;
+    let server = common::start(&[
+        "--max-body-bytes",
+        "65536",
+        "--max-cloud-body-bytes",
+        "65536",
+        "--body-budget-bytes",
+        "65536",
+    ])
+    .await;
     let url = common::base_url(&server);
     // 64 MiB sent at once, without waiting for 100 Continue, with and without a length.
     let response = post(&url, JSON, vec![b' '; 64 << 20]).await;
@@ -616,6 +589,8 @@ async fn a_body_far_over_the_limit_sent_whole_gets_a_readable_413() {
 async fn stalled_uploads_hold_no_more_than_the_body_budget() {
     let server = common::start(&[
         "--max-body-bytes",
+        "65536",
+        "--max-cloud-body-bytes",
         "65536",
         "--body-budget-bytes",
         "131072",
@@ -751,7 +726,7 @@ async fn a_nan_inside_the_network_is_an_invalid_answer_and_never_nan_on_the_wire
         assert!(!text.contains("NaN"), "{text}");
         // serde_json writes a NaN as null, which the schema's numbers refuse.
         let answer: Value = serde_json::from_str(&text).unwrap();
-        assert_conforms(&doc, "/register", "post", StatusCode::OK, &answer);
+        common::assert_conforms(&doc, "/register", "post", StatusCode::OK, &answer);
         let reported = answer["reason"].as_str();
         if let Some(reason) = reason {
             assert_eq!(reported, Some(reason), "{answer}");

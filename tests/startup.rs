@@ -129,6 +129,24 @@ fn flags_out_of_range_are_refused() {
     for flag in ["--workers", "--max-in-flight", "--max-pairs", "--max-batch"] {
         assert_refused(&serve(&dir, &[flag, "0"]), flag);
     }
+    // The sampled 2560 correspondences come first whatever the cap.
+    assert_refused(
+        &serve(&dir, &["--max-candidates", "2559"]),
+        "--max-candidates",
+    );
+}
+
+#[test]
+fn a_body_limit_above_the_body_budget_is_refused() {
+    let dir = common::repo_path("model");
+    let budget = ["--body-budget-bytes", "1000000"];
+    for (over, within) in [
+        ("--max-body-bytes", "--max-cloud-body-bytes"),
+        ("--max-cloud-body-bytes", "--max-body-bytes"),
+    ] {
+        let extra = [&budget[..], &[over, "2000000", within, "1000000"]].concat();
+        assert_refused(&serve(&dir, &extra), over);
+    }
 }
 
 #[test]

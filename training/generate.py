@@ -21,6 +21,7 @@ import itertools
 import json
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -93,8 +94,26 @@ def _accepted_pair(src, tgt, pose_src, pose_tgt, min_overlap, easy, kind, cfg, r
     return F.make_pair(src, tgt, t[:3, :3], t[:3, 3], rng, inlier=cfg.inlier, kind=kind, overlap=ov)
 
 
-def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:
-    """One shard: a room, a trajectory, frame pairs and fragment pairs from it."""
+@dataclass
+class ScenePair:
+    """One accepted pair and where it came from. `generate_shard` keeps only `pair` (the
+    correspondences); scanpairs.py saves the clouds too, to test registration on raw scans."""
+
+    pair: F.Pair
+    kind: int  # 0 frame pair, 1 fragment pair
+    gap: int  # 30 Hz frames between the two frames / fragment starts
+    transform: np.ndarray  # float64 4x4, target <- source
+    source: np.ndarray | None = None  # raw frame points or fused fragment (keep_clouds only)
+    target: np.ndarray | None = None
+
+
+def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False) -> Iterator[ScenePair]:
+    """The accepted pairs of scene (seed, index), in shard order: a room, a trajectory,
+    fragment pairs, then frame pairs, up to cfg.pairs_per_shard in all.
+
+    A generator shared by `generate_shard` and scanpairs.py so both draw the very same
+    random stream (the shards stay bit-identical); `keep_clouds` also holds every frame's
+    raw points and every fragment's fused cloud, which training never needs."""
     rng = np.random.default_rng([seed, index])
     scene = S.make_scene(rng, clutter=rng.uniform(*cfg.clutter))
     poses = S.make_trajectory(
@@ -107,42 +126,50 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
     frames = np.arange(0, cfg.n_frames, cfg.render_every)
     feats: dict[int, F.CloudFeatures] = {}
     fine: dict[int, np.ndarray] = {}
+    raw: dict[int, np.ndarray] = {}
     for f in frames:
         depth, _ = sensor.render(scene, poses[f])
         pts = _frame_points(depth, cam)
+        if keep_clouds:
+            raw[int(f)] = pts
         fine[int(f)], _ = S.voxel_average(pts, cfg.fusion_voxel)
         feats[int(f)] = F.compute_features(pts, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
     good = [f for f in feats if len(feats[f]) >= cfg.min_points]
 
     n_frag = round(cfg.pairs_per_shard * cfg.fragment_fraction)
-    pairs: list[F.Pair] = []
+    n = 0
 
     # fragment pairs: sliding windows fused in their first frame's coordinates
     win = int(rng.integers(cfg.fragment_frames[0], cfg.fragment_frames[1] + 1))
     starts = list(range(0, cfg.n_frames - win + 1, cfg.fragment_stride))
     frags: dict[int, F.CloudFeatures] = {}
+    clouds: dict[int, np.ndarray] = {}
     for s0 in starts:
         fs = [int(f) for f in frames if s0 <= f < s0 + win]
         cl = S.fuse([fine[f] for f in fs], _drift(poses, fs, rng, cfg), cfg.fusion_voxel)
         ff = F.compute_features(cl, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
         if len(ff) >= cfg.min_points:
             frags[s0] = ff
+            if keep_clouds:
+                clouds[s0] = cl
     cand = [(a, b) for a in frags for b in frags if b >= a + win]
     rng.shuffle(cand)
     for a, b in cand:
-        if len(pairs) >= n_frag:
+        if n >= n_frag:
             break
         if rng.random() < 0.5:
             a, b = b, a
         pair = _accepted_pair(frags[a], frags[b], poses[a], poses[b], cfg.fragment_min_overlap,
                               cfg.fragment_easy, 1, cfg, rng)  # fmt: skip
         if pair is not None:
-            pairs.append(pair)
+            n += 1
+            yield ScenePair(pair, 1, abs(b - a), F.relative_pose(poses[a], poses[b]),
+                            clouds.get(a), clouds.get(b))  # fmt: skip
 
     # frame pairs fill the rest
     tries = 0
     step = cfg.render_every
-    while len(pairs) < cfg.pairs_per_shard and tries < 50 * cfg.pairs_per_shard:
+    while n < cfg.pairs_per_shard and tries < 50 * cfg.pairs_per_shard:
         tries += 1
         a = good[int(rng.integers(len(good)))]
         gap = int(rng.integers(cfg.frame_gap[0], cfg.frame_gap[1] + 1))
@@ -153,7 +180,14 @@ def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarra
         pair = _accepted_pair(feats[a], feats[b], poses[a], poses[b], cfg.frame_min_overlap,
                               cfg.frame_easy, 0, cfg, rng)  # fmt: skip
         if pair is not None:
-            pairs.append(pair)
+            n += 1
+            yield ScenePair(pair, 0, gap, F.relative_pose(poses[a], poses[b]),
+                            raw.get(a), raw.get(b))  # fmt: skip
+
+
+def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:
+    """One shard: a room, a trajectory, frame pairs and fragment pairs from it."""
+    pairs = [sp.pair for sp in scene_pairs(seed, index, cfg)]
     if len(pairs) < cfg.pairs_per_shard:  # a degenerate room: repeat what we have
         if not pairs:
             raise RuntimeError(f"shard {index}: no usable pair")

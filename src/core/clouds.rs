@@ -96,7 +96,13 @@ pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result
     let mut motion = isometry(&result);
     let mut refined_iterations = None;
     if result.solution.invalid.is_none() && request.refine_on_scans {
-        let before = icp::evaluate(source.points(), target.tree(), &motion, threshold);
+        // ICP answers a nearby minimum; where that aligns the scans less closely than the
+        // consensus did (a wrong basin), the consensus's answer stands. Closeness is judged
+        // within one voxel: at the looser inlier threshold a sharper alignment can count a
+        // few fewer pairs than a blurred one.
+        let close = |motion: &Isometry3<f64>| {
+            icp::evaluate(source.points(), target.tree(), motion, p.voxel).fitness
+        };
         let refined = icp::refine_point_to_plane(
             source.points(),
             target.tree(),
@@ -104,9 +110,7 @@ pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result
             &motion,
             &IcpOptions::for_voxel(p.voxel),
         );
-        // ICP answers a nearby minimum; where that aligns the scans less well than the
-        // consensus did (a wrong basin), the consensus's answer stands.
-        if refined.alignment.fitness >= before.fitness {
+        if close(&refined.transform) >= close(&motion) {
             motion = refined.transform;
             refined_iterations = Some(refined.iterations);
             relabel(&mut result, &pair.pair, &motion, threshold);
@@ -174,7 +178,12 @@ fn isometry(result: &PairResult) -> Isometry3<f64> {
 
 /// Takes the refined motion into the pair's answer: R, t, and the correspondences it makes
 /// inliers (residual below the threshold), with their RMS residual.
-fn relabel(result: &mut PairResult, pair: &Correspondences, motion: &Isometry3<f64>, threshold: f64) {
+fn relabel(
+    result: &mut PairResult,
+    pair: &Correspondences,
+    motion: &Isometry3<f64>,
+    threshold: f64,
+) {
     let s = &mut result.solution;
     s.rotation = motion.rotation.to_rotation_matrix().into_inner();
     s.translation = motion.translation.vector;

@@ -3,8 +3,8 @@
 //! scoped helpers for the length of a call, as many as its options allow), so the service layer
 //! decides where it runs and on how many cores, and benches call it directly.
 
-mod dispatch;
 pub mod clouds;
+mod dispatch;
 pub mod error;
 pub mod model;
 mod overlap;

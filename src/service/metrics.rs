@@ -3,7 +3,8 @@
 
 use std::time::Duration;
 
-use crate::core::solver::Solution;
+use crate::core::PairResult;
+use crate::core::scan::Matching;
 
 use prometheus::{
     Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts,
@@ -15,6 +16,8 @@ use prometheus::{
 pub enum Stage {
     Decode,
     Queue,
+    /// Scans to correspondences (voxel grid, normals, FPFH, matching): clouds requests only.
+    Preprocessing,
     Inference,
     Solve,
     Total,
@@ -25,6 +28,7 @@ impl Stage {
         match self {
             Stage::Decode => "decode",
             Stage::Queue => "queue",
+            Stage::Preprocessing => "preprocessing",
             Stage::Inference => "inference",
             Stage::Solve => "solve",
             Stage::Total => "total",
@@ -40,6 +44,7 @@ pub struct Metrics {
     queue_depth: IntGauge,
     sources: IntCounterVec,
     searches_skipped: IntCounter,
+    clouds: IntCounterVec,
 }
 
 impl Metrics {
@@ -69,7 +74,7 @@ impl Metrics {
         .expect("valid metric");
         let queue_depth = IntGauge::new(
             "detarnet_queue_depth",
-            "Pairs waiting for an inference thread",
+            "Jobs (pairs, or pairs of scans) waiting for an inference thread",
         )
         .expect("valid metric");
         let sources = IntCounterVec::new(
@@ -85,6 +90,14 @@ impl Metrics {
             "Answers taken from the network's estimate, which verified, without the consensus search",
         )
         .expect("valid metric");
+        let clouds = IntCounterVec::new(
+            Opts::new(
+                "detarnet_clouds_registered_total",
+                "Scan pairs registered (clouds requests answered), by matching (both or sampled)",
+            ),
+            &["matching"],
+        )
+        .expect("valid metric");
         let registry = Registry::new();
         for collector in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
@@ -93,6 +106,7 @@ impl Metrics {
             Box::new(queue_depth.clone()),
             Box::new(sources.clone()),
             Box::new(searches_skipped.clone()),
+            Box::new(clouds.clone()),
         ] {
             registry
                 .register(collector)
@@ -106,6 +120,7 @@ impl Metrics {
             queue_depth,
             sources,
             searches_skipped,
+            clouds,
         }
     }
 
@@ -121,13 +136,21 @@ impl Metrics {
             .observe(elapsed.as_secs_f64());
     }
 
-    pub fn answer(&self, solution: &Solution) {
+    /// One answer: its solve time, and the hypothesis it came from.
+    pub fn answer(&self, result: &PairResult) {
+        self.stage(Stage::Solve, result.solve_time);
+        let solution = &result.solution;
         self.sources
             .with_label_values(&[solution.source.as_str()])
             .inc();
         if solution.search_skipped {
             self.searches_skipped.inc();
         }
+    }
+
+    /// A scan pair registered with `matching`.
+    pub fn clouds(&self, matching: Matching) {
+        self.clouds.with_label_values(&[matching.as_str()]).inc();
     }
 
     pub fn batch(&self, size: usize) {

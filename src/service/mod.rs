@@ -1,6 +1,10 @@
 //! Scheduling around the core: admission limits, the bounded queue, inference threads that
 //! each own their sessions, batching of same-`N` work, deadlines, readiness and metrics.
 //!
+//! Two kinds of job share all of it: a pair of correspondences (`Engine::register`) and a pair
+//! of scans (`Engine::register_clouds`), which the inference thread preprocesses into
+//! correspondences itself, on the cores its sessions use, and which never batches.
+//!
 //! Inference runs on dedicated OS threads, never on the async executor: a network run takes
 //! tens of milliseconds of CPU. Each thread owns one session per model, so concurrent
 //! requests run in parallel without a lock around `Session::run` (which needs `&mut`).
@@ -18,8 +22,10 @@ use ort::environment::Environment;
 use serde::Serialize;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 
+use crate::core::clouds::{CloudsRequest, CloudsResult, register_clouds};
 use crate::core::model::{ModelCard, ModelFile, Network, SessionThreads};
 use crate::core::pair::Correspondences;
+use crate::core::scan::Cloud;
 use crate::core::{PairRequest, PairResult, disagreement, register_batch};
 use crate::error::{Error, Result, StartError};
 use metrics::{Metrics, Stage};
@@ -32,8 +38,26 @@ pub struct Limits {
     pub max_correspondences: usize,
     /// Most pairs in one `RegisterBatch` call.
     pub max_pairs: usize,
-    /// Most bytes in one request body or gRPC message.
+    /// Most bytes in one request body or gRPC message, but for clouds requests.
     pub max_body_bytes: usize,
+    /// Most points in one cloud of a clouds request, as read (a file's non-finite points are
+    /// dropped before it is counted).
+    pub max_cloud_points: usize,
+    /// Most correspondences two scans yield with matching `both`: the network's sampled
+    /// `NETWORK_N` first (so never fewer), then the other matches. Each is scored by the
+    /// network, in runs of its N, and weighed by the consensus, so it bounds a clouds
+    /// request's inference and solve as `max_correspondences` bounds a pair's.
+    pub max_candidates: usize,
+    /// Most bytes in one `/register/clouds` body or `RegisterClouds` message. Scans weigh far
+    /// more than correspondences: a point takes 12 bytes in a float32 PLY, PCD or NPY file or
+    /// in the protobuf message, 24 in a float64 file and about 30 as JSON text, so one
+    /// million-point scan is 12 to 30 MB where a whole pair of `max_correspondences` is 1.5 MB
+    /// of JSON. Raising `max_body_bytes` for them would let every `/register` body grow as
+    /// large, so clouds have a limit of their own. Its default, 32 MiB, holds two scans of
+    /// `max_cloud_points` as float32 files or protobuf (and about a million points in all as
+    /// JSON or float64 files), and is half the default body budget, so that one such upload
+    /// leaves room for others.
+    pub max_cloud_body_bytes: usize,
     /// Most pairs admitted at once, queued or running; beyond it requests are shed. It bounds
     /// an admitted request's wait, so its latency under overload. A batch above it is admitted
     /// alone.
@@ -73,12 +97,41 @@ impl Limits {
         let limit = self.max_correspondences;
         if values.len() / 6 > limit {
             return Err(Error::TooLarge {
-                what: "number of correspondences",
+                what: "number of correspondences".into(),
                 got: values.len() / 6,
                 limit,
             });
         }
         Ok(Correspondences::new(values)?)
+    }
+
+    /// Checks a decoded cloud against the limits; `what` names it ("source", "target").
+    pub fn check_cloud(&self, what: &str, points: Vec<[f64; 3]>) -> Result<Cloud> {
+        let limit = self.max_cloud_points;
+        if points.len() > limit {
+            return Err(Error::TooLarge {
+                what: format!("number of points in the {what} cloud"),
+                got: points.len(),
+                limit,
+            });
+        }
+        Ok(Cloud::new(what, points)?)
+    }
+
+    /// Settings that could never be met: a body the budget cannot hold would be shed forever.
+    pub fn check(&self) -> Result<(), StartError> {
+        for (flag, bytes) in [
+            ("--max-body-bytes", self.max_body_bytes),
+            ("--max-cloud-body-bytes", self.max_cloud_body_bytes),
+        ] {
+            if self.body_budget_bytes < bytes {
+                return Err(StartError::Config(format!(
+                    "--body-budget-bytes {} is below {flag} {bytes}: a body that large could never be read",
+                    self.body_budget_bytes
+                )));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -100,17 +153,54 @@ pub struct Registered {
     pub inference_time: Duration,
 }
 
+/// A finished pair of scans with the time it waited for an inference thread (the result
+/// times the rest).
+#[derive(Debug, Clone)]
+pub struct RegisteredClouds {
+    pub result: CloudsResult,
+    pub model: Arc<ModelCard>,
+    pub queue_time: Duration,
+}
+
 struct Job {
     model: usize,
-    request: PairRequest,
     enqueued: Instant,
-    reply: oneshot::Sender<Result<Registered>>,
+    work: Work,
+}
+
+/// A request and where its answer goes.
+struct Pending<R, T> {
+    request: R,
+    reply: oneshot::Sender<Result<T>>,
+}
+
+impl<R, T> Pending<R, T> {
+    /// The caller stopped waiting (deadline, disconnect) and dropped its receiver.
+    fn abandoned(&self) -> bool {
+        self.reply.is_closed()
+    }
+
+    fn send(self, answer: Result<T>) {
+        // The receiver may have gone meanwhile; nothing is owed to it then.
+        let _ = self.reply.send(answer);
+    }
+}
+
+enum Work {
+    Pair(Pending<PairRequest, Registered>),
+    Clouds(Pending<Arc<CloudsRequest>, RegisteredClouds>),
 }
 
 impl Batchable for Job {
     type Key = (usize, usize);
-    fn key(&self) -> (usize, usize) {
-        (self.model, self.request.pair.len())
+    /// Pairs of one model and one `N` may share network runs. Scans never batch: their
+    /// network runs are already a batch of their own correspondences' chunks, and their
+    /// preprocessing takes the thread's cores, so they run one at a time.
+    fn key(&self) -> Option<(usize, usize)> {
+        match &self.work {
+            Work::Pair(pair) => Some((self.model, pair.request.pair.len())),
+            Work::Clouds(_) => None,
+        }
     }
     fn enqueued(&self) -> Instant {
         self.enqueued
@@ -345,10 +435,10 @@ impl Engine {
     }
 
     /// Reserves room in the body budget for a body of `declared` bytes (`None`: not declared,
-    /// so the most a body may be), or refuses at once: 413 above the body limit, shed when the
-    /// budget is taken. Called before the body is read; the room is held until it is dropped.
-    pub fn reserve_body(&self, declared: Option<u64>) -> Result<BodyReservation> {
-        let limit = self.config.limits.max_body_bytes;
+    /// so the most a body may be, `limit`), or refuses at once: 413 above `limit` (the route's
+    /// body limit), shed when the budget is taken. Called before the body is read; the room is
+    /// held until it is dropped.
+    pub fn reserve_body(&self, declared: Option<u64>, limit: usize) -> Result<BodyReservation> {
         let bytes = match declared {
             Some(n) if n > limit as u64 => return Err(Error::BodyTooLarge { limit }),
             Some(n) => n as usize,
@@ -381,7 +471,7 @@ impl Engine {
         let limit = self.config.limits.max_pairs;
         if pairs > limit {
             return Err(Error::TooLarge {
-                what: "number of pairs",
+                what: "number of pairs".into(),
                 got: pairs,
                 limit,
             });
@@ -407,41 +497,81 @@ impl Engine {
         requests: Vec<PairRequest>,
     ) -> Result<Vec<Registered>> {
         debug_assert!(requests.len() <= admission.pairs);
-        let model = match model.filter(|m| !m.is_empty()) {
-            None => self.default_model,
+        let model = self.model_index(model)?;
+        let (works, replies): (Vec<Work>, Vec<_>) = requests
+            .into_iter()
+            .map(|request| {
+                let (reply, rx) = oneshot::channel();
+                (Work::Pair(Pending { request, reply }), rx)
+            })
+            .unzip();
+        let deadline = self.submit(model, works)?;
+        let mut results = Vec::with_capacity(replies.len());
+        for reply in replies {
+            results.push(self.answer(deadline, reply).await?);
+        }
+        Ok(results)
+    }
+
+    /// Registers two scans with the named model (or the default), as `register` does a pair:
+    /// one admitted place, the same queue and deadline, skipped once its caller has gone. The
+    /// caller keeps its share of `request` for the answer (the clouds' sizes, the matching).
+    pub async fn register_clouds(
+        &self,
+        admission: Admission,
+        model: Option<&str>,
+        request: Arc<CloudsRequest>,
+    ) -> Result<RegisteredClouds> {
+        debug_assert!(admission.pairs == 1);
+        let model = self.model_index(model)?;
+        let (reply, rx) = oneshot::channel();
+        let deadline = self.submit(model, vec![Work::Clouds(Pending { request, reply })])?;
+        self.answer(deadline, rx).await
+    }
+
+    /// The index of the named model; the default's when none is named.
+    fn model_index(&self, model: Option<&str>) -> Result<usize> {
+        match model.filter(|m| !m.is_empty()) {
+            None => Ok(self.default_model),
             Some(name) => self
                 .models
                 .iter()
                 .position(|m| m.name == name)
-                .ok_or_else(|| Error::UnknownModel(name.to_owned()))?,
-        };
-        let timeout = self.config.limits.request_timeout();
-        let deadline = tokio::time::Instant::now() + timeout;
+                .ok_or_else(|| Error::UnknownModel(name.to_owned())),
+        }
+    }
+
+    /// Queues `works` for `model` together; returns the deadline their caller waits until.
+    fn submit(&self, model: usize, works: Vec<Work>) -> Result<tokio::time::Instant> {
+        let deadline = tokio::time::Instant::now() + self.config.limits.request_timeout();
         let enqueued = Instant::now();
-        let (jobs, replies): (Vec<Job>, Vec<_>) = requests
+        let jobs = works
             .into_iter()
-            .map(|request| {
-                let (reply, rx) = oneshot::channel();
-                let job = Job {
-                    model,
-                    request,
-                    enqueued,
-                    reply,
-                };
-                (job, rx)
+            .map(|work| Job {
+                model,
+                enqueued,
+                work,
             })
-            .unzip();
+            .collect();
         let depth = self.queue.push_all(jobs)?;
         self.metrics.queue_depth(depth);
-        let mut results = Vec::with_capacity(replies.len());
-        for reply in replies {
-            match tokio::time::timeout_at(deadline, reply).await {
-                Err(_) => return Err(Error::DeadlineExceeded(timeout.as_millis() as u64)),
-                Ok(Err(_)) => return Err(Error::Internal),
-                Ok(Ok(result)) => results.push(result?),
-            }
+        Ok(deadline)
+    }
+
+    /// A job's answer, or `DeadlineExceeded` once `deadline` has passed; the receiver is then
+    /// dropped, which tells the inference threads to skip the job if they have not begun it.
+    async fn answer<T>(
+        &self,
+        deadline: tokio::time::Instant,
+        reply: oneshot::Receiver<Result<T>>,
+    ) -> Result<T> {
+        match tokio::time::timeout_at(deadline, reply).await {
+            Err(_) => Err(Error::DeadlineExceeded(
+                self.config.limits.request_timeout_ms,
+            )),
+            Ok(Err(_)) => Err(Error::Internal),
+            Ok(Ok(result)) => result,
         }
-        Ok(results)
     }
 }
 
@@ -476,7 +606,8 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
 
 /// `work`, with a panic turned into `Error::Internal`: no input may take an inference thread
 /// down. The sessions stay usable: onnxruntime reports its failures as errors, not panics, so
-/// a panic can only come from the solver, which keeps no state between calls.
+/// a panic can only come from the solver or the scans' preprocessing, which keep no state
+/// between calls.
 fn guarded<T, E: Into<Error>>(model: &str, work: impl FnOnce() -> Result<T, E>) -> Result<T> {
     match catch_unwind(AssertUnwindSafe(work)) {
         Ok(answer) => answer.map_err(Into::into),
@@ -513,32 +644,51 @@ impl Worker {
     fn run(mut self) {
         while let Some(batch) = self.queue.next_batch(self.batching) {
             self.metrics.queue_depth(self.queue.depth());
-            // Callers that gave up (deadline, disconnect) dropped their receiver: skip them.
-            let batch: Vec<Job> = batch.into_iter().filter(|j| !j.reply.is_closed()).collect();
-            if let Some(first) = batch.first() {
-                let model = first.model;
-                self.run_batch(model, batch);
+            // A batch is of one key, so of one model.
+            let Some(model) = batch.first().map(|job| job.model) else {
+                continue;
+            };
+            let started = Instant::now();
+            let mut pairs = Vec::with_capacity(batch.len());
+            for job in batch {
+                let queue_time = started - job.enqueued;
+                match job.work {
+                    // Callers that gave up (deadline, disconnect) dropped their receiver.
+                    Work::Pair(pair) if pair.abandoned() => {}
+                    Work::Clouds(clouds) if clouds.abandoned() => {}
+                    Work::Pair(pair) => {
+                        self.metrics.stage(Stage::Queue, queue_time);
+                        pairs.push((pair, queue_time));
+                    }
+                    // Keyless, so alone in its batch.
+                    Work::Clouds(clouds) => {
+                        self.metrics.stage(Stage::Queue, queue_time);
+                        self.run_clouds(model, clouds, queue_time);
+                    }
+                }
+            }
+            if !pairs.is_empty() {
+                self.run_pairs(model, pairs);
             }
         }
     }
 
-    fn run_batch(&mut self, model: usize, batch: Vec<Job>) {
-        let started = Instant::now();
+    fn run_pairs(
+        &mut self,
+        model: usize,
+        batch: Vec<(Pending<PairRequest, Registered>, Duration)>,
+    ) {
         let batch_size = batch.len();
         self.metrics.batch(batch_size);
-        let requests: Vec<&PairRequest> = batch.iter().map(|j| &j.request).collect();
+        let requests: Vec<&PairRequest> = batch.iter().map(|(pair, _)| &pair.request).collect();
         let network = &mut self.networks[model];
         let card = network.card().clone();
         match guarded(&card.name, || register_batch(network, &requests)) {
             Ok((results, inference_time)) => {
                 self.metrics.stage(Stage::Inference, inference_time);
-                for (job, result) in batch.into_iter().zip(results) {
-                    let queue_time = started - job.enqueued;
-                    self.metrics.stage(Stage::Queue, queue_time);
-                    self.metrics.stage(Stage::Solve, result.solve_time);
-                    self.metrics.answer(&result.solution);
-                    // The receiver may have gone meanwhile; nothing is owed to it then.
-                    let _ = job.reply.send(Ok(Registered {
+                for ((pair, queue_time), result) in batch.into_iter().zip(results) {
+                    self.metrics.answer(&result);
+                    pair.send(Ok(Registered {
                         result,
                         model: card.clone(),
                         queue_time,
@@ -547,15 +697,49 @@ impl Worker {
                 }
             }
             Err(e) => {
-                tracing::error!(model = %card.name, error = %e, batch_size, "inference failed");
-                for job in batch {
-                    let _ = job.reply.send(Err(match &e {
-                        Error::Inference(message) => Error::Inference(message.clone()),
-                        _ => Error::Internal,
-                    }));
+                let told = failure(&card.name, e, batch_size);
+                for (pair, _) in batch {
+                    pair.send(Err(told()));
                 }
             }
         }
+    }
+
+    fn run_clouds(
+        &mut self,
+        model: usize,
+        clouds: Pending<Arc<CloudsRequest>, RegisteredClouds>,
+        queue_time: Duration,
+    ) {
+        let network = &mut self.networks[model];
+        let card = network.card().clone();
+        let answer = match guarded(&card.name, || register_clouds(network, &clouds.request)) {
+            Ok(result) => {
+                self.metrics
+                    .stage(Stage::Preprocessing, result.preprocessing_time);
+                self.metrics.stage(Stage::Inference, result.inference_time);
+                self.metrics.answer(&result.pair);
+                self.metrics.clouds(clouds.request.matching);
+                Ok(RegisteredClouds {
+                    result,
+                    model: card,
+                    queue_time,
+                })
+            }
+            Err(e) => Err(failure(&card.name, e, 1)()),
+        };
+        clouds.send(answer);
+    }
+}
+
+/// Logs a failed run of `batch_size` jobs, once; returns what each of its callers is told:
+/// onnxruntime's failure as it is, anything else (a caught panic) as `Internal`, whose details
+/// stay in the log.
+fn failure(model: &str, e: Error, batch_size: usize) -> impl Fn() -> Error {
+    tracing::error!(model, error = %e, batch_size, "inference failed");
+    move || match &e {
+        Error::Inference(message) => Error::Inference(message.clone()),
+        _ => Error::Internal,
     }
 }
 

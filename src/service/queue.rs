@@ -10,10 +10,11 @@ use std::time::{Duration, Instant};
 
 use crate::error::{Error, Result};
 
-/// Jobs that may share one batch have equal keys.
+/// Jobs that may share one batch have equal keys; a job without a key runs alone, in a batch
+/// of its own, as soon as a worker takes it.
 pub trait Batchable {
     type Key: PartialEq;
-    fn key(&self) -> Self::Key;
+    fn key(&self) -> Option<Self::Key>;
     fn enqueued(&self) -> Instant;
 }
 
@@ -92,13 +93,15 @@ impl<J: Batchable> JobQueue<J> {
             }
             state = self.arrived.wait(state).unwrap_or_else(|p| p.into_inner());
         };
-        let key = first.key();
+        let Some(key) = first.key() else {
+            return Some(vec![first]);
+        };
         let until = first.enqueued() + batching.window;
         let mut batch = vec![first];
         loop {
             let mut i = 0;
             while i < state.jobs.len() && batch.len() < batching.max_size {
-                if state.jobs[i].key() == key {
+                if state.jobs[i].key().as_ref() == Some(&key) {
                     batch.extend(state.jobs.remove(i));
                 } else {
                     i += 1;
@@ -122,13 +125,14 @@ mod tests {
     use super::*;
     use std::sync::Arc;
 
+    /// A job of key `.0`; key 0 stands for none.
     #[derive(Debug, PartialEq)]
     struct J(u32, Instant);
 
     impl Batchable for J {
         type Key = u32;
-        fn key(&self) -> u32 {
-            self.0
+        fn key(&self) -> Option<u32> {
+            (self.0 != 0).then_some(self.0)
         }
         fn enqueued(&self) -> Instant {
             self.1
@@ -173,6 +177,25 @@ mod tests {
         assert_eq!(keys(&q.next_batch(batching).unwrap()), [2, 2]);
         assert_eq!(keys(&q.next_batch(batching).unwrap()), [1]);
         q.close();
+        assert!(q.next_batch(batching).is_none());
+    }
+
+    #[test]
+    fn a_job_without_a_key_runs_alone_at_once() {
+        let q = JobQueue::new();
+        let now = Instant::now();
+        q.push_all([0, 1, 0, 1, 0].map(|k| J(k, now)).into())
+            .unwrap();
+        let batching = Batching {
+            max_size: 4,
+            window: Duration::from_secs(30),
+        };
+        // Neither waits out the window nor takes another job along, keyless or not.
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [0]);
+        q.close();
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [1, 1]);
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [0]);
+        assert_eq!(keys(&q.next_batch(batching).unwrap()), [0]);
         assert!(q.next_batch(batching).is_none());
     }
 

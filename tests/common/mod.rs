@@ -1,14 +1,18 @@
 //! Shared by the integration tests: an in-process server on ephemeral ports with the shipped
-//! model, and the golden file.
+//! model, its clients, the OpenAPI check of its answers, and the golden file.
 
 #![allow(dead_code)] // each test binary uses its own subset
 
 use std::path::PathBuf;
 
 use clap::Parser;
+use detarnet::api::pb::registration_client::RegistrationClient;
 use detarnet::cli::{Cli, Command};
 use detarnet::server::{self, Running};
+use reqwest::StatusCode;
 use serde::Deserialize;
+use serde_json::{Value, json};
+use tonic::transport::Channel;
 
 pub fn repo_path(relative: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(relative)
@@ -30,8 +34,52 @@ pub async fn start(extra: &[&str]) -> Running {
         argv.extend(["--model-dir", model_dir.to_str().unwrap()]);
     }
     argv.extend_from_slice(extra);
-    let Command::Serve(args) = Cli::parse_from(argv).command;
+    let Command::Serve(args) = Cli::parse_from(argv).command else {
+        unreachable!("serve parses as serve")
+    };
     server::start(&args).await.expect("server starts")
+}
+
+/// A gRPC client of `running`, taking answers of any size.
+pub async fn grpc_client(running: &Running) -> RegistrationClient<Channel> {
+    RegistrationClient::connect(format!("http://{}", running.grpc_addr))
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+}
+
+/// The schema the OpenAPI document gives for `path`/`method` answering `status` with JSON.
+fn response_schema(doc: &Value, path: &str, method: &str, status: u16) -> Value {
+    let mut response = &doc["paths"][path][method]["responses"][status.to_string()];
+    if let Some(reference) = response["$ref"].as_str() {
+        let name = reference.rsplit('/').next().unwrap();
+        response = &doc["components"]["responses"][name];
+    }
+    let schema = &response["content"]["application/json"]["schema"];
+    assert!(
+        schema.is_object(),
+        "{method} {path} {status} is not documented"
+    );
+    // Resolve `#/components/...` references against the whole document.
+    let mut root = doc.clone();
+    root.as_object_mut()
+        .unwrap()
+        .insert("$ref".into(), json!("#/$defs/answer"));
+    root.as_object_mut()
+        .unwrap()
+        .insert("$defs".into(), json!({"answer": schema}));
+    root
+}
+
+/// Asserts `body` is what the OpenAPI document promises for this path, method and status.
+pub fn assert_conforms(doc: &Value, path: &str, method: &str, status: StatusCode, body: &Value) {
+    let schema = response_schema(doc, path, method, status.as_u16());
+    let validator = jsonschema::draft202012::new(&schema).expect("OpenAPI schema compiles");
+    let errors: Vec<String> = validator.iter_errors(body).map(|e| e.to_string()).collect();
+    assert!(
+        errors.is_empty(),
+        "{method} {path} {status}: {errors:?}\n{body}"
+    );
 }
 
 /// The names of the models `/info` lists, in its order.

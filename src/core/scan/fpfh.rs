@@ -18,23 +18,30 @@ pub fn compute(
     parts: usize,
 ) -> Vec<[f64; BINS]> {
     let points = tree.points();
-    let neighbourhood = |i: usize, out: &mut Vec<Neighbour>| {
-        tree.hybrid(&points[i], radius, max_nn, out);
-    };
-    let spfh = super::in_runs(points.len(), parts, |range| {
+    // Both passes need each point's neighbourhood: the first pass keeps it for the second
+    // unless that would hold more than `KEPT_NEIGHBOURS` entries (a very large scan), when
+    // the second pass searches again.
+    let keep = points.len().saturating_mul(max_nn) <= KEPT_NEIGHBOURS;
+    let first: Vec<([f64; BINS], Vec<Neighbour>)> = super::in_runs(points.len(), parts, |range| {
         let mut nb = Vec::with_capacity(max_nn);
         range
             .map(|i| {
-                neighbourhood(i, &mut nb);
-                simplified(points, normals, i, &nb)
+                tree.hybrid(&points[i], radius, max_nn, &mut nb);
+                let kept = if keep { nb.clone() } else { Vec::new() };
+                (simplified(points, normals, i, &nb), kept)
             })
             .collect()
     });
     super::in_runs(points.len(), parts, |range| {
-        let mut nb = Vec::with_capacity(max_nn);
+        let mut searched = Vec::with_capacity(max_nn);
         range
             .map(|i| {
-                neighbourhood(i, &mut nb);
+                let nb = if keep {
+                    &first[i].1
+                } else {
+                    tree.hybrid(&points[i], radius, max_nn, &mut searched);
+                    &searched
+                };
                 let mut feature = [0.0f64; BINS];
                 if nb.len() <= 1 {
                     return feature;
@@ -46,21 +53,25 @@ pub fn compute(
                     if n.distance2 == 0.0 {
                         continue;
                     }
+                    let spfh = &first[n.index].0;
                     for (j, bin) in feature.iter_mut().enumerate() {
-                        let v = spfh[n.index][j] / n.distance2;
+                        let v = spfh[j] / n.distance2;
                         sums[j / 11] += v;
                         *bin += v;
                     }
                 }
                 let scale = sums.map(|s| if s != 0.0 { 100.0 / s } else { 0.0 });
                 for (j, bin) in feature.iter_mut().enumerate() {
-                    *bin = *bin * scale[j / 11] + spfh[i][j];
+                    *bin = *bin * scale[j / 11] + first[i].0[j];
                 }
                 feature
             })
             .collect()
     })
 }
+
+/// Most neighbour entries the first pass keeps for the second (16 bytes each: 64 MiB).
+const KEPT_NEIGHBOURS: usize = 1 << 22;
 
 /// The simplified histogram (SPFH) of point `i` over its neighbours `nb` (itself first): each
 /// pair adds 100 / (neighbours) to one bin of each of the three angle histograms.
@@ -164,10 +175,23 @@ mod tests {
 
     #[test]
     fn pair_features_follow_the_smaller_angle_normal() {
-        let f = pair_features(&[0.0; 3], &[0.0, 0.0, 1.0], &[1.0, 0.0, 0.0], &[0.0, 0.0, 1.0]);
+        let f = pair_features(
+            &[0.0; 3],
+            &[0.0, 0.0, 1.0],
+            &[1.0, 0.0, 0.0],
+            &[0.0, 0.0, 1.0],
+        );
         assert_eq!(f, [0.0, 0.0, 0.0]);
-        let f = pair_features(&[0.0; 3], &[0.0, 0.0, 1.0], &[1.0, 0.0, 0.0], &[1.0, 0.0, 0.0]);
+        let f = pair_features(
+            &[0.0; 3],
+            &[0.0, 0.0, 1.0],
+            &[1.0, 0.0, 0.0],
+            &[1.0, 0.0, 0.0],
+        );
         assert!(f.iter().all(|v| v.is_finite()));
-        assert_eq!(pair_features(&[1.0; 3], &[0.0, 0.0, 1.0], &[1.0; 3], &[0.0, 0.0, 1.0]), [0.0; 3]);
+        assert_eq!(
+            pair_features(&[1.0; 3], &[0.0, 0.0, 1.0], &[1.0; 3], &[0.0, 0.0, 1.0]),
+            [0.0; 3]
+        );
     }
 }

@@ -161,34 +161,38 @@ impl<const D: usize> KdTree<D> {
         }
         let radius2 = radius * radius;
         let mut heap: BinaryHeap<Ranked> = BinaryHeap::with_capacity(max_nn + 1);
-        self.search(0, query, radius2, max_nn, &mut heap);
+        let mut offsets = [0.0; D];
+        let mut search = Search {
+            query,
+            radius2,
+            max_nn,
+            heap: &mut heap,
+            offsets: &mut offsets,
+        };
+        self.search(0, 0.0, &mut search);
         out.extend(heap.into_sorted_vec().into_iter().map(|r| r.0));
     }
 
-    fn search(
-        &self,
-        node: u32,
-        query: &[f64; D],
-        radius2: f64,
-        max_nn: usize,
-        heap: &mut BinaryHeap<Ranked>,
-    ) {
+    /// Visits `node`, whose region is at least `lower2` (squared) from the query: the sum of
+    /// `offsets`, a lower bound per axis (Arya and Mount's incremental distance, which is what
+    /// keeps a 33-D search from visiting most of the tree).
+    fn search(&self, node: u32, lower2: f64, s: &mut Search<'_, D>) {
         match self.nodes[node as usize] {
             Node::Leaf { start, end } => {
                 for &i in &self.order[start as usize..end as usize] {
-                    let distance2 = distance2(&self.points[i as usize], query);
-                    if distance2 >= radius2 {
+                    let distance2 = distance2(&self.points[i as usize], s.query);
+                    if distance2 >= s.radius2 {
                         continue;
                     }
                     let candidate = Ranked(Neighbour {
                         index: i as usize,
                         distance2,
                     });
-                    if heap.len() < max_nn {
-                        heap.push(candidate);
-                    } else if heap.peek().is_some_and(|worst| candidate < *worst) {
-                        heap.pop();
-                        heap.push(candidate);
+                    if s.heap.len() < s.max_nn {
+                        s.heap.push(candidate);
+                    } else if s.heap.peek().is_some_and(|worst| candidate < *worst) {
+                        s.heap.pop();
+                        s.heap.push(candidate);
                     }
                 }
             }
@@ -198,26 +202,44 @@ impl<const D: usize> KdTree<D> {
                 left,
                 right,
             } => {
-                let diff = query[axis as usize] - value;
+                let axis = axis as usize;
+                let diff = s.query[axis] - value;
                 let (near, far) = if diff <= 0.0 {
                     (left, right)
                 } else {
                     (right, left)
                 };
-                self.search(near, query, radius2, max_nn, heap);
-                // A point on the far side is at least |diff| away; with ties allowed on both
-                // sides of the plane the far side is visited even at equality.
-                let bound = if heap.len() < max_nn {
-                    radius2
+                self.search(near, lower2, s);
+                // The far side lies beyond the splitting plane: along this axis it is at least
+                // |diff| away, which replaces the parent's bound there (never smaller, as the
+                // query is on the near side). With ties allowed on both sides of the plane,
+                // and ties ranked by index, the far side is visited even at equality.
+                let old = s.offsets[axis];
+                let far2 = lower2 - old + diff * diff;
+                let bound = if s.heap.len() < s.max_nn {
+                    s.radius2
                 } else {
-                    heap.peek().map_or(radius2, |w| w.0.distance2)
+                    s.heap.peek().map_or(s.radius2, |w| w.0.distance2)
                 };
-                if diff * diff <= bound {
-                    self.search(far, query, radius2, max_nn, heap);
+                // The slack absorbs the rounding of the running sum, so that a bound which
+                // rounds a hair high never hides a point at exactly the current worst distance.
+                if far2 * (1.0 - 1e-9) <= bound {
+                    s.offsets[axis] = diff * diff;
+                    self.search(far, far2, s);
+                    s.offsets[axis] = old;
                 }
             }
         }
     }
+}
+
+/// One query's state while it walks the tree.
+struct Search<'a, const D: usize> {
+    query: &'a [f64; D],
+    radius2: f64,
+    max_nn: usize,
+    heap: &'a mut BinaryHeap<Ranked>,
+    offsets: &'a mut [f64; D],
 }
 
 /// Squared Euclidean distance, summed in dimension order (the same rounding everywhere).

@@ -13,6 +13,7 @@ mod normals;
 mod voxel;
 
 use std::ops::Range;
+use std::time::{Duration, Instant};
 
 use super::error::{Error, Result};
 use super::pair::MAX_ABS_COORDINATE;
@@ -23,6 +24,8 @@ pub use fpfh::BINS as FPFH_BINS;
 /// Correspondences the network is given per pair: the shard contract's N, what it was trained
 /// on (docs/design.md#shards).
 pub const NETWORK_N: usize = 2560;
+/// The voxel size of the indoor models' data protocol, in metres (docs/design.md#data-protocol).
+pub const DEFAULT_VOXEL: f64 = 0.05;
 /// Voxel sizes accepted, in metres: below it a 1e5 m cloud's grid outgrows any index; above
 /// it a room is a handful of voxels.
 pub const VOXEL_RANGE: std::ops::RangeInclusive<f64> = 1.0e-3..=10.0;
@@ -38,7 +41,9 @@ impl Cloud {
     /// `what` names the cloud in errors ("source", "target").
     pub fn new(what: &str, points: Vec<[f64; 3]>) -> Result<Self> {
         if points.is_empty() {
-            return Err(Error::InvalidInput(format!("the {what} cloud has no points")));
+            return Err(Error::InvalidInput(format!(
+                "the {what} cloud has no points"
+            )));
         }
         let bound = f64::from(MAX_ABS_COORDINATE);
         if let Some(i) = points
@@ -97,14 +102,28 @@ pub struct Scan {
     pub fpfh: Vec<[f64; FPFH_BINS]>,
     tree: KdTree,
     fpfh_tree: KdTree<FPFH_BINS>,
+    pub timing: ScanTiming,
+}
+
+/// Where a scan's preprocessing spent its time (the grid includes its k-d tree, FPFH its
+/// descriptor tree).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScanTiming {
+    pub voxel: Duration,
+    pub normals: Duration,
+    pub fpfh: Duration,
 }
 
 impl Scan {
     /// Voxel grid, normals oriented towards `viewpoint` (where the sensor was, in the cloud's
     /// frame), FPFH; the per-point stages split over `threads` threads.
     pub fn new(cloud: &Cloud, viewpoint: [f64; 3], p: &Preprocessing, threads: usize) -> Self {
+        let started = Instant::now();
         let tree = KdTree::new(&voxel::downsample(cloud.points(), p.voxel));
-        let normals = normals::estimate(&tree, p.normal_radius, p.normal_max_nn, viewpoint, threads);
+        let voxel = started.elapsed();
+        let normals =
+            normals::estimate(&tree, p.normal_radius, p.normal_max_nn, viewpoint, threads);
+        let normals_done = started.elapsed();
         let fpfh = fpfh::compute(&tree, &normals, p.fpfh_radius, p.fpfh_max_nn, threads);
         let fpfh_tree = KdTree::new(&fpfh);
         Scan {
@@ -112,6 +131,11 @@ impl Scan {
             fpfh,
             tree,
             fpfh_tree,
+            timing: ScanTiming {
+                voxel,
+                normals: normals_done - voxel,
+                fpfh: started.elapsed() - normals_done,
+            },
         }
     }
 
@@ -212,18 +236,23 @@ pub fn correspondences(
     // Evenly strided, with repeats when the scan has fewer points than the network's N, as
     // the training data repeats points of small scans.
     let sampled: Vec<usize> = (0..NETWORK_N).map(|i| i * m / NETWORK_N).collect();
+    if matching == Matching::Sampled {
+        let nearest = source.matches(target, &sampled, threads);
+        return Matches {
+            pairs: sampled
+                .iter()
+                .zip(nearest)
+                .map(|(&s, t)| (s as u32, t as u32))
+                .collect(),
+            sampled: NETWORK_N,
+        };
+    }
     let forward = source.matches(target, &(0..m).collect::<Vec<_>>(), threads);
     let mut pairs: Vec<(u32, u32)> = sampled
         .iter()
         .map(|&s| (s as u32, forward[s] as u32))
         .collect();
     let n_sampled = pairs.len();
-    if matching == Matching::Sampled {
-        return Matches {
-            pairs,
-            sampled: n_sampled,
-        };
-    }
     let backward = target.matches(source, &(0..target.len()).collect::<Vec<_>>(), threads);
     let mut taken = std::collections::HashSet::with_capacity(m + target.len());
     taken.extend(pairs.iter().copied());
@@ -289,7 +318,10 @@ mod tests {
     fn clouds_are_validated_once() {
         assert!(Cloud::new("source", vec![]).is_err());
         let err = Cloud::new("target", vec![[0.0; 3], [f64::NAN, 0.0, 0.0]]).unwrap_err();
-        assert!(err.to_string().contains("point 1 of the target cloud"), "{err}");
+        assert!(
+            err.to_string().contains("point 1 of the target cloud"),
+            "{err}"
+        );
         assert!(Cloud::new("source", vec![[2.0e5, 0.0, 0.0]]).is_err());
     }
 

@@ -173,7 +173,11 @@ fn eigenvector0(a: &[[f64; 3]; 3], eval: f64) -> [f64; 3] {
     let row0 = [a[0][0] - eval, a[0][1], a[0][2]];
     let row1 = [a[0][1], a[1][1] - eval, a[1][2]];
     let row2 = [a[0][2], a[1][2], a[2][2] - eval];
-    let candidates = [cross(&row0, &row1), cross(&row0, &row2), cross(&row1, &row2)];
+    let candidates = [
+        cross(&row0, &row1),
+        cross(&row0, &row2),
+        cross(&row1, &row2),
+    ];
     let lengths = candidates.map(|c| dot(&c, &c));
     let mut best = 0;
     if lengths[1] > lengths[best] {
@@ -249,7 +253,11 @@ mod tests {
         let tree = KdTree::new(&points);
         for parts in [1, 3] {
             let normals = estimate(&tree, 0.1, 30, [0.5, 0.5, 0.0], parts);
-            assert!(normals.iter().all(|n| (n[2] + 1.0).abs() < 1e-9), "{:?}", normals[0]);
+            assert!(
+                normals.iter().all(|n| (n[2] + 1.0).abs() < 1e-9),
+                "{:?}",
+                normals[0]
+            );
         }
     }
 
@@ -265,6 +273,9 @@ mod tests {
         let v = smallest_eigenvector(&m);
         assert!((dot(&v, &axes[1]).abs() - 1.0).abs() < 1e-12, "{v:?}");
         assert_eq!(smallest_eigenvector(&[[0.0; 3]; 3]), [0.0; 3]);
-        assert_eq!(orient([0.0; 3], &[1.0, 0.0, 0.0], [0.0; 3]), [-1.0, 0.0, 0.0]);
+        assert_eq!(
+            orient([0.0; 3], &[1.0, 0.0, 0.0], [0.0; 3]),
+            [-1.0, 0.0, 0.0]
+        );
     }
 }

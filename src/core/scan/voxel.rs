@@ -1,10 +1,13 @@
 //! Voxel-grid downsampling: one point per occupied voxel, the centroid of the points in it
 //! (Open3D's `voxel_down_sample`, docs/design.md#data-protocol).
 
+use std::collections::HashMap;
+
 /// The grid's origin is half a voxel below the cloud's minimum corner, as Open3D places it, so
 /// the same cloud falls into the same voxels. Points are accumulated in input order within a
 /// voxel (Open3D's summation order) and voxels are returned in lexicographic order of their
 /// integer coordinates, which, unlike a hash map's order, is the same on every run.
+/// Memory: one entry per occupied voxel besides the input.
 pub fn downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
     if points.is_empty() {
         return Vec::new();
@@ -21,29 +24,22 @@ pub fn downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
     let cell = |p: &[f64; 3]| -> [i64; 3] {
         std::array::from_fn(|k| ((p[k] - origin[k]) / voxel).floor() as i64)
     };
-    let mut keyed: Vec<([i64; 3], u32)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (cell(p), i as u32))
-        .collect();
-    keyed.sort_unstable();
-    let mut out = Vec::new();
-    let mut i = 0;
-    while i < keyed.len() {
-        let key = keyed[i].0;
-        let mut sum = [0.0f64; 3];
-        let mut count = 0usize;
-        while i < keyed.len() && keyed[i].0 == key {
-            let p = points[keyed[i].1 as usize];
-            for k in 0..3 {
-                sum[k] += p[k];
-            }
-            count += 1;
-            i += 1;
+    // Sums per voxel in input order (Open3D's order); the map's own order is then replaced by
+    // the keys' sorted order.
+    let mut voxels: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
+    for p in points {
+        let (sum, count) = voxels.entry(cell(p)).or_insert(([0.0; 3], 0));
+        for k in 0..3 {
+            sum[k] += p[k];
         }
-        out.push(sum.map(|s| s / count as f64));
+        *count += 1;
     }
-    out
+    let mut voxels: Vec<_> = voxels.into_iter().collect();
+    voxels.sort_unstable_by_key(|(key, _)| *key);
+    voxels
+        .into_iter()
+        .map(|(_, (sum, count))| sum.map(|s| s / count as f64))
+        .collect()
 }
 
 #[cfg(test)]

@@ -38,10 +38,10 @@ mod compatibility;
 mod consensus;
 mod fit;
 
+use crate::core::dispatch::*;
 use columns::*;
 use compatibility::*;
 use consensus::*;
-use crate::core::dispatch::*;
 use fit::*;
 
 pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS};

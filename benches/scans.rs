@@ -1,0 +1,95 @@
+//! Cost of two Kinect-class scans to an answer, stage by stage: reading a depth PNG,
+//! preprocessing one frame (voxel grid, normals, FPFH), the correspondences, and the whole
+//! `register_clouds` with the shipped default model, on 1 and 2 threads.
+//! Input: `benches/data/frame-a.png`, `frame-b.png` (written by bench/frames.py).
+//!
+//!     cargo bench --bench scans
+
+use std::time::Duration;
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use detarnet::cli;
+use detarnet::core::clouds::{CloudsRequest, register_clouds};
+use detarnet::core::model::{self, Network, SessionThreads};
+use detarnet::core::scan::formats::{Intrinsics, depth_png_points};
+use detarnet::core::scan::{self, Cloud, Matching, Preprocessing, Scan};
+use detarnet::core::solver::SolveOptions;
+
+fn frame(name: &str) -> (Vec<u8>, Cloud) {
+    let bytes = std::fs::read(format!("benches/data/frame-{name}.png")).expect("bench frame");
+    let k = Intrinsics::new(585.0, 585.0, 320.0, 240.0, 1000.0, 0.0).unwrap();
+    let points = depth_png_points(&bytes, &k).unwrap();
+    (bytes, Cloud::new(name, points).unwrap())
+}
+
+fn network(intra_op: usize) -> Network {
+    let env = model::init_runtime(&cli::find_onnxruntime(None).unwrap()).unwrap();
+    let files = model::discover(&cli::find_model_dir(None).unwrap()).unwrap();
+    let file = files
+        .iter()
+        .find(|f| f.card.name == "detarnet-indoor-small")
+        .unwrap();
+    let threads = SessionThreads {
+        intra_op,
+        spinning: true,
+    };
+    Network::load(&env, file, threads).unwrap()
+}
+
+fn benches(c: &mut Criterion) {
+    let (png, a) = frame("a");
+    let (_, b) = frame("b");
+    let p = Preprocessing::for_voxel(0.05);
+    let mut group = c.benchmark_group("scans");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(5));
+    let k = Intrinsics::new(585.0, 585.0, 320.0, 240.0, 1000.0, 0.0).unwrap();
+    group.bench_function("read-depth-png", |bench| {
+        bench.iter(|| depth_png_points(&png, &k).unwrap())
+    });
+    for threads in [1, 2] {
+        group.bench_function(BenchmarkId::new("preprocess-frame", threads), |bench| {
+            bench.iter(|| Scan::new(&a, [0.0; 3], &p, threads))
+        });
+        let (sa, sb) = (
+            Scan::new(&a, [0.0; 3], &p, threads),
+            Scan::new(&b, [0.0; 3], &p, threads),
+        );
+        for matching in [Matching::Sampled, Matching::Both] {
+            let name = format!("correspondences-{}", matching.as_str());
+            group.bench_function(BenchmarkId::new(name, threads), |bench| {
+                bench.iter(|| {
+                    scan::correspondences(&sa, &sb, matching, 4 * scan::NETWORK_N, threads)
+                })
+            });
+        }
+        let mut net = network(threads);
+        for (matching, icp) in [(Matching::Sampled, false), (Matching::Both, true)] {
+            let request = CloudsRequest {
+                source: a.clone(),
+                target: b.clone(),
+                source_viewpoint: [0.0; 3],
+                target_viewpoint: [0.0; 3],
+                preprocessing: p,
+                matching,
+                max_candidates: 4 * scan::NETWORK_N,
+                refine_on_scans: icp,
+                return_correspondences: false,
+                options: SolveOptions::default(),
+            };
+            let name = format!(
+                "register-clouds-{}{}",
+                matching.as_str(),
+                if icp { "-icp" } else { "" }
+            );
+            group.bench_function(BenchmarkId::new(name, threads), |bench| {
+                bench.iter(|| register_clouds(&mut net, &request).unwrap())
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(scans, benches);
+criterion_main!(scans);

@@ -1,0 +1,178 @@
+//! The commands that need no server: `register`, `correspondences`, `features`. They read scan
+//! files and run the very core the service runs (`core::scan`, `core::clouds`), so what they
+//! print or write is what `POST /register/clouds` would answer or feed its network.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+
+use crate::api::{self, TimingMs};
+use crate::cli::{self, CorrespondencesArgs, FeaturesArgs, RegisterArgs, ScanArgs};
+use crate::core::clouds::{CloudsRequest, register_clouds};
+use crate::core::model::{self, Network, SessionThreads};
+use crate::core::scan::formats::{self, Format, Intrinsics};
+use crate::core::scan::{self, Cloud, Matching, Preprocessing, Scan};
+use crate::core::solver::SolveOptions;
+
+/// Reads a scan file: PLY, PCD or NPY by extension (else by content), or a depth PNG.
+fn read_cloud(path: &Path, what: &str, args: &ScanArgs) -> Result<Cloud> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let name = path.to_string_lossy();
+    let points = if name.to_ascii_lowercase().ends_with(".png") {
+        let Some([fx, fy, cx, cy]) = args.intrinsics else {
+            bail!(
+                "{}: a depth PNG needs --intrinsics fx,fy,cx,cy",
+                path.display()
+            );
+        };
+        let k = Intrinsics::new(fx, fy, cx, cy, args.depth_scale, args.depth_max)?;
+        formats::depth_png_points(&bytes, &k)
+    } else {
+        formats::read_points(&bytes, Format::from_name(&name))
+    }
+    .with_context(|| format!("reading {}", path.display()))?;
+    Ok(Cloud::new(what, points)?)
+}
+
+fn preprocessing(args: &ScanArgs) -> Result<Preprocessing> {
+    if !scan::VOXEL_RANGE.contains(&args.voxel) {
+        bail!(
+            "--voxel must be between {} and {} metres, got {}",
+            scan::VOXEL_RANGE.start(),
+            scan::VOXEL_RANGE.end(),
+            args.voxel
+        );
+    }
+    Ok(Preprocessing::for_voxel(args.voxel))
+}
+
+fn matching(args: &ScanArgs) -> Matching {
+    Matching::parse(&args.matching).unwrap_or_default()
+}
+
+/// `detarnet register`: the 4x4 (or the JSON answer) on stdout.
+pub fn register(args: &RegisterArgs) -> Result<()> {
+    let source = read_cloud(&args.source, "source", &args.scan)?;
+    let target = read_cloud(&args.target, "target", &args.scan)?;
+    let preprocessing = preprocessing(&args.scan)?;
+    let mut network = load_network(args)?;
+    let request = CloudsRequest {
+        source,
+        target,
+        source_viewpoint: args.scan.source_viewpoint,
+        target_viewpoint: args.scan.target_viewpoint,
+        preprocessing,
+        matching: matching(&args.scan),
+        max_candidates: args.scan.max_candidates,
+        refine_on_scans: !args.no_icp,
+        return_correspondences: false,
+        options: SolveOptions::default(),
+    };
+    let started = Instant::now();
+    let result = register_clouds(&mut network, &request)?;
+    if args.json {
+        let timing = TimingMs::clouds(&result, Duration::ZERO, Duration::ZERO, started.elapsed());
+        let answer = api::clouds_json(&request, result, network.card(), timing);
+        println!("{}", serde_json::to_string_pretty(&answer)?);
+        return Ok(());
+    }
+    let s = &result.pair.solution;
+    for i in 0..3 {
+        let r = s.rotation.row(i);
+        println!(
+            "{:.9} {:.9} {:.9} {:.9}",
+            r[0], r[1], r[2], s.translation[i]
+        );
+    }
+    println!("0 0 0 1");
+    eprintln!(
+        "valid: {}{}, fitness {:.3}, inlier_rmse {:.4} m, {} correspondences, {} inliers",
+        s.invalid.is_none(),
+        s.invalid
+            .map(|r| format!(" ({})", r.as_str()))
+            .unwrap_or_default(),
+        result.alignment.fitness,
+        result.alignment.inlier_rmse,
+        result.pair.correspondences,
+        s.inliers.len()
+    );
+    Ok(())
+}
+
+fn load_network(args: &RegisterArgs) -> Result<Network> {
+    let library = cli::find_onnxruntime(args.onnxruntime_lib.as_deref())?;
+    let environment = model::init_runtime(&library)?;
+    let dir = cli::find_model_dir(args.model_dir.as_deref())?;
+    let threads = SessionThreads {
+        intra_op: args.scan.threads,
+        spinning: false,
+    };
+    let files = model::discover(&dir)?;
+    let names: Vec<String> = files.iter().map(|f| f.card.name.clone()).collect();
+    let checked = crate::service::self_checked(&environment, files, &args.model, threads)?;
+    let Some(file) = checked.into_iter().find(|f| f.card.name == args.model) else {
+        bail!(
+            "no model {:?} in {} (found: {})",
+            args.model,
+            dir.display(),
+            names.join(", ")
+        );
+    };
+    Ok(Network::load(&environment, &file, threads)?)
+}
+
+/// `detarnet correspondences`: the float32 [N, 6] .npy.
+pub fn correspondences(args: &CorrespondencesArgs) -> Result<()> {
+    let p = preprocessing(&args.scan)?;
+    let threads = args.scan.threads;
+    let source = read_cloud(&args.source, "source", &args.scan)?;
+    let target = read_cloud(&args.target, "target", &args.scan)?;
+    let source = Scan::new(&source, args.scan.source_viewpoint, &p, threads);
+    let target = Scan::new(&target, args.scan.target_viewpoint, &p, threads);
+    let matches = scan::correspondences(
+        &source,
+        &target,
+        matching(&args.scan),
+        args.scan.max_candidates,
+        threads,
+    );
+    let rows = matches.rows(&source, &target);
+    write(
+        &args.output,
+        &formats::write_npy_f32(rows.len() / 6, 6, &rows),
+    )
+}
+
+/// `detarnet features`: the float32 [M, 39] .npy (centroid, normal, FPFH).
+pub fn features(args: &FeaturesArgs) -> Result<()> {
+    let p = preprocessing(&args.scan)?;
+    let cloud = read_cloud(&args.cloud, "source", &args.scan)?;
+    let scan = Scan::new(&cloud, args.scan.source_viewpoint, &p, args.scan.threads);
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    eprintln!(
+        "{} points, {} voxels; voxel grid {:.1} ms, normals {:.1} ms, fpfh {:.1} ms",
+        cloud.len(),
+        scan.len(),
+        ms(scan.timing.voxel),
+        ms(scan.timing.normals),
+        ms(scan.timing.fpfh)
+    );
+    let cols = 6 + scan::FPFH_BINS;
+    let mut data = Vec::with_capacity(scan.len() * cols);
+    for i in 0..scan.len() {
+        let row = scan.points()[i]
+            .iter()
+            .chain(&scan.normals[i])
+            .chain(&scan.fpfh[i]);
+        data.extend(row.map(|&v| v as f32));
+    }
+    write(
+        &args.output,
+        &formats::write_npy_f32(scan.len(), cols, &data),
+    )
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}

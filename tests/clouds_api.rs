@@ -1,0 +1,824 @@
+//! `POST /register/clouds` and gRPC `RegisterClouds` end to end: a real server on ephemeral
+//! ports, real PLY, PCD and NPY files of a generated room, real clients.
+
+mod common;
+
+use std::path::PathBuf;
+
+use detarnet::api::pb;
+use detarnet::core::scan::formats::write_npy_f32;
+use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
+use prost::Message;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+
+const JSON: &str = "application/json";
+const PROTOBUF: &str = "application/x-protobuf";
+const PATH: &str = "/register/clouds";
+
+/// Where the source sensor stood, inside the room.
+const VIEWPOINT: [f64; 3] = [3.5, 3.5, 1.6];
+
+/// The true motion of the target scan: 10 degrees about a tilted axis, and 0.29 m.
+fn truth() -> (Rotation3<f64>, Vector3<f64>) {
+    let axis = Unit::new_normalize(Vector3::new(0.2, -0.1, 1.0));
+    let rotation = Rotation3::from_axis_angle(&axis, 10f64.to_radians());
+    (rotation, Vector3::new(0.2, -0.15, 0.15))
+}
+
+/// `v` as the nearest f32, so that every transport (JSON's f64, protobuf's float) carries it
+/// exactly.
+fn f32_exact(v: f64) -> f64 {
+    f64::from(v as f32)
+}
+
+/// A room as a sensor at `VIEWPOINT` sees it: the floor, the walls x = 0 and y = 0, and the
+/// three faces of a box on the floor that face the sensor; about 20 000 points spread by area,
+/// with 2 mm of noise.
+fn room() -> Vec<[f64; 3]> {
+    // Each face: a corner and its two edges.
+    let faces: [([f64; 3], [f64; 3], [f64; 3]); 6] = [
+        ([0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0]),
+        ([0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 0.0, 2.5]),
+        ([0.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 2.5]),
+        ([2.2, 1.5, 0.5], [0.6, 0.0, 0.0], [0.0, 0.8, 0.0]),
+        ([2.2, 2.3, 0.0], [0.6, 0.0, 0.0], [0.0, 0.0, 0.5]),
+        ([2.8, 1.5, 0.0], [0.0, 0.8, 0.0], [0.0, 0.0, 0.5]),
+    ];
+    let area = |(_, u, v): &([f64; 3], [f64; 3], [f64; 3])| {
+        Vector3::from(*u).cross(&Vector3::from(*v)).norm()
+    };
+    let total: f64 = faces.iter().map(area).sum();
+    let mut rng = StdRng::seed_from_u64(7);
+    let mut points = Vec::new();
+    for face in &faces {
+        let (corner, u, v) = face;
+        for _ in 0..(20_000.0 * area(face) / total) as usize {
+            let (a, b): (f64, f64) = (rng.random(), rng.random());
+            let point: [f64; 3] = std::array::from_fn(|k| {
+                let noise = (rng.random::<f64>() - 0.5) * 0.004;
+                f32_exact(corner[k] + a * u[k] + b * v[k] + noise)
+            });
+            points.push(point);
+        }
+    }
+    points
+}
+
+/// `points` moved by the true motion.
+fn moved(points: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    let (r, t) = truth();
+    let image = |p: &[f64; 3]| {
+        let y = r * Vector3::from(*p) + t;
+        [y.x, y.y, y.z].map(f32_exact)
+    };
+    points.iter().map(image).collect()
+}
+
+/// The target sensor's position: the source's, moved.
+fn target_viewpoint() -> [f64; 3] {
+    moved(&[VIEWPOINT])[0]
+}
+
+fn flat_f32(points: &[[f64; 3]]) -> Vec<f32> {
+    points.iter().flatten().map(|&v| v as f32).collect()
+}
+
+fn ply(points: &[[f64; 3]]) -> Vec<u8> {
+    let header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment generated room\nelement vertex {}\n\
+         property float x\nproperty float y\nproperty float z\nend_header\n",
+        points.len()
+    );
+    let data = flat_f32(points).into_iter().flat_map(f32::to_le_bytes);
+    header.into_bytes().into_iter().chain(data).collect()
+}
+
+fn pcd(points: &[[f64; 3]]) -> Vec<u8> {
+    let n = points.len();
+    let header = format!(
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n\
+         WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
+    );
+    let data = flat_f32(points).into_iter().flat_map(f32::to_le_bytes);
+    header.into_bytes().into_iter().chain(data).collect()
+}
+
+fn npy(points: &[[f64; 3]]) -> Vec<u8> {
+    write_npy_f32(points.len(), 3, &flat_f32(points))
+}
+
+/// The scans as files in a folder of their own, read back as a client would send them.
+struct Files {
+    dir: PathBuf,
+}
+
+impl Files {
+    fn write(test: &str, files: &[(&str, Vec<u8>)]) -> Self {
+        let dir = std::env::temp_dir().join(format!("detarnet-{test}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (name, bytes) in files {
+            std::fs::write(dir.join(name), bytes).unwrap();
+        }
+        Files { dir }
+    }
+
+    fn read(&self, name: &str) -> Vec<u8> {
+        std::fs::read(self.dir.join(name)).unwrap()
+    }
+}
+
+impl Drop for Files {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// A file part named `name`, its file a PLY by its name.
+fn file<'a>(name: &'a str, bytes: &'a [u8]) -> Part<'a> {
+    (name, Some("scan.ply"), bytes)
+}
+
+/// One part of a form: its name, its file name (a file part) or none (a text part), its bytes.
+type Part<'a> = (&'a str, Option<&'a str>, &'a [u8]);
+
+/// A `multipart/form-data` body of `parts`, and its content type.
+fn form(parts: &[Part]) -> (String, Vec<u8>) {
+    let boundary = "detarnet-test-7c1f0e9a2b";
+    let mut body = Vec::new();
+    for (name, file_name, data) in parts {
+        let head = match file_name {
+            Some(file) => format!(
+                "--{boundary}\r\ncontent-disposition: form-data; name=\"{name}\"; \
+                 filename=\"{file}\"\r\ncontent-type: application/octet-stream\r\n\r\n"
+            ),
+            None => {
+                format!("--{boundary}\r\ncontent-disposition: form-data; name=\"{name}\"\r\n\r\n")
+            }
+        };
+        body.extend_from_slice(head.as_bytes());
+        body.extend_from_slice(data);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+async fn post(url: &str, content_type: &str, body: impl Into<reqwest::Body>) -> reqwest::Response {
+    reqwest::Client::new()
+        .post(format!("{url}{PATH}"))
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .unwrap()
+}
+
+async fn post_form(url: &str, parts: &[Part<'_>]) -> reqwest::Response {
+    let (content_type, body) = form(parts);
+    post(url, &content_type, body).await
+}
+
+fn openapi() -> Value {
+    serde_json::from_str(detarnet::http::OPENAPI).unwrap()
+}
+
+/// The rotation (row-major) and translation of a JSON answer.
+fn motion(answer: &Value) -> (Vec<f64>, Vec<f64>) {
+    let rotation: Vec<[f64; 3]> = serde_json::from_value(answer["rotation"].clone()).unwrap();
+    let translation = serde_json::from_value(answer["translation"].clone()).unwrap();
+    (rotation.concat(), translation)
+}
+
+/// Asserts a motion is the true one within 5 degrees and 10 cm.
+fn assert_near_the_truth(rotation: &[f64], translation: &[f64]) {
+    let (r, t) = truth();
+    let found = Matrix3::from_row_slice(rotation);
+    let cos = (((found * r.matrix().transpose()).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let degrees = cos.acos().to_degrees();
+    let metres = (Vector3::from_row_slice(translation) - t).norm();
+    assert!(
+        degrees < 5.0 && metres < 0.1,
+        "off by {degrees:.2} degrees and {metres:.3} m: {rotation:?} {translation:?}"
+    );
+}
+
+/// Asserts a `/register/clouds` answer registers the room: the true motion, valid, the scans
+/// aligned, a symmetric information matrix, every count consistent, and the shape OpenAPI
+/// documents.
+fn assert_registers_the_room(answer: &Value, points: usize) {
+    common::assert_conforms(&openapi(), PATH, "post", StatusCode::OK, answer);
+    assert_eq!(answer["valid"], json!(true), "{}", answer["reason"]);
+    let (rotation, translation) = motion(answer);
+    assert_near_the_truth(&rotation, &translation);
+    let fitness = answer["fitness"].as_f64().unwrap();
+    assert!(fitness > 0.5, "fitness {fitness}");
+    assert!(answer["inlier_rmse"].as_f64().unwrap() < 0.05);
+    let information: Vec<[f64; 6]> = serde_json::from_value(answer["information"].clone()).unwrap();
+    for i in 0..6 {
+        assert!(information[i][i] > 0.0, "{information:?}");
+        for j in 0..6 {
+            let (a, b) = (information[i][j], information[j][i]);
+            assert!((a - b).abs() <= 1e-9 * a.abs().max(1.0), "{information:?}");
+        }
+    }
+    let scans = &answer["scans"];
+    assert_eq!(scans["source_points"], json!(points));
+    assert_eq!(scans["target_points"], json!(points));
+    let voxels = scans["source_voxels"].as_u64().unwrap();
+    assert!(voxels > 1000 && voxels < points as u64, "{scans}");
+    let correspondences = scans["correspondences"].as_u64().unwrap();
+    assert_eq!(scans["sampled"], json!(2560));
+    assert_eq!(
+        answer["inlier_probability"].as_array().unwrap().len() as u64,
+        correspondences
+    );
+    let inliers = answer["num_inliers"].as_u64().unwrap();
+    assert!(inliers > 0 && inliers <= correspondences);
+    let timing = &answer["timing_ms"];
+    assert!(timing["preprocessing"].as_f64().unwrap() > 0.0, "{timing}");
+}
+
+#[tokio::test]
+async fn scans_as_files_and_as_json_register_to_the_known_motion() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let source = room();
+    let target = moved(&source);
+    let files = Files::write(
+        "clouds-files",
+        &[
+            ("room.ply", ply(&source)),
+            ("moved.pcd", pcd(&target)),
+            ("room-npy", npy(&source)),
+            ("moved.npy", npy(&target)),
+        ],
+    );
+    let viewpoints = [
+        format!("{VIEWPOINT:?}"),
+        format!("{:?}", target_viewpoint()),
+    ];
+    let viewpoint_parts = |parts: &mut Vec<(String, Vec<u8>)>| {
+        parts.push((
+            "source_viewpoint".into(),
+            viewpoints[0].clone().into_bytes(),
+        ));
+        parts.push((
+            "target_viewpoint".into(),
+            viewpoints[1].clone().into_bytes(),
+        ));
+    };
+
+    // PLY and PCD named by their extensions, the defaults otherwise.
+    let (ply_file, pcd_file) = (files.read("room.ply"), files.read("moved.pcd"));
+    let mut texts = Vec::new();
+    viewpoint_parts(&mut texts);
+    let mut parts: Vec<Part> = vec![
+        ("source", Some("room.ply"), &ply_file),
+        ("target", Some("moved.pcd"), &pcd_file),
+    ];
+    parts.extend(texts.iter().map(|(n, v)| (n.as_str(), None, v.as_slice())));
+    let response = post_form(&url, &parts).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let timing = response.headers()["server-timing"]
+        .to_str()
+        .unwrap()
+        .to_owned();
+    assert!(timing.contains("preprocessing;dur="), "{timing}");
+    let answer: Value = response.json().await.unwrap();
+    assert_registers_the_room(&answer, source.len());
+    assert_eq!(answer["scans"]["matching"], json!("both"));
+    assert!(answer["scans"]["refined_iterations"].is_u64(), "{answer}");
+    assert!(answer.get("correspondences").is_none());
+
+    // NPY, one file found by its content (no extension), with every option as a text part.
+    let (npy_unnamed, npy_file) = (files.read("room-npy"), files.read("moved.npy"));
+    let mut texts: Vec<(String, Vec<u8>)> = [
+        ("voxel_size", "0.05"),
+        ("matching", "sampled"),
+        ("refine_on_scans", "false"),
+        ("return_correspondences", "true"),
+        ("model", "detarnet-indoor-small"),
+        ("inlier_threshold", "0.1"),
+        ("refine", "true"),
+        ("estimator", "consensus"),
+    ]
+    .map(|(n, v)| (n.to_owned(), v.as_bytes().to_vec()))
+    .into();
+    viewpoint_parts(&mut texts);
+    let mut parts: Vec<Part> = vec![
+        ("source", Some("room-npy"), &npy_unnamed),
+        ("target", Some("moved.npy"), &npy_file),
+    ];
+    parts.extend(texts.iter().map(|(n, v)| (n.as_str(), None, v.as_slice())));
+    let response = post_form(&url, &parts).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let answer: Value = response.json().await.unwrap();
+    assert_registers_the_room(&answer, source.len());
+    let scans = &answer["scans"];
+    assert_eq!(scans["matching"], json!("sampled"));
+    assert_eq!(scans["correspondences"], json!(2560));
+    assert_eq!(scans["refined_iterations"], Value::Null);
+    let rows = answer["correspondences"].as_array().unwrap();
+    assert_eq!(rows.len(), 2560);
+    // The inliers index the correspondences, and lie within the threshold of each other.
+    let (rotation, translation) = motion(&answer);
+    let (r, t) = (
+        Matrix3::from_row_slice(&rotation),
+        Vector3::from_row_slice(&translation),
+    );
+    for i in answer["inliers"].as_array().unwrap() {
+        let row: [f64; 6] =
+            serde_json::from_value(rows[i.as_u64().unwrap() as usize].clone()).unwrap();
+        let residual =
+            r * Vector3::new(row[0], row[1], row[2]) + t - Vector3::new(row[3], row[4], row[5]);
+        assert!(residual.norm() < 0.1 + 1e-6, "{row:?}");
+    }
+
+    // The same scans as JSON.
+    let body = json!({
+        "source": source,
+        "target": target,
+        "source_viewpoint": VIEWPOINT,
+        "target_viewpoint": target_viewpoint(),
+        "voxel_size": 0.05,
+    });
+    let response = post(&url, JSON, body.to_string()).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let answer: Value = response.json().await.unwrap();
+    assert_registers_the_room(&answer, source.len());
+    let candidates = answer["scans"]["correspondences"].as_u64().unwrap();
+    assert!(candidates > 2560 && candidates <= 10_240, "{candidates}");
+
+    let metrics = reqwest::get(format!("{url}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for needle in [
+        r#"detarnet_requests_total{route="/register/clouds",status="200",transport="http"} 3"#,
+        r#"detarnet_stage_seconds_count{stage="preprocessing"} 3"#,
+        r#"detarnet_stage_seconds_count{stage="total"} 3"#,
+        r#"detarnet_clouds_registered_total{matching="both"} 2"#,
+        r#"detarnet_clouds_registered_total{matching="sampled"} 1"#,
+    ] {
+        assert!(
+            metrics.contains(needle),
+            "metrics lack {needle}:\n{metrics}"
+        );
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn grpc_register_clouds_gives_the_http_answer() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let source = room();
+    let target = moved(&source);
+    let body = json!({
+        "source": source,
+        "target": target,
+        "source_viewpoint": VIEWPOINT,
+        "target_viewpoint": target_viewpoint(),
+    });
+    let answer: Value = post(&url, JSON, body.to_string())
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_registers_the_room(&answer, source.len());
+    let (rotation, translation) = motion(&answer);
+
+    let request = pb::RegisterCloudsRequest {
+        source: flat_f32(&source),
+        target: flat_f32(&target),
+        source_viewpoint: VIEWPOINT.to_vec(),
+        target_viewpoint: target_viewpoint().to_vec(),
+        ..Default::default()
+    };
+    let grpc = common::grpc_client(&server)
+        .await
+        .register_clouds(request.clone())
+        .await
+        .unwrap()
+        .into_inner();
+    let registration = grpc.registration.unwrap();
+    // The same clouds give the same answer, to the last bit, whichever way they came.
+    assert_eq!(registration.rotation, rotation);
+    assert_eq!(registration.translation, translation);
+    let inliers: Vec<u32> = serde_json::from_value(answer["inliers"].clone()).unwrap();
+    assert_eq!(registration.inliers, inliers);
+    assert!(registration.valid);
+    assert!(registration.timing_ms.unwrap().preprocessing.is_some());
+    assert_eq!(json!(grpc.fitness), answer["fitness"]);
+    let information: Vec<f64> =
+        serde_json::from_value::<Vec<[f64; 6]>>(answer["information"].clone())
+            .unwrap()
+            .concat();
+    assert_eq!(grpc.information, information);
+    let scans = grpc.scans.unwrap();
+    assert_eq!(
+        json!(scans.correspondences),
+        answer["scans"]["correspondences"]
+    );
+    assert_eq!(json!(scans.source_voxels), answer["scans"]["source_voxels"]);
+    assert_eq!(scans.matching, "both");
+    assert!(grpc.correspondences.is_empty());
+
+    // And so does a protobuf body over HTTP, answered in protobuf.
+    let response = reqwest::Client::new()
+        .post(format!("{url}{PATH}"))
+        .header("content-type", PROTOBUF)
+        .header("accept", PROTOBUF)
+        .body(request.encode_to_vec())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    assert_eq!(response.headers()["content-type"], PROTOBUF);
+    let http = pb::RegisterCloudsResponse::decode(response.bytes().await.unwrap()).unwrap();
+    let http_registration = http.registration.unwrap();
+    assert_eq!(http_registration.rotation, rotation);
+    assert_eq!(http_registration.translation, translation);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn bad_scans_get_4xx_naming_the_problem_and_odd_ones_an_answer() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let doc = openapi();
+    let source = room();
+    let good = ply(&source[..2000]);
+    let broken = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n2\n";
+    let truncated = &good[..good.len() / 2];
+    let no_points = ply(&[]);
+    let json_body = |extra: Value| {
+        let mut body = json!({"source": [[0, 0, 0], [1, 0, 0]], "target": [[0, 0, 0], [1, 0, 0]]});
+        body.as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        body.to_string().into_bytes()
+    };
+    let forms: Vec<(&str, Vec<Part>, &str, &[&str])> = vec![
+        (
+            "a file that does not parse",
+            vec![file("source", &good), ("target", Some("b.ply"), broken)],
+            "invalid_input",
+            &["\"target\"", "PLY: property y missing"],
+        ),
+        (
+            "a truncated file",
+            vec![file("source", truncated), file("target", &good)],
+            "invalid_input",
+            &["\"source\"", "PLY"],
+        ),
+        (
+            "a file of no known format",
+            vec![file("source", &good), ("target", None, b"1 2 3\n4 5 6\n")],
+            "invalid_input",
+            &["\"target\"", "unknown cloud format"],
+        ),
+        (
+            "a file of no points",
+            vec![file("source", &no_points), file("target", &good)],
+            "invalid_input",
+            &["source cloud has no points"],
+        ),
+        (
+            "an unknown part",
+            vec![
+                file("source", &good),
+                file("target", &good),
+                ("colour", None, b"red"),
+            ],
+            "malformed_body",
+            &["unknown field `colour`"],
+        ),
+        (
+            "no target",
+            vec![file("source", &good)],
+            "invalid_input",
+            &["\"target\""],
+        ),
+        (
+            "a cloud twice",
+            vec![
+                file("source", &good),
+                file("source", &good),
+                file("target", &good),
+            ],
+            "invalid_input",
+            &["twice"],
+        ),
+        (
+            "voxel_size out of range",
+            vec![
+                file("source", &good),
+                file("target", &good),
+                ("voxel_size", None, b"0"),
+            ],
+            "invalid_input",
+            &["voxel_size"],
+        ),
+        (
+            "voxel_size not a number",
+            vec![
+                file("source", &good),
+                file("target", &good),
+                ("voxel_size", None, b"small"),
+            ],
+            "malformed_body",
+            &["voxel_size"],
+        ),
+        (
+            "a viewpoint of two coordinates",
+            vec![
+                file("source", &good),
+                file("target", &good),
+                ("source_viewpoint", None, b"[1, 2]"),
+            ],
+            "malformed_body",
+            &[],
+        ),
+        (
+            "an unknown matching",
+            vec![
+                file("source", &good),
+                file("target", &good),
+                ("matching", None, b"all"),
+            ],
+            "invalid_input",
+            &["matching"],
+        ),
+    ];
+    for (name, parts, error_type, words) in forms {
+        let response = post_form(&url, &parts).await;
+        assert_eq!(response.status(), StatusCode::BAD_REQUEST, "{name}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
+        let message = body["error"].as_str().unwrap();
+        for word in words {
+            assert!(message.contains(word), "{name}: {message}");
+        }
+        common::assert_conforms(&doc, PATH, "post", StatusCode::BAD_REQUEST, &body);
+    }
+
+    let bodies: Vec<(&str, &str, Vec<u8>, StatusCode, &str)> = vec![
+        (
+            "an empty cloud",
+            JSON,
+            br#"{"source": [], "target": [[0, 0, 0]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "voxel_size above range",
+            JSON,
+            json_body(json!({"voxel_size": 100})),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "voxel_size below range",
+            JSON,
+            json_body(json!({"voxel_size": 1e-4})),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "an unknown field",
+            JSON,
+            json_body(json!({"colour": "red"})),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "a point of two coordinates",
+            JSON,
+            br#"{"source": [[0, 0]], "target": [[0, 0, 0]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "a coordinate beyond range",
+            JSON,
+            br#"{"source": [[1e6, 0, 0]], "target": [[0, 0, 0]]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "a viewpoint beyond range",
+            JSON,
+            json_body(json!({"target_viewpoint": [0, 0, 1e6]})),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "an empty estimator",
+            JSON,
+            json_body(json!({"estimator": ""})),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "an unknown model",
+            JSON,
+            json_body(json!({"model": "nope"})),
+            StatusCode::NOT_FOUND,
+            "unknown_model",
+        ),
+        (
+            "a ragged protobuf cloud",
+            PROTOBUF,
+            pb::RegisterCloudsRequest {
+                source: vec![0.0; 7],
+                target: vec![0.0; 3],
+                ..Default::default()
+            }
+            .encode_to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "a protobuf NaN",
+            PROTOBUF,
+            pb::RegisterCloudsRequest {
+                source: vec![0.0, f32::NAN, 0.0],
+                target: vec![0.0; 3],
+                ..Default::default()
+            }
+            .encode_to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "malformed protobuf",
+            PROTOBUF,
+            vec![0xff, 0xff, 0xff],
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "a form without a boundary",
+            "multipart/form-data",
+            b"--x\r\n".to_vec(),
+            StatusCode::BAD_REQUEST,
+            "malformed_body",
+        ),
+        (
+            "plain text",
+            "text/plain",
+            b"0 0 0".to_vec(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        ),
+    ];
+    for (name, content_type, body, status, error_type) in bodies {
+        let response = post(&url, content_type, body).await;
+        assert_eq!(response.status(), status, "{name}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
+        common::assert_conforms(&doc, PATH, "post", status, &body);
+    }
+
+    // Scans too small or too flat to register are answered, never refused or a panic.
+    let line: Vec<[f64; 3]> = (0..500).map(|i| [i as f64 * 0.01, 0.0, 0.0]).collect();
+    let plane: Vec<[f64; 3]> = (0..900)
+        .map(|i| [(i % 30) as f64 * 0.02, (i / 30) as f64 * 0.02, 0.0])
+        .collect();
+    for (name, cloud) in [
+        ("one point", vec![[1.0, 2.0, 3.0]]),
+        (
+            "one voxel",
+            vec![[0.0; 3], [0.001, 0.0, 0.0], [0.0, 0.001, 0.0]],
+        ),
+        ("a line", line),
+        ("a plane", plane),
+    ] {
+        for matching in ["both", "sampled"] {
+            let body = json!({"source": cloud, "target": cloud, "matching": matching});
+            let response = post(&url, JSON, body.to_string()).await;
+            assert_eq!(response.status(), StatusCode::OK, "{name}");
+            let answer: Value = response.json().await.unwrap();
+            common::assert_conforms(&doc, PATH, "post", StatusCode::OK, &answer);
+        }
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// `n` points of a 10 cm grid, short in JSON.
+fn grid(n: usize) -> Vec<[f64; 3]> {
+    let at = |i: usize| (i % 10) as f64 / 10.0;
+    (0..n).map(|i| [at(i), at(i / 10), at(i / 100)]).collect()
+}
+
+#[tokio::test]
+async fn scans_above_the_clouds_limits_are_refused() {
+    let server = common::start(&[
+        "--max-cloud-points",
+        "1000",
+        "--max-cloud-body-bytes",
+        "100000",
+    ])
+    .await;
+    let url = common::base_url(&server);
+    let doc = openapi();
+    let info: Value = reqwest::get(format!("{url}/info"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let limits = &info["limits"];
+    assert_eq!(limits["max_cloud_points"], json!(1000));
+    assert_eq!(limits["max_cloud_body_bytes"], json!(100_000));
+    assert_eq!(limits["max_candidates"], json!(10_240));
+    common::assert_conforms(&doc, "/info", "get", StatusCode::OK, &info);
+
+    let room = room();
+    let (small, large) = (&room[..1000], &room[..1001]);
+    let large_ply = ply(large);
+    let small_ply = ply(small);
+    let refusals: Vec<(&str, String, Vec<u8>, StatusCode, &str)> = vec![
+        (
+            "JSON source above max_cloud_points",
+            JSON.into(),
+            json!({"source": grid(1001), "target": grid(1000)})
+                .to_string()
+                .into_bytes(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "too_large",
+        ),
+        {
+            let (content_type, body) = form(&[
+                ("source", Some("a.ply"), &small_ply),
+                ("target", Some("b.ply"), &large_ply),
+            ]);
+            (
+                "target file above max_cloud_points",
+                content_type,
+                body,
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "too_large",
+            )
+        },
+        (
+            "body above max_cloud_body_bytes",
+            JSON.into(),
+            vec![b' '; 100_001],
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "body_too_large",
+        ),
+    ];
+    for (name, content_type, body, status, error_type) in refusals {
+        let response = post(&url, &content_type, body).await;
+        assert_eq!(response.status(), status, "{name}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
+        common::assert_conforms(&doc, PATH, "post", status, &body);
+        if error_type == "too_large" {
+            let message = body["error"].as_str().unwrap();
+            assert!(
+                message.contains("1001") && message.contains("1000"),
+                "{message}"
+            );
+        }
+    }
+    // The pair route keeps its own, larger body limit.
+    let pair = json!({"correspondences": common::synthetic(3000)}).to_string();
+    assert!(pair.len() > 100_000);
+    let response = reqwest::Client::new()
+        .post(format!("{url}/register"))
+        .header("content-type", JSON)
+        .body(pair)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+
+    let mut grpc = common::grpc_client(&server).await;
+    let request = |source: &[[f64; 3]]| pb::RegisterCloudsRequest {
+        source: flat_f32(source),
+        target: flat_f32(small),
+        ..Default::default()
+    };
+    let status = grpc.register_clouds(request(large)).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::OutOfRange, "{status:?}");
+    assert_eq!(status.metadata().get("error-type").unwrap(), "too_large");
+    let status = grpc
+        .register_clouds(request(&room[..9000]))
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::OutOfRange, "{status:?}");
+    assert_eq!(
+        status.metadata().get("error-type").unwrap(),
+        "body_too_large"
+    );
+    assert!(grpc.register_clouds(request(small)).await.is_ok());
+    server.shutdown().await.unwrap();
+}
