@@ -17,7 +17,7 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from training import features, synth  # noqa: E402
+from training import features, synth
 
 OUT = ROOT / "benches" / "data"
 
