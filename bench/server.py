@@ -80,7 +80,7 @@ class Server:
             self.proc.wait()
 
 
-STAGES = ("decode", "queue", "inference", "solve", "total")
+STAGES = ("decode", "queue", "preprocessing", "inference", "solve", "total")
 
 
 def stage_totals(port: int) -> dict[str, tuple[float, float]]:

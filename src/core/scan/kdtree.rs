@@ -170,7 +170,8 @@ impl<const D: usize> KdTree<D> {
             offsets: &mut offsets,
         };
         self.search(0, 0.0, &mut search);
-        out.extend(heap.into_sorted_vec().into_iter().map(|r| r.0));
+        out.extend(heap.into_vec().into_iter().map(|r| r.0));
+        out.sort_unstable_by(Neighbour::rank);
     }
 
     /// Visits `node`, whose region is at least `lower2` (squared) from the query: the sum of
