@@ -55,6 +55,19 @@ def to_pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
 
 
+def grid_order(pcd: o3d.geometry.PointCloud, points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+    """The voxel centroids in the order of their voxels' integer coordinates (Open3D returns a
+    hash map's order): the service's order (src/core/scan/voxel.rs), so that the same sampled
+    indices pick the same points in both pipelines."""
+    centroids = np.asarray(pcd.points)
+    if len(centroids) == 0:
+        return pcd
+    origin = np.asarray(points, np.float64).min(axis=0) - 0.5 * voxel
+    cells = np.floor((centroids - origin) / voxel).astype(np.int64)
+    order = np.lexsort(cells.T[::-1])
+    return to_pcd(centroids[order])
+
+
 def compute_features(
     points: np.ndarray,
     voxel: float = 0.05,
@@ -68,7 +81,7 @@ def compute_features(
     it: the camera origin for a depth frame, the first camera for a fragment, the LiDAR for a
     scan); None orients them consistently with a tangent-plane propagation instead.
     """
-    pcd = to_pcd(points).voxel_down_sample(voxel)
+    pcd = grid_order(to_pcd(points).voxel_down_sample(voxel), points, voxel)
     if len(pcd.points) == 0:  # e.g. a frame facing a wall closer than the depth cut
         z3, z33 = np.zeros((0, 3), np.float32), np.zeros((0, 33), np.float32)
         return CloudFeatures(z3, z3.copy(), z33, voxel)

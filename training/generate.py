@@ -56,6 +56,9 @@ class GenConfig:
     frame_easy: tuple[float, float] = (0.8, 0.4)
     fragment_easy: tuple[float, float] = (0.5, 0.3)
     voxel: float = 0.05
+    # "open3d" (training/features.py) or "native": the service's own preprocessing, run by
+    # `detarnet features` (docs/design.md#scans-in), so the data is what serving computes
+    preprocessing: str = "open3d"
     inlier: float = 0.1
     noise: tuple[float, float] = (0.5, 1.0)  # sensor noise scale per sequence
     clutter: tuple[float, float] = (0.8, 1.6)
@@ -107,6 +110,15 @@ class ScenePair:
     target: np.ndarray | None = None
 
 
+def _features(points: np.ndarray, cfg: GenConfig) -> F.CloudFeatures:
+    """A cloud in its (first) camera's frame, preprocessed as `cfg.preprocessing` says."""
+    if cfg.preprocessing == "native":
+        return F.native_features(points, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
+    if cfg.preprocessing != "open3d":
+        raise ValueError(f"preprocessing must be 'open3d' or 'native', got {cfg.preprocessing!r}")
+    return F.compute_features(points, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
+
+
 def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False) -> Iterator[ScenePair]:
     """The accepted pairs of scene (seed, index), in shard order: a room, a trajectory,
     fragment pairs, then frame pairs, up to cfg.pairs_per_shard in all.
@@ -133,7 +145,7 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
         if keep_clouds:
             raw[int(f)] = pts
         fine[int(f)], _ = S.voxel_average(pts, cfg.fusion_voxel)
-        feats[int(f)] = F.compute_features(pts, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
+        feats[int(f)] = _features(pts, cfg)
     good = [f for f in feats if len(feats[f]) >= cfg.min_points]
 
     n_frag = round(cfg.pairs_per_shard * cfg.fragment_fraction)
@@ -147,7 +159,7 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
     for s0 in starts:
         fs = [int(f) for f in frames if s0 <= f < s0 + win]
         cl = S.fuse([fine[f] for f in fs], _drift(poses, fs, rng, cfg), cfg.fusion_voxel)
-        ff = F.compute_features(cl, cfg.voxel, viewpoint=(0.0, 0.0, 0.0))
+        ff = _features(cl, cfg)
         if len(ff) >= cfg.min_points:
             frags[s0] = ff
             if keep_clouds:

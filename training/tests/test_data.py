@@ -4,7 +4,7 @@ real-format loaders, and (when ../shared/data is present) the pipeline on real s
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +76,19 @@ def test_generation_deterministic_and_contract(tiny_shard):
     assert a["inlier_ratio"].max() > 0  # some signal even at a quarter resolution
     c = G.generate_shard(8, 0, TINY)
     assert not np.array_equal(a["correspondences"], c["correspondences"])
+
+
+@pytest.mark.skipif(not F.NATIVE_BINARY.exists(), reason="needs target/release/detarnet")
+def test_native_preprocessing_makes_the_same_shard(tiny_shard):
+    """`"preprocessing": "native"` (the service's own code) gives the Open3D shard: the same
+    pairs, the same labels up to the few correspondences an FPFH near-tie sends elsewhere."""
+    native = G.generate_shard(7, 0, replace(TINY, preprocessing="native"))
+    _check_contract(native)
+    _check_labels(native, TINY.inlier)
+    for k in ("rotation", "translation", "kind"):
+        assert np.array_equal(native[k], tiny_shard[k]), k
+    same = np.isclose(native["correspondences"], tiny_shard["correspondences"], atol=1e-5).all(-1)
+    assert same.mean() >= 0.99, same.mean()
 
 
 def test_shard_roundtrip_and_resume(tmp_path, tiny_shard):

@@ -54,10 +54,16 @@ pub fn compute(
                         continue;
                     }
                     let spfh = &first[n.index].0;
-                    for (j, bin) in feature.iter_mut().enumerate() {
-                        let v = spfh[j] / n.distance2;
-                        sums[j / 11] += v;
-                        *bin += v;
+                    // One histogram at a time, so that each running sum stays in a register;
+                    // the order of the additions is Open3D's.
+                    for (k, sum) in sums.iter_mut().enumerate() {
+                        let mut total = *sum;
+                        for j in 11 * k..11 * (k + 1) {
+                            let v = spfh[j] / n.distance2;
+                            total += v;
+                            feature[j] += v;
+                        }
+                        *sum = total;
                     }
                 }
                 let scale = sums.map(|s| if s != 0.0 { 100.0 / s } else { 0.0 });
