@@ -1,11 +1,13 @@
 """Writes the seed inputs of the fuzz corpus (`fuzz/corpus/*/seed-*`): small valid requests of
-every shape the decoders take, in JSON and, through `protoc --encode`, in protobuf. Run from the
-repository root: `python3 fuzz/seeds.py`. What libFuzzer finds beyond them is added beside them.
+every shape the decoders take, in JSON and, through `protoc --encode`, in protobuf, and small
+scan files in every format the readers take. Run from the repository root:
+`python3 fuzz/seeds.py`. What libFuzzer finds beyond them is added beside them.
 """
 
 import json
 import pathlib
 import random
+import struct
 import subprocess
 
 CORPUS = pathlib.Path("fuzz/corpus")
@@ -59,6 +61,94 @@ def main() -> None:
     for name, members in batches.items():
         text = " ".join("pairs { " + text_format(bodies[m]) + " }" for m in members)
         (CORPUS / "protobuf_batch" / f"seed-{name}.pb").write_bytes(encode("RegisterBatchRequest", text))
+    clouds(rng)
+
+
+def points(rng: random.Random, n: int) -> list[list[float]]:
+    return [[round(rng.uniform(-2.0, 2.0), 4) for _ in range(3)] for _ in range(n)]
+
+
+def npy(rows: list[list[float]], dtype: str = "<f4") -> bytes:
+    """A C-order [N, 3] .npy (version 1.0) of little- or big-endian float32 / float64."""
+    header = f"{{'descr': '{dtype}', 'fortran_order': False, 'shape': ({len(rows)}, 3), }}"
+    header += " " * (-(len(header) + 11) % 64) + "\n"
+    fmt = dtype[0] + {"f4": "f", "f8": "d"}[dtype[1:]] * 3
+    return (
+        b"\x93NUMPY\x01\x00"
+        + struct.pack("<H", len(header))
+        + header.encode()
+        + b"".join(struct.pack(fmt, *r) for r in rows)
+    )
+
+
+def ply(rows: list[list[float]], encoding: str) -> bytes:
+    """A PLY with an extra property and a face element, in `encoding`."""
+    head = f"ply\nformat {encoding} 1.0\nelement vertex {len(rows)}\nproperty float x\n"
+    head += "property float y\nproperty float z\nproperty uchar red\n"
+    head += "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    if encoding == "ascii":
+        body = "".join(f"{x} {y} {z} 7\n" for x, y, z in rows) + "3 0 1 2\n"
+        return (head + body).encode()
+    order = "<" if encoding == "binary_little_endian" else ">"
+    body = b"".join(struct.pack(order + "fffB", *r, 7) for r in rows)
+    return head.encode() + body + struct.pack(order + "Biii", 3, 0, 1, 2)
+
+
+def pcd(rows: list[list[float]], data: str) -> bytes:
+    """A PCD with fields x y z intensity, DATA `data` (binary_compressed: LZF literal runs)."""
+    head = "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+    head += f"COUNT 1 1 1 1\nWIDTH {len(rows)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+    head += f"POINTS {len(rows)}\nDATA {data}\n"
+    if data == "ascii":
+        return (head + "".join(f"{x} {y} {z} 1\n" for x, y, z in rows)).encode()
+    if data == "binary":
+        return head.encode() + b"".join(struct.pack("<ffff", *r, 1.0) for r in rows)
+    columns = b"".join(struct.pack("<f", r[k] if k < 3 else 1.0) for k in range(4) for r in rows)
+    lzf = b"".join(bytes([len(c) - 1]) + c for c in (columns[i : i + 32] for i in range(0, len(columns), 32)))
+    return head.encode() + struct.pack("<II", len(lzf), len(columns)) + lzf
+
+
+def clouds(rng: random.Random) -> None:
+    """`POST /register/clouds`: JSON bodies, protobuf bodies, and scan files."""
+    a, b = points(rng, 12), points(rng, 10)
+    bodies = {
+        "small": {"source": a, "target": b},
+        "options": {
+            "source": a,
+            "target": b,
+            "voxel_size": 0.1,
+            "source_viewpoint": [0, 0, 1],
+            "matching": "sampled",
+            "refine_on_scans": False,
+            "return_correspondences": True,
+            "model": "detarnet-indoor-small",
+            "inlier_threshold": 0.2,
+            "estimator": "network",
+        },
+        "one": {"source": [[0, 0, 0]], "target": [[1e5, -1e5, 0]], "voxel_size": 10},
+        "empty": {"source": [], "target": b},
+    }
+    for name, body in bodies.items():
+        (CORPUS / "clouds_json" / f"seed-{name}.json").write_text(json.dumps(body))
+        flat = " ".join(f"source: {v}" for r in body["source"] for v in r)
+        flat += " " + " ".join(f"target: {v}" for r in body["target"] for v in r)
+        if "voxel_size" in body:
+            flat += f" voxel_size: {body['voxel_size']}"
+        if body.get("matching"):
+            flat += f' matching: "{body["matching"]}" refine_on_scans: false'
+        (CORPUS / "clouds_protobuf" / f"seed-{name}.pb").write_bytes(encode("RegisterCloudsRequest", flat))
+    files = {
+        "ascii.ply": ply(a, "ascii"),
+        "le.ply": ply(a, "binary_little_endian"),
+        "be.ply": ply(a, "binary_big_endian"),
+        "ascii.pcd": pcd(a, "ascii"),
+        "binary.pcd": pcd(a, "binary"),
+        "compressed.pcd": pcd(a, "binary_compressed"),
+        "f4.npy": npy(a),
+        "f8be.npy": npy(a, ">f8"),
+    }
+    for name, data in files.items():
+        (CORPUS / "cloud_file" / f"seed-{name}").write_bytes(data)
 
 
 if __name__ == "__main__":

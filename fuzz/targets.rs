@@ -1,12 +1,13 @@
 //! The request decoders' contract, checked on arbitrary bytes: a body either decodes into pairs
-//! within the service's limits, every coordinate finite and in range, or is refused with an
-//! error that answers 4xx (gRPC: a client-side code). Never a panic, never a 5xx.
+//! (or two scans) within the service's limits, every coordinate finite and in range, or is
+//! refused with an error that answers 4xx (gRPC: a client-side code). Never a panic, never a 5xx.
+//! Scan files (PLY, PCD, NPY) are checked as the `source` part of a multipart clouds request.
 //!
 //! Shared by the libFuzzer targets (`fuzz/fuzz_targets/`, nightly `cargo fuzz`) and by the
 //! stable test `tests/decoders.rs`, which replays the committed corpus and mutates it with a
 //! fixed budget on every test run.
 
-use detarnet::api::{self, Decoded, pb};
+use detarnet::api::{self, Decoded, DecodedClouds, FormPart, pb};
 use detarnet::cli::{Cli, Command};
 use detarnet::core::pair::MAX_ABS_COORDINATE;
 use detarnet::error::Result;
@@ -16,10 +17,13 @@ use prost::Message;
 /// A decoder under test: its name (the corpus folder) and the check it runs on one input.
 pub type Target = (&'static str, fn(&Limits, &[u8]));
 
-pub const TARGETS: [Target; 3] = [
+pub const TARGETS: [Target; 6] = [
     ("json_request", json_request),
     ("protobuf_request", protobuf_request),
     ("protobuf_batch", protobuf_batch),
+    ("clouds_json", clouds_json),
+    ("clouds_protobuf", clouds_protobuf),
+    ("cloud_file", cloud_file),
 ];
 
 /// The limits a server started with no flags applies.
@@ -48,6 +52,51 @@ pub fn protobuf_batch(limits: &Limits, data: &[u8]) {
     }
 }
 
+/// `POST /register/clouds` with a JSON body.
+pub fn clouds_json(limits: &Limits, data: &[u8]) {
+    check_clouds(limits, api::decode_clouds_json(data, limits));
+}
+
+/// `POST /register/clouds` with a protobuf body, and gRPC `RegisterClouds`.
+pub fn clouds_protobuf(limits: &Limits, data: &[u8]) {
+    check_clouds(limits, api::decode_clouds_protobuf(data, limits));
+}
+
+/// A scan file of any format, as the `source` part of a multipart form (the format sniffed
+/// from its bytes), beside a valid one-point target.
+pub fn cloud_file(limits: &Limits, data: &[u8]) {
+    let target = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 1\n";
+    let parts = vec![
+        FormPart {
+            name: Some("source".into()),
+            file_name: Some("scan".into()),
+            data: data.to_vec(),
+        },
+        FormPart {
+            name: Some("target".into()),
+            file_name: Some("target.ply".into()),
+            data: target.to_vec(),
+        },
+    ];
+    check_clouds(limits, api::decode_clouds_form(parts, limits));
+}
+
+fn check_clouds(limits: &Limits, decoded: Result<DecodedClouds>) {
+    match decoded {
+        Ok(decoded) => {
+            let request = &decoded.request;
+            for cloud in [&request.source, &request.target] {
+                assert!(!cloud.is_empty() && cloud.len() <= limits.max_cloud_points);
+                for v in cloud.points().iter().flatten() {
+                    assert!(v.is_finite() && v.abs() <= f64::from(MAX_ABS_COORDINATE));
+                }
+            }
+            assert!(detarnet::core::scan::VOXEL_RANGE.contains(&request.preprocessing.voxel));
+        }
+        Err(e) => refused(&e),
+    }
+}
+
 fn check(limits: &Limits, decoded: Result<Decoded>) {
     match decoded {
         Ok(decoded) => {
@@ -62,17 +111,20 @@ fn check(limits: &Limits, decoded: Result<Decoded>) {
                 }
             }
         }
-        Err(e) => {
-            let status = e.http_status();
-            assert!(status.is_client_error(), "{e} answered {status}");
-            let code = e.grpc_code();
-            assert!(
-                matches!(
-                    code,
-                    tonic::Code::InvalidArgument | tonic::Code::OutOfRange | tonic::Code::NotFound
-                ),
-                "{e} answered gRPC {code:?}"
-            );
-        }
+        Err(e) => refused(&e),
     }
+}
+
+/// An error a decoder may answer: the client's fault, on both transports.
+fn refused(e: &detarnet::error::Error) {
+    let status = e.http_status();
+    assert!(status.is_client_error(), "{e} answered {status}");
+    let code = e.grpc_code();
+    assert!(
+        matches!(
+            code,
+            tonic::Code::InvalidArgument | tonic::Code::OutOfRange | tonic::Code::NotFound
+        ),
+        "{e} answered gRPC {code:?}"
+    );
 }
