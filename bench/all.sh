@@ -29,7 +29,7 @@ if [ "${SMOKE:-0}" = 1 ]; then
   "$py" bench/slow_clients.py --out "$out/slow_clients.json" -- --header-timeout-ms 1000 --body-timeout-ms 1000
   "$py" bench/binaries.py target/release/detarnet target/release/detarnet --rounds 1 --requests 3 --clients 1 --n 512
   LOAD_ARGS="--duration 0.5 --concurrency 1 --sizes 512" OUT=$out/models-paired bench/models_paired.sh 1 detarnet-indoor-small
-  "$py" bench/scans.py --rounds 1 --big 20000 --points 5000 --requests 2 --out "$out/scans.json"
+  "$py" bench/scans.py --rounds 1 --big 20000 --points 5000 --duration 0.5 --out "$out/scans.json"
   "$py" bench/plots.py "$out"
   "$py" bench/tables.py "$out" > "$out/tables.md"
   exit 0

@@ -6,10 +6,10 @@
 2. one cloud of `--big` points (a generated room tiled to that size) through `detarnet
    features`: wall time and peak RSS;
 3. `POST /register/clouds` at concurrency 1 and 8 with two clouds of `--points` points each
-   (the Python client, multipart NPY): latency percentiles, the server's stage means and its
-   peak RSS.
+   (the Python client, multipart NPY, in `load.run_point`'s closed loop): latency percentiles,
+   the server's stage means and its peak RSS.
 
-    python bench/scans.py [--rounds 5] [--big 1000000] [--points 100000] [--requests 16]
+    python bench/scans.py [--rounds 5] [--big 1000000] [--points 100000] [--duration 5]
 """
 
 from __future__ import annotations
@@ -22,15 +22,15 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from server import BIN, ROOT, Server, proc_kib, server_means_ms, stage_totals
+from load import run_point
+from server import BIN, ROOT, Server, server_means_ms, stage_totals
 
 sys.path.insert(0, str(ROOT / "clients" / "python"))
-from detarnet_client import Client
+from detarnet_client import Client, RegistrationError
 
 FRAMES = ROOT / "benches" / "data"
 OPEN3D = """
@@ -122,7 +122,22 @@ def big_cloud(n: int) -> dict:
             "log": err.strip()}  # fmt: skip
 
 
-def load(points: int, requests: int) -> dict:
+def clouds_caller(client: Client, source: np.ndarray, target: np.ndarray):
+    """One `/register/clouds` request as `load.run_point` calls it: (outcome, ms, retry_after)."""
+
+    def call() -> tuple[str, float, float | None]:
+        t0 = time.perf_counter()
+        try:
+            client.register_clouds(source, target)
+            outcome, retry = "ok", None
+        except RegistrationError as e:
+            outcome, retry = ("shed", e.retry_after) if e.status == 503 else ("error", None)
+        return outcome, 1e3 * (time.perf_counter() - t0), retry
+
+    return call
+
+
+def load(points: int, duration: float) -> dict:
     cloud = tiled(frame_points(), points)
     rng = np.random.default_rng(0)
     target = cloud[rng.permutation(len(cloud))] + rng.normal(0, 0.002, cloud.shape)
@@ -131,39 +146,12 @@ def load(points: int, requests: int) -> dict:
         client = Client(f"http://127.0.0.1:{server.http}", timeout=120)
         for concurrency in (1, 8):
             before = stage_totals(server.http)
-            per = max(1, requests // concurrency)
-            start = time.perf_counter()
-            times = sorted(closed_loop(client, cloud, target, concurrency, per))
-            wall = time.perf_counter() - start
-            out[f"c{concurrency}"] = {
-                "requests": len(times),
-                "p50_ms": round(times[len(times) // 2], 1),
-                "p90_ms": round(times[int(0.9 * (len(times) - 1))], 1),
-                "throughput_per_s": round(len(times) / wall, 2),
-                "server_ms": server_means_ms(before, stage_totals(server.http)),
-                "peak_rss_mib": round(proc_kib(server.pid, "VmHWM") / 1024, 1),
-            }
+            point = run_point(
+                lambda: clouds_caller(client, cloud, target), concurrency, duration, None, server.pid
+            )
+            point["server_ms"] = server_means_ms(before, stage_totals(server.http))
+            out[f"c{concurrency}"] = point
     return out
-
-
-def closed_loop(client: Client, source, target, concurrency: int, per_client: int) -> list[float]:
-    """Milliseconds per request, `concurrency` clients sending `per_client` requests each."""
-    times: list[float] = []
-    lock = threading.Lock()
-
-    def worker() -> None:
-        for _ in range(per_client):
-            t0 = time.perf_counter()
-            client.register_clouds(source, target)
-            with lock:
-                times.append(1e3 * (time.perf_counter() - t0))
-
-    threads = [threading.Thread(target=worker) for _ in range(concurrency)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return times
 
 
 def main() -> None:
@@ -171,13 +159,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--big", type=int, default=1_000_000)
     ap.add_argument("--points", type=int, default=100_000)
-    ap.add_argument("--requests", type=int, default=16)
+    ap.add_argument("--duration", type=float, default=5.0, help="seconds per concurrency")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scans.json")
     args = ap.parse_args()
     result = {
         "preprocessing_ms": preprocessing(args.rounds),
         "big_cloud": big_cloud(args.big),
-        "load": load(args.points, args.requests),
+        "load": load(args.points, args.duration),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
