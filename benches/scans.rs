@@ -84,7 +84,7 @@ fn benches(c: &mut Criterion) {
                 if icp { "-icp" } else { "" }
             );
             group.bench_function(BenchmarkId::new(name, threads), |bench| {
-                bench.iter(|| register_clouds(&mut net, &request).unwrap())
+                bench.iter(|| register_clouds(&mut net, &request, &|| false).unwrap())
             });
         }
     }

@@ -70,7 +70,9 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
         options: SolveOptions::default(),
     };
     let started = Instant::now();
-    let result = register_clouds(&mut network, &request)?;
+    let Some(result) = register_clouds(&mut network, &request, &|| false)? else {
+        unreachable!("an offline registration is never abandoned")
+    };
     if args.json {
         let timing = TimingMs::clouds(&result, Duration::ZERO, Duration::ZERO, started.elapsed());
         let answer = api::clouds_json(&request, result, network.card(), timing);

@@ -822,3 +822,52 @@ async fn scans_above_the_clouds_limits_are_refused() {
     assert!(grpc.register_clouds(request(small)).await.is_ok());
     server.shutdown().await.unwrap();
 }
+
+/// The core stops between its stages once nobody waits for the answer (`abandoned`), so that a
+/// worker whose caller gave up on a large scan moves on; and answers whenever somebody does.
+#[test]
+fn an_abandoned_registration_stops_at_the_next_stage() {
+    use detarnet::cli;
+    use detarnet::core::clouds::{CloudsRequest, register_clouds};
+    use detarnet::core::model::{self, Network, SessionThreads};
+    use detarnet::core::scan::{Cloud, Matching, NETWORK_N, Preprocessing};
+    use std::cell::Cell;
+
+    let env = model::init_runtime(&cli::find_onnxruntime(None).unwrap()).unwrap();
+    let files = model::discover(&cli::find_model_dir(None).unwrap()).unwrap();
+    let file = files
+        .iter()
+        .find(|f| f.card.name == "detarnet-indoor-small")
+        .unwrap();
+    let threads = SessionThreads {
+        intra_op: 1,
+        spinning: false,
+    };
+    let mut network = Network::load(&env, file, threads).unwrap();
+    let source = room();
+    let request = CloudsRequest {
+        target: Cloud::new("target", moved(&source)).unwrap(),
+        source: Cloud::new("source", source).unwrap(),
+        source_viewpoint: VIEWPOINT,
+        target_viewpoint: target_viewpoint(),
+        preprocessing: Preprocessing::for_voxel(0.05),
+        matching: Matching::Both,
+        max_candidates: 4 * NETWORK_N,
+        refine_on_scans: true,
+        return_correspondences: false,
+        options: Default::default(),
+    };
+    for give_up_at in 1..=4 {
+        let asked = Cell::new(0);
+        let abandoned = || {
+            asked.set(asked.get() + 1);
+            asked.get() >= give_up_at
+        };
+        let answer = register_clouds(&mut network, &request, &abandoned).unwrap();
+        assert!(answer.is_none());
+        assert_eq!(asked.get(), give_up_at, "went on after being abandoned");
+    }
+    let answer = register_clouds(&mut network, &request, &|| false).unwrap();
+    let solution = answer.expect("an answer when somebody waits").pair.solution;
+    assert!(solution.invalid.is_none());
+}

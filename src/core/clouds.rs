@@ -58,13 +58,25 @@ pub struct CloudsResult {
     pub inference_time: Duration,
 }
 
-/// Registers `request.source` onto `request.target` with `network`.
-pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result<CloudsResult> {
+/// Registers `request.source` onto `request.target` with `network`; `None` when `abandoned`
+/// says, between two stages, that nobody waits for the answer any more (a large scan takes long
+/// enough for a caller to give up: its worker is then free for the next request).
+pub fn register_clouds(
+    network: &mut Network,
+    request: &CloudsRequest,
+    abandoned: &dyn Fn() -> bool,
+) -> Result<Option<CloudsResult>> {
     let threads = network.threads().intra_op;
     let started = Instant::now();
     let p = &request.preprocessing;
     let source = Scan::new(&request.source, request.source_viewpoint, p, threads);
+    if abandoned() {
+        return Ok(None);
+    }
     let target = Scan::new(&request.target, request.target_viewpoint, p, threads);
+    if abandoned() {
+        return Ok(None);
+    }
     let matches = scan::correspondences(
         &source,
         &target,
@@ -75,7 +87,13 @@ pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result
     let rows = matches.rows(&source, &target);
     let preprocessing_time = started.elapsed();
 
+    if abandoned() {
+        return Ok(None);
+    }
     let (logits, centre, translation, inference_time) = score(network, &rows, &matches)?;
+    if abandoned() {
+        return Ok(None);
+    }
     let options = SolveOptions {
         threads,
         inlier_threshold: Some(
@@ -119,7 +137,7 @@ pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result
     let alignment = icp::evaluate(source.points(), target.tree(), &motion, threshold);
     let information = icp::information_matrix(source.points(), target.tree(), &motion, threshold);
     result.solve_time = started.elapsed() - preprocessing_time - inference_time;
-    Ok(CloudsResult {
+    Ok(Some(CloudsResult {
         correspondences: request.return_correspondences.then(|| {
             (0..pair.pair.len())
                 .flat_map(|i| pair.pair.row(i).to_vec())
@@ -134,7 +152,7 @@ pub fn register_clouds(network: &mut Network, request: &CloudsRequest) -> Result
         refined_iterations,
         preprocessing_time,
         inference_time,
-    })
+    }))
 }
 
 /// The network's logits for every correspondence, scored in chunks of `NETWORK_N` run as one

@@ -713,8 +713,13 @@ impl Worker {
     ) {
         let network = &mut self.networks[model];
         let card = network.card().clone();
-        let answer = match guarded(&card.name, || register_clouds(network, &clouds.request)) {
-            Ok(result) => {
+        let registered = guarded(&card.name, || {
+            register_clouds(network, &clouds.request, &|| clouds.abandoned())
+        });
+        let answer = match registered {
+            // The caller has gone: nothing is owed, and the worker moves on.
+            Ok(None) => return,
+            Ok(Some(result)) => {
                 self.metrics
                     .stage(Stage::Preprocessing, result.preprocessing_time);
                 self.metrics.stage(Stage::Inference, result.inference_time);
