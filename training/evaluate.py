@@ -253,6 +253,26 @@ def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None
     fig.savefig(path, dpi=110)
 
 
+def paired_rows(results: dict) -> dict:
+    """The consensus with the network's logits against each replacement (noise seeds, labels),
+    and the first noise seed against the others: the pairs that move with no classifier at all
+    are the noise a lead over noise has to exceed."""
+
+    def ok(name):
+        return metrics.registered(results[name]["re"], results[name]["te"])
+
+    net = "detarnet-consensus"
+    rows = [k for k in results if k.startswith(f"{net}, ") and k.endswith(" logits")]
+    noise = [k for k in rows if k.startswith(f"{net}, noise")]
+    out = {
+        f"net vs {k[len(net) + 2 : -len(' logits')]}": metrics.paired_outcomes(ok(net), ok(k)) for k in rows
+    }
+    for k in noise[1:]:
+        first, other = (n[len(net) + 2 : -len(" logits")] for n in (noise[0], k))
+        out[f"{first} vs {other}"] = metrics.paired_outcomes(ok(noise[0]), ok(k))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--set", default="val", help="shard set under $DETARNET_CACHE/data")
@@ -354,6 +374,7 @@ def main() -> None:
         for method in args.baselines.split(","):
             results[method] = score(*run_open3d(method, corr[subset], args.threshold, args.set), subset)
 
+    paired = paired_rows(results)
     header = f"{'method':28s} {'pairs':>5s} {'recall':>7s} {'MRE':>7s} {'MTE':>7s} {'medRE':>7s} {'medTE':>7s} {'mAP':>6s} {'s/pair':>8s}"
     print(header)
     for name, r in results.items():
@@ -369,6 +390,11 @@ def main() -> None:
                 for part, k in [*r["by_kind"].items(), *r["by_inlier_ratio"].items()]
             )
         )
+    for name, p in paired.items():
+        print(
+            f"{name}: {p['only_first']} pairs only the first registers, {p['only_second']} only the "
+            f"second (sign test p = {p['sign_test_p']:.3f})"
+        )
     full_set = [f"detarnet-{e}" for e in ESTIMATORS] + [
         k
         for k in results
@@ -383,6 +409,12 @@ def main() -> None:
             "set": args.set,
             "inlier_ratio_median": float(np.median(inlier_ratio)),
             "methods": {k: {m: v for m, v in r.items() if m not in ("re", "te")} for k, r in results.items()},
+            "paired": paired,
+            # per method, pair by pair: 1 where it registers the pair (for comparisons across runs)
+            "outcomes": {
+                k: "".join("1" if ok else "0" for ok in metrics.registered(r["re"], r["te"]))
+                for k, r in results.items()
+            },
         }
         args.out.write_text(json.dumps(summary, indent=2) + "\n")
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 RECALL_RE_DEG = 5.0
@@ -18,10 +20,28 @@ def translation_error(t_gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(t) - np.asarray(t_gt), axis=-1)
 
 
+def registered(re: np.ndarray, te: np.ndarray) -> np.ndarray:
+    """Per pair: within (5 deg, 15 cm); a NaN error is a miss."""
+    return (np.asarray(re) < RECALL_RE_DEG) & (np.asarray(te) < RECALL_TE_M)
+
+
+def paired_outcomes(a: np.ndarray, b: np.ndarray) -> dict:
+    """How two methods differ on the same pairs: pairs only `a` registers, pairs only `b` does,
+    and the two-sided sign test's p-value on those discordant pairs (exact binomial, p = 1/2).
+
+    A recall difference is worth as much as its discordant pairs say; two noise seeds of the same
+    estimator show how many pairs move with no change at all."""
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    only_a, only_b = int((a & ~b).sum()), int((b & ~a).sum())
+    n, k = only_a + only_b, min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n if n else 1.0
+    return {"only_first": only_a, "only_second": only_b, "sign_test_p": min(1.0, 2 * tail)}
+
+
 def summarize(re: np.ndarray, te: np.ndarray) -> dict:
     """Recall at (5 deg, 15 cm), MRE/MTE means and medians over all pairs, mAP (in percent)."""
     re, te = np.asarray(re, dtype=np.float64), np.asarray(te, dtype=np.float64)
-    ok = (re < RECALL_RE_DEG) & (te < RECALL_TE_M)
+    ok = registered(re, te)
     # A failed solve (NaN) counts as a miss and as a 180 deg / huge error, never silently dropped.
     re_f = np.where(np.isfinite(re), re, 180.0)
     te_f = np.where(np.isfinite(te), te, 1e3)

@@ -47,3 +47,21 @@ def test_logit_sources_replace_the_networks_ranking():
     np.testing.assert_array_equal(other_seed, evaluate.replaced_logits("noise1", 3, logits, None))
     perfect = evaluate.replaced_logits("labels", 3, logits, labels)
     np.testing.assert_array_equal(perfect > 0, labels > 0)
+
+
+def test_paired_rows_compare_the_network_with_each_replacement_and_noise_with_noise():
+    def row(ok):  # a pair registers at RE 1 deg, misses at 10
+        return {"re": [1.0 if o else 10.0 for o in ok], "te": [0.01] * len(ok)}
+
+    results = {
+        "detarnet-consensus": row([1, 1, 1, 0]),
+        "detarnet-network": row([0, 0, 0, 0]),
+        "detarnet-consensus, noise logits": row([1, 0, 0, 0]),
+        "detarnet-consensus, noise1 logits": row([1, 1, 0, 0]),
+        "detarnet-consensus, labels logits": row([1, 1, 1, 1]),
+    }
+    paired = evaluate.paired_rows(results)
+    assert set(paired) == {"net vs noise", "net vs noise1", "net vs labels", "noise vs noise1"}
+    assert (paired["net vs noise"]["only_first"], paired["net vs noise"]["only_second"]) == (2, 0)
+    assert (paired["net vs labels"]["only_first"], paired["net vs labels"]["only_second"]) == (0, 1)
+    assert (paired["noise vs noise1"]["only_first"], paired["noise vs noise1"]["only_second"]) == (0, 1)

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from training.metrics import rotation_error_deg, summarize, translation_error
+from training.metrics import paired_outcomes, rotation_error_deg, summarize, translation_error
 from training.synth import random_rotation
 
 
@@ -24,3 +24,13 @@ def test_summary_recall_and_map():
     # pair 0 counts for every i >= 1, pair 1 needs 0.1 i > 1 and 0.003 i > 0.1, i.e. i >= 34
     assert s["map"] == pytest.approx(100 * (49 + 16) / (4 * 50))
     assert translation_error([0, 0, 0], [3, 4, 0]) == 5.0
+
+
+def test_paired_outcomes_count_discordant_pairs_and_test_them():
+    a = np.array([1, 1, 1, 1, 1, 1, 0, 1, 0, 0], dtype=bool)
+    b = np.array([0, 0, 0, 0, 0, 1, 1, 1, 0, 0], dtype=bool)
+    out = paired_outcomes(a, b)
+    assert (out["only_first"], out["only_second"]) == (5, 1)
+    # 6 discordant pairs split 5 / 1: P(X <= 1) = 7 / 64 for X ~ Bin(6, 1/2), two-sided twice that
+    assert out["sign_test_p"] == pytest.approx(14 / 64)
+    assert paired_outcomes(a, a) == {"only_first": 0, "only_second": 0, "sign_test_p": 1.0}
