@@ -307,6 +307,11 @@ class LossWeights:
     cls: float = 1.0
     align: float = 1.0
     drift: float = 0.05
+    # Hard-example weighting inside l_cls: each inlier weighted by (1 - p)^gamma and each outlier
+    # by p^gamma (p = sigmoid(logit), not differentiated), each class normalised by its weights.
+    # What the consensus uses is the top of the ranking, so the outliers scored highest and the
+    # inliers scored lowest are the ones that cost it pairs. 0 is the paper's balanced BCE.
+    cls_focal_gamma: float = 0.0
 
 
 def losses(
@@ -317,6 +322,7 @@ def losses(
     translation: torch.Tensor,
     logits: torch.Tensor,
     drift: torch.Tensor,
+    cls_focal_gamma: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The paper's four losses (docs/design.md#training), each averaged over the batch.
 
@@ -329,8 +335,12 @@ def losses(
     l_trans = (translation - t_gt).norm(dim=-1).mean()
 
     bce = F.binary_cross_entropy_with_logits(logits, m, reduction="none")
-    pos = (bce * m).sum(1) / m.sum(1).clamp(min=1)
-    neg = (bce * (1 - m)).sum(1) / (1 - m).sum(1).clamp(min=1)
+    w_pos, w_neg = m, 1 - m
+    if cls_focal_gamma:
+        p = torch.sigmoid(logits.detach())
+        w_pos, w_neg = w_pos * (1 - p) ** cls_focal_gamma, w_neg * p**cls_focal_gamma
+    pos = (bce * w_pos).sum(1) / w_pos.sum(1).clamp(min=1e-12)
+    neg = (bce * w_neg).sum(1) / w_neg.sum(1).clamp(min=1e-12)
     l_cls = (0.5 * pos + 0.5 * neg).mean()
 
     r = weighted_rotation(x, y - translation[:, None], inlier_weights(logits))

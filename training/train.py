@@ -238,7 +238,9 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
             group["lr"] = lr_at(step, time.time() - started, cfg)
         b = {k: v.to(device) for k, v in sample_batch(train_data, cfg, rng).items()}
         translation, logits, drift = forward(b["corr"], with_drift=True)
-        parts = losses(b["corr"], b["labels"], b["r"], b["t"], translation, logits, drift)
+        parts = losses(
+            b["corr"], b["labels"], b["r"], b["t"], translation, logits, drift, weights.cls_focal_gamma
+        )
         loss = total_loss(parts, weights, align_on=step >= cfg.align_warmup)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -89,3 +89,18 @@ def test_register_recovers_pose_from_perfect_logits():
         out = register(Oracle(), torch.from_numpy(corr)[None], centering)
         assert np.allclose(out["rotation"][0].numpy(), r, atol=2e-3), centering
         assert np.allclose(out["translation"][0].numpy(), t, atol=1e-2), centering
+
+
+def test_focal_classification_loss_weights_the_hardest_outliers():
+    labels = torch.tensor([[1.0, 1.0, 0.0, 0.0, 0.0, 0.0]])
+    logits = torch.tensor([[3.0, 2.0, -4.0, -4.0, -4.0, 2.5]])  # the last outlier is scored high
+    corr, r, t = torch.randn(1, 6, 6), torch.eye(3)[None], torch.zeros(1, 3)
+    drift = torch.zeros(1, 4, 3)
+
+    def cls(gamma):
+        return losses(corr, labels, r, t, t, logits, drift, gamma)["cls"].item()
+
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, labels, reduction="none")[0]
+    assert cls(0.0) == pytest.approx(0.5 * bce[:2].mean().item() + 0.5 * bce[2:].mean().item())
+    # With gamma the outlier term moves towards the hard outlier's own loss, the largest of them.
+    assert bce[5].item() > cls(2.0) > cls(0.0)
