@@ -253,6 +253,14 @@ def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None
     fig.savefig(path, dpi=110)
 
 
+def network_logits(net, corr: np.ndarray, centering: str) -> np.ndarray:
+    """The network's logits [P, N] for every pair (for the ranking's own quality)."""
+    with torch.no_grad():
+        return np.stack(
+            [register(net, torch.from_numpy(p)[None], centering)["logits"][0].numpy() for p in corr]
+        )
+
+
 def paired_rows(results: dict) -> dict:
     """The consensus with the network's logits against each replacement (noise seeds, labels),
     and the first noise seed against the others: the pairs that move with no classifier at all
@@ -375,6 +383,10 @@ def main() -> None:
             results[method] = score(*run_open3d(method, corr[subset], args.threshold, args.set), subset)
 
     paired = paired_rows(results)
+    logits, low = network_logits(net, corr, centering), inlier_ratio < LOW_INLIER_RATIO
+    ranking = {"all pairs": metrics.ranking_quality(logits, data["labels"])}
+    if low.any():
+        ranking[f"under {LOW_INLIER_RATIO:.0%}"] = metrics.ranking_quality(logits[low], data["labels"][low])
     header = f"{'method':28s} {'pairs':>5s} {'recall':>7s} {'MRE':>7s} {'MTE':>7s} {'medRE':>7s} {'medTE':>7s} {'mAP':>6s} {'s/pair':>8s}"
     print(header)
     for name, r in results.items():
@@ -390,6 +402,8 @@ def main() -> None:
                 for part, k in [*r["by_kind"].items(), *r["by_inlier_ratio"].items()]
             )
         )
+    for part, q in ranking.items():
+        print(f"the network's ranking, {part}: " + ", ".join(f"{k} {v:.3f}" for k, v in q.items()))
     for name, p in paired.items():
         print(
             f"{name}: {p['only_first']} pairs only the first registers, {p['only_second']} only the "
@@ -410,6 +424,7 @@ def main() -> None:
             "inlier_ratio_median": float(np.median(inlier_ratio)),
             "methods": {k: {m: v for m, v in r.items() if m not in ("re", "te")} for k, r in results.items()},
             "paired": paired,
+            "ranking": ranking,
             # per method, pair by pair: 1 where it registers the pair (for comparisons across runs)
             "outcomes": {
                 k: "".join("1" if ok else "0" for ok in metrics.registered(r["re"], r["te"]))

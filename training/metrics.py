@@ -38,6 +38,22 @@ def paired_outcomes(a: np.ndarray, b: np.ndarray) -> dict:
     return {"only_first": only_a, "only_second": only_b, "sign_test_p": min(1.0, 2 * tail)}
 
 
+def ranking_quality(logits: np.ndarray, labels: np.ndarray, top: int = 64, share_of: int = 512) -> dict:
+    """How well logits [P, N] rank the labelled inliers [P, N] at the top, where the consensus
+    takes its seeds and candidates: the mean share of inliers among the `top` best-scored
+    correspondences (their base rate is the inlier ratio), and the mean share of a pair's inliers
+    found among its `share_of` best-scored (pairs without inliers count as 0). Ties by index."""
+    precision, found = [], []
+    for lg, lab in zip(np.asarray(logits, np.float64), np.asarray(labels) > 0, strict=True):
+        order = np.lexsort((np.arange(len(lg)), -lg))
+        precision.append(lab[order[:top]].mean())
+        found.append(lab[order[:share_of]].sum() / max(lab.sum(), 1))
+    return {
+        f"precision_at_{top}": float(np.mean(precision)),
+        f"inliers_in_top_{share_of}": float(np.mean(found)),
+    }
+
+
 def summarize(re: np.ndarray, te: np.ndarray) -> dict:
     """Recall at (5 deg, 15 cm), MRE/MTE means and medians over all pairs, mAP (in percent)."""
     re, te = np.asarray(re, dtype=np.float64), np.asarray(te, dtype=np.float64)

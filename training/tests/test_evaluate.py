@@ -1,11 +1,17 @@
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from training import evaluate
 from training.evaluate import open3d_pair
 from training.metrics import rotation_error_deg
+
+MODEL = Path(__file__).resolve().parents[2] / "model" / "detarnet-indoor-small.onnx"
 
 
 def room_correspondences(seed: int, inlier_share: float, n: int = 2560):
@@ -65,3 +71,24 @@ def test_paired_rows_compare_the_network_with_each_replacement_and_noise_with_no
     assert (paired["net vs noise"]["only_first"], paired["net vs noise"]["only_second"]) == (2, 0)
     assert (paired["net vs labels"]["only_first"], paired["net vs labels"]["only_second"]) == (0, 1)
     assert (paired["noise vs noise1"]["only_first"], paired["noise vs noise1"]["only_second"]) == (0, 1)
+
+
+def test_evaluation_reports_outcomes_pairings_and_the_ranking(synthetic_cache, tmp_path, monkeypatch):
+    out = tmp_path / "val.json"
+    argv = ["evaluate", "--set", "val", "--onnx", str(MODEL), "--pairs", "16", "--baseline-pairs", "0"]
+    argv += ["--logits", "net,noise,noise1,labels", "--threads", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    evaluate.main()
+    report = json.loads(out.read_text())
+    for name, method in report["methods"].items():
+        outcomes = report["outcomes"][name]
+        assert len(outcomes) == 16 and set(outcomes) <= {"0", "1"}
+        assert method["recall"] == pytest.approx(outcomes.count("1") / 16), name
+    assert set(report["paired"]) == {"net vs noise", "net vs noise1", "net vs labels", "noise vs noise1"}
+    net, noise = (
+        report["outcomes"]["detarnet-consensus"],
+        report["outcomes"]["detarnet-consensus, noise logits"],
+    )
+    only_net = sum(a == "1" and b == "0" for a, b in zip(net, noise, strict=True))
+    assert report["paired"]["net vs noise"]["only_first"] == only_net
+    assert 0.0 <= report["ranking"]["all pairs"]["precision_at_64"] <= 1.0

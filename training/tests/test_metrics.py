@@ -3,7 +3,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from training.metrics import paired_outcomes, rotation_error_deg, summarize, translation_error
+from training.metrics import (
+    paired_outcomes,
+    ranking_quality,
+    rotation_error_deg,
+    summarize,
+    translation_error,
+)
 from training.synth import random_rotation
 
 
@@ -34,3 +40,11 @@ def test_paired_outcomes_count_discordant_pairs_and_test_them():
     # 6 discordant pairs split 5 / 1: P(X <= 1) = 7 / 64 for X ~ Bin(6, 1/2), two-sided twice that
     assert out["sign_test_p"] == pytest.approx(14 / 64)
     assert paired_outcomes(a, a) == {"only_first": 0, "only_second": 0, "sign_test_p": 1.0}
+
+
+def test_ranking_quality_reads_the_top_of_the_ranking():
+    labels = np.array([[1, 0, 1, 0, 0, 0], [0, 0, 0, 0, 0, 0]])
+    logits = np.array([[5.0, 4.0, 0.0, 1.0, -1.0, -2.0], [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]])
+    q = ranking_quality(logits, labels, top=2, share_of=3)
+    # pair 0: top 2 = {0, 1}, one inlier; top 3 = {0, 1, 3} holds one of its two. Pair 1: none.
+    assert q == {"precision_at_2": pytest.approx(0.25), "inliers_in_top_3": pytest.approx(0.25)}
