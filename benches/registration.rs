@@ -11,11 +11,12 @@ use std::time::Duration;
 use clap::Parser;
 use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use detarnet::api::{self, TimingMs, pb};
-use detarnet::cli::{self, Cli, Command};
-use detarnet::core::model::{self, Network, SessionThreads};
+use detarnet::cli::{Cli, Command};
+use detarnet::core::model::{Network, SessionThreads};
 use detarnet::core::pair::Correspondences;
 use detarnet::core::solver::{self, Estimator, SolveOptions};
 use detarnet::core::{PairRequest, register_batch};
+use detarnet::offline;
 use detarnet::service::{Limits, Registered};
 use nalgebra::Vector3;
 use prost::Message;
@@ -47,21 +48,11 @@ fn scan_pair() -> Correspondences {
 }
 
 fn network(intra_op: usize) -> Network {
-    let env = model::init_runtime(&cli::find_onnxruntime(None).unwrap()).unwrap();
-    let files = model::discover(&cli::find_model_dir(None).unwrap()).unwrap();
-    let file = files
-        .iter()
-        .find(|f| f.card.name == "detarnet-indoor")
-        .unwrap();
-    Network::load(
-        &env,
-        file,
-        SessionThreads {
-            intra_op,
-            spinning: true,
-        },
-    )
-    .unwrap()
+    let threads = SessionThreads {
+        intra_op,
+        spinning: true,
+    };
+    offline::network_named(None, None, "detarnet-indoor", threads).unwrap()
 }
 
 fn benches(c: &mut Criterion) {

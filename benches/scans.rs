@@ -8,12 +8,12 @@
 use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use detarnet::cli;
 use detarnet::core::clouds::{CloudsRequest, register_clouds};
-use detarnet::core::model::{self, Network, SessionThreads};
+use detarnet::core::model::{Network, SessionThreads};
 use detarnet::core::scan::formats::{Intrinsics, depth_png_points};
 use detarnet::core::scan::{self, Cloud, Matching, Preprocessing, Scan};
 use detarnet::core::solver::SolveOptions;
+use detarnet::offline;
 
 fn frame(name: &str) -> (Vec<u8>, Cloud) {
     let bytes = std::fs::read(format!("benches/data/frame-{name}.png")).expect("bench frame");
@@ -23,17 +23,11 @@ fn frame(name: &str) -> (Vec<u8>, Cloud) {
 }
 
 fn network(intra_op: usize) -> Network {
-    let env = model::init_runtime(&cli::find_onnxruntime(None).unwrap()).unwrap();
-    let files = model::discover(&cli::find_model_dir(None).unwrap()).unwrap();
-    let file = files
-        .iter()
-        .find(|f| f.card.name == "detarnet-indoor-small")
-        .unwrap();
     let threads = SessionThreads {
         intra_op,
         spinning: true,
     };
-    Network::load(&env, file, threads).unwrap()
+    offline::network_named(None, None, "detarnet-indoor-small", threads).unwrap()
 }
 
 fn benches(c: &mut Criterion) {

@@ -103,20 +103,35 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
 }
 
 fn load_network(args: &RegisterArgs) -> Result<Network> {
-    let library = cli::find_onnxruntime(args.onnxruntime_lib.as_deref())?;
-    let environment = model::init_runtime(&library)?;
-    let dir = cli::find_model_dir(args.model_dir.as_deref())?;
     let threads = SessionThreads {
         intra_op: args.scan.threads,
         spinning: false,
     };
+    network_named(
+        args.onnxruntime_lib.as_deref(),
+        args.model_dir.as_deref(),
+        &args.model,
+        threads,
+    )
+}
+
+/// One model by name, found as the server finds its models (the flags, else their defaults),
+/// and served only if it passes its self-check on this CPU, as the server would.
+pub fn network_named(
+    onnxruntime_lib: Option<&Path>,
+    model_dir: Option<&Path>,
+    name: &str,
+    threads: SessionThreads,
+) -> Result<Network> {
+    let library = cli::find_onnxruntime(onnxruntime_lib)?;
+    let environment = model::init_runtime(&library)?;
+    let dir = cli::find_model_dir(model_dir)?;
     let files = model::discover(&dir)?;
     let names: Vec<String> = files.iter().map(|f| f.card.name.clone()).collect();
-    let checked = crate::service::self_checked(&environment, files, &args.model, threads)?;
-    let Some(file) = checked.into_iter().find(|f| f.card.name == args.model) else {
+    let checked = crate::service::self_checked(&environment, files, name, threads)?;
+    let Some(file) = checked.into_iter().find(|f| f.card.name == name) else {
         bail!(
-            "no model {:?} in {} (found: {})",
-            args.model,
+            "no model {name:?} in {} (found: {})",
             dir.display(),
             names.join(", ")
         );

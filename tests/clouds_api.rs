@@ -827,23 +827,17 @@ async fn scans_above_the_clouds_limits_are_refused() {
 /// worker whose caller gave up on a large scan moves on; and answers whenever somebody does.
 #[test]
 fn an_abandoned_registration_stops_at_the_next_stage() {
-    use detarnet::cli;
     use detarnet::core::clouds::{CloudsRequest, register_clouds};
-    use detarnet::core::model::{self, Network, SessionThreads};
+    use detarnet::core::model::SessionThreads;
     use detarnet::core::scan::{Cloud, Matching, NETWORK_N, Preprocessing};
+    use detarnet::offline;
     use std::cell::Cell;
 
-    let env = model::init_runtime(&cli::find_onnxruntime(None).unwrap()).unwrap();
-    let files = model::discover(&cli::find_model_dir(None).unwrap()).unwrap();
-    let file = files
-        .iter()
-        .find(|f| f.card.name == "detarnet-indoor-small")
-        .unwrap();
     let threads = SessionThreads {
         intra_op: 1,
         spinning: false,
     };
-    let mut network = Network::load(&env, file, threads).unwrap();
+    let mut network = offline::network_named(None, None, "detarnet-indoor-small", threads).unwrap();
     let source = room();
     let request = CloudsRequest {
         target: Cloud::new("target", moved(&source)).unwrap(),
