@@ -181,7 +181,7 @@ pub fn features(args: &FeaturesArgs) -> Result<()> {
         let row = scan.points()[i]
             .iter()
             .chain(&scan.normals[i])
-            .chain(&scan.fpfh[i]);
+            .chain(&scan.fpfh()[i]);
         data.extend(row.map(|&v| v as f32));
     }
     write(

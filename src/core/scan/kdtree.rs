@@ -71,15 +71,22 @@ pub struct KdTree<const D: usize = 3> {
 }
 
 impl<const D: usize> KdTree<D> {
-    /// Builds the tree over `points` (finite coordinates; at most `u32::MAX` points).
+    /// Builds the tree over a copy of `points` (see [`KdTree::from_vec`]).
     pub fn new(points: &[[f64; D]]) -> Self {
+        Self::from_vec(points.to_vec())
+    }
+
+    /// Builds the tree over `points` (finite coordinates; at most `u32::MAX` points), which it
+    /// keeps in their order: the tree is where they are stored, not a second copy.
+    pub fn from_vec(points: Vec<[f64; D]>) -> Self {
+        let n = points.len();
         let mut tree = Self {
-            points: points.to_vec(),
-            order: (0..points.len() as u32).collect(),
-            nodes: Vec::with_capacity(2 * points.len() / LEAF + 1),
+            points,
+            order: (0..n as u32).collect(),
+            nodes: Vec::with_capacity(2 * n / LEAF + 1),
         };
-        if !points.is_empty() {
-            tree.build(0, points.len());
+        if n > 0 {
+            tree.build(0, n);
         }
         tree
     }

@@ -99,7 +99,6 @@ impl Preprocessing {
 #[derive(Debug, Clone)]
 pub struct Scan {
     pub normals: Vec<[f64; 3]>,
-    pub fpfh: Vec<[f64; FPFH_BINS]>,
     tree: KdTree,
     fpfh_tree: KdTree<FPFH_BINS>,
     pub timing: ScanTiming,
@@ -119,16 +118,15 @@ impl Scan {
     /// frame), FPFH; the per-point stages split over `threads` threads.
     pub fn new(cloud: &Cloud, viewpoint: [f64; 3], p: &Preprocessing, threads: usize) -> Self {
         let started = Instant::now();
-        let tree = KdTree::new(&voxel::downsample(cloud.points(), p.voxel));
+        let tree = KdTree::from_vec(voxel::downsample(cloud.points(), p.voxel));
         let voxel = started.elapsed();
         let normals =
             normals::estimate(&tree, p.normal_radius, p.normal_max_nn, viewpoint, threads);
         let normals_done = started.elapsed();
         let fpfh = fpfh::compute(&tree, &normals, p.fpfh_radius, p.fpfh_max_nn, threads);
-        let fpfh_tree = KdTree::new(&fpfh);
+        let fpfh_tree = KdTree::from_vec(fpfh);
         Scan {
             normals,
-            fpfh,
             tree,
             fpfh_tree,
             timing: ScanTiming {
@@ -142,6 +140,11 @@ impl Scan {
     /// The voxel centroids.
     pub fn points(&self) -> &[[f64; 3]] {
         self.tree.points()
+    }
+
+    /// Each voxel's FPFH descriptor, in the order of [`Scan::points`].
+    pub fn fpfh(&self) -> &[[f64; FPFH_BINS]] {
+        self.fpfh_tree.points()
     }
 
     pub fn tree(&self) -> &KdTree {
@@ -164,7 +167,7 @@ impl Scan {
                 .map(|q| {
                     other
                         .fpfh_tree
-                        .nearest(&self.fpfh[queries[q]], f64::INFINITY)
+                        .nearest(&self.fpfh()[queries[q]], f64::INFINITY)
                         .map_or(0, |n| n.index)
                 })
                 .collect()
@@ -333,7 +336,7 @@ mod tests {
         let three = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 3);
         assert_eq!(one.points(), three.points());
         assert_eq!(one.normals, three.normals);
-        assert_eq!(one.fpfh, three.fpfh);
+        assert_eq!(one.fpfh(), three.fpfh());
         let a = correspondences(&one, &one, Matching::Both, 10_000, 1);
         let b = correspondences(&three, &three, Matching::Both, 10_000, 3);
         assert_eq!(a, b);
@@ -341,7 +344,7 @@ mod tests {
         // Matching a scan to itself: every point's nearest descriptor is its own (or a twin's).
         let same = a.pairs[..a.sampled]
             .iter()
-            .filter(|(s, t)| one.fpfh[*s as usize] == one.fpfh[*t as usize])
+            .filter(|(s, t)| one.fpfh()[*s as usize] == one.fpfh()[*t as usize])
             .count();
         assert_eq!(same, a.sampled);
         let sampled = correspondences(&one, &one, Matching::Sampled, 10_000, 2);
