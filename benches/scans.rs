@@ -11,7 +11,7 @@ use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use detarnet::core::clouds::{CloudsRequest, register_clouds};
 use detarnet::core::model::{Network, SessionThreads};
 use detarnet::core::scan::formats::{Intrinsics, depth_png_points};
-use detarnet::core::scan::{self, Cloud, Matching, Preprocessing, Scan};
+use detarnet::core::scan::{self, Cloud, Matching, Preprocessing, Scan, never_abandoned};
 use detarnet::core::solver::SolveOptions;
 use detarnet::offline;
 
@@ -44,17 +44,18 @@ fn benches(c: &mut Criterion) {
     });
     for threads in [1, 2] {
         group.bench_function(BenchmarkId::new("preprocess-frame", threads), |bench| {
-            bench.iter(|| Scan::new(&a, [0.0; 3], &p, threads))
+            bench.iter(|| Scan::new(&a, [0.0; 3], &p, threads, &never_abandoned))
         });
         let (sa, sb) = (
-            Scan::new(&a, [0.0; 3], &p, threads),
-            Scan::new(&b, [0.0; 3], &p, threads),
+            Scan::new(&a, [0.0; 3], &p, threads, &never_abandoned).unwrap(),
+            Scan::new(&b, [0.0; 3], &p, threads, &never_abandoned).unwrap(),
         );
         for matching in [Matching::Sampled, Matching::Both] {
             let name = format!("correspondences-{}", matching.as_str());
             group.bench_function(BenchmarkId::new(name, threads), |bench| {
                 bench.iter(|| {
-                    scan::correspondences(&sa, &sb, matching, 4 * scan::NETWORK_N, threads)
+                    let n = 4 * scan::NETWORK_N;
+                    scan::correspondences(&sa, &sb, matching, n, threads, &never_abandoned)
                 })
             });
         }
@@ -78,7 +79,7 @@ fn benches(c: &mut Criterion) {
                 if icp { "-icp" } else { "" }
             );
             group.bench_function(BenchmarkId::new(name, threads), |bench| {
-                bench.iter(|| register_clouds(&mut net, &request, &|| false).unwrap())
+                bench.iter(|| register_clouds(&mut net, &request, &never_abandoned).unwrap())
             });
         }
     }

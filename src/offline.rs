@@ -70,7 +70,7 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
         options: SolveOptions::default(),
     };
     let started = Instant::now();
-    let Some(result) = register_clouds(&mut network, &request, &|| false)? else {
+    let Some(result) = register_clouds(&mut network, &request, &scan::never_abandoned)? else {
         unreachable!("an offline registration is never abandoned")
     };
     if args.json {
@@ -139,21 +139,28 @@ pub fn network_named(
     Ok(Network::load(&environment, &file, threads)?)
 }
 
+/// A scan's preprocessing for a command, which always waits for it.
+fn scanned(cloud: &Cloud, viewpoint: [f64; 3], p: &Preprocessing, threads: usize) -> Result<Scan> {
+    Scan::new(cloud, viewpoint, p, threads, &scan::never_abandoned).context("preprocessing stopped")
+}
+
 /// `detarnet correspondences`: the float32 [N, 6] .npy.
 pub fn correspondences(args: &CorrespondencesArgs) -> Result<()> {
     let p = preprocessing(&args.scan)?;
     let threads = args.scan.threads;
     let source = read_cloud(&args.source, "source", &args.scan)?;
     let target = read_cloud(&args.target, "target", &args.scan)?;
-    let source = Scan::new(&source, args.scan.source_viewpoint, &p, threads);
-    let target = Scan::new(&target, args.scan.target_viewpoint, &p, threads);
+    let source = scanned(&source, args.scan.source_viewpoint, &p, threads)?;
+    let target = scanned(&target, args.scan.target_viewpoint, &p, threads)?;
     let matches = scan::correspondences(
         &source,
         &target,
         matching(&args.scan),
         args.scan.max_candidates,
         threads,
-    );
+        &scan::never_abandoned,
+    )
+    .context("matching stopped")?;
     let rows = matches.rows(&source, &target);
     write(
         &args.output,
@@ -165,7 +172,7 @@ pub fn correspondences(args: &CorrespondencesArgs) -> Result<()> {
 pub fn features(args: &FeaturesArgs) -> Result<()> {
     let p = preprocessing(&args.scan)?;
     let cloud = read_cloud(&args.cloud, "source", &args.scan)?;
-    let scan = Scan::new(&cloud, args.scan.source_viewpoint, &p, args.scan.threads);
+    let scan = scanned(&cloud, args.scan.source_viewpoint, &p, args.scan.threads)?;
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     eprintln!(
         "{} points, {} voxels; voxel grid {:.1} ms, normals {:.1} ms, fpfh {:.1} ms",

@@ -823,15 +823,16 @@ async fn scans_above_the_clouds_limits_are_refused() {
     server.shutdown().await.unwrap();
 }
 
-/// The core stops between its stages once nobody waits for the answer (`abandoned`), so that a
-/// worker whose caller gave up on a large scan moves on; and answers whenever somebody does.
+/// The core stops at its next look once nobody waits for the answer (`abandoned`: every few
+/// thousand points while preprocessing and matching, then between stages), so that a worker
+/// whose caller gave up on a large scan moves on; and answers whenever somebody does.
 #[test]
-fn an_abandoned_registration_stops_at_the_next_stage() {
+fn an_abandoned_registration_stops_at_its_next_look() {
     use detarnet::core::clouds::{CloudsRequest, register_clouds};
     use detarnet::core::model::SessionThreads;
     use detarnet::core::scan::{Cloud, Matching, NETWORK_N, Preprocessing};
     use detarnet::offline;
-    use std::cell::Cell;
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
     let threads = SessionThreads {
         intra_op: 1,
@@ -851,17 +852,23 @@ fn an_abandoned_registration_stops_at_the_next_stage() {
         return_correspondences: false,
         options: Default::default(),
     };
-    for give_up_at in 1..=4 {
-        let asked = Cell::new(0);
+    // Counts its looks; says yes from look number `give_up_at` on (never, for 0).
+    let run = |network: &mut _, give_up_at: usize| {
+        let looks = AtomicUsize::new(0);
         let abandoned = || {
-            asked.set(asked.get() + 1);
-            asked.get() >= give_up_at
+            let look = looks.fetch_add(1, Ordering::SeqCst) + 1;
+            give_up_at > 0 && look >= give_up_at
         };
-        let answer = register_clouds(&mut network, &request, &abandoned).unwrap();
-        assert!(answer.is_none());
-        assert_eq!(asked.get(), give_up_at, "went on after being abandoned");
-    }
-    let answer = register_clouds(&mut network, &request, &|| false).unwrap();
+        let answer = register_clouds(network, &request, &abandoned).unwrap();
+        (answer, looks.into_inner())
+    };
+    let (answer, all_looks) = run(&mut network, 0);
     let solution = answer.expect("an answer when somebody waits").pair.solution;
+    assert!(all_looks > 4, "looks within the stages too: {all_looks}");
+    for give_up_at in [1, 2, all_looks / 2, all_looks - 1, all_looks] {
+        let (answer, looks) = run(&mut network, give_up_at);
+        assert!(answer.is_none(), "abandoned at look {give_up_at}");
+        assert_eq!(looks, give_up_at, "went on after being abandoned");
+    }
     assert!(solution.invalid.is_none());
 }

@@ -10,7 +10,7 @@ use super::error::Result;
 use super::model::Network;
 use super::pair::{Centre, Correspondences};
 use super::scan::icp::{self, Alignment, IcpOptions};
-use super::scan::{self, Cloud, Matches, Matching, NETWORK_N, Preprocessing, Scan};
+use super::scan::{self, Abandoned, Cloud, Matches, Matching, NETWORK_N, Preprocessing, Scan};
 use super::solver::{DEFAULT_INLIER_THRESHOLD, SolveOptions};
 use super::{PairRequest, PairResult, answer, infer};
 
@@ -59,31 +59,34 @@ pub struct CloudsResult {
 }
 
 /// Registers `request.source` onto `request.target` with `network`; `None` when `abandoned`
-/// says, between two stages, that nobody waits for the answer any more (a large scan takes long
-/// enough for a caller to give up: its worker is then free for the next request).
+/// says that nobody waits for the answer any more (a large scan takes long enough for a caller
+/// to give up: its worker is then free for the next request). The preprocessing and the
+/// matching look at it every few thousand points, the later stages between them.
 pub fn register_clouds(
     network: &mut Network,
     request: &CloudsRequest,
-    abandoned: &dyn Fn() -> bool,
+    abandoned: Abandoned,
 ) -> Result<Option<CloudsResult>> {
     let threads = network.threads().intra_op;
     let started = Instant::now();
     let p = &request.preprocessing;
-    let source = Scan::new(&request.source, request.source_viewpoint, p, threads);
-    if abandoned() {
+    let scan = |cloud, viewpoint| Scan::new(cloud, viewpoint, p, threads, abandoned);
+    let Some(source) = scan(&request.source, request.source_viewpoint) else {
         return Ok(None);
-    }
-    let target = Scan::new(&request.target, request.target_viewpoint, p, threads);
-    if abandoned() {
+    };
+    let Some(target) = scan(&request.target, request.target_viewpoint) else {
         return Ok(None);
-    }
-    let matches = scan::correspondences(
+    };
+    let Some(matches) = scan::correspondences(
         &source,
         &target,
         request.matching,
         request.max_candidates.max(NETWORK_N),
         threads,
-    );
+        abandoned,
+    ) else {
+        return Ok(None);
+    };
     let rows = matches.rows(&source, &target);
     let preprocessing_time = started.elapsed();
 

@@ -16,23 +16,25 @@ pub fn compute(
     radius: f64,
     max_nn: usize,
     parts: usize,
-) -> Vec<[f64; BINS]> {
+    abandoned: super::Abandoned,
+) -> Option<Vec<[f64; BINS]>> {
     let points = tree.points();
     // Both passes need each point's neighbourhood: the first pass keeps it for the second
     // unless that would hold more than `KEPT_NEIGHBOURS` entries (a very large scan), when
     // the second pass searches again.
     let keep = points.len().saturating_mul(max_nn) <= KEPT_NEIGHBOURS;
-    let first: Vec<([f64; BINS], Vec<Neighbour>)> = super::in_runs(points.len(), parts, |range| {
-        let mut nb = Vec::with_capacity(max_nn);
-        range
-            .map(|i| {
-                tree.hybrid(&points[i], radius, max_nn, &mut nb);
-                let kept = if keep { nb.clone() } else { Vec::new() };
-                (simplified(points, normals, i, &nb), kept)
-            })
-            .collect()
-    });
-    super::in_runs(points.len(), parts, |range| {
+    let first: Vec<([f64; BINS], Vec<Neighbour>)> =
+        super::in_runs(points.len(), parts, abandoned, |range| {
+            let mut nb = Vec::with_capacity(max_nn);
+            range
+                .map(|i| {
+                    tree.hybrid(&points[i], radius, max_nn, &mut nb);
+                    let kept = if keep { nb.clone() } else { Vec::new() };
+                    (simplified(points, normals, i, &nb), kept)
+                })
+                .collect()
+        })?;
+    super::in_runs(points.len(), parts, abandoned, |range| {
         let mut searched = Vec::with_capacity(max_nn);
         range
             .map(|i| {
@@ -153,6 +155,7 @@ fn sub(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::scan::never_abandoned as never;
 
     #[test]
     fn each_histogram_of_a_point_with_neighbours_sums_to_200() {
@@ -165,9 +168,10 @@ mod tests {
             })
             .collect();
         let tree = KdTree::new(&points);
-        let normals = super::super::normals::estimate(&tree, 0.05, 30, [0.0, 0.0, 5.0], 1);
-        let f = compute(&tree, &normals, 0.1, 100, 2);
-        assert_eq!(f, compute(&tree, &normals, 0.1, 100, 1));
+        let normals =
+            super::super::normals::estimate(&tree, 0.05, 30, [0.0, 0.0, 5.0], 1, &never).unwrap();
+        let f = compute(&tree, &normals, 0.1, 100, 2, &never).unwrap();
+        assert_eq!(f, compute(&tree, &normals, 0.1, 100, 1, &never).unwrap());
         for h in &f {
             for k in 0..3 {
                 let s: f64 = h[11 * k..11 * (k + 1)].iter().sum();
@@ -175,7 +179,7 @@ mod tests {
             }
         }
         let lonely = KdTree::new(&[[0.0; 3], [5.0, 0.0, 0.0]]);
-        let f = compute(&lonely, &[[0.0, 0.0, 1.0]; 2], 0.1, 100, 1);
+        let f = compute(&lonely, &[[0.0, 0.0, 1.0]; 2], 0.1, 100, 1, &never).unwrap();
         assert_eq!(f, vec![[0.0; BINS]; 2]);
     }
 

@@ -115,17 +115,25 @@ pub struct ScanTiming {
 
 impl Scan {
     /// Voxel grid, normals oriented towards `viewpoint` (where the sensor was, in the cloud's
-    /// frame), FPFH; the per-point stages split over `threads` threads.
-    pub fn new(cloud: &Cloud, viewpoint: [f64; 3], p: &Preprocessing, threads: usize) -> Self {
+    /// frame), FPFH; the per-point stages split over `threads` threads. `None` once
+    /// `abandoned` says nobody waits (looked at every `BLOCK` points of each stage).
+    pub fn new(
+        cloud: &Cloud,
+        viewpoint: [f64; 3],
+        p: &Preprocessing,
+        threads: usize,
+        abandoned: Abandoned,
+    ) -> Option<Self> {
         let started = Instant::now();
         let tree = KdTree::from_vec(voxel::downsample(cloud.points(), p.voxel));
         let voxel = started.elapsed();
-        let normals =
-            normals::estimate(&tree, p.normal_radius, p.normal_max_nn, viewpoint, threads);
+        let (radius, max_nn) = (p.normal_radius, p.normal_max_nn);
+        let normals = normals::estimate(&tree, radius, max_nn, viewpoint, threads, abandoned)?;
         let normals_done = started.elapsed();
-        let fpfh = fpfh::compute(&tree, &normals, p.fpfh_radius, p.fpfh_max_nn, threads);
+        let (radius, max_nn) = (p.fpfh_radius, p.fpfh_max_nn);
+        let fpfh = fpfh::compute(&tree, &normals, radius, max_nn, threads, abandoned)?;
         let fpfh_tree = KdTree::from_vec(fpfh);
-        Scan {
+        Some(Scan {
             normals,
             tree,
             fpfh_tree,
@@ -134,7 +142,7 @@ impl Scan {
                 normals: normals_done - voxel,
                 fpfh: started.elapsed() - normals_done,
             },
-        }
+        })
     }
 
     /// The voxel centroids.
@@ -161,8 +169,14 @@ impl Scan {
 
     /// For each of `queries` (indices into this scan), the nearest point of `other` in FPFH
     /// space (Euclidean in 33-D, ties to the lower index).
-    fn matches(&self, other: &Scan, queries: &[usize], threads: usize) -> Vec<usize> {
-        in_runs(queries.len(), threads, |range| {
+    fn matches(
+        &self,
+        other: &Scan,
+        queries: &[usize],
+        threads: usize,
+        abandoned: Abandoned,
+    ) -> Option<Vec<usize>> {
+        in_runs(queries.len(), threads, abandoned, |range| {
             range
                 .map(|q| {
                     other
@@ -234,29 +248,31 @@ pub fn correspondences(
     matching: Matching,
     max_candidates: usize,
     threads: usize,
-) -> Matches {
+    abandoned: Abandoned,
+) -> Option<Matches> {
     let m = source.len();
     // Evenly strided, with repeats when the scan has fewer points than the network's N, as
     // the training data repeats points of small scans.
     let sampled: Vec<usize> = (0..NETWORK_N).map(|i| i * m / NETWORK_N).collect();
     if matching == Matching::Sampled {
-        let nearest = source.matches(target, &sampled, threads);
-        return Matches {
+        let nearest = source.matches(target, &sampled, threads, abandoned)?;
+        return Some(Matches {
             pairs: sampled
                 .iter()
                 .zip(nearest)
                 .map(|(&s, t)| (s as u32, t as u32))
                 .collect(),
             sampled: NETWORK_N,
-        };
+        });
     }
-    let forward = source.matches(target, &(0..m).collect::<Vec<_>>(), threads);
+    let forward = source.matches(target, &(0..m).collect::<Vec<_>>(), threads, abandoned)?;
     let mut pairs: Vec<(u32, u32)> = sampled
         .iter()
         .map(|&s| (s as u32, forward[s] as u32))
         .collect();
     let n_sampled = pairs.len();
-    let backward = target.matches(source, &(0..target.len()).collect::<Vec<_>>(), threads);
+    let queries: Vec<usize> = (0..target.len()).collect();
+    let backward = target.matches(source, &queries, threads, abandoned)?;
     let mut taken = std::collections::HashSet::with_capacity(m + target.len());
     taken.extend(pairs.iter().copied());
     let mut mutual = Vec::new();
@@ -276,27 +292,53 @@ pub fn correspondences(
     }
     let room = max_candidates.saturating_sub(pairs.len());
     pairs.extend(mutual.into_iter().chain(one_sided).take(room));
-    Matches {
+    Some(Matches {
         pairs,
         sampled: n_sampled,
-    }
+    })
 }
 
-/// `work` over `0..n` split into `parts` contiguous runs, one per thread, the results
-/// concatenated in order: the same vector for any `parts`. Baseline instructions on every
-/// CPU: the scans' loops are searches and libm calls, which an AVX2 copy would not speed up,
-/// and one instruction set leaves no doubt that every CPU rounds alike.
+/// Says whether the caller of a long computation has gone (`core::clouds::register_clouds`);
+/// once it says yes it must keep saying yes.
+pub type Abandoned<'a> = &'a (dyn Fn() -> bool + Sync);
+
+/// Never abandoned: for callers that always wait for the answer (the CLI, tests, benches).
+pub fn never_abandoned() -> bool {
+    false
+}
+
+/// Points per block of a run between two looks at `abandoned`: a few milliseconds of work.
+const BLOCK: usize = 1024;
+
+/// `work` over `0..n` split into `parts` contiguous runs, one per thread, each run in blocks of
+/// `BLOCK`, the results concatenated in order: the same vector for any `parts`. `None` where
+/// `abandoned` says so between two blocks. Baseline instructions on every CPU: the scans'
+/// loops are searches and libm calls, which an AVX2 copy would not speed up, and one
+/// instruction set leaves no doubt that every CPU rounds alike.
 pub(super) fn in_runs<T: Send>(
     n: usize,
     parts: usize,
+    abandoned: Abandoned,
     work: impl Fn(Range<usize>) -> Vec<T> + Sync,
-) -> Vec<T> {
+) -> Option<Vec<T>> {
     let parts = parts.clamp(1, n.max(1));
     let run = |part: usize| part * n / parts..(part + 1) * n / parts;
-    super::dispatch::in_threads(parts, |part| work(run(part)))
-        .into_iter()
-        .flatten()
-        .collect()
+    let runs = super::dispatch::in_threads(parts, |part| {
+        let Range { start, end } = run(part);
+        let mut out = Vec::with_capacity(end - start);
+        for block in (start..end).step_by(BLOCK) {
+            if abandoned() {
+                return None;
+            }
+            out.extend(work(block..(block + BLOCK).min(end)));
+        }
+        Some(out)
+    });
+    let mut all = Vec::with_capacity(n);
+    for run in runs {
+        all.extend(run?);
+    }
+    Some(all)
 }
 
 #[cfg(test)]
@@ -332,13 +374,15 @@ mod tests {
     fn a_scan_and_its_matches_are_the_same_on_any_number_of_threads() {
         let cloud = Cloud::new("source", corner()).unwrap();
         let p = Preprocessing::for_voxel(0.05);
-        let one = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1);
-        let three = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 3);
+        let one = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1, &never_abandoned).unwrap();
+        let three = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 3, &never_abandoned).unwrap();
+        assert!(one.len() > BLOCK, "more than one block per run");
         assert_eq!(one.points(), three.points());
         assert_eq!(one.normals, three.normals);
         assert_eq!(one.fpfh(), three.fpfh());
-        let a = correspondences(&one, &one, Matching::Both, 10_000, 1);
-        let b = correspondences(&three, &three, Matching::Both, 10_000, 3);
+        let a = correspondences(&one, &one, Matching::Both, 10_000, 1, &never_abandoned).unwrap();
+        let b =
+            correspondences(&three, &three, Matching::Both, 10_000, 3, &never_abandoned).unwrap();
         assert_eq!(a, b);
         assert_eq!(a.sampled, NETWORK_N);
         // Matching a scan to itself: every point's nearest descriptor is its own (or a twin's).
@@ -347,8 +391,24 @@ mod tests {
             .filter(|(s, t)| one.fpfh()[*s as usize] == one.fpfh()[*t as usize])
             .count();
         assert_eq!(same, a.sampled);
-        let sampled = correspondences(&one, &one, Matching::Sampled, 10_000, 2);
+        let sampled =
+            correspondences(&one, &one, Matching::Sampled, 10_000, 2, &never_abandoned).unwrap();
         assert_eq!(sampled.pairs, a.pairs[..NETWORK_N]);
         assert_eq!(sampled.rows(&one, &one).len(), NETWORK_N * 6);
+    }
+
+    #[test]
+    fn a_scan_whose_caller_has_gone_stops_at_the_next_block() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let cloud = Cloud::new("source", corner()).unwrap();
+        let p = Preprocessing::for_voxel(0.05);
+        let scan = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1, &never_abandoned).unwrap();
+        assert!(scan.len() > BLOCK);
+        // Gone after its first look: the normals' first block runs, the second never starts.
+        let looks = AtomicUsize::new(0);
+        let gone_after_one = || looks.fetch_add(1, Ordering::SeqCst) >= 1;
+        assert!(Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1, &gone_after_one).is_none());
+        assert_eq!(looks.load(Ordering::SeqCst), 2);
+        assert!(correspondences(&scan, &scan, Matching::Both, 10_000, 2, &|| true).is_none());
     }
 }

@@ -14,9 +14,10 @@ pub fn estimate(
     max_nn: usize,
     viewpoint: [f64; 3],
     parts: usize,
-) -> Vec<[f64; 3]> {
+    abandoned: super::Abandoned,
+) -> Option<Vec<[f64; 3]>> {
     let points = tree.points();
-    super::in_runs(points.len(), parts, |range| {
+    super::in_runs(points.len(), parts, abandoned, |range| {
         let mut neighbours = Vec::with_capacity(max_nn);
         range
             .map(|i| {
@@ -244,6 +245,7 @@ fn eigenvector1(a: &[[f64; 3]; 3], evec0: &[f64; 3], eval1: f64) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::scan::never_abandoned as never;
 
     #[test]
     fn a_plane_gets_its_normal_facing_the_viewpoint() {
@@ -252,7 +254,7 @@ mod tests {
             .collect();
         let tree = KdTree::new(&points);
         for parts in [1, 3] {
-            let normals = estimate(&tree, 0.1, 30, [0.5, 0.5, 0.0], parts);
+            let normals = estimate(&tree, 0.1, 30, [0.5, 0.5, 0.0], parts, &never).unwrap();
             assert!(
                 normals.iter().all(|n| (n[2] + 1.0).abs() < 1e-9),
                 "{:?}",
