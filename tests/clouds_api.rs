@@ -2,6 +2,7 @@
 //! ports, real PLY, PCD and NPY files of a generated room, real clients.
 
 mod common;
+use common::PROTOBUF;
 
 use std::path::PathBuf;
 
@@ -15,7 +16,6 @@ use reqwest::StatusCode;
 use serde_json::{Value, json};
 
 const JSON: &str = "application/json";
-const PROTOBUF: &str = "application/x-protobuf";
 const PATH: &str = "/register/clouds";
 
 /// Where the source sensor stood, inside the room.
@@ -430,17 +430,8 @@ async fn grpc_register_clouds_gives_the_http_answer() {
     assert!(grpc.correspondences.is_empty());
 
     // And so does a protobuf body over HTTP, answered in protobuf.
-    let response = reqwest::Client::new()
-        .post(format!("{url}{PATH}"))
-        .header("content-type", PROTOBUF)
-        .header("accept", PROTOBUF)
-        .body(request.encode_to_vec())
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), StatusCode::OK);
-    assert_eq!(response.headers()["content-type"], PROTOBUF);
-    let http = pb::RegisterCloudsResponse::decode(response.bytes().await.unwrap()).unwrap();
+    let body = common::post_protobuf(&format!("{url}{PATH}"), &request).await;
+    let http = pb::RegisterCloudsResponse::decode(body.as_slice()).unwrap();
     let http_registration = http.registration.unwrap();
     assert_eq!(http_registration.rotation, rotation);
     assert_eq!(http_registration.translation, translation);

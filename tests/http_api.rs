@@ -1,6 +1,7 @@
 //! The HTTP API end to end: a real server on an ephemeral port, a real HTTP client.
 
 mod common;
+use common::PROTOBUF;
 
 use detarnet::api::pb;
 use prost::Message;
@@ -8,7 +9,6 @@ use reqwest::StatusCode;
 use serde_json::{Value, json};
 
 const JSON: &str = "application/json";
-const PROTOBUF: &str = "application/x-protobuf";
 
 async fn post(url: &str, content_type: &str, body: impl Into<reqwest::Body>) -> reqwest::Response {
     reqwest::Client::new()
@@ -142,17 +142,8 @@ async fn golden_pair_through_json_and_protobuf_bodies() {
         return_logits: true,
         ..Default::default()
     };
-    let response = reqwest::Client::new()
-        .post(format!("{url}/register"))
-        .header("content-type", PROTOBUF)
-        .header("accept", PROTOBUF)
-        .body(request.encode_to_vec())
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), StatusCode::OK);
-    assert_eq!(response.headers()["content-type"], PROTOBUF);
-    let answer = pb::RegisterResponse::decode(response.bytes().await.unwrap()).unwrap();
+    let body = common::post_protobuf(&format!("{url}/register"), &request).await;
+    let answer = pb::RegisterResponse::decode(body.as_slice()).unwrap();
     golden.check(
         &answer.rotation,
         &answer.translation,

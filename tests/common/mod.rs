@@ -91,6 +91,25 @@ pub fn model_names(info: &serde_json::Value) -> Vec<String> {
         .collect()
 }
 
+/// The protobuf media type, as the server takes and answers it.
+pub const PROTOBUF: &str = "application/x-protobuf";
+
+/// POSTs `message` as protobuf asking for protobuf back; the answer's bytes, after checking
+/// that it is a 200 in protobuf.
+pub async fn post_protobuf(url: &str, message: &impl prost::Message) -> Vec<u8> {
+    let response = reqwest::Client::new()
+        .post(url)
+        .header("content-type", PROTOBUF)
+        .header("accept", PROTOBUF)
+        .body(message.encode_to_vec())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    assert_eq!(response.headers()["content-type"], PROTOBUF);
+    response.bytes().await.unwrap().to_vec()
+}
+
 pub fn base_url(running: &Running) -> String {
     format!("http://{}", running.http_addr)
 }
