@@ -61,7 +61,7 @@ pub struct CloudsResult {
 /// Registers `request.source` onto `request.target` with `network`; `None` when `abandoned`
 /// says that nobody waits for the answer any more (a large scan takes long enough for a caller
 /// to give up: its worker is then free for the next request). The preprocessing and the
-/// matching look at it every few thousand points, the later stages between them.
+/// matching look at it every 1024 points, the later stages between them.
 pub fn register_clouds(
     network: &mut Network,
     request: &CloudsRequest,

@@ -307,7 +307,8 @@ pub fn never_abandoned() -> bool {
     false
 }
 
-/// Points per block of a run between two looks at `abandoned`: a few milliseconds of work.
+/// Points per block of a run between two looks at `abandoned`: milliseconds of work on a
+/// surface scan, tens of milliseconds where every voxel has 100 FPFH neighbours.
 const BLOCK: usize = 1024;
 
 /// `work` over `0..n` split into `parts` contiguous runs, one per thread, each run in blocks of
