@@ -2,48 +2,33 @@
 //! `compute_fpfh_feature` computes them (docs/design.md#data-protocol): 33 bins, three
 //! 11-bin histograms of the angles between each point's normal and its neighbours'.
 
-use super::kdtree::{KdTree, Neighbour};
+use super::kdtree::Neighbour;
+use super::neighbourhoods::Neighbourhoods;
 use super::normals::{cross, dot, norm};
 
 pub const BINS: usize = 33;
 
-/// The FPFH of every point of `tree`, from its neighbours within `radius` (at most `max_nn`).
-/// A point with no neighbour but itself gets the zero histogram. Both passes split the points
+/// The FPFH of every point from its neighbourhood in `hoods` (FPFH's radius and count). A
+/// point with no neighbour but itself gets the zero histogram. Both passes split the points
 /// into `parts` runs; each histogram depends only on the cloud, never on the split.
 pub fn compute(
-    tree: &KdTree,
+    hoods: &Neighbourhoods,
     normals: &[[f64; 3]],
-    radius: f64,
-    max_nn: usize,
     parts: usize,
     abandoned: super::Abandoned,
 ) -> Option<Vec<[f64; BINS]>> {
-    let points = tree.points();
-    // Both passes need each point's neighbourhood: the first pass keeps it for the second
-    // unless that would hold more than `KEPT_NEIGHBOURS` entries (a very large scan), when
-    // the second pass searches again.
-    let keep = points.len().saturating_mul(max_nn) <= KEPT_NEIGHBOURS;
-    let first: Vec<([f64; BINS], Vec<Neighbour>)> =
-        super::in_runs(points.len(), parts, abandoned, |range| {
-            let mut nb = Vec::with_capacity(max_nn);
-            range
-                .map(|i| {
-                    tree.hybrid(&points[i], radius, max_nn, &mut nb);
-                    let kept = if keep { nb.clone() } else { Vec::new() };
-                    (simplified(points, normals, i, &nb), kept)
-                })
-                .collect()
-        })?;
+    let points = hoods.tree().points();
+    let spfh: Vec<[f64; BINS]> = super::in_runs(points.len(), parts, abandoned, |range| {
+        let mut scratch = Vec::new();
+        range
+            .map(|i| simplified(points, normals, i, hoods.of(i, &mut scratch)))
+            .collect()
+    })?;
     super::in_runs(points.len(), parts, abandoned, |range| {
-        let mut searched = Vec::with_capacity(max_nn);
+        let mut scratch = Vec::new();
         range
             .map(|i| {
-                let nb = if keep {
-                    &first[i].1
-                } else {
-                    tree.hybrid(&points[i], radius, max_nn, &mut searched);
-                    &searched
-                };
+                let nb = hoods.of(i, &mut scratch);
                 let mut feature = [0.0f64; BINS];
                 if nb.len() <= 1 {
                     return feature;
@@ -55,7 +40,7 @@ pub fn compute(
                     if n.distance2 == 0.0 {
                         continue;
                     }
-                    let spfh = &first[n.index].0;
+                    let spfh = &spfh[n.index];
                     // One histogram at a time, so that each running sum stays in a register;
                     // the order of the additions is Open3D's.
                     for (k, sum) in sums.iter_mut().enumerate() {
@@ -70,16 +55,13 @@ pub fn compute(
                 }
                 let scale = sums.map(|s| if s != 0.0 { 100.0 / s } else { 0.0 });
                 for (j, bin) in feature.iter_mut().enumerate() {
-                    *bin = *bin * scale[j / 11] + first[i].0[j];
+                    *bin = *bin * scale[j / 11] + spfh[i][j];
                 }
                 feature
             })
             .collect()
     })
 }
-
-/// Most neighbour entries the first pass keeps for the second (16 bytes each: 64 MiB).
-const KEPT_NEIGHBOURS: usize = 1 << 22;
 
 /// The simplified histogram (SPFH) of point `i` over its neighbours `nb` (itself first): each
 /// pair adds 100 / (neighbours) to one bin of each of the three angle histograms.
@@ -155,6 +137,7 @@ fn sub(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::scan::kdtree::KdTree;
     use crate::core::scan::never_abandoned as never;
 
     #[test]
@@ -168,10 +151,11 @@ mod tests {
             })
             .collect();
         let tree = KdTree::new(&points);
+        let hoods = Neighbourhoods::search(&tree, 0.1, 100, 2, &never).unwrap();
         let normals =
-            super::super::normals::estimate(&tree, 0.05, 30, [0.0, 0.0, 5.0], 1, &never).unwrap();
-        let f = compute(&tree, &normals, 0.1, 100, 2, &never).unwrap();
-        assert_eq!(f, compute(&tree, &normals, 0.1, 100, 1, &never).unwrap());
+            super::super::normals::estimate(&hoods, 0.05, 30, [0.0, 0.0, 5.0], 1, &never).unwrap();
+        let f = compute(&hoods, &normals, 2, &never).unwrap();
+        assert_eq!(f, compute(&hoods, &normals, 1, &never).unwrap());
         for h in &f {
             for k in 0..3 {
                 let s: f64 = h[11 * k..11 * (k + 1)].iter().sum();
@@ -179,7 +163,8 @@ mod tests {
             }
         }
         let lonely = KdTree::new(&[[0.0; 3], [5.0, 0.0, 0.0]]);
-        let f = compute(&lonely, &[[0.0, 0.0, 1.0]; 2], 0.1, 100, 1, &never).unwrap();
+        let hoods = Neighbourhoods::search(&lonely, 0.1, 100, 1, &never).unwrap();
+        let f = compute(&hoods, &[[0.0, 0.0, 1.0]; 2], 1, &never).unwrap();
         assert_eq!(f, vec![[0.0; BINS]; 2]);
     }
 

@@ -8,7 +8,6 @@
 //! would return.
 
 use std::cmp::Ordering;
-use std::collections::BinaryHeap;
 
 /// Points per leaf: small enough that leaves are scanned in a few cache lines.
 const LEAF: usize = 8;
@@ -36,29 +35,13 @@ pub struct Neighbour {
 
 impl Neighbour {
     fn rank(&self, other: &Self) -> Ordering {
-        self.distance2
-            .total_cmp(&other.distance2)
-            .then(self.index.cmp(&other.index))
+        self.key().cmp(&other.key())
     }
-}
 
-/// Max-heap entry: the worst of the current best is on top.
-struct Ranked(Neighbour);
-
-impl PartialEq for Ranked {
-    fn eq(&self, other: &Self) -> bool {
-        self.0.rank(&other.0) == Ordering::Equal
-    }
-}
-impl Eq for Ranked {}
-impl PartialOrd for Ranked {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
-    }
-}
-impl Ord for Ranked {
-    fn cmp(&self, other: &Self) -> Ordering {
-        self.0.rank(&other.0)
+    /// `rank` as one integer: a squared distance is never negative, and the bits of
+    /// non-negative floats order as the floats do.
+    fn key(&self) -> u128 {
+        (u128::from(self.distance2.to_bits()) << 64) | self.index as u128
     }
 }
 
@@ -166,19 +149,23 @@ impl<const D: usize> KdTree<D> {
         if self.points.is_empty() || max_nn == 0 {
             return;
         }
-        let radius2 = radius * radius;
-        let mut heap: BinaryHeap<Ranked> = BinaryHeap::with_capacity(max_nn + 1);
         let mut offsets = [0.0; D];
         let mut search = Search {
             query,
-            radius2,
+            radius2: radius * radius,
             max_nn,
-            heap: &mut heap,
+            found: out,
+            worst: None,
             offsets: &mut offsets,
         };
         self.search(0, 0.0, &mut search);
-        out.extend(heap.into_vec().into_iter().map(|r| r.0));
-        out.sort_unstable_by(Neighbour::rank);
+        search.trim();
+        out.sort_unstable_by_key(|n| n.distance2.to_bits());
+        for ties in out.chunk_by_mut(|a, b| a.distance2 == b.distance2) {
+            if ties.len() > 1 {
+                ties.sort_unstable_by_key(|n| n.index);
+            }
+        }
     }
 
     /// Visits `node`, whose region is at least `lower2` (squared) from the query: the sum of
@@ -187,20 +174,28 @@ impl<const D: usize> KdTree<D> {
     fn search(&self, node: u32, lower2: f64, s: &mut Search<'_, D>) {
         match self.nodes[node as usize] {
             Node::Leaf { start, end } => {
+                let limit = s.worst.map_or(s.radius2, |w| w.distance2);
                 for &i in &self.order[start as usize..end as usize] {
-                    let distance2 = distance2(&self.points[i as usize], s.query);
+                    let Some(distance2) =
+                        distance2_within(&self.points[i as usize], s.query, limit)
+                    else {
+                        continue;
+                    };
                     if distance2 >= s.radius2 {
                         continue;
                     }
-                    let candidate = Ranked(Neighbour {
+                    let candidate = Neighbour {
                         index: i as usize,
                         distance2,
-                    });
-                    if s.heap.len() < s.max_nn {
-                        s.heap.push(candidate);
-                    } else if s.heap.peek().is_some_and(|worst| candidate < *worst) {
-                        s.heap.pop();
-                        s.heap.push(candidate);
+                    };
+                    if s.worst
+                        .is_some_and(|w| candidate.rank(&w) != Ordering::Less)
+                    {
+                        continue;
+                    }
+                    s.found.push(candidate);
+                    if s.found.len() >= s.max_nn.saturating_mul(2) {
+                        s.trim();
                     }
                 }
             }
@@ -224,11 +219,7 @@ impl<const D: usize> KdTree<D> {
                 // and ties ranked by index, the far side is visited even at equality.
                 let old = s.offsets[axis];
                 let far2 = lower2 - old + diff * diff;
-                let bound = if s.heap.len() < s.max_nn {
-                    s.radius2
-                } else {
-                    s.heap.peek().map_or(s.radius2, |w| w.0.distance2)
-                };
+                let bound = s.worst.map_or(s.radius2, |w| w.distance2);
                 // The slack absorbs the rounding of the running sum, so that a bound which
                 // rounds a hair high never hides a point at exactly the current worst distance.
                 if far2 * (1.0 - 1e-9) <= bound {
@@ -241,29 +232,58 @@ impl<const D: usize> KdTree<D> {
     }
 }
 
-/// One query's state while it walks the tree.
+/// One query's state while it walks the tree. `found` is unsorted; once it has held `max_nn`
+/// points it is trimmed to the best `max_nn` whenever it doubles, and `worst`, the last of
+/// those, bounds both what is kept and which branches are visited. A selection every
+/// `max_nn` insertions is cheaper than a heap's sifting on every one, and surface scans rarely
+/// have `max_nn` points within the radius at all.
 struct Search<'a, const D: usize> {
     query: &'a [f64; D],
     radius2: f64,
     max_nn: usize,
-    heap: &'a mut BinaryHeap<Ranked>,
+    found: &'a mut Vec<Neighbour>,
+    worst: Option<Neighbour>,
     offsets: &'a mut [f64; D],
 }
 
-/// Squared Euclidean distance, summed in dimension order (the same rounding everywhere).
-fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
+impl<const D: usize> Search<'_, D> {
+    /// Keeps the best `max_nn` of `found` (in no particular order) and notes the worst of them.
+    fn trim(&mut self) {
+        if self.found.len() <= self.max_nn {
+            return;
+        }
+        let last = self.max_nn - 1;
+        self.found.select_nth_unstable_by(last, Neighbour::rank);
+        self.found.truncate(self.max_nn);
+        self.worst = Some(self.found[last]);
+    }
+}
+
+/// Squared Euclidean distance, summed in dimension order (the same rounding everywhere), or
+/// `None` as soon as the partial sum exceeds `limit`, looked at every 8 dimensions (so never
+/// in 3-D): adding a non-negative term never rounds a sum down, so such
+/// a point is farther than `limit` whatever the remaining terms are. Most points of a 33-D
+/// leaf are rejected within the first dimensions.
+fn distance2_within<const D: usize>(a: &[f64; D], b: &[f64; D], limit: f64) -> Option<f64> {
     let mut sum = 0.0;
     for k in 0..D {
         let d = a[k] - b[k];
         sum += d * d;
+        if k % 8 == 7 && sum > limit {
+            return None;
+        }
     }
-    sum
+    Some(sum)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng, rngs::StdRng};
+
+    fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
+        distance2_within(a, b, f64::INFINITY).unwrap()
+    }
 
     fn brute<const D: usize>(
         points: &[[f64; D]],

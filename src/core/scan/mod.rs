@@ -9,6 +9,7 @@ pub mod formats;
 mod fpfh;
 pub mod icp;
 pub mod kdtree;
+mod neighbourhoods;
 mod normals;
 mod voxel;
 
@@ -18,6 +19,7 @@ use std::time::{Duration, Instant};
 use super::error::{Error, Result};
 use super::pair::MAX_ABS_COORDINATE;
 use kdtree::KdTree;
+use neighbourhoods::Neighbourhoods;
 
 pub use fpfh::BINS as FPFH_BINS;
 
@@ -104,8 +106,8 @@ pub struct Scan {
     pub timing: ScanTiming,
 }
 
-/// Where a scan's preprocessing spent its time (the grid includes its k-d tree, FPFH its
-/// descriptor tree).
+/// Where a scan's preprocessing spent its time (the grid includes its k-d tree, the normals
+/// the neighbour search that FPFH shares, FPFH its descriptor tree).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScanTiming {
     pub voxel: Duration,
@@ -127,11 +129,12 @@ impl Scan {
         let started = Instant::now();
         let tree = KdTree::from_vec(voxel::downsample(cloud.points(), p.voxel));
         let voxel = started.elapsed();
+        let hoods =
+            Neighbourhoods::search(&tree, p.fpfh_radius, p.fpfh_max_nn, threads, abandoned)?;
         let (radius, max_nn) = (p.normal_radius, p.normal_max_nn);
-        let normals = normals::estimate(&tree, radius, max_nn, viewpoint, threads, abandoned)?;
+        let normals = normals::estimate(&hoods, radius, max_nn, viewpoint, threads, abandoned)?;
         let normals_done = started.elapsed();
-        let (radius, max_nn) = (p.fpfh_radius, p.fpfh_max_nn);
-        let fpfh = fpfh::compute(&tree, &normals, radius, max_nn, threads, abandoned)?;
+        let fpfh = fpfh::compute(&hoods, &normals, threads, abandoned)?;
         let fpfh_tree = KdTree::from_vec(fpfh);
         Some(Scan {
             normals,

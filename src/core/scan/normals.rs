@@ -2,28 +2,29 @@
 //! towards the sensor (Open3D's `estimate_normals` then `orient_normals_towards_camera_location`,
 //! docs/design.md#data-protocol).
 
-use super::kdtree::{KdTree, Neighbour};
+use super::kdtree::Neighbour;
+use super::neighbourhoods::Neighbourhoods;
 
-/// The unit normal of every point of `tree`: the least-variance direction of its at most
-/// `max_nn` neighbours within `radius` (itself included), or +z with fewer than three, turned
-/// to face `viewpoint`. Points are split into `parts` contiguous runs, one per thread; each
-/// point's answer depends on nothing but the tree, so the split never changes it.
+/// The unit normal of every point: the least-variance direction of its at most `max_nn`
+/// neighbours within `radius` (itself included), or +z with fewer than three, turned to face
+/// `viewpoint`. Points are split into `parts` contiguous runs, one per thread; each point's
+/// answer depends on nothing but the cloud, so the split never changes it.
 pub fn estimate(
-    tree: &KdTree,
+    hoods: &Neighbourhoods,
     radius: f64,
     max_nn: usize,
     viewpoint: [f64; 3],
     parts: usize,
     abandoned: super::Abandoned,
 ) -> Option<Vec<[f64; 3]>> {
-    let points = tree.points();
+    let points = hoods.tree().points();
     super::in_runs(points.len(), parts, abandoned, |range| {
-        let mut neighbours = Vec::with_capacity(max_nn);
+        let mut scratch = Vec::with_capacity(max_nn);
         range
             .map(|i| {
-                tree.hybrid(&points[i], radius, max_nn, &mut neighbours);
+                let neighbours = hoods.within(i, radius, max_nn, &mut scratch);
                 let normal = if neighbours.len() >= 3 {
-                    smallest_eigenvector(&covariance(points, &neighbours))
+                    smallest_eigenvector(&covariance(points, neighbours))
                 } else {
                     [0.0, 0.0, 1.0]
                 };
@@ -245,6 +246,7 @@ fn eigenvector1(a: &[[f64; 3]; 3], evec0: &[f64; 3], eval1: f64) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::scan::kdtree::KdTree;
     use crate::core::scan::never_abandoned as never;
 
     #[test]
@@ -254,12 +256,16 @@ mod tests {
             .collect();
         let tree = KdTree::new(&points);
         for parts in [1, 3] {
-            let normals = estimate(&tree, 0.1, 30, [0.5, 0.5, 0.0], parts, &never).unwrap();
-            assert!(
-                normals.iter().all(|n| (n[2] + 1.0).abs() < 1e-9),
-                "{:?}",
-                normals[0]
-            );
+            // Both within the searched neighbourhoods and beyond them (a search of its own).
+            for searched in [0.25, 0.05] {
+                let hoods = Neighbourhoods::search(&tree, searched, 100, parts, &never).unwrap();
+                let normals = estimate(&hoods, 0.1, 30, [0.5, 0.5, 0.0], parts, &never).unwrap();
+                assert!(
+                    normals.iter().all(|n| (n[2] + 1.0).abs() < 1e-9),
+                    "{:?}",
+                    normals[0]
+                );
+            }
         }
     }
 
