@@ -137,8 +137,8 @@ pub fn register_clouds(
             relabel(&mut result, &pair.pair, &motion, threshold);
         }
     }
-    let alignment = icp::evaluate(source.points(), target.tree(), &motion, threshold);
-    let information = icp::information_matrix(source.points(), target.tree(), &motion, threshold);
+    let (alignment, information) =
+        icp::evaluate_with_information(source.points(), target.tree(), &motion, threshold);
     result.solve_time = started.elapsed() - preprocessing_time - inference_time;
     Ok(Some(CloudsResult {
         correspondences: request.return_correspondences.then(|| {

@@ -156,22 +156,22 @@ pub fn evaluate(
     correspond(source, target, transform, max_distance, |_, _| {})
 }
 
-/// The 6×6 information matrix of the aligned pair, as Open3D's
-/// `get_information_matrix_from_point_clouds`: the sum over the pairs of `transform`
+/// [`evaluate`] and, from the same pairs, the 6×6 information matrix of the aligned pair, as
+/// Open3D's `get_information_matrix_from_point_clouds`: the sum over the pairs of `transform`
 /// (source point moved, nearest target point `q` within `max_distance`) of `GᵀG`, with
 /// `G = [-[q]ₓ | I₃]`, the Jacobian of `q ↦ R(ω) q + t` at `ξ = 0`, its rows
 /// `[0, qz, -qy, 1, 0, 0]`, `[-qz, 0, qx, 0, 1, 0]`, `[qy, -qx, 0, 0, 0, 1]`.
 /// Order `[rx, ry, rz, tx, ty, tz]` (rotation first, about the target frame's origin), as
 /// Open3D's pose graphs read it; entry (3, 3) is the number of pairs.
-pub fn information_matrix(
+pub fn evaluate_with_information(
     source: &[[f64; 3]],
     target: &KdTree,
     transform: &Isometry3<f64>,
     max_distance: f64,
-) -> Matrix6<f64> {
+) -> (Alignment, Matrix6<f64>) {
     let points = target.points();
     let mut gtg = Matrix6::zeros();
-    correspond(source, target, transform, max_distance, |_, t| {
+    let alignment = correspond(source, target, transform, max_distance, |_, t| {
         let [x, y, z] = points[t];
         for g in [
             [0.0, z, -y, 1.0, 0.0, 0.0],
@@ -185,7 +185,7 @@ pub fn information_matrix(
             }
         }
     });
-    gtg
+    (alignment, gtg)
 }
 
 /// Pairs every source point moved by `transform` with its nearest target point strictly
@@ -430,8 +430,9 @@ mod tests {
             }
         }
         assert!(pairs >= 3 && pairs < source.len(), "{pairs}");
-        let info = information_matrix(&source, &tree, &truth(), d);
+        let (alignment, info) = evaluate_with_information(&source, &tree, &truth(), d);
         assert!((info - brute).abs().max() < 1e-12, "{info}{brute}");
+        assert_eq!(alignment, evaluate(&source, &tree, &truth(), d));
         for a in 3..6 {
             assert_eq!(info[(a, a)], pairs as f64);
         }
@@ -439,12 +440,11 @@ mod tests {
         let target = scene(3000, &mut rng).0;
         let source = source_of(&target, &mut rng);
         let tree = KdTree::new(&target);
-        let info = information_matrix(&source, &tree, &truth(), 0.1);
+        let (alignment, info) = evaluate_with_information(&source, &tree, &truth(), 0.1);
         assert_eq!(info, info.transpose());
         let eigen = info.symmetric_eigenvalues();
         assert!(eigen.min() > -1e-9 * eigen.max(), "{eigen}");
-        let pairs = evaluate(&source, &tree, &truth(), 0.1).correspondences;
-        assert_eq!(info[(3, 3)], pairs as f64);
+        assert_eq!(info[(3, 3)], alignment.correspondences as f64);
     }
 
     #[test]
@@ -464,7 +464,7 @@ mod tests {
         ] {
             let r = refine_point_to_plane(source, tree, normals, &init, &options);
             assert!(unmoved(&r) && is_finite(&r), "{r:?}");
-            let info = information_matrix(source, tree, &init, options.max_distance);
+            let (_, info) = evaluate_with_information(source, tree, &init, options.max_distance);
             assert_eq!(info[(3, 3)], r.alignment.correspondences as f64);
         }
         let far = refine_point_to_plane(&[[5.0; 3]], &one, &up, &init, &options);
