@@ -51,6 +51,9 @@ pub struct KdTree<const D: usize = 3> {
     /// Indices into `points`, permuted so that each leaf's points are contiguous.
     order: Vec<u32>,
     nodes: Vec<Node>,
+    /// The dimensions by falling spread over the points (ties by index): the order in which a
+    /// many-dimensional search bounds a point's distance before it computes it.
+    widest_first: [usize; D],
 }
 
 impl<const D: usize> KdTree<D> {
@@ -63,10 +66,12 @@ impl<const D: usize> KdTree<D> {
     /// keeps in their order: the tree is where they are stored, not a second copy.
     pub fn from_vec(points: Vec<[f64; D]>) -> Self {
         let n = points.len();
+        let widest_first = widest_first(&points);
         let mut tree = Self {
             points,
             order: (0..n as u32).collect(),
             nodes: Vec::with_capacity(2 * n / LEAF + 1),
+            widest_first,
         };
         if n > 0 {
             tree.build(0, n);
@@ -177,7 +182,7 @@ impl<const D: usize> KdTree<D> {
                 let limit = s.worst.map_or(s.radius2, |w| w.distance2);
                 for &i in &self.order[start as usize..end as usize] {
                     let Some(distance2) =
-                        distance2_within(&self.points[i as usize], s.query, limit)
+                        self.distance2_within(&self.points[i as usize], s.query, limit)
                     else {
                         continue;
                     };
@@ -259,31 +264,59 @@ impl<const D: usize> Search<'_, D> {
     }
 }
 
-/// Squared Euclidean distance, summed in dimension order (the same rounding everywhere), or
-/// `None` as soon as the partial sum exceeds `limit`, looked at every 8 dimensions (so never
-/// in 3-D): adding a non-negative term never rounds a sum down, so such
-/// a point is farther than `limit` whatever the remaining terms are. Most points of a 33-D
-/// leaf are rejected within the first dimensions.
-fn distance2_within<const D: usize>(a: &[f64; D], b: &[f64; D], limit: f64) -> Option<f64> {
+impl<const D: usize> KdTree<D> {
+    /// Squared Euclidean distance, summed in dimension order (the same rounding everywhere), or
+    /// `None` where it exceeds `limit`. In more than [`BOUNDED_FROM`] dimensions a lower bound
+    /// comes first: the partial sum over the widest dimensions, looked at every 4, rejects most
+    /// points of a leaf after a few of them. The bound sums in another order than the distance,
+    /// so it rejects only when it passes `limit` by far more than the two sums' rounding can
+    /// differ (33 terms: about 1e-14 relative); what it keeps is summed again in order.
+    #[inline(always)]
+    fn distance2_within(&self, a: &[f64; D], b: &[f64; D], limit: f64) -> Option<f64> {
+        if D > BOUNDED_FROM {
+            let reject = limit * (1.0 + 1e-9);
+            let mut partial = 0.0;
+            for (j, &k) in self.widest_first.iter().enumerate() {
+                let d = a[k] - b[k];
+                partial += d * d;
+                if j % 4 == 3 && partial > reject {
+                    return None;
+                }
+            }
+        }
+        let sum = distance2(a, b);
+        (sum <= limit).then_some(sum)
+    }
+}
+
+/// Dimensions from which a distance is bounded before it is computed (3-D never is).
+const BOUNDED_FROM: usize = 8;
+
+/// Squared Euclidean distance, summed in dimension order.
+#[inline(always)]
+fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
     let mut sum = 0.0;
     for k in 0..D {
         let d = a[k] - b[k];
         sum += d * d;
-        if k % 8 == 7 && sum > limit {
-            return None;
-        }
     }
-    Some(sum)
+    sum
+}
+
+fn widest_first<const D: usize>(points: &[[f64; D]]) -> [usize; D] {
+    let n = points.len().max(1) as f64;
+    let mean: [f64; D] = std::array::from_fn(|k| points.iter().map(|p| p[k]).sum::<f64>() / n);
+    let spread: [f64; D] =
+        std::array::from_fn(|k| points.iter().map(|p| (p[k] - mean[k]).powi(2)).sum::<f64>());
+    let mut order: [usize; D] = std::array::from_fn(|k| k);
+    order.sort_by(|&a, &b| spread[b].total_cmp(&spread[a]).then(a.cmp(&b)));
+    order
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng, rngs::StdRng};
-
-    fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
-        distance2_within(a, b, f64::INFINITY).unwrap()
-    }
 
     fn brute<const D: usize>(
         points: &[[f64; D]],
@@ -337,7 +370,7 @@ mod tests {
     }
 
     #[test]
-    fn nearest_in_many_dimensions_is_the_brute_force_answer() {
+    fn searches_in_many_dimensions_are_the_brute_force_answer() {
         let mut rng = StdRng::seed_from_u64(3);
         // Histogram-like descriptors: non-negative, mostly in a few bins.
         let mut descriptor = || {
@@ -347,13 +380,21 @@ mod tests {
             }
             d
         };
-        let points: Vec<[f64; 33]> = (0..2000).map(|_| descriptor()).collect();
+        // Repeats among them: equal distances, which the bound must not cut at the limit.
+        let mut points: Vec<[f64; 33]> = (0..2000).map(|_| descriptor()).collect();
+        points.extend_from_within(..300);
         let tree = KdTree::new(&points);
+        let mut out = Vec::new();
         for _ in 0..200 {
             let q = descriptor();
             let got = tree.nearest(&q, f64::INFINITY);
             assert_eq!(got, brute(&points, &q, f64::INFINITY, 1).first().copied());
+            tree.hybrid(&q, 60.0, 7, &mut out);
+            assert_eq!(out, brute(&points, &q, 60.0, 7));
         }
+        tree.hybrid(&points[5], f64::INFINITY, 3, &mut out);
+        assert_eq!(out, brute(&points, &points[5], f64::INFINITY, 3));
+        assert_eq!((out[0].distance2, out[1].distance2), (0.0, 0.0));
     }
 
     #[test]
