@@ -19,14 +19,20 @@ pub fn downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
         }
     }
     let origin = min.map(|m| m - voxel * 0.5);
-    // Coordinates within the accepted range and a voxel within its range keep every cell index
-    // far inside i64.
-    let cell = |p: &[f64; 3]| -> [i64; 3] {
-        std::array::from_fn(|k| ((p[k] - origin[k]) / voxel).floor() as i64)
+    // Every point is above the origin, so its cell's indices are the truncated quotients (no
+    // libm `floor`); coordinates within the accepted range (`Cloud`) and a voxel within
+    // `VOXEL_RANGE` keep each below 2^28, so the three pack into one key whose order is their
+    // lexicographic order.
+    let cell = |p: &[f64; 3]| -> u128 {
+        let [i, j, k] = std::array::from_fn(|a| ((p[a] - origin[a]) / voxel) as u32 as u128);
+        (i << 64) | (j << 32) | k
     };
     // Sums per voxel in input order (Open3D's order); the map's own order is then replaced by
-    // the keys' sorted order.
-    let mut voxels: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
+    // the keys' sorted order. foldhash, not SipHash: hashing was most of the grid's time, and
+    // its per-process random seed still keeps a crafted cloud from choosing which cells
+    // collide.
+    let mut voxels: HashMap<u128, ([f64; 3], usize), foldhash::fast::RandomState> =
+        HashMap::default();
     for p in points {
         let (sum, count) = voxels.entry(cell(p)).or_insert(([0.0; 3], 0));
         for k in 0..3 {
