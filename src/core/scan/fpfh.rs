@@ -103,16 +103,18 @@ fn bins_of([theta, alpha, phi]: [f64; 3]) -> [usize; 3] {
     ]
 }
 
-/// The bins of a pair's features (`bins_of(features(..))`), most of the time without its three divisions and its atan2:
-/// alpha from the frame's `v` before it is normalised, theta's bin from the pseudo-angle of its
-/// direction, which orders directions as their angles do. Where either lies within `EDGE` of a
-/// bin's edge, or theta's direction is too short to be sure of (b almost along v), the features
-/// are computed as Open3D computes them. `EDGE` is about 1e8 times what the two ways of
-/// rounding can differ by there, so the bins are always Open3D's.
+/// The bins of a pair's features (`bins_of(features(..))`), most of the time without three of
+/// its divisions and its atan2: alpha from the frame's `v` before it is normalised, theta's bin
+/// from the pseudo-angle of its direction, which orders directions as their angles do. Where
+/// either lies within `EDGE` of a bin's edge, or theta's direction is too short to be sure of
+/// (b almost along v), the features are computed as Open3D computes them. `EDGE` is at least
+/// 100 times what the two ways of rounding can differ by (about 1e-15 for alpha; for theta at
+/// most 1e-9, where its direction is shortest), so the bins are always Open3D's.
 fn pair_bins(p1: &[f64; 3], n1: &[f64; 3], p2: &[f64; 3], n2: &[f64; 3]) -> [usize; 3] {
     darboux(p1, n1, p2, n2).map_or(bins_of([0.0; 3]), |frame| frame_bins(&frame))
 }
 
+/// `pair_bins` of a frame.
 fn frame_bins(frame: &Frame) -> [usize; 3] {
     let Frame {
         a,
@@ -175,8 +177,8 @@ fn theta_edges() -> &'static [f64; 10] {
     &EDGES
 }
 
-/// A pair's Darboux frame, up to its last normalisation (`features` completes it): the normal it is built on (`a`), the
-/// other (`b`), `v = dp x a` unnormalised with its length, and the angle phi.
+/// A pair's Darboux frame, up to its last normalisation (`features` completes it): the normal
+/// it is built on (`a`), the other (`b`), `v = dp x a` unnormalised with its length, and phi.
 struct Frame {
     a: [f64; 3],
     b: [f64; 3],
