@@ -111,7 +111,7 @@ fn bins_of([theta, alpha, phi]: [f64; 3]) -> [usize; 3] {
 /// 100 times what the two ways of rounding can differ by (about 1e-15 for alpha; for theta at
 /// most 1e-9, where its direction is shortest), so the bins are always Open3D's.
 fn pair_bins(p1: &[f64; 3], n1: &[f64; 3], p2: &[f64; 3], n2: &[f64; 3]) -> [usize; 3] {
-    darboux(p1, n1, p2, n2).map_or(bins_of([0.0; 3]), |frame| frame_bins(&frame))
+    darboux(p1, n1, p2, n2).map_or_else(|| bins_of([0.0; 3]), |frame| frame_bins(&frame))
 }
 
 /// `pair_bins` of a frame.
