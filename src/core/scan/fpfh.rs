@@ -98,9 +98,14 @@ fn bins_of([theta, alpha, phi]: [f64; 3]) -> [usize; 3] {
     use std::f64::consts::PI;
     [
         bin(11.0 * (theta + PI) / (2.0 * PI)),
-        bin(11.0 * (alpha + 1.0) * 0.5),
-        bin(11.0 * (phi + 1.0) * 0.5),
+        bin(in_bins(alpha)),
+        bin(in_bins(phi)),
     ]
+}
+
+/// A feature in [-1, 1] (alpha, phi) scaled to 0..11, as Open3D scales it.
+fn in_bins(feature: f64) -> f64 {
+    11.0 * (feature + 1.0) * 0.5
 }
 
 /// The bins of a pair's features (`bins_of(features(..))`), most of the time without three of
@@ -123,7 +128,7 @@ fn frame_bins(frame: &Frame) -> [usize; 3] {
         v_norm,
         phi,
     } = *frame;
-    let alpha = 11.0 * (dot(&v, &b) / v_norm + 1.0) * 0.5;
+    let alpha = in_bins(dot(&v, &b) / v_norm);
     // theta = atan2(w . b, a . b) with w = a x v / |v|: the same direction scaled by |v|. Its
     // bin, floor(11 (theta + pi) / 2 pi), counts the edges 2 pi k / 11 that the direction
     // turned by pi (the vector (-x, -y)) has passed.
@@ -146,7 +151,7 @@ fn frame_bins(frame: &Frame) -> [usize; 3] {
     if !sure {
         return bins_of(features(frame));
     }
-    [theta, bin(alpha), bin(11.0 * (phi + 1.0) * 0.5)]
+    [theta, bin(alpha), bin(in_bins(phi))]
 }
 
 /// How close to a bin's edge a cheaply computed feature must not be (in bins for alpha, in
