@@ -34,14 +34,10 @@ pub struct Neighbour {
 }
 
 impl Neighbour {
-    fn rank(&self, other: &Self) -> Ordering {
-        self.key().cmp(&other.key())
-    }
-
-    /// `rank` as one integer: a squared distance is never negative, and the bits of
+    /// By squared distance, then index. A squared distance is never negative, and the bits of
     /// non-negative floats order as the floats do.
-    fn key(&self) -> u128 {
-        (u128::from(self.distance2.to_bits()) << 64) | self.index as u128
+    fn rank(&self, other: &Self) -> Ordering {
+        (self.distance2.to_bits(), self.index).cmp(&(other.distance2.to_bits(), other.index))
     }
 }
 
@@ -52,7 +48,8 @@ pub struct KdTree<const D: usize = 3> {
     order: Vec<u32>,
     nodes: Vec<Node>,
     /// The dimensions by falling spread over the points (ties by index): the order in which a
-    /// many-dimensional search bounds a point's distance before it computes it.
+    /// many-dimensional search bounds a point's distance before it computes it (in order, and
+    /// unread, below `BOUNDED_FROM` dimensions).
     widest_first: [usize; D],
 }
 
@@ -66,7 +63,11 @@ impl<const D: usize> KdTree<D> {
     /// keeps in their order: the tree is where they are stored, not a second copy.
     pub fn from_vec(points: Vec<[f64; D]>) -> Self {
         let n = points.len();
-        let widest_first = widest_first(&points);
+        let widest_first = if D > BOUNDED_FROM {
+            widest_first(&points)
+        } else {
+            std::array::from_fn(|k| k)
+        };
         let mut tree = Self {
             points,
             order: (0..n as u32).collect(),
@@ -165,6 +166,8 @@ impl<const D: usize> KdTree<D> {
         };
         self.search(0, 0.0, &mut search);
         search.trim();
+        // `rank`'s order in two steps: distance bits alone, then the rare runs of equal
+        // distances by index.
         out.sort_unstable_by_key(|n| n.distance2.to_bits());
         for ties in out.chunk_by_mut(|a, b| a.distance2 == b.distance2) {
             if ties.len() > 1 {
