@@ -408,7 +408,8 @@ mod tests {
         let p = Preprocessing::for_voxel(0.05);
         let scan = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1, &never_abandoned).unwrap();
         assert!(scan.len() > BLOCK);
-        // Gone after its first look: the normals' first block runs, the second never starts.
+        // Gone after its first look: the neighbour search's first block runs, the second never
+        // starts.
         let looks = AtomicUsize::new(0);
         let gone_after_one = || looks.fetch_add(1, Ordering::SeqCst) >= 1;
         assert!(Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1, &gone_after_one).is_none());
