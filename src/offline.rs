@@ -70,24 +70,22 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
         options: SolveOptions::default(),
     };
     let started = Instant::now();
-    let Some(result) = register_clouds(&mut network, &request, &scan::never_abandoned)? else {
-        unreachable!("an offline registration is never abandoned")
-    };
+    let result = register_clouds(&mut network, &request, &scan::never_abandoned)?
+        .context("registration stopped")?;
     if args.json {
         let timing = TimingMs::clouds(&result, Duration::ZERO, Duration::ZERO, started.elapsed());
         let answer = api::clouds_json(&request, result, network.card(), timing);
-        println!("{}", serde_json::to_string_pretty(&answer)?);
-        return Ok(());
+        return print(&format!("{}\n", serde_json::to_string_pretty(&answer)?));
     }
     let s = &result.pair.solution;
+    let mut matrix = String::new();
     for i in 0..3 {
         let r = s.rotation.row(i);
-        println!(
-            "{:.9} {:.9} {:.9} {:.9}",
-            r[0], r[1], r[2], s.translation[i]
-        );
+        let (a, b, c, t) = (r[0], r[1], r[2], s.translation[i]);
+        matrix.push_str(&format!("{a:.9} {b:.9} {c:.9} {t:.9}\n"));
     }
-    println!("0 0 0 1");
+    matrix.push_str("0 0 0 1\n");
+    print(&matrix)?;
     eprintln!(
         "valid: {}{}, fitness {:.3}, inlier_rmse {:.4} m, {} correspondences, {} inliers",
         s.invalid.is_none(),
@@ -195,6 +193,17 @@ pub fn features(args: &FeaturesArgs) -> Result<()> {
         &args.output,
         &formats::write_npy_f32(scan.len(), cols, &data),
     )
+}
+
+/// Writes a command's answer to stdout. A reader that has gone (`detarnet register a b | head
+/// -1`) ends the command quietly, as it would any Unix filter, rather than as a panic.
+fn print(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing to stdout"),
+        _ => Ok(()),
+    }
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {

@@ -863,3 +863,61 @@ fn an_abandoned_registration_stops_at_its_next_look() {
     }
     assert!(solution.invalid.is_none());
 }
+
+/// `detarnet register`, no server: the 4x4 of the known motion on stdout; and a reader that has
+/// gone before the answer is written (`detarnet register a b | head -0`) ends the command with
+/// status 0 and no panic, as it would any Unix filter.
+#[test]
+fn the_offline_register_prints_the_motion_and_a_reader_that_has_gone_ends_it_quietly() {
+    use std::process::{Command, Stdio};
+
+    let source = room();
+    let files = Files::write(
+        "offline-register",
+        &[
+            ("room.npy", npy(&source)),
+            ("moved.npy", npy(&moved(&source))),
+        ],
+    );
+    let xyz = |v: [f64; 3]| format!("{},{},{}", v[0], v[1], v[2]);
+    let command = || {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_detarnet"));
+        command
+            .arg("register")
+            .arg(files.dir.join("room.npy"))
+            .arg(files.dir.join("moved.npy"))
+            .args(["--source-viewpoint", &xyz(VIEWPOINT)])
+            .args(["--target-viewpoint", &xyz(target_viewpoint())])
+            .arg("--model-dir")
+            .arg(common::repo_path("model"))
+            .env("RUST_BACKTRACE", "1");
+        command
+    };
+
+    let output = command().output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    let rows: Vec<Vec<f64>> = String::from_utf8(output.stdout)
+        .unwrap()
+        .lines()
+        .map(|line| line.split(' ').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 4, "{rows:?}");
+    assert_eq!(rows[3], [0.0, 0.0, 0.0, 1.0]);
+    let rotation: Vec<f64> = rows[..3].iter().flat_map(|row| row[..3].to_vec()).collect();
+    let translation: Vec<f64> = rows[..3].iter().map(|row| row[3]).collect();
+    assert_near_the_truth(&rotation, &translation);
+    assert!(stderr.contains("valid: true"), "{stderr}");
+
+    // The read end closes at once, long before the model has loaded and the answer is ready.
+    let mut child = command()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
