@@ -4,7 +4,7 @@
 //! `/register/clouds` also takes a `multipart/form-data` form of scan files.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Request, State};
@@ -22,7 +22,7 @@ use tracing::Level;
 use crate::api::{self, ErrorBody, FormPart, TimingMs};
 use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
-use crate::service::{BodyReservation, Engine, Limits};
+use crate::service::{Admission, BodyReservation, Engine, Limits};
 
 const PROTOBUF: &str = "application/x-protobuf";
 /// The OpenAPI description of this router, checked against real responses by the tests.
@@ -175,75 +175,95 @@ fn with_server_timing(mut response: Response, timing: &TimingMs) -> Response {
     response
 }
 
-async fn register(
-    State(engine): State<Arc<Engine>>,
-    headers: HeaderMap,
+/// A registration request's body received within `limit`, admitted, and decoded by `decode`
+/// from its media type: what both routes do before their work, with the decode stage timed.
+struct Decoded<T> {
+    request: T,
+    admission: Admission,
+    /// When the body had been read: the start of the stages the server reports.
+    started: Instant,
+    decode_time: Duration,
+}
+
+async fn admit_and_decode<T>(
+    engine: &Engine,
+    head: http::request::Parts,
     body: Body,
-) -> Result<Response> {
-    let limit = engine.limits().max_body_bytes;
-    let (body, reservation) = receive(&engine, &headers, body, limit).await?;
+    limit: usize,
+    decode: impl AsyncFnOnce(&str, http::request::Parts, Bytes) -> Result<T>,
+) -> Result<Decoded<T>> {
+    let (body, reservation) = receive(engine, &head.headers, body, limit).await?;
     let started = Instant::now();
     // Before decoding: shedding must stay cheap for the server to recover from overload.
     let admission = engine.try_admit(1)?;
-    let content_type = media_type(&headers, header::CONTENT_TYPE).unwrap_or_default();
-    let decoded = match content_type.as_str() {
-        "application/json" => api::decode_json(&body, engine.limits())?,
-        PROTOBUF | "application/protobuf" => api::decode_protobuf(&body, engine.limits())?,
-        other => return Err(Error::UnsupportedMediaType(other.to_owned())),
-    };
+    let content_type = media_type(&head.headers, header::CONTENT_TYPE).unwrap_or_default();
+    let request = decode(&content_type, head, body).await?;
     drop(reservation);
     let decode_time = started.elapsed();
-    let metrics = engine.metrics();
-    metrics.stage(Stage::Decode, decode_time);
+    engine.metrics().stage(Stage::Decode, decode_time);
+    Ok(Decoded {
+        request,
+        admission,
+        started,
+        decode_time,
+    })
+}
 
+async fn register(State(engine): State<Arc<Engine>>, request: Request) -> Result<Response> {
+    let (head, body) = request.into_parts();
+    let answer_in_protobuf = wants_protobuf(&head.headers);
+    let limits = engine.limits();
+    let decode = async |media: &str, _, body: Bytes| match media {
+        "application/json" => api::decode_json(&body, limits),
+        PROTOBUF | "application/protobuf" => api::decode_protobuf(&body, limits),
+        other => Err(Error::UnsupportedMediaType(other.to_owned())),
+    };
+    let decoded = admit_and_decode(&engine, head, body, limits.max_body_bytes, decode).await?;
+    let request = decoded.request;
     let registered = engine
-        .register(admission, decoded.model.as_deref(), decoded.pairs)
+        .register(decoded.admission, request.model.as_deref(), request.pairs)
         .await?
         .pop()
         .ok_or(Error::Internal)?;
-    let total = started.elapsed();
-    metrics.stage(Stage::Total, total);
-    let timing = TimingMs::new(&registered, decode_time, total);
-    let response = if wants_protobuf(&headers) {
-        protobuf(api::to_pb(registered, timing, decoded.return_logits))
+    let total = decoded.started.elapsed();
+    engine.metrics().stage(Stage::Total, total);
+    let timing = TimingMs::new(&registered, decoded.decode_time, total);
+    let response = if answer_in_protobuf {
+        protobuf(api::to_pb(registered, timing, request.return_logits))
     } else {
-        Json(api::to_json(registered, timing, decoded.return_logits)).into_response()
+        Json(api::to_json(registered, timing, request.return_logits)).into_response()
     };
     Ok(with_server_timing(response, &timing))
 }
 
 async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) -> Result<Response> {
     let (head, body) = request.into_parts();
-    let limit = engine.limits().max_cloud_body_bytes;
-    let (body, reservation) = receive(&engine, &head.headers, body, limit).await?;
-    let started = Instant::now();
-    // Before decoding: shedding must stay cheap for the server to recover from overload.
-    let admission = engine.try_admit(1)?;
-    let content_type = media_type(&head.headers, header::CONTENT_TYPE).unwrap_or_default();
     let answer_in_protobuf = wants_protobuf(&head.headers);
     let limits = engine.limits();
-    let decoded = match content_type.as_str() {
-        "application/json" => api::decode_clouds_json(&body, limits)?,
-        "multipart/form-data" => api::decode_clouds_form(form_parts(head, body).await?, limits)?,
-        PROTOBUF | "application/protobuf" => api::decode_clouds_protobuf(&body, limits)?,
-        other => return Err(Error::UnsupportedMediaType(other.to_owned())),
+    let decode = async |media: &str, head, body: Bytes| match media {
+        "application/json" => api::decode_clouds_json(&body, limits),
+        "multipart/form-data" => api::decode_clouds_form(form_parts(head, body).await?, limits),
+        PROTOBUF | "application/protobuf" => api::decode_clouds_protobuf(&body, limits),
+        other => Err(Error::UnsupportedMediaType(other.to_owned())),
     };
-    drop(reservation);
-    let decode_time = started.elapsed();
-    let metrics = engine.metrics();
-    metrics.stage(Stage::Decode, decode_time);
-
+    let limit = limits.max_cloud_body_bytes;
+    let decoded = admit_and_decode(&engine, head, body, limit, decode).await?;
+    let request = decoded.request.request;
     let registered = engine
-        .register_clouds(admission, decoded.model.as_deref(), decoded.request.clone())
+        .register_clouds(
+            decoded.admission,
+            decoded.request.model.as_deref(),
+            request.clone(),
+        )
         .await?;
-    let total = started.elapsed();
-    metrics.stage(Stage::Total, total);
+    let total = decoded.started.elapsed();
+    engine.metrics().stage(Stage::Total, total);
     let (result, model) = (registered.result, registered.model);
-    let timing = TimingMs::clouds(&result, decode_time, registered.queue_time, total);
+    let timing = TimingMs::clouds(&result, decoded.decode_time, registered.queue_time, total);
     let response = if answer_in_protobuf {
-        protobuf(api::clouds_pb(&decoded.request, result, &model, timing))
+        protobuf(api::clouds_pb(&request, result, &model, timing))
     } else {
-        Json(api::clouds_json(&decoded.request, result, &model, timing)).into_response()
+        Json(api::clouds_json(&request, result, &model, timing)).into_response()
     };
     Ok(with_server_timing(response, &timing))
 }
