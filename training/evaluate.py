@@ -97,35 +97,59 @@ def replaced_logits(source: str, index: int, logits: np.ndarray, labels: np.ndar
     return logits
 
 
-def run_network(
-    net,
+def network_outputs(net, corr: np.ndarray, centering: str) -> list[dict]:
+    """The network on each pair, one at a time as a client sends them: the paper's estimate
+    (rotation, translation), the logits, and the seconds it took. Every estimator and every
+    replacement of the logits is scored from these, so the network runs once per pair."""
+    outputs = []
+    with torch.no_grad():
+        for pair in corr:
+            start = time.perf_counter()
+            out = register(net, torch.from_numpy(pair)[None], centering)
+            outputs.append(
+                {
+                    "rotation": out["rotation"][0].numpy(),
+                    "translation": out["translation"][0].numpy(),
+                    "logits": out["logits"][0].numpy(),
+                    "seconds": time.perf_counter() - start,
+                }
+            )
+    return outputs
+
+
+def estimate(
+    outputs: list[dict],
     corr: np.ndarray,
-    centering: str,
     estimator: str,
     threshold: float,
     logits_from: str = "net",
     labels: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """One pair at a time, as a client would send them: rotation, translation, seconds per pair.
+    """Rotation, translation and median seconds per pair (the network's and the estimator's).
 
     `estimator` is the service's: "network" (the paper's translation and weighted SVD) or
     "consensus" (its default, `training/consensus.py`, with the network's answer where it finds
     none), ranking by `logits_from` (LOGIT_SOURCES; `labels` needed for "labels").
     """
     rs, ts, times = [], [], []
-    with torch.no_grad():
-        for i, pair in enumerate(corr):
-            start = time.perf_counter()
-            out = register(net, torch.from_numpy(pair)[None], centering)
-            r, t = out["rotation"][0].numpy(), out["translation"][0].numpy()
-            if estimator == "consensus":
-                label = None if labels is None else labels[i]
-                logits = replaced_logits(logits_from, i, out["logits"][0].numpy(), label)
-                r, t = consensus_or(pair, logits, threshold, r, t)
-            times.append(time.perf_counter() - start)
-            rs.append(r)
-            ts.append(t)
+    for i, (pair, out) in enumerate(zip(corr, outputs, strict=True)):
+        start = time.perf_counter()
+        r, t = out["rotation"], out["translation"]
+        if estimator == "consensus":
+            label = None if labels is None else labels[i]
+            logits = replaced_logits(logits_from, i, out["logits"], label)
+            r, t = consensus_or(pair, logits, threshold, r, t)
+        times.append(out["seconds"] + time.perf_counter() - start)
+        rs.append(r)
+        ts.append(t)
     return np.array(rs), np.array(ts), float(np.median(times))
+
+
+def run_network(
+    net, corr: np.ndarray, centering: str, estimator: str, threshold: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The network then `estimator` on each pair, as a client would send them (`estimate`)."""
+    return estimate(network_outputs(net, corr, centering), corr, estimator, threshold)
 
 
 def labelled_inlier_fit(corr: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -253,14 +277,6 @@ def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None
     fig.savefig(path, dpi=110)
 
 
-def network_logits(net, corr: np.ndarray, centering: str) -> np.ndarray:
-    """The network's logits [P, N] for every pair (for the ranking's own quality)."""
-    with torch.no_grad():
-        return np.stack(
-            [register(net, torch.from_numpy(p)[None], centering)["logits"][0].numpy() for p in corr]
-        )
-
-
 def paired_rows(results: dict) -> dict:
     """The consensus with the network's logits against each replacement (noise seeds, labels),
     and the first noise seed against the others: the pairs that move with no classifier at all
@@ -358,15 +374,15 @@ def main() -> None:
         }
 
     everything = np.arange(len(corr))
+    outputs = network_outputs(net, corr, centering)
     results = {
-        f"detarnet-{e}": score(*run_network(net, corr, centering, e, args.threshold), everything)
-        for e in ESTIMATORS
+        f"detarnet-{e}": score(*estimate(outputs, corr, e, args.threshold), everything) for e in ESTIMATORS
     }
     for source in args.logits.split(","):
         if source not in LOGIT_SOURCES and not (source.startswith("noise") and source[5:].isdigit()):
             ap.error(f"--logits: {source!r} is not one of {LOGIT_SOURCES}")
         if source != "net":
-            run = run_network(net, corr, centering, "consensus", args.threshold, source, data["labels"])
+            run = estimate(outputs, corr, "consensus", args.threshold, source, data["labels"])
             results[f"detarnet-consensus, {source} logits"] = score(*run, everything)
     identity = (np.repeat(np.eye(3)[None], len(corr), 0), np.zeros((len(corr), 3)), 0.0)
     results["identity transform"] = score(*identity, everything)
@@ -377,13 +393,13 @@ def main() -> None:
             if len(subset) == len(everything):  # the same pairs: nothing new to run
                 results[f"detarnet-{e} (baseline pairs)"] = results[f"detarnet-{e}"]
                 continue
-            run = run_network(net, corr[subset], centering, e, args.threshold)
+            run = estimate(outputs[: len(subset)], corr[subset], e, args.threshold)
             results[f"detarnet-{e} (baseline pairs)"] = score(*run, subset)
         for method in args.baselines.split(","):
             results[method] = score(*run_open3d(method, corr[subset], args.threshold, args.set), subset)
 
     paired = paired_rows(results)
-    logits, low = network_logits(net, corr, centering), inlier_ratio < LOW_INLIER_RATIO
+    logits, low = np.stack([out["logits"] for out in outputs]), inlier_ratio < LOW_INLIER_RATIO
     ranking = {"all pairs": metrics.ranking_quality(logits, data["labels"])}
     if low.any():
         ranking[f"under {LOW_INLIER_RATIO:.0%}"] = metrics.ranking_quality(logits[low], data["labels"][low])
