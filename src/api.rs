@@ -15,7 +15,9 @@ use crate::core::model::ModelCard;
 use crate::core::pair::MAX_ABS_COORDINATE;
 use crate::core::scan::formats::{self, Format};
 use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
-use crate::core::solver::{Estimator, INLIER_THRESHOLD_RANGE, Solution, SolveOptions};
+use crate::core::solver::{
+    Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, Solution, SolveOptions,
+};
 use crate::core::{PairRequest, PairResult};
 use crate::error::{Error, Result};
 use crate::service::{Limits, Registered};
@@ -41,10 +43,11 @@ pub struct Decoded {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JsonRegisterRequest {
-    /// Rounded to f32 by `single`, as the protobuf carries them.
+    /// Checked as spelled, then rounded to f32 as the protobuf carries them
+    /// (`Correspondences::from_f64`).
     pub correspondences: Vec<[f64; 6]>,
     pub model: Option<String>,
-    pub inlier_threshold: Option<f64>,
+    pub inlier_threshold: Option<Threshold>,
     #[serde(default)]
     pub refine: bool,
     /// `consensus` (default) or `network`.
@@ -53,29 +56,52 @@ pub struct JsonRegisterRequest {
     pub return_logits: bool,
 }
 
-/// A JSON number as the f32 of a protobuf float field: read as the f64 it spells (serde_json's
-/// `float_roundtrip`) and rounded once, so that a number beyond f32 (`1e39`) becomes infinite
-/// and is refused as NaN is, rather than failing to parse.
-fn single(v: f64) -> f32 {
-    v as f32
+/// An inlier threshold as the client sent it: a JSON number (read as the f64 it spells,
+/// serde_json's `float_roundtrip`) or a protobuf float. Each is range-checked in its own type
+/// (`metres`): a JSON number just beyond a bound would round onto it as f32, and the float
+/// nearest a bound (0.0001) is not the bound.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(from = "f64")]
+pub enum Threshold {
+    Json(f64),
+    Float(f32),
+}
+
+impl From<f64> for Threshold {
+    fn from(spelled: f64) -> Self {
+        Threshold::Json(spelled)
+    }
+}
+
+impl Threshold {
+    /// The threshold in metres as the solver takes it, if within range.
+    fn metres(self) -> Result<f32> {
+        let bounds = INLIER_THRESHOLD_BOUNDS;
+        match self {
+            Threshold::Json(t) if bounds.contains(&t) => return Ok(t as f32),
+            Threshold::Float(t) if INLIER_THRESHOLD_RANGE.contains(&t) => return Ok(t),
+            _ => {}
+        }
+        let got = match self {
+            Threshold::Json(t) => t.to_string(),
+            Threshold::Float(t) => t.to_string(),
+        };
+        Err(Error::InvalidInput(format!(
+            "inlier_threshold must be between {} and {} metres, got {got}",
+            bounds.start(),
+            bounds.end()
+        )))
+    }
 }
 
 /// The solver's options, range-checked; `estimator: None` is the default one (protobuf's
 /// empty string is `None`, a JSON `""` is not an estimator).
 fn options(
-    inlier_threshold: Option<f32>,
+    inlier_threshold: Option<Threshold>,
     refine: bool,
     estimator: Option<&str>,
 ) -> Result<SolveOptions> {
-    if let Some(t) = inlier_threshold
-        && !INLIER_THRESHOLD_RANGE.contains(&t)
-    {
-        return Err(Error::InvalidInput(format!(
-            "inlier_threshold must be between {} and {} metres, got {t}",
-            INLIER_THRESHOLD_RANGE.start(),
-            INLIER_THRESHOLD_RANGE.end()
-        )));
-    }
+    let inlier_threshold = inlier_threshold.map(Threshold::metres).transpose()?;
     let estimator = match estimator {
         None => Estimator::default(),
         Some(name) => Estimator::parse(name).ok_or_else(|| {
@@ -92,16 +118,17 @@ fn options(
     })
 }
 
-/// Parses and validates a JSON body. JSON has no NaN; numbers too large for f32 (`1e39`)
-/// become infinite and are rejected like NaN, numbers beyond f64 fail to parse.
+/// Parses and validates a JSON body. JSON has no NaN; numbers are range-checked as they are
+/// spelled (`1e39` is beyond the coordinates' range, not an infinite f32), numbers beyond f64
+/// fail to parse.
 pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
     let request: JsonRegisterRequest =
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
-    let values = request.correspondences.into_iter().flatten().map(single);
+    let values: Vec<f64> = request.correspondences.into_iter().flatten().collect();
     let pair = PairRequest {
-        pair: limits.check_pair(values.collect())?,
+        pair: limits.check_pair_f64(&values)?,
         options: options(
-            request.inlier_threshold.map(single),
+            request.inlier_threshold,
             request.refine,
             request.estimator.as_deref(),
         )?,
@@ -117,7 +144,7 @@ fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairReq
     Ok(PairRequest {
         pair: limits.check_pair(request.correspondences)?,
         options: options(
-            request.inlier_threshold,
+            request.inlier_threshold.map(Threshold::Float),
             request.refine,
             unset_if_empty(&request.estimator),
         )?,
@@ -191,7 +218,7 @@ pub struct CloudsOptions {
     #[serde(default)]
     pub return_correspondences: bool,
     pub model: Option<String>,
-    pub inlier_threshold: Option<f64>,
+    pub inlier_threshold: Option<Threshold>,
     #[serde(default)]
     pub refine: bool,
     /// `consensus` (default) or `network`.
@@ -266,7 +293,7 @@ impl CloudsOptions {
             refine_on_scans: self.refine_on_scans.unwrap_or(true),
             return_correspondences: self.return_correspondences,
             options: options(
-                self.inlier_threshold.map(single),
+                self.inlier_threshold,
                 self.refine,
                 self.estimator.as_deref(),
             )?,
@@ -422,7 +449,7 @@ pub fn decode_clouds_pb(
         refine_on_scans: request.refine_on_scans,
         return_correspondences: request.return_correspondences,
         model: unset_if_empty(&request.model).map(str::to_owned),
-        inlier_threshold: request.inlier_threshold.map(f64::from),
+        inlier_threshold: request.inlier_threshold.map(Threshold::Float),
         refine: request.refine,
         estimator: unset_if_empty(&request.estimator).map(str::to_owned),
     };
@@ -761,5 +788,36 @@ impl From<&Error> for ErrorBody {
             error: e.to_string(),
             error_type: e.error_type().to_owned(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_threshold_is_checked_in_the_type_it_was_sent_in() {
+        let (low, high) = (
+            *INLIER_THRESHOLD_BOUNDS.start(),
+            *INLIER_THRESHOLD_BOUNDS.end(),
+        );
+        // A JSON number just beyond a bound rounds onto it as f32, and is still refused.
+        let above = 10.000000000000002;
+        assert!(above > high && above as f32 == high as f32);
+        assert!(Threshold::Json(above).metres().is_err());
+        let below = low * (1.0 - 1e-12);
+        assert!(below as f32 == low as f32);
+        assert!(Threshold::Json(below).metres().is_err());
+        assert_eq!(Threshold::Json(low).metres().unwrap(), low as f32);
+        assert_eq!(Threshold::Json(high).metres().unwrap(), high as f32);
+        // The float nearest 0.0001 lies below it, and a protobuf client that sent 0.0001 meant it.
+        assert!(f64::from(low as f32) < low);
+        assert_eq!(Threshold::Float(low as f32).metres().unwrap(), low as f32);
+        assert!(Threshold::Float(f32::NAN).metres().is_err());
+        let err = Threshold::Json(-1.0).metres().unwrap_err().to_string();
+        assert!(
+            err.contains("between 0.0001 and 10 metres, got -1"),
+            "{err}"
+        );
     }
 }

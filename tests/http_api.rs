@@ -282,6 +282,24 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
             "invalid_input",
         ),
         (
+            "threshold just above range, which rounds onto it as f32",
+            JSON,
+            json!({"correspondences": [row], "inlier_threshold": 10.000000000000002})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
+            "coordinate just beyond range, which rounds onto it as f32",
+            JSON,
+            json!({"correspondences": [row, [100000.00000000001, 0, 0, 0, 0, 0]]})
+                .to_string()
+                .into_bytes(),
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        ),
+        (
             "coordinate beyond range",
             JSON,
             json!({"correspondences": [row, [1e19, 0, 0, 1e19, 0, 0]]})

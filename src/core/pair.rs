@@ -14,6 +14,35 @@ use crate::core::model::Centering;
 /// downstream (the solver's squares and products, the overlap grid) is safe within it.
 pub const MAX_ABS_COORDINATE: f32 = 1.0e5;
 
+/// Whole rows, at least one, each coordinate finite and within `±MAX_ABS_COORDINATE`, on the
+/// values as sent (f32 or f64).
+fn check<T: Copy + Into<f64> + std::fmt::Display>(values: &[T]) -> Result<()> {
+    if values.is_empty() {
+        return Err(Error::InvalidInput("correspondences are empty".into()));
+    }
+    if !values.len().is_multiple_of(6) {
+        return Err(Error::InvalidInput(format!(
+            "correspondences hold {} numbers, not a multiple of 6 (x, y, z, x', y', z' per row)",
+            values.len()
+        )));
+    }
+    if let Some(i) = values.iter().position(|&v| !v.into().is_finite()) {
+        return Err(Error::InvalidInput(format!(
+            "correspondence {} has a non-finite coordinate",
+            i / 6
+        )));
+    }
+    let bound = f64::from(MAX_ABS_COORDINATE);
+    if let Some(i) = values.iter().position(|&v| v.into().abs() > bound) {
+        return Err(Error::InvalidInput(format!(
+            "correspondence {} has a coordinate of {}, beyond the accepted ±{MAX_ABS_COORDINATE} m",
+            i / 6,
+            values[i]
+        )));
+    }
+    Ok(())
+}
+
 /// `N` correspondences `(x_i, y_i)`, row-major `[N][6]`, each coordinate within
 /// `±MAX_ABS_COORDINATE`, `N >= 1`.
 #[derive(Debug, Clone, PartialEq)]
@@ -22,29 +51,18 @@ pub struct Correspondences {
 }
 
 impl Correspondences {
+    /// From the f32 values a protobuf body carries.
     pub fn new(values: Vec<f32>) -> Result<Self> {
-        if values.is_empty() {
-            return Err(Error::InvalidInput("correspondences are empty".into()));
-        }
-        if !values.len().is_multiple_of(6) {
-            return Err(Error::InvalidInput(format!(
-                "correspondences hold {} numbers, not a multiple of 6 (x, y, z, x', y', z' per row)",
-                values.len()
-            )));
-        }
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(Error::InvalidInput(format!(
-                "correspondence {} has a non-finite coordinate",
-                i / 6
-            )));
-        }
-        if let Some(i) = values.iter().position(|v| v.abs() > MAX_ABS_COORDINATE) {
-            return Err(Error::InvalidInput(format!(
-                "correspondence {} has a coordinate of {}, beyond the accepted ±{MAX_ABS_COORDINATE} m",
-                i / 6,
-                values[i]
-            )));
-        }
+        check(&values)?;
+        Ok(Correspondences { values })
+    }
+
+    /// From the numbers a JSON body spells, checked as spelled and then rounded once to f32:
+    /// checked after rounding, a number just beyond the bound (100000.00000000001) would round
+    /// onto it and in.
+    pub fn from_f64(values: &[f64]) -> Result<Self> {
+        check(values)?;
+        let values = values.iter().map(|&v| v as f32).collect();
         Ok(Correspondences { values })
     }
 
@@ -144,6 +162,22 @@ mod tests {
             "{err}"
         );
         assert!(at(1e19).is_err());
+    }
+
+    #[test]
+    fn json_numbers_are_checked_as_spelled_not_as_their_f32() {
+        let bound = f64::from(MAX_ABS_COORDINATE);
+        let just_beyond = 100000.00000000001;
+        assert!(just_beyond > bound && just_beyond as f32 == MAX_ABS_COORDINATE);
+        let at = |v: f64| Correspondences::from_f64(&[0.0, 0.0, 0.0, v, 0.0, -v]);
+        assert_eq!(at(bound).unwrap().row(0)[3], MAX_ABS_COORDINATE);
+        let err = at(just_beyond).unwrap_err().to_string();
+        assert!(err.contains("beyond"), "{err}");
+        assert!(
+            at(1e39).is_err(),
+            "beyond f32 is beyond the bound, not infinite"
+        );
+        assert_eq!(at(0.1).unwrap().row(0)[3], 0.1f32, "rounded once");
     }
 
     #[test]

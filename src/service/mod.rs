@@ -94,15 +94,26 @@ impl Limits {
 
     /// Checks a decoded pair against the limits.
     pub fn check_pair(&self, values: Vec<f32>) -> Result<Correspondences> {
+        self.check_pair_size(values.len())?;
+        Ok(Correspondences::new(values)?)
+    }
+
+    /// As `check_pair`, for the numbers a JSON body spells (`Correspondences::from_f64`).
+    pub fn check_pair_f64(&self, values: &[f64]) -> Result<Correspondences> {
+        self.check_pair_size(values.len())?;
+        Ok(Correspondences::from_f64(values)?)
+    }
+
+    fn check_pair_size(&self, numbers: usize) -> Result<()> {
         let limit = self.max_correspondences;
-        if values.len() / 6 > limit {
+        if numbers / 6 > limit {
             return Err(Error::TooLarge {
                 what: "number of correspondences".into(),
-                got: values.len() / 6,
+                got: numbers / 6,
                 limit,
             });
         }
-        Ok(Correspondences::new(values)?)
+        Ok(())
     }
 
     /// Checks a decoded cloud against the limits; `what` names it ("source", "target").

@@ -51,8 +51,12 @@ pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS};
 pub const DEFAULT_INLIER_THRESHOLD: f32 = 0.1;
 /// The inlier thresholds accepted from a request or a model card, in metres: from a
 /// millimetre-scale object scan to a coarse outdoor one. Beyond it every row of a room-sized
-/// scene is an inlier of any motion; the solver is safe for any value in it.
-pub const INLIER_THRESHOLD_RANGE: std::ops::RangeInclusive<f32> = 1.0e-4..=10.0;
+/// scene is an inlier of any motion; the solver is safe for any value in it. As the API states
+/// them, the bounds a JSON number is checked against as it is spelled...
+pub const INLIER_THRESHOLD_BOUNDS: std::ops::RangeInclusive<f64> = 1.0e-4..=10.0;
+/// ...and the floats nearest them, which a protobuf float or a card's value is checked against.
+pub const INLIER_THRESHOLD_RANGE: std::ops::RangeInclusive<f32> =
+    (*INLIER_THRESHOLD_BOUNDS.start() as f32)..=(*INLIER_THRESHOLD_BOUNDS.end() as f32);
 const REFINE_ITERATIONS: usize = 10;
 const MIN_INLIERS: usize = 3;
 /// Below this total weight no correspondence is trusted and R is undetermined.
