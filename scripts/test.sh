@@ -24,6 +24,9 @@ echo "== python: ruff, pytest"
 "$venv/bin/ruff" format --check .
 "$venv/bin/python" -m pytest -q training/tests clients/python/tests
 
+echo "== api: schemathesis, every check, from the /openapi.json the server serves"
+"$venv/bin/python" scripts/fuzz_api.py
+
 echo "== bench: every script once, for seconds (bench/all.sh smoke; its numbers mean nothing)"
 smoke=$(mktemp -d)
 SMOKE=1 BENCH_OUT=$smoke bash bench/all.sh > "$smoke/all.log" 2>&1 || { tail -n 40 "$smoke/all.log"; exit 1; }
