@@ -549,14 +549,12 @@ async fn bad_scans_get_4xx_naming_the_problem_and_odd_ones_an_answer() {
     ];
     for (name, parts, error_type, words) in forms {
         let response = post_form(&url, &parts).await;
-        assert_eq!(response.status(), StatusCode::BAD_REQUEST, "{name}");
-        let body: Value = response.json().await.unwrap();
-        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
+        let refusal = (name, StatusCode::BAD_REQUEST, error_type);
+        let body = common::assert_refusal(response, refusal, &doc, PATH).await;
         let message = body["error"].as_str().unwrap();
         for word in words {
             assert!(message.contains(word), "{name}: {message}");
         }
-        common::assert_conforms(&doc, PATH, "post", StatusCode::BAD_REQUEST, &body);
     }
 
     let bodies: Vec<(&str, &str, Vec<u8>, StatusCode, &str)> = vec![
@@ -671,10 +669,7 @@ async fn bad_scans_get_4xx_naming_the_problem_and_odd_ones_an_answer() {
     ];
     for (name, content_type, body, status, error_type) in bodies {
         let response = post(&url, content_type, body).await;
-        assert_eq!(response.status(), status, "{name}");
-        let body: Value = response.json().await.unwrap();
-        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
-        common::assert_conforms(&doc, PATH, "post", status, &body);
+        common::assert_refusal(response, (name, status, error_type), &doc, PATH).await;
     }
 
     // Scans too small or too flat to register are answered, never refused or a panic.
@@ -768,10 +763,7 @@ async fn scans_above_the_clouds_limits_are_refused() {
     ];
     for (name, content_type, body, status, error_type) in refusals {
         let response = post(&url, &content_type, body).await;
-        assert_eq!(response.status(), status, "{name}");
-        let body: Value = response.json().await.unwrap();
-        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
-        common::assert_conforms(&doc, PATH, "post", status, &body);
+        let body = common::assert_refusal(response, (name, status, error_type), &doc, PATH).await;
         if error_type == "too_large" {
             let message = body["error"].as_str().unwrap();
             assert!(

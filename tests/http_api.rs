@@ -381,10 +381,7 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
     ];
     for (name, content_type, body, status, error_type) in cases {
         let response = post(&url, content_type, body).await;
-        assert_eq!(response.status(), status, "{name}");
-        let body: Value = response.json().await.unwrap();
-        assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
-        common::assert_conforms(&doc, "/register", "post", status, &body);
+        common::assert_refusal(response, (name, status, error_type), &doc, "/register").await;
     }
     let response = reqwest::get(format!("{url}/nowhere")).await.unwrap();
     assert_eq!(response.status(), StatusCode::NOT_FOUND);

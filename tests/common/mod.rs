@@ -82,6 +82,21 @@ pub fn assert_conforms(doc: &Value, path: &str, method: &str, status: StatusCode
     );
 }
 
+/// Asserts that `response`, to the request `name`, is the refusal `status` with `error_type`
+/// and an error body as OpenAPI documents it for `POST path`; returns the body.
+pub async fn assert_refusal(
+    response: reqwest::Response,
+    (name, status, error_type): (&str, StatusCode, &str),
+    doc: &Value,
+    path: &str,
+) -> Value {
+    assert_eq!(response.status(), status, "{name}");
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error_type"], json!(error_type), "{name}: {body}");
+    assert_conforms(doc, path, "post", status, &body);
+    body
+}
+
 /// The names of the models `/info` lists, in its order.
 pub fn model_names(info: &serde_json::Value) -> Vec<String> {
     let models = info["models"].as_array().expect("/info lists models");
