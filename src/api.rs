@@ -124,9 +124,8 @@ fn options(
 pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
     let request: JsonRegisterRequest =
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
-    let values: Vec<f64> = request.correspondences.into_iter().flatten().collect();
     let pair = PairRequest {
-        pair: limits.check_pair_f64(&values)?,
+        pair: limits.check_pair_f64(request.correspondences.as_flattened())?,
         options: options(
             request.inlier_threshold,
             request.refine,
