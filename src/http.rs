@@ -177,7 +177,7 @@ fn with_server_timing(mut response: Response, timing: &TimingMs) -> Response {
 
 /// A registration request's body received within `limit`, admitted, and decoded by `decode`
 /// from its media type: what both routes do before their work, with the decode stage timed.
-struct Decoded<T> {
+struct Admitted<T> {
     request: T,
     admission: Admission,
     /// When the body had been read: the start of the stages the server reports.
@@ -191,7 +191,7 @@ async fn admit_and_decode<T>(
     body: Body,
     limit: usize,
     decode: impl AsyncFnOnce(&str, http::request::Parts, Bytes) -> Result<T>,
-) -> Result<Decoded<T>> {
+) -> Result<Admitted<T>> {
     let (body, reservation) = receive(engine, &head.headers, body, limit).await?;
     let started = Instant::now();
     // Before decoding: shedding must stay cheap for the server to recover from overload.
@@ -201,7 +201,7 @@ async fn admit_and_decode<T>(
     drop(reservation);
     let decode_time = started.elapsed();
     engine.metrics().stage(Stage::Decode, decode_time);
-    Ok(Decoded {
+    Ok(Admitted {
         request,
         admission,
         started,
@@ -218,16 +218,16 @@ async fn register(State(engine): State<Arc<Engine>>, request: Request) -> Result
         PROTOBUF | "application/protobuf" => api::decode_protobuf(&body, limits),
         other => Err(Error::UnsupportedMediaType(other.to_owned())),
     };
-    let decoded = admit_and_decode(&engine, head, body, limits.max_body_bytes, decode).await?;
-    let request = decoded.request;
+    let admitted = admit_and_decode(&engine, head, body, limits.max_body_bytes, decode).await?;
+    let request = admitted.request;
     let registered = engine
-        .register(decoded.admission, request.model.as_deref(), request.pairs)
+        .register(admitted.admission, request.model.as_deref(), request.pairs)
         .await?
         .pop()
         .ok_or(Error::Internal)?;
-    let total = decoded.started.elapsed();
+    let total = admitted.started.elapsed();
     engine.metrics().stage(Stage::Total, total);
-    let timing = TimingMs::new(&registered, decoded.decode_time, total);
+    let timing = TimingMs::new(&registered, admitted.decode_time, total);
     let response = if answer_in_protobuf {
         protobuf(api::to_pb(registered, timing, request.return_logits))
     } else {
@@ -247,19 +247,19 @@ async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) ->
         other => Err(Error::UnsupportedMediaType(other.to_owned())),
     };
     let limit = limits.max_cloud_body_bytes;
-    let decoded = admit_and_decode(&engine, head, body, limit, decode).await?;
-    let request = decoded.request.request;
+    let admitted = admit_and_decode(&engine, head, body, limit, decode).await?;
+    let request = admitted.request.request;
     let registered = engine
         .register_clouds(
-            decoded.admission,
-            decoded.request.model.as_deref(),
+            admitted.admission,
+            admitted.request.model.as_deref(),
             request.clone(),
         )
         .await?;
-    let total = decoded.started.elapsed();
+    let total = admitted.started.elapsed();
     engine.metrics().stage(Stage::Total, total);
     let (result, model) = (registered.result, registered.model);
-    let timing = TimingMs::clouds(&result, decoded.decode_time, registered.queue_time, total);
+    let timing = TimingMs::clouds(&result, admitted.decode_time, registered.queue_time, total);
     let response = if answer_in_protobuf {
         protobuf(api::clouds_pb(&request, result, &model, timing))
     } else {
