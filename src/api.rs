@@ -52,6 +52,8 @@ pub struct JsonRegisterRequest {
     pub refine: bool,
     /// `consensus` (default) or `network`.
     pub estimator: Option<String>,
+    /// The confidence at which the answer is valid, 0..1; default the model card's.
+    pub min_confidence: Option<f64>,
     #[serde(default)]
     pub return_logits: bool,
 }
@@ -100,8 +102,16 @@ fn options(
     inlier_threshold: Option<Threshold>,
     refine: bool,
     estimator: Option<&str>,
+    min_confidence: Option<f64>,
 ) -> Result<SolveOptions> {
     let inlier_threshold = inlier_threshold.map(Threshold::metres).transpose()?;
+    if let Some(c) = min_confidence
+        && !(0.0..=1.0).contains(&c)
+    {
+        return Err(Error::InvalidInput(format!(
+            "min_confidence must be between 0 and 1, got {c}"
+        )));
+    }
     let estimator = match estimator {
         None => Estimator::default(),
         Some(name) => Estimator::parse(name).ok_or_else(|| {
@@ -114,6 +124,7 @@ fn options(
         inlier_threshold,
         refine,
         estimator,
+        min_confidence,
         ..SolveOptions::default()
     })
 }
@@ -130,6 +141,7 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
             request.inlier_threshold,
             request.refine,
             request.estimator.as_deref(),
+            request.min_confidence,
         )?,
     };
     Ok(Decoded {
@@ -146,6 +158,7 @@ fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairReq
             request.inlier_threshold.map(Threshold::Float),
             request.refine,
             unset_if_empty(&request.estimator),
+            request.min_confidence,
         )?,
     })
 }
@@ -222,6 +235,8 @@ pub struct CloudsOptions {
     pub refine: bool,
     /// `consensus` (default) or `network`.
     pub estimator: Option<String>,
+    /// As in `POST /register`.
+    pub min_confidence: Option<f64>,
 }
 
 /// `POST /register/clouds` JSON body (`src/openapi.json`).
@@ -295,6 +310,7 @@ impl CloudsOptions {
                 self.inlier_threshold,
                 self.refine,
                 self.estimator.as_deref(),
+                self.min_confidence,
             )?,
         };
         Ok(DecodedClouds {
@@ -451,6 +467,7 @@ pub fn decode_clouds_pb(
         inlier_threshold: request.inlier_threshold.map(Threshold::Float),
         refine: request.refine,
         estimator: unset_if_empty(&request.estimator).map(str::to_owned),
+        min_confidence: request.min_confidence,
     };
     options.with_clouds(source, target, limits)
 }
@@ -567,7 +584,12 @@ pub struct JsonRegisterResponse {
     pub inlier_ratio: f64,
     pub rmse: Option<f64>,
     pub valid: bool,
+    /// The probability that the answer is within the model's stated tolerance of the true
+    /// motion (`core::verdict`).
+    pub confidence: f64,
     pub reason: Option<&'static str>,
+    /// The reason in words; null when valid.
+    pub explanation: Option<String>,
     /// `network` or `consensus`: the hypothesis the answer came from.
     pub source: &'static str,
     pub model: ModelRef,
@@ -610,7 +632,9 @@ fn registration_json(
         inlier_ratio,
         rmse: s.rmse,
         valid: s.invalid.is_none(),
+        confidence: result.confidence,
         reason: s.invalid.map(|r| r.as_str()),
+        explanation: result.explanation,
         source: s.source.as_str(),
         model: ModelRef::of(model),
         timing_ms: timing,
@@ -645,7 +669,9 @@ fn registration_pb(
         inlier_ratio,
         rmse: s.rmse,
         valid: s.invalid.is_none(),
+        confidence: result.confidence,
         reason: s.invalid.map(|r| r.as_str().to_owned()).unwrap_or_default(),
+        explanation: result.explanation.unwrap_or_default(),
         source: s.source.as_str().to_owned(),
         model: Some(pb::ModelRef {
             name: model.name.clone(),

@@ -87,10 +87,14 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
     matrix.push_str("0 0 0 1\n");
     print(&matrix)?;
     eprintln!(
-        "valid: {}{}, fitness {:.3}, inlier_rmse {:.4} m, {} correspondences, {} inliers",
+        "valid: {}, confidence {:.3}{}, fitness {:.3}, inlier_rmse {:.4} m, {} correspondences, {} inliers",
         s.invalid.is_none(),
-        s.invalid
-            .map(|r| format!(" ({})", r.as_str()))
+        result.pair.confidence,
+        result
+            .pair
+            .explanation
+            .as_ref()
+            .map(|words| format!(" ({words})"))
             .unwrap_or_default(),
         result.alignment.fitness,
         result.alignment.inlier_rmse,

@@ -12,6 +12,8 @@ keeps the two the same. How each constant was chosen is measured in training/REA
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -32,6 +34,30 @@ OVERLAP_RADIUS = 0.3
 SKIP_SUPPORT = 0.15
 SKIP_OVERLAP = 0.4
 RANK_TOLERANCE = 1e-6
+# A hypothesis is a rival of the answer (`evidence`) when it is a grossly different motion:
+# it turns the scene over this many degrees more, or moves the source centroid this many
+# thresholds further (nearer ones are the answer's own basin, fitted less well).
+RIVAL_DEGREES = 10.0
+RIVAL_THRESHOLDS = 3.0
+
+
+class Rival(NamedTuple):
+    """The best-scored hypothesis that is a distinct motion from the answer: its MSAC support
+    over the answer's, and how far it is (degrees; metres at the source centroid)."""
+
+    support: float
+    degrees: float
+    metres: float
+
+
+class Found(NamedTuple):
+    """The consensus's answer, the hypothesis it came from, whether the search ran, its rival."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    source: str
+    searched: bool
+    rival: Rival | None
 
 
 def _has_rank_two(singular: np.ndarray) -> bool:
@@ -153,14 +179,29 @@ def candidates_of(logits: np.ndarray) -> np.ndarray:
     return np.array(order, dtype=np.int64)
 
 
+def degrees_between(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle of the rotation between two, in degrees."""
+    return float(np.degrees(np.arccos(np.clip(0.5 * (float(np.sum(a * b)) - 1.0), -1.0, 1.0))))
+
+
+def _rival(x, y, hypotheses, r, t, threshold) -> Rival | None:
+    at = x.mean(0)
+    for score, (rr, tt) in hypotheses:  # best first
+        degrees = degrees_between(r, rr)
+        metres = float(np.linalg.norm((r @ at + t) - (rr @ at + tt)))
+        if degrees > RIVAL_DEGREES or metres > RIVAL_THRESHOLDS * threshold:
+            return Rival(score / max(msac(x, y, r, t, threshold), np.finfo(float).tiny), degrees, metres)
+    return None
+
+
 def consensus(
     correspondences: np.ndarray,
     logits: np.ndarray,
     threshold: float,
     network: tuple[np.ndarray, np.ndarray] | None = None,
-):
+) -> Found | None:
     """correspondences [N, 6] (caller's frame), logits [N], and the network's own estimate
-    (R, t) in the caller's frame when it has one -> (R [3, 3], t [3], source) or None, where
+    (R, t) in the caller's frame when it has one -> the answer (`Found`) or None, where its
     `source` is "network" when the network's estimate, polished like the search's picks, either
     verified on its own (then nothing is searched) or won re-ranked last beside them (so a tie
     goes to the search), else "consensus"."""
@@ -175,7 +216,7 @@ def consensus(
         )
         support, shares = msac(x, y, r, t, threshold), overlap.forward(r, t) + overlap.backward(r, t)
         if support >= SKIP_SUPPORT * len(x) and 0.5 * shares >= SKIP_OVERLAP:
-            return r, t, "network"
+            return Found(r, t, "network", False, None)
         contender = (r, t, support * shares)
     candidates = candidates_of(logits)
     compatible = compatibility(correspondences[candidates, :3], correspondences[candidates, 3:], threshold)
@@ -194,7 +235,8 @@ def consensus(
         if fitted is not None:
             hypotheses.append((msac(x, y, *fitted, threshold), fitted))
     picked = []
-    for _, fitted in sorted(hypotheses, key=lambda h: -h[0]):  # stable: ties in seed order
+    hypotheses.sort(key=lambda h: -h[0])  # stable: ties in seed order
+    for _, fitted in hypotheses:
         if all(_distinct(fitted, other, threshold) for other in picked):
             picked.append(fitted)
             if len(picked) == RERANKED:
@@ -214,7 +256,50 @@ def consensus(
             best, best_score = (r, t, "consensus"), score
     if contender is not None and contender[2] > best_score:
         best = (contender[0], contender[1], "network")
-    return best
+    if best is None:
+        return None
+    r, t, source = best
+    return Found(r, t, source, True, _rival(x, y, hypotheses, r, t, threshold))
+
+
+def evidence(
+    correspondences: np.ndarray,
+    logits: np.ndarray,
+    threshold: float,
+    found: Found,
+    network: tuple[np.ndarray, np.ndarray] | None,
+) -> dict:
+    """The evidence of an answer, the twin of `solver::evidence::measure` (its module docs say
+    what each measure is): a dict of the Rust `Evidence`'s fields."""
+    x, y = _split(correspondences)
+    r, t = found.rotation, found.translation
+    inside = inliers(correspondences, r, t, threshold)
+    overlap = Overlap(x, y, OVERLAP_RADIUS * threshold)
+    flatness, spread = 0.0, 0.0
+    if len(inside) >= 3:
+        values = np.linalg.eigvalsh(np.cov(x[inside].T, bias=True))
+        largest, smallest = max(values.max(), 0.0), max(values.min(), 0.0)
+        if largest > 0:
+            flatness, spread = float(np.sqrt(smallest / largest)), float(np.sqrt(largest))
+    outside = np.setdiff1d(np.arange(len(x)), inside)
+    logit_gap = 0.0
+    if len(inside) and len(outside):
+        scores = logits.astype(np.float64)
+        logit_gap = float(scores[inside].mean() - scores[outside].mean())
+    rmse = float(np.sqrt(_squared_residuals(x[inside], y[inside], r, t).mean())) if len(inside) else None
+    return {
+        "inliers": int(len(inside)),
+        "correspondences": int(len(x)),
+        "threshold": float(threshold),
+        "rival": None if found.rival is None else found.rival._asdict(),
+        "overlap": 0.5 * (overlap.forward(r, t) + overlap.backward(r, t)),
+        "flatness": flatness,
+        "spread": spread,
+        "network_degrees": 180.0 if network is None else degrees_between(np.asarray(network[0]), r),
+        "logit_gap": logit_gap,
+        "rmse_share": 1.0 if rmse is None else rmse / threshold,
+        "searched": bool(found.searched),
+    }
 
 
 def consensus_or(
@@ -224,4 +309,4 @@ def consensus_or(
     hypothesis; (r, t) itself where no hypothesis at all is proper (the service then answers
     `valid: false`, and evaluation scores the network's)."""
     found = consensus(correspondences, logits, threshold, network=(r, t))
-    return found[:2] if found is not None else (r, t)
+    return (found.rotation, found.translation) if found is not None else (r, t)

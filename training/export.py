@@ -19,7 +19,7 @@ import onnx
 import onnx.numpy_helper
 import torch
 
-from training.consensus import consensus, inliers
+from training.consensus import consensus, evidence, inliers
 from training.constructed import synthetic_pair, twin_box_pair
 from training.model import DEFAULT_CENTERING, DetarNet, ModelConfig, batch_norms, register
 
@@ -200,12 +200,13 @@ def consensus_answer(correspondences: np.ndarray, logits: np.ndarray, network: d
     found = consensus(correspondences, logits, INLIER_THRESHOLD_M, network=hypothesis)
     if found is None:
         raise ValueError("the pair has no proper triangle among its best correspondences")
-    r, t, source = found
+    r, t = found.rotation, found.translation
     return {
         "rotation": r.tolist(),
         "translation": t.tolist(),
         "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
-        "source": source,
+        "source": found.source,
+        "evidence": evidence(correspondences, logits, INLIER_THRESHOLD_M, found, hypothesis),
     }
 
 

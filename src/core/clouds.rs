@@ -112,11 +112,20 @@ pub fn register_clouds(
         pair: Correspondences::new(rows)?,
         options,
     };
-    let mut result = answer(&pair, &centre, &translation, &logits, &options);
+    let verifier = network.card().verifier.clone();
+    let mut result = answer(
+        &pair,
+        &centre,
+        &translation,
+        &logits,
+        &options,
+        verifier.as_deref(),
+    );
     let threshold = f64::from(options.inlier_threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD));
     let mut motion = isometry(&result);
     let mut refined_iterations = None;
-    if result.solution.invalid.is_none() && request.refine_on_scans {
+    // The verdict was passed on the consensus's answer; ICP refines any answer there is.
+    if result.solution.evidence.is_some() && request.refine_on_scans {
         // ICP answers a nearby minimum; where that aligns the scans less closely than the
         // consensus did (a wrong basin), the consensus's answer stands. Closeness is judged
         // within one voxel: at the looser inlier threshold a sharper alignment can count a

@@ -11,6 +11,7 @@ mod overlap;
 pub mod pair;
 pub mod scan;
 pub mod solver;
+pub mod verdict;
 
 use std::time::{Duration, Instant};
 
@@ -20,6 +21,7 @@ use error::Result;
 use model::{Network, SelfCheck};
 use pair::{Centre, Correspondences};
 use solver::{Solution, SolveOptions};
+use verdict::{Verdict, Verifier};
 
 /// One pair to register, with its solver options.
 #[derive(Debug, Clone)]
@@ -38,6 +40,10 @@ pub struct PairResult {
     pub logits: Vec<f32>,
     /// `sigmoid(logit)` per correspondence, or none with the logits.
     pub inlier_probability: Vec<f32>,
+    /// The verifier's probability that the answer is right (`verdict`); 0 where there is none.
+    pub confidence: f64,
+    /// Why the answer is not valid, in words; `None` when valid.
+    pub explanation: Option<String>,
     pub solve_time: Duration,
 }
 
@@ -53,6 +59,7 @@ pub fn register_batch(
     let trained_threshold = network.card().inlier_threshold;
     // The solve runs on the cores the network has just released.
     let threads = network.threads().intra_op;
+    let verifier = network.card().verifier.clone();
     let options = |request: &PairRequest| SolveOptions {
         inlier_threshold: request
             .options
@@ -75,6 +82,7 @@ pub fn register_batch(
                 &output.translation[3 * b..3 * b + 3],
                 &output.logits[b * n..(b + 1) * n],
                 &options(request),
+                verifier.as_deref(),
             )
         })
         .collect();
@@ -100,24 +108,28 @@ fn infer(
     Ok((centres, output, started.elapsed()))
 }
 
-/// Solves one pair from the network's output for it. An output holding NaN or infinity (a
-/// fault of the graph on this input) answers `network_non_finite` with no logits, so that no
-/// NaN reaches the wire.
+/// Solves one pair from the network's output for it and judges the answer with the card's
+/// `verifier`. An output holding NaN or infinity (a fault of the graph on this input) answers
+/// `network_non_finite` with no logits, so that no NaN reaches the wire.
 fn answer(
     request: &PairRequest,
     centre: &Centre,
     translation: &[f32],
     logits: &[f32],
     options: &SolveOptions,
+    verifier: Option<&Verifier>,
 ) -> PairResult {
     let started = Instant::now();
     let correspondences = request.pair.len();
     if !logits.iter().chain(translation).all(|v| v.is_finite()) {
+        let solution = Solution::network_non_finite(options);
         return PairResult {
-            solution: Solution::network_non_finite(options),
+            explanation: solution.invalid.map(verdict::explain_unanswered),
+            solution,
             correspondences,
             logits: Vec::new(),
             inlier_probability: Vec::new(),
+            confidence: 0.0,
             solve_time: started.elapsed(),
         };
     }
@@ -126,12 +138,16 @@ fn answer(
         translation[1].into(),
         translation[2].into(),
     );
-    let solution = solver::solve(&request.pair, centre, &t, logits, options);
+    let mut solution = solver::solve(&request.pair, centre, &t, logits, options);
+    let verdict = Verdict::of(&solution, verifier, options.min_confidence);
+    solution.invalid = verdict.invalid;
     PairResult {
         solution,
         correspondences,
         logits: logits.to_vec(),
         inlier_probability: logits.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect(),
+        confidence: verdict.confidence,
+        explanation: verdict.explanation,
         solve_time: started.elapsed(),
     }
 }
@@ -227,7 +243,14 @@ mod tests {
                 ([0.0, f32::INFINITY, 0.0], &finite_logits),
                 ([0.0, 0.0, 0.0], &nan_logits),
             ] {
-                let result = answer(&request, &centre, &translation, logits, &request.options);
+                let result = answer(
+                    &request,
+                    &centre,
+                    &translation,
+                    logits,
+                    &request.options,
+                    None,
+                );
                 let s = &result.solution;
                 assert_eq!(s.invalid.map(|r| r.as_str()), Some("network_non_finite"));
                 assert!(

@@ -21,6 +21,7 @@ use sha2::{Digest, Sha256};
 
 use super::error::{Error, LoadError, Result};
 use crate::core::solver::INLIER_THRESHOLD_RANGE;
+use crate::core::verdict::Verifier;
 
 /// Name of the graph input and outputs fixed by the ONNX contract (docs/design.md#contracts).
 const INPUT: &str = "correspondences";
@@ -49,6 +50,8 @@ pub struct ModelCard {
     pub opset: Option<u64>,
     /// The inlier label distance the model was trained with, in metres.
     pub inlier_threshold: Option<f32>,
+    /// How far to trust an answer (`core::verdict`); a card without one answers `unverified`.
+    pub verifier: Option<Arc<Verifier>>,
     /// The card as written, passed through to `/info`.
     pub raw: serde_json::Value,
 }
@@ -60,6 +63,7 @@ struct CardFields {
     input_centering: Centering,
     opset: Option<u64>,
     inlier_threshold_m: Option<f32>,
+    verifier: Option<Verifier>,
 }
 
 impl ModelCard {
@@ -72,12 +76,16 @@ impl ModelCard {
                 "inlier_threshold_m is {t}, outside {INLIER_THRESHOLD_RANGE:?} m"
             )));
         }
+        if let Some(verifier) = &fields.verifier {
+            verifier.check().map_err(serde::de::Error::custom)?;
+        }
         Ok(ModelCard {
             name: fields.name,
             version: fields.version,
             centering: fields.input_centering,
             opset: fields.opset,
             inlier_threshold: fields.inlier_threshold_m,
+            verifier: fields.verifier.map(Arc::new),
             raw,
         })
     }

@@ -44,6 +44,8 @@ pub struct Metrics {
     queue_depth: IntGauge,
     sources: IntCounterVec,
     searches_skipped: IntCounter,
+    verdicts: IntCounterVec,
+    confidence: Histogram,
     clouds: IntCounterVec,
 }
 
@@ -90,6 +92,22 @@ impl Metrics {
             "Answers taken from the network's estimate, which verified, without the consensus search",
         )
         .expect("valid metric");
+        let verdicts = IntCounterVec::new(
+            Opts::new(
+                "detarnet_verdicts_total",
+                "Answers, by validity and reason (none when valid)",
+            ),
+            &["valid", "reason"],
+        )
+        .expect("valid metric");
+        let confidence = Histogram::with_opts(
+            HistogramOpts::new(
+                "detarnet_confidence",
+                "The verifier's confidence that an answer is right",
+            )
+            .buckets((1..=10).map(|k| f64::from(k) / 10.0).collect()),
+        )
+        .expect("valid metric");
         let clouds = IntCounterVec::new(
             Opts::new(
                 "detarnet_clouds_registered_total",
@@ -106,6 +124,8 @@ impl Metrics {
             Box::new(queue_depth.clone()),
             Box::new(sources.clone()),
             Box::new(searches_skipped.clone()),
+            Box::new(verdicts.clone()),
+            Box::new(confidence.clone()),
             Box::new(clouds.clone()),
         ] {
             registry
@@ -120,6 +140,8 @@ impl Metrics {
             queue_depth,
             sources,
             searches_skipped,
+            verdicts,
+            confidence,
             clouds,
         }
     }
@@ -136,7 +158,7 @@ impl Metrics {
             .observe(elapsed.as_secs_f64());
     }
 
-    /// One answer: its solve time, and the hypothesis it came from.
+    /// One answer: its solve time, the hypothesis it came from, and its verdict.
     pub fn answer(&self, result: &PairResult) {
         self.stage(Stage::Solve, result.solve_time);
         let solution = &result.solution;
@@ -146,6 +168,12 @@ impl Metrics {
         if solution.search_skipped {
             self.searches_skipped.inc();
         }
+        let (valid, reason) = match solution.invalid {
+            None => ("true", "none"),
+            Some(reason) => ("false", reason.as_str()),
+        };
+        self.verdicts.with_label_values(&[valid, reason]).inc();
+        self.confidence.observe(result.confidence);
     }
 
     /// A scan pair registered with `matching`.

@@ -41,7 +41,7 @@ def test_recovers_the_transform_from_weakly_informative_logits():
         logits = rng.normal(size=len(labels)) + labels  # leans towards inliers, no more
         found = consensus(corr, logits.astype(np.float32), 0.1)
         assert found is not None
-        r_est, t_est, _ = found
+        r_est, t_est, _ = found[:3]
         assert np.abs(r_est - r).max() < 5e-3
         assert np.abs(t_est - t).max() < 5e-3
 
@@ -49,7 +49,7 @@ def test_recovers_the_transform_from_weakly_informative_logits():
 def test_rigidity_finds_a_few_inliers_that_the_logits_do_not_rank():
     corr, r, t, labels = synthetic_pair(1000, seed=7, inlier_ratio=0.04)
     logits = np.random.default_rng(7).normal(size=len(labels)).astype(np.float32)  # no information
-    r_est, t_est, _ = consensus(corr, logits, 0.1)
+    r_est, t_est, _ = consensus(corr, logits, 0.1)[:3]
     # ~35 inliers with 1 cm noise, 3 m from the origin: a few millimetres is what they determine.
     assert np.abs(r_est - r).max() < 1e-2
     assert np.abs(t_est - t).max() < 3e-2
@@ -62,14 +62,14 @@ def test_a_network_estimate_that_verifies_is_taken_without_a_search():
     x, y = corr[:, :3].astype(np.float64), corr[:, 3:].astype(np.float64)
     polished = _polish(x, y, r_net, t_net, 0.1)
     assert msac(x, y, *polished, 0.1) >= SKIP_SUPPORT * len(x)
-    r_est, t_est, source = consensus(corr, logits, 0.1, network=(r_net, t_net))
+    r_est, t_est, source = consensus(corr, logits, 0.1, network=(r_net, t_net))[:3]
     assert source == "network"
     assert np.array_equal(r_est, polished[0]) and np.array_equal(t_est, polished[1])
     # A wrong estimate with the support but not the overlap (the twin box) goes to the search.
     twins, r_twins, t_twins = twin_box_pair(seed=12)
     noise = np.random.default_rng(12).normal(size=len(twins)).astype(np.float32)
     twin_motion = (r_twins, t_twins + r_twins @ [2.0, 0.0, 0.0])
-    _, _, source = consensus(twins, noise, 0.1, network=twin_motion)
+    _, _, source = consensus(twins, noise, 0.1, network=twin_motion)[:3]
     assert source == "consensus"
 
 
@@ -115,7 +115,7 @@ def test_overlap_overrules_the_better_supported_twin_motion():
     overlap = Overlap(x, y, 0.03)
     assert overlap(r, t) == 2.0 and overlap(r, twin_t) < 0.5
     logits = np.random.default_rng(3).normal(size=len(corr)).astype(np.float32)
-    r_est, t_est, _ = consensus(corr, logits, 0.1)
+    r_est, t_est, _ = consensus(corr, logits, 0.1)[:3]
     assert np.abs(r_est - r).max() < 1e-2 and np.abs(t_est - t).max() < 1e-2
 
 

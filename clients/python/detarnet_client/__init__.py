@@ -54,8 +54,10 @@ class Registration:
     inlier_probability: np.ndarray  # [N], the network's sigmoid(logit)
     inlier_ratio: float
     rmse: float | None
-    valid: bool
-    reason: str | None
+    valid: bool  # confidence >= the operating point (the card's, or the request's min_confidence)
+    confidence: float  # the probability that the answer is within the model's tolerance of the truth
+    reason: str | None  # a code (README: "Verdict"); None when valid
+    explanation: str | None  # the reason in words, quoting the evidence
     source: str  # "network" or "consensus": the hypothesis the answer came from
     model: dict
     timing_ms: dict
@@ -72,7 +74,9 @@ class Registration:
             inlier_ratio=float(answer["inlier_ratio"]),
             rmse=answer["rmse"],
             valid=bool(answer["valid"]),
+            confidence=float(answer["confidence"]),
             reason=answer["reason"],
+            explanation=answer["explanation"],
             source=answer["source"],
             model=answer["model"],
             timing_ms=answer["timing_ms"],
@@ -169,13 +173,19 @@ class Client:
         model: str | None = None,
         estimator: str | None = None,
         inlier_threshold: float | None = None,
+        min_confidence: float | None = None,
         refine: bool = False,
         return_logits: bool = False,
     ) -> Registration:
         """Registers one pair given as correspondences ([N, 6], or matched source and target
         [N, 3]). Options as the server's `/register`; unset ones take the server's defaults."""
         body = {"correspondences": correspondence_rows(correspondences, target)}
-        options = {"model": model, "estimator": estimator, "inlier_threshold": inlier_threshold}
+        options = {
+            "model": model,
+            "estimator": estimator,
+            "inlier_threshold": inlier_threshold,
+            "min_confidence": min_confidence,
+        }
         body.update({k: v for k, v in options.items() if v is not None})
         if refine:
             body["refine"] = True
@@ -197,6 +207,7 @@ class Client:
         model: str | None = None,
         estimator: str | None = None,
         inlier_threshold: float | None = None,
+        min_confidence: float | None = None,
     ) -> CloudsRegistration:
         """Registers two whole scans ([N, 3] arrays, array-likes or Open3D point clouds): the
         server preprocesses them (voxel grid, normals, FPFH matches), registers the matches and
@@ -212,6 +223,7 @@ class Client:
             "refine_on_scans": refine_on_scans,
             "return_correspondences": return_correspondences or None,
             "inlier_threshold": inlier_threshold,
+            "min_confidence": min_confidence,
         }
         texts = {k: json.dumps(np.asarray(v).tolist()) for k, v in values.items() if v is not None}
         names = {"matching": matching, "model": model, "estimator": estimator}

@@ -1,6 +1,9 @@
 //! The consensus estimator (the algorithm is described in the module docs of `solver`):
 //! candidates, seeded hypotheses, MSAC, and the re-ranking by the scans' overlap.
 
+use super::evidence::{
+    RIVAL_DEGREES, RIVAL_THRESHOLDS, Rival, degrees_between, metres_between, source_centroid,
+};
 use super::*;
 
 /// Consensus: seeds and their neighbours come from this many candidates, half of them the
@@ -24,9 +27,10 @@ pub(super) const CONSENSUS_SKIP_SUPPORT: f64 = 0.15;
 /// a repeated object's motion can have the support, not the overlap.
 pub(super) const CONSENSUS_SKIP_OVERLAP: f64 = 0.4;
 
-/// The consensus's answer: the motion, the hypothesis it came from, and whether the search ran
-/// (false where the network's estimate verified first).
-pub(super) type Found = (Motion, Source, bool);
+/// The consensus's answer: the motion, the hypothesis it came from, whether the search ran
+/// (false where the network's estimate verified first), and the best rival it scored
+/// (`evidence::Rival`).
+pub(super) type Found = (Motion, Source, bool, Option<Rival>);
 /// Hypothesise-and-verify over the highest logits, hypotheses from rigidity (see the module
 /// docs), unless the network's estimate verifies on its own. Fails when no seed has two
 /// compatible neighbours (too few inliers at this threshold) or none of their sets is a proper
@@ -41,10 +45,11 @@ pub(super) fn consensus(
     threshold: f64,
     threads: usize,
     network: Option<Motion>,
+    overlap: &Overlap,
 ) -> Result<Found, Invalid> {
     with_fastest_instructions(
         #[inline(always)]
-        || consensus_portable(pair, logits, threshold, threads, network),
+        || consensus_portable(pair, logits, threshold, threads, network, overlap),
     )
 }
 
@@ -63,10 +68,10 @@ pub(super) fn consensus_portable(
     threshold: f64,
     threads: usize,
     network: Option<Motion>,
+    overlap: &Overlap,
 ) -> Result<Found, Invalid> {
     let parts = threads.max(1);
     let columns = &Columns::of(pair);
-    let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
     // The network's estimate, polished and scored once: the answer at once where it verifies
     // on its own, else the last contender of the re-ranking (so that a tie goes to the search's).
     let network = network.map(|(r, t)| {
@@ -79,7 +84,7 @@ pub(super) fn consensus_portable(
         && support >= CONSENSUS_SKIP_SUPPORT * pair.len() as f64
         && 0.5 * shares >= CONSENSUS_SKIP_OVERLAP
     {
-        return Ok(((r, t), Source::Network, false));
+        return Ok(((r, t), Source::Network, false, None));
     }
     let candidates = &candidates_of(logits);
     let compatible = &Compatibility::new(pair, candidates, threshold, parts);
@@ -102,11 +107,11 @@ pub(super) fn consensus_portable(
     // Equal scores keep seed order, as one thread's stable sort would.
     hypotheses.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.seed.cmp(&b.seed)));
     let mut picked: Vec<(Matrix3<f64>, Vector3<f64>)> = Vec::with_capacity(CONSENSUS_RERANKED);
-    for Hypothesis {
+    for &Hypothesis {
         rotation: r,
         translation: t,
         ..
-    } in hypotheses
+    } in &hypotheses
     {
         if picked
             .iter()
@@ -159,7 +164,34 @@ pub(super) fn consensus_portable(
     }
     let (_, rotation, translation, source) =
         best.expect("a search's pick or the network's estimate");
-    Ok(((rotation, translation), source, true))
+    let answer = (rotation, translation);
+    let rival = rival_of(pair, columns, &hypotheses, &answer, threshold);
+    Ok((answer, source, true, rival))
+}
+
+/// The best-scored hypothesis that is a distinct motion from the answer (`evidence::Rival`);
+/// `hypotheses` are sorted best first.
+fn rival_of(
+    pair: &Correspondences,
+    columns: &Columns,
+    hypotheses: &[Hypothesis],
+    answer: &Motion,
+    threshold: f64,
+) -> Option<Rival> {
+    let at = source_centroid(pair);
+    hypotheses.iter().find_map(|h| {
+        let motion = (h.rotation, h.translation);
+        let degrees = degrees_between(&answer.0, &h.rotation);
+        let metres = metres_between(answer, &motion, &at);
+        (degrees > RIVAL_DEGREES || metres > RIVAL_THRESHOLDS * threshold).then(|| {
+            let support = columns.msac(&answer.0, &answer.1, threshold);
+            Rival {
+                support: h.score / support.max(f64::MIN_POSITIVE),
+                degrees,
+                metres,
+            }
+        })
+    })
 }
 
 /// The hypotheses of seeds `part`, `part + parts`, ...: each seed fitted with its best-ranked

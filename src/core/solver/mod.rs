@@ -36,6 +36,7 @@ use crate::core::pair::{Centre, Correspondences};
 mod columns;
 mod compatibility;
 mod consensus;
+pub mod evidence;
 mod fit;
 
 use crate::core::dispatch::*;
@@ -45,6 +46,7 @@ use consensus::*;
 use fit::*;
 
 pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS};
+pub use evidence::{Evidence, Rival};
 
 /// Consensus and refinement label by residual; without a threshold in the request or the
 /// model card they use the indoor inlier label distance (docs/design.md#data-protocol).
@@ -103,6 +105,8 @@ pub struct SolveOptions {
     /// Threads the consensus may split over, the caller's included (the service gives it the
     /// cores its network just ran on); the answer does not depend on it. 1 by default.
     pub threads: usize,
+    /// The confidence at which the answer is `valid` (`core::verdict`); the card's when `None`.
+    pub min_confidence: Option<f64>,
 }
 
 impl Default for SolveOptions {
@@ -112,6 +116,7 @@ impl Default for SolveOptions {
             refine: false,
             estimator: Estimator::default(),
             threads: 1,
+            min_confidence: None,
         }
     }
 }
@@ -139,6 +144,20 @@ pub enum Invalid {
     NonFinite,
     /// The network's output for the pair holds NaN or infinity: nothing it said is usable.
     NetworkNonFinite,
+    // The verifier's reasons (`core::verdict`): the answer exists but its confidence is below
+    // the operating point, and this is the evidence that weighs most against it.
+    LowSupport,
+    /// A distinct motion has nearly the support of the answer.
+    Ambiguous,
+    LowOverlap,
+    PlanarInliers,
+    SceneSmallerThanThreshold,
+    NetworkDisagrees,
+    NetworkDistrustsInliers,
+    LooseFit,
+    LowConfidence,
+    /// The model's card has no verifier: nothing says how far to trust the answer.
+    Unverified,
 }
 
 impl Invalid {
@@ -151,7 +170,53 @@ impl Invalid {
             Invalid::TooFewInliers => "too_few_inliers",
             Invalid::NonFinite => "non_finite",
             Invalid::NetworkNonFinite => "network_non_finite",
+            Invalid::LowSupport => "low_support",
+            Invalid::Ambiguous => "ambiguous",
+            Invalid::LowOverlap => "low_overlap",
+            Invalid::PlanarInliers => "planar_inliers",
+            Invalid::SceneSmallerThanThreshold => "scene_smaller_than_threshold",
+            Invalid::NetworkDisagrees => "network_disagrees",
+            Invalid::NetworkDistrustsInliers => "network_distrusts_inliers",
+            Invalid::LooseFit => "loose_fit",
+            Invalid::LowConfidence => "low_confidence",
+            Invalid::Unverified => "unverified",
         }
+    }
+
+    /// Every reason, in the order of their codes' listing (`/openapi.json`, `/metrics`).
+    pub const ALL: [Invalid; 17] = [
+        Invalid::TooFewCorrespondences,
+        Invalid::ZeroWeight,
+        Invalid::DegenerateGeometry,
+        Invalid::RankDeficient,
+        Invalid::TooFewInliers,
+        Invalid::NonFinite,
+        Invalid::NetworkNonFinite,
+        Invalid::LowSupport,
+        Invalid::Ambiguous,
+        Invalid::LowOverlap,
+        Invalid::PlanarInliers,
+        Invalid::SceneSmallerThanThreshold,
+        Invalid::NetworkDisagrees,
+        Invalid::NetworkDistrustsInliers,
+        Invalid::LooseFit,
+        Invalid::LowConfidence,
+        Invalid::Unverified,
+    ];
+
+    /// Whether the reason is the verifier's (an answer exists) rather than the solver's (none
+    /// could be determined).
+    pub fn is_verdict(self) -> bool {
+        !matches!(
+            self,
+            Invalid::TooFewCorrespondences
+                | Invalid::ZeroWeight
+                | Invalid::DegenerateGeometry
+                | Invalid::RankDeficient
+                | Invalid::TooFewInliers
+                | Invalid::NonFinite
+                | Invalid::NetworkNonFinite
+        )
     }
 }
 
@@ -192,6 +257,9 @@ pub struct Solution {
     pub source: Source,
     /// The consensus took the network's estimate without searching (it verified on its own).
     pub search_skipped: bool,
+    /// What the data says for and against the answer; `None` where there is no answer
+    /// (`invalid` says why).
+    pub evidence: Option<Evidence>,
 }
 
 impl Solution {
@@ -205,6 +273,7 @@ impl Solution {
             invalid: Some(reason),
             source,
             search_skipped: false,
+            evidence: None,
         }
     }
 
@@ -230,37 +299,38 @@ pub fn solve(
     let residual_threshold =
         f64::from(options.inlier_threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD));
     let threshold = options.labels_by_residual().then_some(residual_threshold);
+    let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * residual_threshold);
+    let mut network = None;
     let estimate = if pair.len() < MIN_INLIERS {
         Err(Invalid::TooFewCorrespondences)
     } else {
-        let network = network_estimate(pair, centre, net_translation, logits);
+        let estimated = network_estimate(pair, centre, net_translation, logits);
+        network = estimated.ok();
         match options.estimator {
-            Estimator::Network => network.map(|fit| (fit, Source::Network, false)),
+            Estimator::Network => estimated.map(|fit| (fit, Source::Network, false, None)),
             Estimator::Consensus => consensus(
                 pair,
                 logits,
                 residual_threshold,
                 options.threads,
-                network.ok(),
+                network,
+                overlap,
             ),
         }
     };
-    let (mut rotation, mut translation, mut invalid, source, search_skipped) = match estimate {
-        Ok(((r, t), source, searched)) => (
-            r,
-            t,
-            None,
-            source,
-            options.estimator == Estimator::Consensus && !searched,
-        ),
+    let (mut rotation, mut translation, mut invalid, source, searched, rival) = match estimate {
+        Ok(((r, t), source, searched, rival)) => (r, t, None, source, searched, rival),
         Err(reason) => (
             Matrix3::identity(),
             net_translation + centre.target - centre.source,
             Some(reason),
             options.estimator.source(),
             false,
+            None,
         ),
     };
+    let search_skipped =
+        invalid.is_none() && options.estimator == Estimator::Consensus && !searched;
     if let (true, None, Some(threshold)) = (options.refine, invalid, threshold) {
         (rotation, translation) = refine(pair, rotation, translation, threshold);
     }
@@ -290,6 +360,22 @@ pub fn solve(
     if !finite {
         return Solution::unanswered(Invalid::NonFinite, source);
     }
+    let evidence = invalid.is_none().then(|| {
+        evidence::measure(
+            pair,
+            &evidence::Measured {
+                answer: (rotation, translation),
+                inliers: &inliers,
+                rmse,
+                threshold: residual_threshold,
+                logits,
+                network: network.as_ref(),
+                rival,
+                searched,
+                overlap,
+            },
+        )
+    });
     Solution {
         rotation,
         translation,
@@ -298,6 +384,7 @@ pub fn solve(
         invalid,
         source,
         search_skipped,
+        evidence,
     }
 }
 
@@ -390,6 +477,18 @@ mod tests {
             translation,
             inliers: (0..(n - outliers) as u32).collect(),
         }
+    }
+
+    /// The consensus with the overlap `solve` gives it.
+    fn search(
+        pair: &Correspondences,
+        logits: &[f32],
+        threshold: f64,
+        threads: usize,
+        network: Option<Motion>,
+    ) -> Result<Found, Invalid> {
+        let overlap = Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
+        consensus(pair, logits, threshold, threads, network, &overlap)
     }
 
     const ESTIMATORS: [Estimator; 2] = [Estimator::Network, Estimator::Consensus];
@@ -746,8 +845,10 @@ mod tests {
                     Vector3::from_column_slice(&numbers(&case["network"]["translation"])),
                 )
             });
-            let ((r, t), source, _) =
-                consensus(&pair, &logits, threshold.into(), threads, network).unwrap();
+            let threshold = f64::from(threshold);
+            let overlap = Overlap::new(&pair, CONSENSUS_OVERLAP_RADIUS * threshold);
+            let ((r, t), source, searched, rival) =
+                consensus(&pair, &logits, threshold, threads, network, &overlap).unwrap();
             assert_eq!(source.as_str(), case["source"].as_str().unwrap());
             let rotation = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let translation = Vector3::from_column_slice(&numbers(&case["translation"]));
@@ -757,17 +858,68 @@ mod tests {
                 .iter()
                 .map(|&i| i as u32)
                 .collect();
-            let found: Vec<u32> = inliers_of(&pair, &r, &t, threshold.into())
+            let found: Vec<u32> = inliers_of(&pair, &r, &t, threshold)
                 .into_iter()
                 .map(|i| i as u32)
                 .collect();
             assert_eq!(found, inliers);
+            let rmse = (!found.is_empty()).then(|| {
+                let sum: f64 = found
+                    .iter()
+                    .map(|&i| residual(&pair, &r, &t, i as usize).powi(2))
+                    .sum();
+                (sum / found.len() as f64).sqrt()
+            });
+            let measured = evidence::measure(
+                &pair,
+                &evidence::Measured {
+                    answer: (r, t),
+                    inliers: &found,
+                    rmse,
+                    threshold,
+                    logits: &logits,
+                    network: network.as_ref(),
+                    rival,
+                    searched,
+                    overlap: &overlap,
+                },
+            );
+            assert_same_evidence(&measured, &case["evidence"]);
             if !case["truth"].is_null() {
                 let truth = Matrix3::from_row_slice(&numbers(&case["truth"]["rotation"]));
                 assert!((r - truth).abs().max() < 1e-2);
             }
         }
         cases.len()
+    }
+
+    /// The evidence `measured` against the Python twin's (`consensus.evidence`), to 1e-6.
+    fn assert_same_evidence(measured: &Evidence, twin: &serde_json::Value) {
+        let close = |what: &str, a: f64, b: &serde_json::Value| {
+            let b = b.as_f64().unwrap();
+            assert!(
+                (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
+                "{what}: {a} against the twin's {b}"
+            );
+        };
+        assert_eq!(measured.inliers as u64, twin["inliers"].as_u64().unwrap());
+        assert_eq!(measured.searched, twin["searched"].as_bool().unwrap());
+        assert_eq!(measured.rival.is_some(), !twin["rival"].is_null());
+        if let Some(rival) = measured.rival {
+            close("rival support", rival.support, &twin["rival"]["support"]);
+            close("rival degrees", rival.degrees, &twin["rival"]["degrees"]);
+            close("rival metres", rival.metres, &twin["rival"]["metres"]);
+        }
+        for (what, value) in [
+            ("overlap", measured.overlap),
+            ("flatness", measured.flatness),
+            ("spread", measured.spread),
+            ("network_degrees", measured.network_degrees),
+            ("logit_gap", measured.logit_gap),
+            ("rmse_share", measured.rmse_share),
+        ] {
+            close(what, value, &twin[what]);
+        }
     }
 
     #[test]
@@ -817,11 +969,18 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(31);
         for (n, outliers) in [(600, 400), (2560, 2400)] {
             let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.2);
-            let dispatched = consensus(&case.pair, &logits, 0.1, 1, None);
+            let dispatched = search(&case.pair, &logits, 0.1, 1, None);
             assert!(dispatched.is_ok());
             assert_eq!(
                 dispatched,
-                consensus_portable(&case.pair, &logits, 0.1, 1, None)
+                consensus_portable(
+                    &case.pair,
+                    &logits,
+                    0.1,
+                    1,
+                    None,
+                    &Overlap::new(&case.pair, CONSENSUS_OVERLAP_RADIUS * 0.1)
+                )
             );
         }
     }
@@ -836,10 +995,10 @@ mod tests {
             // With and without the network's hypothesis (here the truth, a little off).
             let network = Some((case.rotation, case.translation + Vector3::repeat(0.01)));
             for network in [None, network] {
-                let alone = consensus(&case.pair, &logits, 0.1, 1, network);
+                let alone = search(&case.pair, &logits, 0.1, 1, network);
                 assert!(alone.is_ok());
                 for threads in [2, 3, 8] {
-                    assert_eq!(consensus(&case.pair, &logits, 0.1, threads, network), alone);
+                    assert_eq!(search(&case.pair, &logits, 0.1, threads, network), alone);
                 }
             }
         }
@@ -867,13 +1026,13 @@ mod tests {
         let right = |(r, t): &(Matrix3<f64>, Vector3<f64>)| {
             (r - case.rotation).abs().max() < 1e-6 && (t - case.translation).norm() < 1e-6
         };
-        let alone = consensus(&case.pair, &logits, 0.1, 1, None);
+        let alone = search(&case.pair, &logits, 0.1, 1, None);
         assert!(alone.as_ref().is_ok_and(|(fit, ..)| !right(fit)) || alone.is_err());
         let network = (
             case.rotation,
             case.translation + Vector3::new(0.03, 0.0, 0.0),
         );
-        let (fit, source, _) = consensus(&case.pair, &logits, 0.1, 1, Some(network)).unwrap();
+        let (fit, source, ..) = search(&case.pair, &logits, 0.1, 1, Some(network)).unwrap();
         assert_eq!(source, Source::Network);
         assert!(right(&fit), "polished onto its inliers: {fit:?}");
     }
@@ -888,13 +1047,13 @@ mod tests {
             case.rotation,
             case.translation + Vector3::new(0.02, 0.0, 0.0),
         );
-        let ((r, t), source, searched) =
-            consensus(&case.pair, &case.logits, 0.1, 1, Some(network)).unwrap();
+        let ((r, t), source, searched, _) =
+            search(&case.pair, &case.logits, 0.1, 1, Some(network)).unwrap();
         assert_eq!((source, searched), (Source::Network, false));
         assert!((r - case.rotation).abs().max() < 1e-6 && (t - case.translation).norm() < 1e-6);
         // Without the network's estimate the search runs and finds the same motion.
-        let ((r_s, _), source, searched) =
-            consensus(&case.pair, &case.logits, 0.1, 1, None).unwrap();
+        let ((r_s, _), source, searched, _) =
+            search(&case.pair, &case.logits, 0.1, 1, None).unwrap();
         assert_eq!((source, searched), (Source::Consensus, true));
         assert!((r_s - r).abs().max() < 1e-6);
         // Through `solve`, with the network's translation exact in the centred frame.
@@ -914,8 +1073,8 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(43);
         let case = case(&mut rng, 600, 400);
         let wrong = (Matrix3::identity(), Vector3::zeros());
-        let (fit, source, searched) =
-            consensus(&case.pair, &case.logits, 0.1, 1, Some(wrong)).unwrap();
+        let (fit, source, searched, _) =
+            search(&case.pair, &case.logits, 0.1, 1, Some(wrong)).unwrap();
         assert!(searched);
         assert_eq!(source, Source::Consensus);
         assert!((fit.0 - case.rotation).abs().max() < 1e-6);

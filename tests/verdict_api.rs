@@ -1,0 +1,211 @@
+//! The verdict end to end (src/core/verdict.rs): a real server with the shipped default model
+//! and its card's verifier, over HTTP JSON, protobuf over HTTP and gRPC.
+
+mod common;
+
+use detarnet::api::pb;
+use prost::Message;
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+
+async fn register(url: &str, body: Value) -> Value {
+    let response = reqwest::Client::new()
+        .post(format!("{url}/register"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    response.json().await.unwrap()
+}
+
+/// The default model's verifier, as `/info` serves its card.
+async fn verifier(url: &str) -> Value {
+    let info: Value = reqwest::get(format!("{url}/info"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let default = info["default_model"].as_str().unwrap().to_owned();
+    let model = info["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["name"] == json!(default))
+        .unwrap();
+    model["card"]["verifier"].clone()
+}
+
+fn assert_invalid(answer: &Value, reason: &str, words: &str) {
+    assert_eq!(answer["valid"], json!(false), "{answer:#}");
+    assert_eq!(answer["reason"], json!(reason), "{}", answer["explanation"]);
+    let explanation = answer["explanation"].as_str().unwrap();
+    assert!(explanation.contains(words), "{explanation}");
+    let confidence = answer["confidence"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&confidence));
+    // An invalid answer still carries its best transform.
+    assert_eq!(answer["transform"][3], json!([0.0, 0.0, 0.0, 1.0]));
+}
+
+/// Points spread through a room-sized box, deterministic.
+fn room_points(n: usize) -> Vec<[f32; 3]> {
+    (0..n)
+        .map(|i| {
+            let f = i as f32;
+            [
+                3.0 * ((f * 0.618_034).fract()),
+                2.0 * ((f * 0.414_214 + 0.3).fract()),
+                2.5 * ((f * 0.732_051 + 0.7).fract()),
+            ]
+        })
+        .collect()
+}
+
+/// `y = R_z(degrees) x + t`.
+fn moved(p: [f32; 3], degrees: f32, t: [f32; 3]) -> [f32; 3] {
+    let (s, c) = degrees.to_radians().sin_cos();
+    [
+        c * p[0] - s * p[1] + t[0],
+        s * p[0] + c * p[1] + t[1],
+        p[2] + t[2],
+    ]
+}
+
+fn row(x: [f32; 3], y: [f32; 3]) -> [f32; 6] {
+    [x[0], x[1], x[2], y[0], y[1], y[2]]
+}
+
+#[tokio::test]
+async fn a_clean_pair_is_valid_with_the_same_confidence_on_every_transport() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let golden = common::golden();
+    let min_confidence = verifier(&url).await["min_confidence"].as_f64().unwrap();
+
+    let json_answer = register(&url, json!({"correspondences": golden.correspondences})).await;
+    assert_eq!(json_answer["valid"], json!(true), "{json_answer:#}");
+    assert_eq!(json_answer["reason"], Value::Null);
+    assert_eq!(json_answer["explanation"], Value::Null);
+    let confidence = json_answer["confidence"].as_f64().unwrap();
+    assert!(
+        confidence >= min_confidence,
+        "{confidence} < {min_confidence}"
+    );
+
+    let request = pb::RegisterRequest {
+        correspondences: golden.flat(),
+        ..Default::default()
+    };
+    let body = common::post_protobuf(&format!("{url}/register"), &request).await;
+    let protobuf = pb::RegisterResponse::decode(body.as_slice()).unwrap();
+    let mut grpc = common::grpc_client(&server).await;
+    let over_grpc = grpc.register(request.clone()).await.unwrap().into_inner();
+    for answer in [&protobuf, &over_grpc] {
+        assert!(answer.valid);
+        assert_eq!(answer.confidence, confidence);
+        assert!(answer.reason.is_empty() && answer.explanation.is_empty());
+    }
+
+    // A request may ask for its own operating point; above the answer's confidence it is not
+    // valid, and says why.
+    if confidence < 1.0 {
+        let strict = register(
+            &url,
+            json!({"correspondences": golden.correspondences, "min_confidence": 1.0}),
+        )
+        .await;
+        assert_eq!(strict["valid"], json!(false));
+        assert_eq!(strict["confidence"].as_f64().unwrap(), confidence);
+        assert!(strict["explanation"].is_string());
+        let strict = grpc
+            .register(pb::RegisterRequest {
+                min_confidence: Some(1.0),
+                ..request
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(!strict.valid && !strict.reason.is_empty());
+    }
+
+    let metrics = reqwest::get(format!("{url}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains(r#"detarnet_verdicts_total{reason="none",valid="true"}"#),
+        "{metrics}"
+    );
+    assert!(metrics.contains("detarnet_confidence_bucket"), "{metrics}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_scene_no_larger_than_the_threshold_is_invalid() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let golden = common::golden();
+
+    // A threshold of 10 m on a room: every correspondence fits every motion.
+    let answer = register(
+        &url,
+        json!({"correspondences": golden.correspondences, "inlier_threshold": 10}),
+    )
+    .await;
+    assert_invalid(
+        &answer,
+        "scene_smaller_than_threshold",
+        "threshold of 10.000 m",
+    );
+
+    // The same pair shrunk to an object of a few centimetres, at the model's 0.1 m.
+    let small: Vec<[f32; 6]> = golden
+        .correspondences
+        .iter()
+        .map(|r| r.map(|v| v * 0.01))
+        .collect();
+    let answer = register(&url, json!({"correspondences": small})).await;
+    assert_invalid(&answer, "scene_smaller_than_threshold", "inliers spread");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_planar_scene_is_invalid() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    // A floor: every point on one plane, moved exactly.
+    let pair: Vec<[f32; 6]> = room_points(1024)
+        .into_iter()
+        .map(|p| {
+            let x = [p[0], p[1], 0.0];
+            row(x, moved(x, 20.0, [0.3, -0.2, 0.1]))
+        })
+        .collect();
+    let answer = register(&url, json!({"correspondences": pair})).await;
+    assert_invalid(&answer, "planar_inliers", "one plane");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn two_equally_supported_motions_are_ambiguous() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    // A third of the correspondences follow one motion, a third another 40 degrees away, the
+    // rest are random: each motion explains the data as well as the other.
+    let points = room_points(1536);
+    let pair: Vec<[f32; 6]> = points
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| match i % 3 {
+            0 => row(x, moved(x, 10.0, [0.2, 0.1, 0.0])),
+            1 => row(x, moved(x, 50.0, [0.2, 0.1, 0.0])),
+            _ => row(x, points[(i * 7 + 11) % points.len()]),
+        })
+        .collect();
+    let answer = register(&url, json!({"correspondences": pair})).await;
+    assert_invalid(&answer, "ambiguous", "40 degrees");
+    server.shutdown().await.unwrap();
+}

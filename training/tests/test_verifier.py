@@ -1,0 +1,95 @@
+"""The verifier's training and calibration (training/verifier.py) and its twin of the evidence."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from training import verifier as V
+from training.consensus import consensus, evidence
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_features_are_named_and_ordered_as_the_service_computes_them():
+    rust = (ROOT / "src/core/verdict.rs").read_text()
+    listed = re.search(r"pub const FEATURES: \[&str; \d+\] = \[(.*?)\];", rust, re.S).group(1)
+    assert tuple(re.findall(r'"(\w+)"', listed)) == V.FEATURES
+
+
+def test_the_shipped_default_card_carries_a_verifier_this_code_reads():
+    card = json.loads((ROOT / "model/detarnet-indoor-small.json").read_text())
+    section = card["verifier"]
+    assert tuple(section["features"]) == V.FEATURES
+    assert 0.0 < section["min_confidence"] < 1.0
+    for key in ("mean", "scale", "weights", "right_mean"):
+        assert len(section[key]) == len(V.FEATURES)
+    assert section["tolerance"] == V.TOLERANCE
+
+
+def test_logistic_regression_recovers_the_weights_it_was_drawn_from():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20000, 3))
+    truth = np.array([1.5, -2.0, 0.0])
+    y = (rng.random(len(x)) < 1 / (1 + np.exp(-(x @ truth + 0.5)))).astype(float)
+    weights, bias = V.fit_logistic(x, y, ridge=1e-6)
+    assert np.abs(weights - truth).max() < 0.1 and abs(bias - 0.5) < 0.1
+
+
+def test_calibration_error_is_small_for_calibrated_and_large_for_overconfident_scores():
+    rng = np.random.default_rng(1)
+    p = rng.random(50000)
+    right = rng.random(len(p)) < p
+    assert V.calibration(p, right)["ece"] < 0.01
+    assert V.calibration(np.sqrt(p), right)["ece"] > 0.1
+
+
+def test_the_operating_point_is_the_lowest_confidence_that_meets_the_target():
+    confidence = np.array([0.1, 0.2, 0.3, 0.6, 0.9, 0.95])
+    gross = np.array([True, True, True, False, False, False])
+    assert V.operating_point(confidence, gross, 0.0) == 0.31
+    assert V.operating_point(confidence, gross, 0.4) == 0.11
+    assert V.operating_point(np.zeros(3), np.ones(3, bool), 0.0) == 1.0
+
+
+def _two_motions(n=900, seed=0):
+    """A third of the rows under one motion, a third under another 40 degrees away, the rest
+    random (the Rust test's scene, tests/verdict_api.rs)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform([0, 0, 0], [3, 2, 2.5], size=(n, 3))
+
+    def rz(deg):
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+    y = x[rng.permutation(n)]
+    y[0::3] = x[0::3] @ rz(10).T + [0.2, 0.1, 0.0]
+    y[1::3] = x[1::3] @ rz(50).T + [0.2, 0.1, 0.0]
+    return np.hstack([x, y]).astype(np.float32)
+
+
+def test_the_rival_of_an_answer_is_the_other_motion_with_all_its_support():
+    corr = _two_motions()
+    logits = np.random.default_rng(3).normal(size=len(corr)).astype(np.float32)
+    found = consensus(corr, logits, 0.1)
+    assert found.searched and found.rival is not None
+    assert abs(found.rival.degrees - 40.0) < 0.5
+    assert 0.9 < found.rival.support < 1.1
+    e = evidence(corr, logits, 0.1, found, None)
+    assert e["inliers"] == 300 and e["network_degrees"] == 180.0
+    assert V.gated(e)  # as ambiguous: max_rival_support
+
+
+def test_a_floor_is_flat_and_a_room_is_not():
+    rng = np.random.default_rng(4)
+    x = rng.uniform([0, 0, 0], [3, 2, 2.5], size=(500, 3))
+    for points, flat in ((x * [1, 1, 0], True), (x, False)):
+        corr = np.hstack([points, points + [0.3, 0, 0]]).astype(np.float32)
+        logits = np.ones(len(corr), np.float32)
+        found = consensus(corr, logits, 0.1)
+        e = evidence(corr, logits, 0.1, found, None)
+        assert (e["flatness"] < 1e-6) == flat and e["spread"] > 0.5
+        assert V.gated(e) == flat

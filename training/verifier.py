@@ -1,0 +1,318 @@
+"""The verifier: how far to trust an answer. Trains, calibrates and reports it, and writes it into
+a model card, where the service reads it (`src/core/verdict.rs`; docs/design.md#verdict).
+
+    python -m training.verifier --onnx model/detarnet-indoor-small.onnx \\
+        --val verify-val-fragments,verify-val-gaps,verify-val-adjacent \\
+        --test hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test \\
+        --card model/detarnet-indoor-small.json --out training/results/verifier
+
+Each pair is answered as the service answers it (the network under onnxruntime, then the
+consensus twin, `training/consensus.py`), and the answer's evidence (`consensus.evidence`) is
+turned into features (`features`, the twin of `verdict::features`). A logistic regression on
+the validation sets' features predicts whether the answer is right (within the card's
+tolerance of the true motion); the operating point `min_confidence` is the lowest confidence at
+which, on the validation sets, at most `--gross-target` of the valid answers are grossly wrong.
+The held-out sets then report calibration (ECE, a reliability diagram each) and the valid
+answers' precision and recall, for the network's logits and, beside them, noise logits ranked by
+the same consensus and judged by the same verifier. Answers are cached per set and logits source
+under $DETARNET_CACHE/verifier/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from training import datasets, metrics
+from training.consensus import consensus, evidence
+from training.evaluate import OnnxNetwork, network_outputs, replaced_logits
+
+FEATURES = (
+    "log_inliers",
+    "inlier_ratio",
+    "rival_support",
+    "overlap",
+    "log_flatness",
+    "log_spread",
+    "log_network_degrees",
+    "logit_gap",
+    "searched",
+    "rmse_share",
+)
+# Right: within the paper's recall tolerance; grossly wrong: beyond twice it.
+TOLERANCE = {"rotation_deg": metrics.RECALL_RE_DEG, "translation_m": metrics.RECALL_TE_M}
+GROSS = {"rotation_deg": 10.0, "translation_m": 0.30}
+# Outside these the verifier is never asked (`verdict::Verifier::judge`): inliers spread over
+# less than one threshold (every motion fits a scene that small), or flatter than this.
+MIN_SPREAD_THRESHOLDS = 1.0
+MIN_FLATNESS = 0.005
+# ...or with a rival motion (consensus.Rival) at least this well supported: two distinct motions
+# explain the data about equally.
+MAX_RIVAL_SUPPORT = 0.9
+RIDGE = 1e-2
+BINS = 10
+
+
+def features(e: dict) -> np.ndarray:
+    """The verifier's inputs from one answer's evidence, in FEATURES order."""
+    rival = 0.0 if e["rival"] is None else min(e["rival"]["support"], 2.0)
+    return np.array(
+        [
+            np.log1p(e["inliers"]),
+            e["inliers"] / max(e["correspondences"], 1),
+            rival,
+            e["overlap"],
+            np.log(e["flatness"] + 0.01),
+            np.log(e["spread"] / e["threshold"] + 0.01),
+            np.log1p(e["network_degrees"]),
+            float(np.clip(e["logit_gap"], -20.0, 20.0)),
+            float(e["searched"]),
+            e["rmse_share"],
+        ]
+    )
+
+
+def gated(e: dict | None) -> bool:
+    """Whether the answer is outside what the verifier judges (or there is none): confidence 0."""
+    return (
+        e is None
+        or e["spread"] < MIN_SPREAD_THRESHOLDS * e["threshold"]
+        or e["flatness"] < MIN_FLATNESS
+        or (e["rival"] is not None and e["rival"]["support"] >= MAX_RIVAL_SUPPORT)
+    )
+
+
+def answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
+    """Every pair of `set_name` answered as the service does, ranking by `logits_from`: evidence,
+    rotation and translation errors against the truth. Cached."""
+    cache = datasets.cache_dir() / "verifier" / f"{set_name}-{onnx.stem}-{logits_from}.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    data = datasets.load_sets([set_name])
+    net = OnnxNetwork(onnx, threads=1)
+    outputs = network_outputs(net, data["correspondences"], card["input_centering"])
+    threshold = card["inlier_threshold_m"]
+    rows = []
+    for i, (pair, out) in enumerate(zip(data["correspondences"], outputs, strict=True)):
+        logits = replaced_logits(logits_from, i, out["logits"], data["labels"][i])
+        network = (out["rotation"].astype(np.float64), out["translation"].astype(np.float64))
+        found = consensus(pair, logits, threshold, network=network)
+        if found is None:
+            rows.append(
+                {
+                    "evidence": None,
+                    "re": 180.0,
+                    "te": 1e9,
+                    "kind": int(data["kind"][i]),
+                    "inlier_ratio": float(data["labels"][i].mean()),
+                }
+            )
+            continue
+        re = float(metrics.rotation_error_deg(data["rotation"][i].astype(np.float64), found.rotation))
+        te = float(metrics.translation_error(data["translation"][i], found.translation))
+        rows.append(
+            {
+                "evidence": evidence(pair, logits, threshold, found, network),
+                "re": re,
+                "te": te,
+                "kind": int(data["kind"][i]),
+                "inlier_ratio": float(data["labels"][i].mean()),
+            }
+        )
+    result = {"set": set_name, "model": onnx.stem, "logits": logits_from, "rows": rows}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(result))
+    return result
+
+
+def outcome(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Per answer: right (within TOLERANCE), grossly wrong (beyond GROSS)."""
+    re, te = np.array([r["re"] for r in rows]), np.array([r["te"] for r in rows])
+    right = (re < TOLERANCE["rotation_deg"]) & (te < TOLERANCE["translation_m"])
+    gross = (re > GROSS["rotation_deg"]) | (te > GROSS["translation_m"])
+    return right, gross
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, ridge: float = RIDGE) -> tuple[np.ndarray, float]:
+    """L2-regularised logistic regression by Newton's method (the bias unpenalised)."""
+    a = np.hstack([x, np.ones((len(x), 1))])
+    w = np.zeros(a.shape[1])
+    penalty = np.full(a.shape[1], ridge * len(x))
+    penalty[-1] = 0.0
+    for _ in range(100):
+        p = 1 / (1 + np.exp(-a @ w))
+        grad = a.T @ (p - y) + penalty * w
+        hess = (a * (p * (1 - p))[:, None]).T @ a + np.diag(penalty) + 1e-9 * np.eye(len(w))
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-10:
+            break
+    return w[:-1], float(w[-1])
+
+
+class Verifier:
+    """The card's `verifier` section, and the confidence it gives an answer."""
+
+    def __init__(self, section: dict):
+        self.section = section
+        self.mean, self.scale = np.array(section["mean"]), np.array(section["scale"])
+        self.weights, self.bias = np.array(section["weights"]), section["bias"]
+
+    @classmethod
+    def fit(cls, rows: list[dict]) -> Verifier:
+        kept = [r for r in rows if not gated(r["evidence"])]
+        x = np.stack([features(r["evidence"]) for r in kept])
+        right, _ = outcome(kept)
+        mean, scale = x.mean(0), x.std(0)
+        scale[scale < 1e-9] = 1.0
+        z = (x - mean) / scale
+        weights, bias = fit_logistic(z, right.astype(float))
+        return cls(
+            {
+                "features": list(FEATURES),
+                "mean": mean.tolist(),
+                "scale": scale.tolist(),
+                "weights": weights.tolist(),
+                "bias": bias,
+                "right_mean": z[right].mean(0).tolist(),
+                "min_confidence": 0.5,
+                "min_spread_thresholds": MIN_SPREAD_THRESHOLDS,
+                "min_flatness": MIN_FLATNESS,
+                "max_rival_support": MAX_RIVAL_SUPPORT,
+                "tolerance": dict(TOLERANCE),
+            }
+        )
+
+    def confidence(self, rows: list[dict]) -> np.ndarray:
+        out = np.zeros(len(rows))
+        for i, r in enumerate(rows):
+            if not gated(r["evidence"]):
+                z = (features(r["evidence"]) - self.mean) / self.scale
+                out[i] = 1 / (1 + np.exp(-(self.bias + z @ self.weights)))
+        return out
+
+
+def operating_point(confidence: np.ndarray, gross: np.ndarray, target: float) -> float:
+    """The lowest confidence at which at most `target` of the answers at or above it are grossly
+    wrong (and at least one answer is valid)."""
+    for c in np.round(np.arange(0.0, 1.0, 0.01), 2):
+        valid = confidence >= c
+        if valid.any() and gross[valid].mean() <= target:
+            return float(c)
+    return 1.0
+
+
+def calibration(confidence: np.ndarray, right: np.ndarray, bins: int = BINS) -> dict:
+    """Expected calibration error over equal-width bins, and the diagram's points."""
+    edges = np.linspace(0, 1, bins + 1)
+    which = np.clip(np.digitize(confidence, edges[1:-1]), 0, bins - 1)
+    points, ece = [], 0.0
+    for b in range(bins):
+        inside = which == b
+        if inside.any():
+            mean_c, share = float(confidence[inside].mean()), float(right[inside].mean())
+            ece += inside.mean() * abs(mean_c - share)
+            points.append({"confidence": mean_c, "right": share, "answers": int(inside.sum())})
+    return {"ece": float(ece), "bins": points}
+
+
+def report(confidence: np.ndarray, rows: list[dict], min_confidence: float) -> dict:
+    right, gross = outcome(rows)
+    valid = confidence >= min_confidence
+    n_valid = int(valid.sum())
+    return {
+        "answers": len(rows),
+        "right": int(right.sum()),
+        "valid": n_valid,
+        "valid_right_share": float(right[valid].mean()) if n_valid else None,
+        "valid_gross_share": float(gross[valid].mean()) if n_valid else None,
+        "valid_recall": float(valid[right].mean()) if right.any() else None,
+        **calibration(confidence, right),
+    }
+
+
+def reliability_diagram(name: str, reports: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.2, 4.2))
+    ax.plot([0, 1], [0, 1], color="0.7", lw=1)
+    for label, r in reports.items():
+        c = [b["confidence"] for b in r["bins"]]
+        s = [b["right"] for b in r["bins"]]
+        size = [8 + 60 * b["answers"] / r["answers"] for b in r["bins"]]
+        ax.plot(c, s, "-", lw=1)
+        ax.scatter(c, s, s=size, label=f"{label} logits (ECE {r['ece']:.3f})")
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="confidence", ylabel="share right", title=name)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def low_inlier_rows(rows_by_set: dict[str, list[dict]]) -> list[dict]:
+    """The held-out pairs under `evaluate.LOW_INLIER_RATIO` true inliers, pooled."""
+    from training.evaluate import LOW_INLIER_RATIO
+
+    return [r for rows in rows_by_set.values() for r in rows if r.get("inlier_ratio", 0.0) < LOW_INLIER_RATIO]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--onnx", type=Path, required=True)
+    ap.add_argument("--val", required=True, help="comma-separated validation sets (fit, operating point)")
+    ap.add_argument("--test", required=True, help="comma-separated held-out sets (report)")
+    ap.add_argument("--card", type=Path, help="write the verifier into this model card")
+    ap.add_argument("--gross-target", type=float, default=0.005, help="grossly wrong share of valid, validation")
+    ap.add_argument("--out", type=Path, default=Path("training/results/verifier"))
+    args = ap.parse_args()
+    card = json.loads((args.card or args.onnx.with_suffix(".json")).read_text())
+
+    val = [r for s in args.val.split(",") for r in answers(s, args.onnx, card, "net")["rows"]]
+    verifier = Verifier.fit(val)
+    _, val_gross = outcome(val)
+    val_confidence = verifier.confidence(val)
+    verifier.section["min_confidence"] = operating_point(val_confidence, val_gross, args.gross_target)
+    verifier.section["trained_on"] = {
+        "val_sets": args.val.split(","),
+        "answers": len(val),
+        "gross_target": args.gross_target,
+        "command": "python -m training.verifier (training/README.md#verifier)",
+    }
+    min_confidence = verifier.section["min_confidence"]
+    results = {"verifier": verifier.section, "validation": report(val_confidence, val, min_confidence), "sets": {}}
+    args.out.mkdir(parents=True, exist_ok=True)
+    by_logits: dict[str, dict[str, list[dict]]] = {"net": {}, "noise": {}}
+    for name in args.test.split(","):
+        per = {}
+        for source in by_logits:
+            rows = answers(name, args.onnx, card, source)["rows"]
+            by_logits[source][name] = rows
+            per[source] = report(verifier.confidence(rows), rows, min_confidence)
+        results["sets"][name] = per
+        reliability_diagram(name, per, args.out / f"reliability-{name}.png")
+    low = {s: low_inlier_rows(by_logits[s]) for s in by_logits}
+    results["sets"]["low-inlier"] = {s: report(verifier.confidence(r), r, min_confidence) for s, r in low.items()}
+    reliability_diagram("low-inlier (held-out, under 5%)", results["sets"]["low-inlier"], args.out / "reliability-low-inlier.png")
+    (args.out / f"{args.onnx.stem}.json").write_text(json.dumps(results, indent=1))
+    for name, per in results["sets"].items():
+        for source, r in per.items():
+            print(
+                f"{name:22s} {source:5s} answers {r['answers']:4d} right {r['right']:4d} valid {r['valid']:4d}"
+                f" right/valid {r['valid_right_share'] or 0:.3f} gross/valid {r['valid_gross_share'] or 0:.3f}"
+                f" recall {r['valid_recall'] or 0:.3f} ECE {r['ece']:.3f}"
+            )
+    print("min_confidence", min_confidence, "validation", results["validation"])
+    if args.card:
+        card["verifier"] = verifier.section
+        args.card.write_text(json.dumps(card, indent=2) + "\n")
+        print("wrote the verifier into", args.card)
+
+
+if __name__ == "__main__":
+    main()
