@@ -288,8 +288,8 @@ def evidence(
         logit_gap = float(scores[inside].mean() - scores[outside].mean())
     rmse = float(np.sqrt(_squared_residuals(x[inside], y[inside], r, t).mean())) if len(inside) else None
     return {
-        "inliers": int(len(inside)),
-        "correspondences": int(len(x)),
+        "inliers": len(inside),
+        "correspondences": len(x),
         "threshold": float(threshold),
         "rival": None if found.rival is None else found.rival._asdict(),
         "overlap": 0.5 * (overlap.forward(r, t) + overlap.backward(r, t)),

@@ -75,14 +75,20 @@ def features(e: dict) -> np.ndarray:
     )
 
 
+def gate(e: dict) -> str | None:
+    """The gate that stops an answer before the regression (`verdict::Verifier::judge`), if any."""
+    if e["spread"] < MIN_SPREAD_THRESHOLDS * e["threshold"]:
+        return "scene_smaller_than_threshold"
+    if e["flatness"] < MIN_FLATNESS:
+        return "planar_inliers"
+    if e["rival"] is not None and e["rival"]["support"] >= MAX_RIVAL_SUPPORT:
+        return "ambiguous"
+    return None
+
+
 def gated(e: dict | None) -> bool:
-    """Whether the answer is outside what the verifier judges (or there is none): confidence 0."""
-    return (
-        e is None
-        or e["spread"] < MIN_SPREAD_THRESHOLDS * e["threshold"]
-        or e["flatness"] < MIN_FLATNESS
-        or (e["rival"] is not None and e["rival"]["support"] >= MAX_RIVAL_SUPPORT)
-    )
+    """Whether the answer is not judged by the regression: there is none, or a gate stops it."""
+    return e is None or gate(e) is not None
 
 
 def answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
@@ -170,6 +176,11 @@ class Verifier:
         scale[scale < 1e-9] = 1.0
         z = (x - mean) / scale
         weights, bias = fit_logistic(z, right.astype(float))
+        # A gate's answers get the share of them that were right.
+        stopped = {name: [] for name in ("scene_smaller_than_threshold", "planar_inliers", "ambiguous")}
+        for r, ok in zip(rows, outcome(rows)[0], strict=True):
+            if r["evidence"] is not None and gate(r["evidence"]) is not None:
+                stopped[gate(r["evidence"])].append(ok)
         return cls(
             {
                 "features": list(FEATURES),
@@ -182,24 +193,37 @@ class Verifier:
                 "min_spread_thresholds": MIN_SPREAD_THRESHOLDS,
                 "min_flatness": MIN_FLATNESS,
                 "max_rival_support": MAX_RIVAL_SUPPORT,
+                "gate_confidence": {k: float(np.mean(v)) if v else 0.0 for k, v in stopped.items()},
                 "tolerance": dict(TOLERANCE),
             }
         )
 
     def confidence(self, rows: list[dict]) -> np.ndarray:
+        """Per answer, as the service gives it: 0 without one, a gate's share, else the regression."""
         out = np.zeros(len(rows))
         for i, r in enumerate(rows):
-            if not gated(r["evidence"]):
-                z = (features(r["evidence"]) - self.mean) / self.scale
-                out[i] = 1 / (1 + np.exp(-(self.bias + z @ self.weights)))
+            e = r["evidence"]
+            if e is None:
+                continue
+            if gate(e) is not None:
+                out[i] = self.section["gate_confidence"][gate(e)]
+                continue
+            z = (features(e) - self.mean) / self.scale
+            out[i] = 1 / (1 + np.exp(-(self.bias + z @ self.weights)))
         return out
 
 
-def operating_point(confidence: np.ndarray, gross: np.ndarray, target: float) -> float:
-    """The lowest confidence at which at most `target` of the answers at or above it are grossly
-    wrong (and at least one answer is valid)."""
+def judged(rows: list[dict]) -> np.ndarray:
+    """Per answer: whether the regression judges it (there is one, and no gate stopped it); only
+    those can be valid."""
+    return np.array([not gated(r["evidence"]) for r in rows], dtype=bool)
+
+
+def operating_point(confidence: np.ndarray, judged: np.ndarray, gross: np.ndarray, target: float) -> float:
+    """The lowest confidence at which at most `target` of the valid answers (judged, and at or
+    above it) are grossly wrong, with at least one valid."""
     for c in np.round(np.arange(0.0, 1.0, 0.01), 2):
-        valid = confidence >= c
+        valid = judged & (confidence >= c)
         if valid.any() and gross[valid].mean() <= target:
             return float(c)
     return 1.0
@@ -219,9 +243,10 @@ def calibration(confidence: np.ndarray, right: np.ndarray, bins: int = BINS) -> 
     return {"ece": float(ece), "bins": points}
 
 
-def report(confidence: np.ndarray, rows: list[dict], min_confidence: float) -> dict:
+def report(verifier: Verifier, rows: list[dict], min_confidence: float) -> dict:
     right, gross = outcome(rows)
-    valid = confidence >= min_confidence
+    confidence = verifier.confidence(rows)
+    valid = judged(rows) & (confidence >= min_confidence)
     n_valid = int(valid.sum())
     return {
         "answers": len(rows),
@@ -268,7 +293,9 @@ def main() -> None:
     ap.add_argument("--val", required=True, help="comma-separated validation sets (fit, operating point)")
     ap.add_argument("--test", required=True, help="comma-separated held-out sets (report)")
     ap.add_argument("--card", type=Path, help="write the verifier into this model card")
-    ap.add_argument("--gross-target", type=float, default=0.005, help="grossly wrong share of valid, validation")
+    ap.add_argument(
+        "--gross-target", type=float, default=0.005, help="grossly wrong share of valid, validation"
+    )
     ap.add_argument("--out", type=Path, default=Path("training/results/verifier"))
     args = ap.parse_args()
     card = json.loads((args.card or args.onnx.with_suffix(".json")).read_text())
@@ -276,8 +303,9 @@ def main() -> None:
     val = [r for s in args.val.split(",") for r in answers(s, args.onnx, card, "net")["rows"]]
     verifier = Verifier.fit(val)
     _, val_gross = outcome(val)
-    val_confidence = verifier.confidence(val)
-    verifier.section["min_confidence"] = operating_point(val_confidence, val_gross, args.gross_target)
+    verifier.section["min_confidence"] = operating_point(
+        verifier.confidence(val), judged(val), val_gross, args.gross_target
+    )
     verifier.section["trained_on"] = {
         "val_sets": args.val.split(","),
         "answers": len(val),
@@ -285,20 +313,28 @@ def main() -> None:
         "command": "python -m training.verifier (training/README.md#verifier)",
     }
     min_confidence = verifier.section["min_confidence"]
-    results = {"verifier": verifier.section, "validation": report(val_confidence, val, min_confidence), "sets": {}}
+    results = {
+        "verifier": verifier.section,
+        "validation": report(verifier, val, min_confidence),
+        "sets": {},
+    }
     args.out.mkdir(parents=True, exist_ok=True)
     by_logits: dict[str, dict[str, list[dict]]] = {"net": {}, "noise": {}}
     for name in args.test.split(","):
         per = {}
-        for source in by_logits:
+        for source, sets in by_logits.items():
             rows = answers(name, args.onnx, card, source)["rows"]
-            by_logits[source][name] = rows
-            per[source] = report(verifier.confidence(rows), rows, min_confidence)
+            sets[name] = rows
+            per[source] = report(verifier, rows, min_confidence)
         results["sets"][name] = per
         reliability_diagram(name, per, args.out / f"reliability-{name}.png")
     low = {s: low_inlier_rows(by_logits[s]) for s in by_logits}
-    results["sets"]["low-inlier"] = {s: report(verifier.confidence(r), r, min_confidence) for s, r in low.items()}
-    reliability_diagram("low-inlier (held-out, under 5%)", results["sets"]["low-inlier"], args.out / "reliability-low-inlier.png")
+    results["sets"]["low-inlier"] = {s: report(verifier, r, min_confidence) for s, r in low.items()}
+    reliability_diagram(
+        "low-inlier (held-out, under 5%)",
+        results["sets"]["low-inlier"],
+        args.out / "reliability-low-inlier.png",
+    )
     (args.out / f"{args.onnx.stem}.json").write_text(json.dumps(results, indent=1))
     for name, per in results["sets"].items():
         for source, r in per.items():

@@ -50,6 +50,14 @@ pub struct Tolerance {
     pub translation_m: f64,
 }
 
+/// The confidence of the answers each gate stops (`Verifier::gate_confidence`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct GateConfidence {
+    pub scene_smaller_than_threshold: f64,
+    pub planar_inliers: f64,
+    pub ambiguous: f64,
+}
+
 /// The card's `"verifier"` section (`training/verifier.py` writes it).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Verifier {
@@ -72,6 +80,9 @@ pub struct Verifier {
     /// ...or with a rival motion this well supported (as a share of the answer's support): two
     /// distinct motions explain the data about equally, and nothing here says which is right.
     pub max_rival_support: f64,
+    /// The confidence of an answer each gate stops: the share of right answers among those it
+    /// stopped on the validation pairs (0 where it stopped none).
+    pub gate_confidence: GateConfidence,
     pub tolerance: Tolerance,
 }
 
@@ -109,6 +120,11 @@ impl Verifier {
                 "verifier: bias, gates and tolerance must be finite, gates not negative".into(),
             );
         }
+        let g = &self.gate_confidence;
+        let shares = [g.scene_smaller_than_threshold, g.planar_inliers, g.ambiguous];
+        if !shares.iter().all(|c| (0.0..=1.0).contains(c)) {
+            return Err("verifier.gate_confidence must lie in 0..1".into());
+        }
         if !(0.0..=1.0).contains(&self.min_confidence) {
             return Err(format!(
                 "verifier.min_confidence is {}, outside 0..1",
@@ -120,17 +136,19 @@ impl Verifier {
 
     /// The verdict on an answer with `evidence`, at `min_confidence` (the card's when `None`).
     pub fn judge(&self, evidence: &Evidence, min_confidence: Option<f64>) -> Verdict {
+        let gates = &self.gate_confidence;
         if evidence.spread < self.min_spread_thresholds * evidence.threshold {
-            return Verdict::refused(Invalid::SceneSmallerThanThreshold, evidence);
+            let confidence = gates.scene_smaller_than_threshold;
+            return Verdict::stopped(Invalid::SceneSmallerThanThreshold, confidence, evidence);
         }
         if evidence.flatness < self.min_flatness {
-            return Verdict::refused(Invalid::PlanarInliers, evidence);
+            return Verdict::stopped(Invalid::PlanarInliers, gates.planar_inliers, evidence);
         }
         if evidence
             .rival
             .is_some_and(|r| r.support >= self.max_rival_support)
         {
-            return Verdict::refused(Invalid::Ambiguous, evidence);
+            return Verdict::stopped(Invalid::Ambiguous, gates.ambiguous, evidence);
         }
         let x = features(evidence);
         let z: Vec<f64> = (0..F)
@@ -210,9 +228,10 @@ impl Verdict {
         }
     }
 
-    fn refused(reason: Invalid, evidence: &Evidence) -> Self {
+    /// Stopped by a gate: never valid, whatever the operating point.
+    fn stopped(reason: Invalid, confidence: f64, evidence: &Evidence) -> Self {
         Verdict {
-            confidence: 0.0,
+            confidence,
             invalid: Some(reason),
             explanation: Some(explain(reason, evidence)),
         }
@@ -230,7 +249,7 @@ pub fn explain_unanswered(reason: Invalid) -> String {
         Invalid::RankDeficient => "the correspondences determine no rotation",
         Invalid::TooFewInliers => "fewer than 3 correspondences agree with any motion",
         Invalid::NonFinite => "the motion could not be computed in finite numbers",
-        Invalid::NetworkNonFinite => "the network's output holds NaN or infinity for this input",
+        Invalid::NetworkNonFinite => "the network's output is not finite for this input",
         Invalid::Unverified => "the model's card has no verifier: nothing says how far to trust this answer",
         _ => "low confidence",
     }
@@ -325,6 +344,11 @@ mod tests {
             min_spread_thresholds: 1.0,
             min_flatness: 0.01,
             max_rival_support: 2.0,
+            gate_confidence: GateConfidence {
+                scene_smaller_than_threshold: 0.0,
+                planar_inliers: 0.0,
+                ambiguous: 0.25,
+            },
             tolerance: Tolerance {
                 rotation_deg: 5.0,
                 translation_m: 0.15,
@@ -377,10 +401,9 @@ mod tests {
             max_rival_support: 0.9,
             ..rival_only()
         };
-        assert_eq!(
-            verifier.judge(&tie, Some(0.0)).invalid,
-            Some(Invalid::Ambiguous)
-        );
+        let verdict = verifier.judge(&tie, Some(0.0));
+        assert_eq!(verdict.invalid, Some(Invalid::Ambiguous));
+        assert_eq!(verdict.confidence, 0.25);
     }
 
     #[test]

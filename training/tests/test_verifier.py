@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_features_are_named_and_ordered_as_the_service_computes_them():
     rust = (ROOT / "src/core/verdict.rs").read_text()
-    listed = re.search(r"pub const FEATURES: \[&str; \d+\] = \[(.*?)\];", rust, re.S).group(1)
+    listed = re.search(r"pub const FEATURES: \[&str; \d+\] = \[(.*?)\];", rust, re.DOTALL).group(1)
     assert tuple(re.findall(r'"(\w+)"', listed)) == V.FEATURES
 
 
@@ -50,9 +50,13 @@ def test_calibration_error_is_small_for_calibrated_and_large_for_overconfident_s
 def test_the_operating_point_is_the_lowest_confidence_that_meets_the_target():
     confidence = np.array([0.1, 0.2, 0.3, 0.6, 0.9, 0.95])
     gross = np.array([True, True, True, False, False, False])
-    assert V.operating_point(confidence, gross, 0.0) == 0.31
-    assert V.operating_point(confidence, gross, 0.4) == 0.11
-    assert V.operating_point(np.zeros(3), np.ones(3, bool), 0.0) == 1.0
+    judged = np.ones(6, bool)
+    assert V.operating_point(confidence, judged, gross, 0.0) == 0.31
+    assert V.operating_point(confidence, judged, gross, 0.4) == 0.11
+    # An answer a gate stopped is never valid, whatever its confidence.
+    judged[1:3] = False
+    assert V.operating_point(confidence, judged, gross, 0.0) == 0.11
+    assert V.operating_point(np.zeros(3), np.ones(3, bool), np.ones(3, bool), 0.0) == 1.0
 
 
 def _two_motions(n=900, seed=0):
