@@ -291,7 +291,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--onnx", type=Path, required=True)
     ap.add_argument("--val", required=True, help="comma-separated validation sets (fit, operating point)")
-    ap.add_argument("--test", required=True, help="comma-separated held-out sets (report)")
+    ap.add_argument("--test", default="", help="comma-separated held-out sets (report); none: fit only")
     ap.add_argument("--card", type=Path, help="write the verifier into this model card")
     ap.add_argument(
         "--gross-target", type=float, default=0.005, help="grossly wrong share of valid, validation"
@@ -320,7 +320,7 @@ def main() -> None:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     by_logits: dict[str, dict[str, list[dict]]] = {"net": {}, "noise": {}}
-    for name in args.test.split(","):
+    for name in filter(None, args.test.split(",")):
         per = {}
         for source, sets in by_logits.items():
             rows = answers(name, args.onnx, card, source)["rows"]
@@ -329,12 +329,13 @@ def main() -> None:
         results["sets"][name] = per
         reliability_diagram(name, per, args.out / f"reliability-{name}.png")
     low = {s: low_inlier_rows(by_logits[s]) for s in by_logits}
-    results["sets"]["low-inlier"] = {s: report(verifier, r, min_confidence) for s, r in low.items()}
-    reliability_diagram(
-        "low-inlier (held-out, under 5%)",
-        results["sets"]["low-inlier"],
-        args.out / "reliability-low-inlier.png",
-    )
+    if low["net"]:
+        results["sets"]["low-inlier"] = {s: report(verifier, r, min_confidence) for s, r in low.items()}
+        reliability_diagram(
+            "low-inlier (held-out, under 5%)",
+            results["sets"]["low-inlier"],
+            args.out / "reliability-low-inlier.png",
+        )
     (args.out / f"{args.onnx.stem}.json").write_text(json.dumps(results, indent=1))
     for name, per in results["sets"].items():
         for source, r in per.items():

@@ -121,7 +121,11 @@ impl Verifier {
             );
         }
         let g = &self.gate_confidence;
-        let shares = [g.scene_smaller_than_threshold, g.planar_inliers, g.ambiguous];
+        let shares = [
+            g.scene_smaller_than_threshold,
+            g.planar_inliers,
+            g.ambiguous,
+        ];
         if !shares.iter().all(|c| (0.0..=1.0).contains(c)) {
             return Err("verifier.gate_confidence must lie in 0..1".into());
         }

@@ -28,6 +28,12 @@ def client():
 def test_the_golden_pair_comes_back_as_a_4x4_transformation(client):
     answer = client.register(np.array(GOLDEN["correspondences"], np.float32))
     assert answer.valid and answer.reason is None and answer.model["name"] == GOLDEN["model"]
+    assert 0.0 < answer.confidence <= 1.0 and answer.explanation is None
+    # Asking for more confidence than the answer has makes it invalid, with the reason in words.
+    strict = client.register(np.array(GOLDEN["correspondences"], np.float32), min_confidence=1.0)
+    assert strict.confidence == answer.confidence
+    assert strict.valid == (answer.confidence >= 1.0)
+    assert strict.valid or (strict.reason and strict.explanation)
     assert np.abs(answer.rotation - np.array(GOLDEN["rotation"])).max() < GOLDEN["tolerance"]
     assert np.abs(answer.translation - np.array(GOLDEN["translation"])).max() < GOLDEN["tolerance"]
     assert answer.inliers.tolist() == GOLDEN["inliers"] and answer.source == GOLDEN["source"]
