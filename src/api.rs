@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::clouds::{CloudsRequest, CloudsResult};
 use crate::core::model::ModelCard;
 use crate::core::pair::MAX_ABS_COORDINATE;
-use crate::core::scan::formats::{self, Format};
+use crate::core::scan::formats::{self, Format, FormatError};
 use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
 use crate::core::solver::{
     Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, Solution, SolveOptions,
@@ -331,8 +331,17 @@ pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<Decod
                 return Err(given_twice());
             }
             let format = part.file_name.as_deref().and_then(Format::from_name);
-            let points = formats::read_points(&part.data, format)
-                .map_err(|e| Error::InvalidInput(format!("form part {name:?}: {e}")))?;
+            let points = formats::read_points(&part.data, format, limits.max_cloud_points)
+                .map_err(|e| match e {
+                    FormatError::TooManyPoints {
+                        declared, limit, ..
+                    } => Error::TooLarge {
+                        what: format!("number of points in the {name} cloud"),
+                        got: usize::try_from(declared).unwrap_or(usize::MAX),
+                        limit,
+                    },
+                    e => Error::InvalidInput(format!("form part {name:?}: {e}")),
+                })?;
             clouds[side] = Some(limits.check_cloud(&name, points)?);
             continue;
         }

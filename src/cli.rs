@@ -67,9 +67,17 @@ pub struct ScanArgs {
     /// `both` (every match both ways, scored in chunks) or `sampled` (the network's N only).
     #[arg(long, default_value = "both", value_parser = ["both", "sampled"])]
     pub matching: String,
-    /// Most correspondences with `--matching both`.
-    #[arg(long, default_value_t = 4 * crate::core::scan::NETWORK_N)]
+    /// Most correspondences with `--matching both`; at least the network's N, 2560, which
+    /// come first.
+    #[arg(long, default_value_t = 4 * NETWORK_N, value_parser = at_least_the_networks_n())]
     pub max_candidates: usize,
+    /// Most points in one scan file, as `serve` takes them.
+    #[arg(long, env = "DETARNET_MAX_CLOUD_POINTS", default_value_t = MAX_CLOUD_POINTS, value_parser = at_least_one())]
+    pub max_cloud_points: usize,
+    /// Most bytes in one scan file, as `serve` takes a clouds body; the file must be a regular
+    /// file (a device or a FIFO is refused, not read without end).
+    #[arg(long, env = "DETARNET_MAX_CLOUD_BODY_BYTES", default_value_t = MAX_CLOUD_BODY_BYTES, value_parser = at_least_one())]
+    pub max_cloud_body_bytes: usize,
     /// Threads for the preprocessing and the solver (and onnxruntime's intra-op threads).
     #[arg(long, default_value_t = 2, value_parser = at_least_one())]
     pub threads: usize,
@@ -201,7 +209,7 @@ pub struct ServeArgs {
     #[arg(long, env = "DETARNET_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024, value_parser = at_least_one())]
     pub max_body_bytes: usize,
     /// Most points in one cloud of `/register/clouds` or `RegisterClouds`.
-    #[arg(long, env = "DETARNET_MAX_CLOUD_POINTS", default_value_t = 1_000_000, value_parser = at_least_one())]
+    #[arg(long, env = "DETARNET_MAX_CLOUD_POINTS", default_value_t = MAX_CLOUD_POINTS, value_parser = at_least_one())]
     pub max_cloud_points: usize,
     /// Most correspondences two scans yield with matching `both`, each scored by the network
     /// and weighed by the consensus; at least the network's N, 2560, which come first.
@@ -210,7 +218,7 @@ pub struct ServeArgs {
     /// Most bytes in a `/register/clouds` body or `RegisterClouds` message: two float32 scans
     /// of `--max-cloud-points` (see `Limits::max_cloud_body_bytes`). At most
     /// `--body-budget-bytes`.
-    #[arg(long, env = "DETARNET_MAX_CLOUD_BODY_BYTES", default_value_t = 32 * 1024 * 1024, value_parser = at_least_one())]
+    #[arg(long, env = "DETARNET_MAX_CLOUD_BODY_BYTES", default_value_t = MAX_CLOUD_BODY_BYTES, value_parser = at_least_one())]
     pub max_cloud_body_bytes: usize,
     /// Per-request deadline in milliseconds, queueing included.
     #[arg(long, env = "DETARNET_REQUEST_TIMEOUT_MS", default_value_t = 10_000, value_parser = deadline_ms())]
@@ -239,6 +247,12 @@ pub struct ServeArgs {
     #[arg(long, env = "DETARNET_LOG_FORMAT", default_value = "text", value_parser = ["text", "json"])]
     pub log_format: String,
 }
+
+/// `--max-cloud-points`' default, the service's and the offline commands'.
+const MAX_CLOUD_POINTS: usize = 1_000_000;
+
+/// `--max-cloud-body-bytes`' default (`Limits::max_cloud_body_bytes` says why).
+const MAX_CLOUD_BODY_BYTES: usize = 32 * 1024 * 1024;
 
 /// Counts and sizes: zero would leave a server that answers nothing, and beyond 2^32 - 1 they
 /// no longer fit the admission counters (semaphores, u32 permits).
@@ -388,9 +402,15 @@ mod tests {
             }
             assert!(Cli::try_parse_from(["detarnet", "serve", flag, "1"]).is_ok());
         }
-        let candidates =
-            |n: &str| Cli::try_parse_from(["detarnet", "serve", "--max-candidates", n]);
-        assert!(candidates("2559").is_err() && candidates("2560").is_ok());
+        // The server's flag and the offline commands' alike.
+        for command in [&["serve"][..], &["features", "a.ply", "-o", "b.npy"][..]] {
+            let candidates = |n: &str| {
+                let argv = [&["detarnet"][..], command, &["--max-candidates", n][..]].concat();
+                Cli::try_parse_from(argv)
+            };
+            assert!(candidates("0").is_err(), "{command:?}");
+            assert!(candidates("2559").is_err() && candidates("2560").is_ok());
+        }
     }
 
     #[test]

@@ -15,10 +15,12 @@ use crate::core::scan::formats::{self, Format, Intrinsics};
 use crate::core::scan::{self, Cloud, Matching, Preprocessing, Scan};
 use crate::core::solver::SolveOptions;
 
-/// Reads a scan file: PLY, PCD or NPY by extension (else by content), or a depth PNG.
+/// Reads a scan file: PLY, PCD or NPY by extension (else by content), or a depth PNG; held to
+/// what the service takes of a clouds request (`read_file`, `--max-cloud-points`).
 fn read_cloud(path: &Path, what: &str, args: &ScanArgs) -> Result<Cloud> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = read_file(path, args.max_cloud_body_bytes)?;
     let name = path.to_string_lossy();
+    let max_points = args.max_cloud_points;
     let points = if name.to_ascii_lowercase().ends_with(".png") {
         let Some([fx, fy, cx, cy]) = args.intrinsics else {
             bail!(
@@ -29,10 +31,47 @@ fn read_cloud(path: &Path, what: &str, args: &ScanArgs) -> Result<Cloud> {
         let k = Intrinsics::new(fx, fy, cx, cy, args.depth_scale, args.depth_max)?;
         formats::depth_png_points(&bytes, &k)
     } else {
-        formats::read_points(&bytes, Format::from_name(&name))
+        formats::read_points(&bytes, Format::from_name(&name), max_points)
     }
     .with_context(|| format!("reading {}", path.display()))?;
+    if points.len() > max_points {
+        bail!(
+            "reading {}: {} points, above the limit of {max_points} (--max-cloud-points)",
+            path.display(),
+            points.len()
+        );
+    }
     Ok(Cloud::new(what, points)?)
+}
+
+/// A scan file's bytes, if it is a regular file of at most `limit` bytes (the service's clouds
+/// body limit): a device such as `/dev/zero` would be read until memory runs out, and a FIFO
+/// would wait for a writer forever, so both are refused before they are opened.
+fn read_file(path: &Path, limit: usize) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let shown = path.display();
+    let metadata = std::fs::metadata(path).with_context(|| format!("reading {shown}"))?;
+    if !metadata.is_file() {
+        bail!("reading {shown}: not a regular file");
+    }
+    let too_large = |size: u64| {
+        anyhow::anyhow!(
+            "reading {shown}: {size} bytes, above the limit of {limit} (--max-cloud-body-bytes)"
+        )
+    };
+    if metadata.len() > limit as u64 {
+        return Err(too_large(metadata.len()));
+    }
+    let file = std::fs::File::open(path).with_context(|| format!("reading {shown}"))?;
+    // The file may have grown since it was measured; no more than the limit is read either way.
+    let mut bytes = Vec::with_capacity(metadata.len() as usize);
+    file.take(limit as u64 + 1)
+        .read_to_end(&mut bytes)
+        .with_context(|| format!("reading {shown}"))?;
+    if bytes.len() > limit {
+        return Err(too_large(bytes.len() as u64));
+    }
+    Ok(bytes)
 }
 
 fn preprocessing(args: &ScanArgs) -> Result<Preprocessing> {

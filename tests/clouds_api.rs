@@ -772,6 +772,45 @@ async fn scans_above_the_clouds_limits_are_refused() {
             );
         }
     }
+    // Files whose bodies expand: 1-byte coordinates, and zeros compressed 88 to 1. Each is
+    // refused from its header's count, before its points are read.
+    let uchar_ply = [
+        "ply\nformat binary_little_endian 1.0\nelement vertex 20000\nproperty uchar x\n\
+         property uchar y\nproperty uchar z\nend_header\n"
+            .as_bytes(),
+        &[1; 60_000],
+    ]
+    .concat();
+    // A 3-byte literal, then a thousand 264-byte references to the byte before.
+    let lzf: Vec<u8> = [&[2, 0, 0, 0][..], &[7 << 5, 255, 0].repeat(1000)].concat();
+    let sizes = [
+        (lzf.len() as u32).to_le_bytes(),
+        (3u32 + 264_000).to_le_bytes(),
+    ]
+    .concat();
+    let pcd_bomb = [
+        "FIELDS x y z\nSIZE 1 1 1\nTYPE U U U\nPOINTS 88001\nDATA binary_compressed\n".as_bytes(),
+        &sizes,
+        &lzf,
+    ]
+    .concat();
+    for (file_name, bytes, declared) in
+        [("a.ply", &uchar_ply, 20_000), ("a.pcd", &pcd_bomb, 88_001)]
+    {
+        let response = post_form(
+            &url,
+            &[
+                ("source", Some(file_name), bytes),
+                file("target", &small_ply),
+            ],
+        )
+        .await;
+        let refusal = (file_name, StatusCode::UNPROCESSABLE_ENTITY, "too_large");
+        let body = common::assert_refusal(response, refusal, &doc, PATH).await;
+        let message = body["error"].as_str().unwrap();
+        let expected = format!("source cloud is {declared}, above the limit of 1000");
+        assert!(message.contains(&expected), "{message}");
+    }
     // The pair route keeps its own, larger body limit.
     let pair = json!({"correspondences": common::synthetic(3000)}).to_string();
     assert!(pair.len() > 100_000);
@@ -912,4 +951,79 @@ fn the_offline_register_prints_the_motion_and_a_reader_that_has_gone_ends_it_qui
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+/// `detarnet register` takes of a file what the service takes of a clouds body: a regular file
+/// (a device is never read, a FIFO without a writer never waited on) within the clouds body and
+/// point limits; anything else is a clear error and a non-zero status, before a model loads.
+#[test]
+fn the_offline_register_refuses_what_the_service_refuses() {
+    use std::ffi::OsString;
+    use std::process::{Command, Stdio};
+    use std::time::{Duration, Instant};
+
+    let room = room();
+    let files = Files::write(
+        "offline-refusals",
+        &[("room.npy", npy(&room)), ("moved.npy", npy(&moved(&room)))],
+    );
+    let path = |name: &str| OsString::from(files.dir.join(name));
+    let fifo = path("fifo.ply");
+    assert!(
+        Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let size = std::fs::metadata(files.dir.join("room.npy")).unwrap().len();
+    let n = room.len();
+    let cases = [
+        (
+            vec![path("room.npy"), path("moved.npy")],
+            ["--max-cloud-body-bytes".into(), (size - 1).to_string()],
+            format!("{size} bytes, above the limit of {}", size - 1),
+        ),
+        (
+            vec![path("moved.npy"), path("room.npy")],
+            ["--max-cloud-points".into(), (n - 1).to_string()],
+            format!("NPY: {n} points, above the limit of {}", n - 1),
+        ),
+        (
+            vec![fifo, path("moved.npy")],
+            ["--threads".into(), "1".into()],
+            "fifo.ply: not a regular file".into(),
+        ),
+        (
+            vec!["/dev/zero".into(), path("moved.npy")],
+            ["--threads".into(), "1".into()],
+            "/dev/zero: not a regular file".into(),
+        ),
+    ];
+    for (scans, flags, expected) in cases {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_detarnet"))
+            .arg("register")
+            .args(&scans)
+            .args(flags)
+            .arg("--model-dir")
+            .arg(common::repo_path("model"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Generous: only a command stuck on its input takes anywhere near this long.
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while child.try_wait().unwrap().is_none() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let stuck = child.try_wait().unwrap().is_none();
+        if stuck {
+            child.kill().unwrap();
+        }
+        let output = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stuck, "{scans:?}: still running after 30 s");
+        assert_eq!(output.status.code(), Some(1), "{scans:?}: {stderr}");
+        assert!(stderr.contains(&expected), "{scans:?}: {stderr}");
+    }
 }

@@ -41,7 +41,8 @@ pub struct Limits {
     /// Most bytes in one request body or gRPC message, but for clouds requests.
     pub max_body_bytes: usize,
     /// Most points in one cloud of a clouds request, as read (a file's non-finite points are
-    /// dropped before it is counted).
+    /// dropped before it is counted); a file may declare no more than this, dropped points
+    /// included, which bounds what its reader allocates before reading a point.
     pub max_cloud_points: usize,
     /// Most correspondences two scans yield with matching `both`: the network's sampled
     /// `NETWORK_N` first (so never fewer), then the other matches. Each is scored by the

@@ -2,8 +2,8 @@
 //!
 //! Every reader parses bytes already in memory: the caller reads the file or receives the
 //! request body. Inputs are untrusted, so a header count is never used to size an allocation
-//! before the bytes it describes are known to be there, and a corrupt file is an error, never a
-//! panic.
+//! before the bytes it describes are known to be there, nor before it is known to be within the
+//! caller's point limit, and a corrupt file is an error, never a panic.
 
 mod depth;
 mod npy;
@@ -86,6 +86,14 @@ pub enum FormatError {
         format: &'static str,
         detail: String,
     },
+    /// The file declares more points than the caller takes: refused from its header, before
+    /// any of them is read.
+    #[error("{format}: {declared} points, above the limit of {limit}")]
+    TooManyPoints {
+        format: &'static str,
+        declared: u64,
+        limit: usize,
+    },
     /// Camera intrinsics that cannot back-project a depth image.
     #[error("camera intrinsics: {0}")]
     BadIntrinsics(String),
@@ -112,16 +120,37 @@ impl FormatError {
             detail: detail.into(),
         }
     }
+
+    /// `declared` point records, if above `limit`, as an error.
+    fn check_count(format: &'static str, declared: u64, limit: usize) -> Result<(), Self> {
+        match usize::try_from(declared) {
+            Ok(n) if n <= limit => Ok(()),
+            _ => Err(Self::TooManyPoints {
+                format,
+                declared,
+                limit,
+            }),
+        }
+    }
 }
 
 /// Reads x, y, z of every point, in file order; a point with any non-finite coordinate is
 /// dropped (PCD and PLY mark missing returns of organised scans with NaN). Points are in the
 /// file's own coordinates: a PCD `VIEWPOINT` is not applied. `format`: None sniffs it.
-pub fn read_points(bytes: &[u8], format: Option<Format>) -> Result<Vec<[f64; 3]>, FormatError> {
+///
+/// A file whose header declares more than `max_points` points (missing ones included) is
+/// refused before any is read (`TooManyPoints`), so that what a reader allocates is bounded by
+/// the limit as well as by the bytes given, whatever a compressed or 1-byte-per-value body
+/// would expand to.
+pub fn read_points(
+    bytes: &[u8],
+    format: Option<Format>,
+    max_points: usize,
+) -> Result<Vec<[f64; 3]>, FormatError> {
     match format.or_else(|| Format::sniff(bytes)) {
-        Some(Format::Ply) => ply::read(bytes),
-        Some(Format::Pcd) => pcd::read(bytes),
-        Some(Format::Npy) => npy::read(bytes),
+        Some(Format::Ply) => ply::read(bytes, max_points),
+        Some(Format::Pcd) => pcd::read(bytes, max_points),
+        Some(Format::Npy) => npy::read(bytes, max_points),
         None => Err(FormatError::UnknownFormat),
     }
 }
@@ -206,9 +235,26 @@ fn tokens(bytes: &[u8]) -> impl Iterator<Item = &[u8]> {
         .filter(|t| !t.is_empty())
 }
 
-/// Parses an ASCII number token (integers too, as the value is only needed as f64).
-fn parse_f64(token: &[u8]) -> Option<f64> {
-    std::str::from_utf8(token).ok()?.parse().ok()
+/// Parses an ASCII number token (integers too, as the value is only needed as f64); the error
+/// says what is wrong with it. `nan` and `inf` are the text formats' spellings of a missing
+/// return and read as such, but a number too large for f64 (`1e400`) is the sender's mistake
+/// and is refused rather than dropped as a missing point.
+fn parse_f64(token: &[u8]) -> Result<f64, String> {
+    let text = String::from_utf8_lossy(token);
+    let value: f64 = text
+        .parse()
+        .map_err(|_| format!("bad number `{}`", clip(&text)))?;
+    let spelled_infinite = text
+        .trim_start_matches(['+', '-'])
+        .get(..3)
+        .is_some_and(|s| s.eq_ignore_ascii_case("inf"));
+    if value.is_infinite() && !spelled_infinite {
+        return Err(format!(
+            "number `{}` is beyond the range of f64",
+            clip(&text)
+        ));
+    }
+    Ok(value)
 }
 
 /// A point-vector capacity that trusts a header `count` only as far as `bytes_left` could hold
@@ -230,8 +276,43 @@ fn is_finite(p: &[f64; 3]) -> bool {
 
 #[cfg(test)]
 mod tests {
-    use super::{Format, FormatError, read_points};
+    use super::{Format, FormatError, parse_f64};
     use std::path::PathBuf;
+
+    /// Every reader under a limit no test file reaches; the readers' tests use it too.
+    pub(super) fn read_points(
+        bytes: &[u8],
+        format: Option<Format>,
+    ) -> Result<Vec<[f64; 3]>, FormatError> {
+        super::read_points(bytes, format, usize::MAX)
+    }
+
+    #[test]
+    fn numbers_beyond_f64_are_refused_and_spelled_infinities_are_missing_points() {
+        assert_eq!(parse_f64(b"-2.5e3"), Ok(-2500.0));
+        assert!(parse_f64(b"inf").unwrap().is_infinite());
+        assert!(parse_f64(b"-Infinity").unwrap().is_infinite());
+        assert!(parse_f64(b"nan").unwrap().is_nan());
+        assert_eq!(
+            parse_f64(b"1e400"),
+            Err("number `1e400` is beyond the range of f64".into())
+        );
+        assert!(parse_f64(b"-1e400").is_err());
+        assert_eq!(parse_f64(b"zwei"), Err("bad number `zwei`".into()));
+        let ply = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+                    property float z\nend_header\n1 2 3\n1e400 0 0\n";
+        let err = read_points(ply, None).unwrap_err().to_string();
+        assert_eq!(
+            err,
+            "PLY: number `1e400` is beyond the range of f64 in vertex 2"
+        );
+        let pcd = b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\n1 2 3\n0 1e400 0\n";
+        let err = read_points(pcd, None).unwrap_err().to_string();
+        assert_eq!(
+            err,
+            "PCD: number `1e400` is beyond the range of f64 in point 2"
+        );
+    }
 
     #[test]
     fn names_and_magic() {

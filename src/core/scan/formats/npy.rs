@@ -139,8 +139,9 @@ fn header(text: &[u8]) -> Result<Header<'_>, FormatError> {
     })
 }
 
-/// Reads a 2-D [N, 3] float32 or float64 array (either byte order, C or Fortran order).
-pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
+/// Reads a 2-D [N, 3] float32 or float64 array (either byte order, C or Fortran order); more
+/// than `max_points` rows are refused from the header.
+pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, FormatError> {
     let rest = bytes
         .strip_prefix(b"\x93NUMPY")
         .ok_or_else(|| malformed("no \\x93NUMPY magic"))?;
@@ -183,6 +184,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
             return Err(FormatError::unsupported(NPY, detail));
         }
     };
+    FormatError::check_count(NPY, n, max_points)?;
     let size = ty.size();
     let need = u128::from(n) * 3 * size as u128;
     let cut = || {
@@ -241,7 +243,8 @@ pub(super) fn write_f32(rows: usize, cols: usize, data: &[f32]) -> Vec<u8> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{FormatError, read_points, write_npy_f32};
+    use super::super::tests::read_points;
+    use super::super::{FormatError, write_npy_f32};
     use npyz::{DType, Order, Serialize, TypeStr, WriterBuilder};
 
     /// An NPY of `values` (in storage order) written by npyz with the given dtype and order.
@@ -347,6 +350,19 @@ mod tests {
         let full = npyz_float("<f4", &[3, 3], Order::C, &POINTS.concat());
         let cut = read_points(&full[..full.len() - 1], None).unwrap_err();
         assert!(matches!(cut, FormatError::Truncated { .. }), "{cut}");
+        let over = super::read(&full, 2).unwrap_err();
+        assert!(
+            matches!(
+                over,
+                FormatError::TooManyPoints {
+                    declared: 3,
+                    limit: 2,
+                    ..
+                }
+            ),
+            "{over}"
+        );
+        assert!(super::read(&full, 3).is_ok());
         let header = read_points(&full[..20], None).unwrap_err();
         assert!(matches!(header, FormatError::Truncated { .. }), "{header}");
         // A header length of 4 GiB in a tiny file.

@@ -2,6 +2,8 @@
 //! `binary` and `binary_compressed`. Binary data is little endian, as PCL writes it on every
 //! platform it runs on. `VIEWPOINT` is ignored: points come back in the file's coordinates.
 
+use std::ops::Range;
+
 use super::{FormatError, Scalar, capacity, clip, is_finite, next_line, parse_f64, tokens};
 
 const PCD: &str = "PCD";
@@ -99,9 +101,10 @@ fn header(bytes: &[u8]) -> Result<(Vec<Field<'_>>, u64, &str, usize), FormatErro
     Ok((fields, points, data, pos))
 }
 
-/// Reads the x, y, z fields of every point.
-pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
+/// Reads the x, y, z fields of every point; more than `max_points` are refused from the header.
+pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, FormatError> {
     let (fields, points, data, body) = header(bytes)?;
+    FormatError::check_count(PCD, points, max_points)?;
     // Byte offset of each field within a point, and the point's size.
     let mut offsets = Vec::with_capacity(fields.len());
     let mut stride = 0usize;
@@ -163,14 +166,19 @@ pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
                     FormatError::truncated(PCD, detail)
                 })?;
             let layout = xyz.map(|(i, ty)| (offsets[i], stride, ty));
-            gather(body, n, &layout)
+            gather([body; 3], n, &layout)
         }
         "binary_compressed" => {
-            let data = decompress(body, points, stride)?;
+            // Within `max_points`, so a usize; a column beyond the data saturates, and
+            // `decompress` refuses a size that is not `points` x `stride`.
+            let n = points as usize;
             // The decompressed data is column-major: all values of field 0, then field 1, ...
-            let n = data.len() / stride;
-            let layout = xyz.map(|(i, ty)| (n * offsets[i], fields[i].size, ty));
-            gather(&data, n, &layout)
+            // Only the x, y and z columns are kept.
+            let at = |offset: usize| n.saturating_mul(offset);
+            let columns = xyz.map(|(i, _)| at(offsets[i])..at(offsets[i] + fields[i].size));
+            let kept = decompress(body, points, stride, &columns)?;
+            let layout = xyz.map(|(i, ty)| (0, fields[i].size, ty));
+            gather([&kept[0], &kept[1], &kept[2]], n, &layout)
         }
         _ => Err(FormatError::unsupported(
             PCD,
@@ -179,12 +187,13 @@ pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
     }
 }
 
-/// Reads `n` points of `layout` from `data`, which the caller checked holds them.
-fn gather(data: &[u8], n: usize, layout: &Layout) -> Result<Vec<[f64; 3]>, FormatError> {
+/// Reads `n` points of `layout` from `data` (x from the first slice, y from the second, z from
+/// the third), which the caller checked holds them.
+fn gather(data: [&[u8]; 3], n: usize, layout: &Layout) -> Result<Vec<[f64; 3]>, FormatError> {
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
         let mut p = [0.0; 3];
-        for (v, &(base, step, ty)) in p.iter_mut().zip(layout) {
+        for ((v, &(base, step, ty)), data) in p.iter_mut().zip(layout).zip(data) {
             *v = data
                 .get(base + i * step..)
                 .and_then(|b| ty.decode(b, false))
@@ -224,10 +233,8 @@ fn ascii(
                     )
                 })?;
                 if let Some(axis) = *slot {
-                    p[axis] = parse_f64(token).ok_or_else(|| {
-                        let token = String::from_utf8_lossy(token);
-                        malformed(format!("bad number `{}` in point {point}", clip(&token)))
-                    })?;
+                    p[axis] = parse_f64(token)
+                        .map_err(|what| malformed(format!("{what} in point {point}")))?;
                 }
             }
         }
@@ -238,8 +245,14 @@ fn ascii(
     Ok(out)
 }
 
-/// Unpacks `DATA binary_compressed`: a u32 compressed size, a u32 uncompressed size, then LZF.
-fn decompress(body: &[u8], points: u64, stride: usize) -> Result<Vec<u8>, FormatError> {
+/// Unpacks `DATA binary_compressed`: a u32 compressed size, a u32 uncompressed size, then LZF;
+/// only the byte ranges `keep` of the uncompressed data are kept, one buffer each.
+fn decompress<const K: usize>(
+    body: &[u8],
+    points: u64,
+    stride: usize,
+    keep: &[Range<usize>; K],
+) -> Result<[Vec<u8>; K], FormatError> {
     const WHAT: &str = "DATA binary_compressed";
     let (sizes, rest) = body
         .split_first_chunk::<8>()
@@ -266,17 +279,32 @@ fn decompress(body: &[u8], points: u64, stride: usize) -> Result<Vec<u8>, Format
         let detail = format!("{WHAT}: {compressed} bytes cannot hold {uncompressed}");
         return Err(malformed(detail));
     }
-    lzf_decompress(input, uncompressed)
+    lzf_decompress(input, uncompressed, keep)
         .ok_or_else(|| malformed(format!("{WHAT}: corrupt LZF data")))
 }
 
-/// Decompresses liblzf's format into exactly `len` bytes; None if the data is corrupt.
+/// The farthest back an LZF reference reaches: 13 bits of distance, plus one.
+const LZF_WINDOW: usize = 1 << 13;
+
+/// Decompresses liblzf's format into exactly `len` bytes, of which only the ranges `keep` are
+/// kept, each in its own buffer; None if the data is corrupt. The rest passes through a window
+/// of the last `LZF_WINDOW` bytes, all a reference can reach, so that fields a reader does not
+/// need (a long descriptor per point, say) cost no memory however far they expand.
 ///
 /// A control byte below 32 starts a literal run of control + 1 bytes; any other is a back
 /// reference: length (control >> 5) + 2, where 7 means a following byte adds to it, and
 /// distance ((control & 31) << 8) + next byte + 1 back from the end of the output.
-fn lzf_decompress(input: &[u8], len: usize) -> Option<Vec<u8>> {
-    let mut out = Vec::with_capacity(len);
+fn lzf_decompress<const K: usize>(
+    input: &[u8],
+    len: usize,
+    keep: &[Range<usize>; K],
+) -> Option<[Vec<u8>; K]> {
+    let mut out = Output {
+        window: vec![0; LZF_WINDOW],
+        len: 0,
+        keep,
+        kept: keep.clone().map(|r| Vec::with_capacity(r.len())),
+    };
     let mut input = input.iter().copied();
     while let Some(ctrl) = input.next() {
         let ctrl = usize::from(ctrl);
@@ -290,23 +318,46 @@ fn lzf_decompress(input: &[u8], len: usize) -> Option<Vec<u8>> {
                 run += usize::from(input.next()?);
             }
             let distance = ((ctrl & 0x1f) << 8) + usize::from(input.next()?) + 1;
-            let start = out.len().checked_sub(distance)?;
+            if distance > out.len {
+                return None;
+            }
             // Byte by byte: a reference may overlap the bytes it produces (a repeating run).
-            for k in start..start + run + 2 {
-                out.push(out[k]);
+            for _ in 0..run + 2 {
+                out.push(out.window[(out.len - distance) % LZF_WINDOW]);
             }
         }
-        if out.len() > len {
+        if out.len > len {
             return None;
         }
     }
-    (out.len() == len).then_some(out)
+    (out.len == len).then_some(out.kept)
+}
+
+/// The decompressed stream: its last `LZF_WINDOW` bytes, its length so far, and the kept ranges.
+struct Output<'a, const K: usize> {
+    window: Vec<u8>,
+    len: usize,
+    keep: &'a [Range<usize>; K],
+    kept: [Vec<u8>; K],
+}
+
+impl<const K: usize> Output<'_, K> {
+    fn push(&mut self, byte: u8) {
+        self.window[self.len % LZF_WINDOW] = byte;
+        for (range, kept) in self.keep.iter().zip(&mut self.kept) {
+            if range.contains(&self.len) {
+                kept.push(byte);
+            }
+        }
+        self.len += 1;
+    }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::super::{FormatError, read_points};
-    use super::lzf_decompress;
+    use super::super::FormatError;
+    use super::super::tests::read_points;
+    use super::{LZF_WINDOW, lzf_decompress};
 
     const HEADER: &str = "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n\
         FIELDS x y z normal intensity\nSIZE 4 8 4 4 1\nTYPE F F F F U\nCOUNT 1 1 1 3 1\n\
@@ -371,24 +422,37 @@ mod tests {
         }
     }
 
+    // `[a..b]` is one range of the output to keep, not a list of numbers.
+    #[allow(clippy::single_range_in_vec_init)]
     #[test]
     fn lzf_back_reference() {
         // "ab" as a literal, then a 7-byte reference 2 back, overlapping itself ("abababa");
         // then a long one (length code 7, extra byte 3: 12 bytes) 1 back, repeating the "a".
         let lzf = [1, b'a', b'b', 5 << 5, 1, 7 << 5, 3, 0];
-        let out = lzf_decompress(&lzf, 2 + 7 + 12).unwrap();
+        let [out] = lzf_decompress(&lzf, 2 + 7 + 12, &[0..21]).unwrap();
         assert_eq!(out, [&b"ababababa"[..], &[b'a'; 12]].concat());
-        assert_eq!(lzf_decompress(&lzf, 20), None, "a wrong length is an error");
+        let [head, tail] = lzf_decompress(&lzf, 21, &[1..3, 8..10]).unwrap();
+        assert_eq!((&head[..], &tail[..]), (&b"ba"[..], &b"aa"[..]));
         assert_eq!(
-            lzf_decompress(&[1 << 5, 0], 3),
+            lzf_decompress(&lzf, 20, &[0..20]),
+            None,
+            "a wrong length is an error"
+        );
+        assert_eq!(
+            lzf_decompress(&[1 << 5, 0], 3, &[0..3]),
             None,
             "a reference before the start"
         );
         assert_eq!(
-            lzf_decompress(&[4, b'a'], 5),
+            lzf_decompress(&[4, b'a'], 5, &[0..5]),
             None,
             "a literal run past the end"
         );
+        // A reference as far back as LZF reaches, past a run that is not kept.
+        let mut far = lzf_literals(&(0..LZF_WINDOW).map(|i| (i % 251) as u8).collect::<Vec<_>>());
+        far.extend([(1 << 5) | 0x1f, 0xff]);
+        let [kept] = lzf_decompress(&far, LZF_WINDOW + 3, &[LZF_WINDOW..LZF_WINDOW + 3]).unwrap();
+        assert_eq!(kept, [0, 1, 2]);
     }
 
     fn error(bytes: &[u8]) -> FormatError {
@@ -420,6 +484,49 @@ mod tests {
         assert_eq!(read_points(latin1, None).unwrap(), [[1.0, 2.0, 3.0]]);
         let lzma = file("binary_lzma", b"");
         assert!(matches!(error(&lzma), FormatError::Unsupported { .. }));
+    }
+
+    /// A `binary_compressed` file of 1-byte fields declares as many points as its LZF can
+    /// expand to: the count is refused against the limit before anything is decompressed, and
+    /// within the limit only the x, y and z columns are kept.
+    #[test]
+    fn a_compressed_file_is_held_to_the_point_limit_before_it_expands() {
+        let n = 100_000;
+        let header = format!(
+            "FIELDS pad x y z\nSIZE 8 1 1 1\nTYPE U U U U\nCOUNT 4 1 1 1\nPOINTS {n}\n\
+             DATA binary_compressed\n"
+        );
+        // Zeros, as one literal byte then references of 264 bytes one back.
+        let stride = 35;
+        let uncompressed = n * stride;
+        let mut lzf = vec![0, 0];
+        let mut produced = 1;
+        while produced < uncompressed {
+            let run = (uncompressed - produced).min(264);
+            if run < 3 {
+                lzf.extend(std::iter::repeat_n([0, 0], run).flatten());
+            } else if run < 9 {
+                lzf.extend([((run - 2) << 5) as u8, 0]);
+            } else {
+                lzf.extend([7 << 5, (run - 9) as u8, 0]);
+            }
+            produced += run;
+        }
+        let sizes = [
+            (lzf.len() as u32).to_le_bytes(),
+            (uncompressed as u32).to_le_bytes(),
+        ];
+        let bytes = [header.as_bytes(), &sizes.concat()[..], &lzf[..]].concat();
+        assert!(bytes.len() * 80 < uncompressed, "{} bytes", bytes.len());
+        let err = super::super::read_points(&bytes, None, n - 1).unwrap_err();
+        assert!(
+            matches!(err, FormatError::TooManyPoints { declared, limit, .. }
+                if declared == n as u64 && limit == n - 1),
+            "{err}"
+        );
+        let points = super::super::read_points(&bytes, None, n).unwrap();
+        assert_eq!(points.len(), n);
+        assert!(points.iter().all(|p| *p == [0.0; 3]));
     }
 
     #[test]

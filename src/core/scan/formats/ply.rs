@@ -140,12 +140,7 @@ struct Ascii<I>(I);
 impl<'a, I: Iterator<Item = &'a [u8]>> Source for Ascii<I> {
     fn value(&mut self, _: Scalar) -> Result<f64, Stop> {
         let token = self.0.next().ok_or(Stop::End)?;
-        parse_f64(token).ok_or_else(|| {
-            Stop::Bad(format!(
-                "bad number `{}`",
-                clip(&String::from_utf8_lossy(token))
-            ))
-        })
+        parse_f64(token).map_err(Stop::Bad)
     }
 
     fn skip(&mut self, _: Scalar, n: u64) -> Result<(), Stop> {
@@ -238,14 +233,16 @@ fn points(
 }
 
 /// Reads the `vertex` element's x, y, z. Elements after it are not read, so e.g. a face list
-/// cut short after complete vertices still yields the points.
-pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
+/// cut short after complete vertices still yields the points. More than `max_points` vertices
+/// are refused before any is read.
+pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, FormatError> {
     let (encoding, elements, body) = header(bytes)?;
     let v = elements
         .iter()
         .position(|e| e.name == "vertex")
         .ok_or_else(|| malformed("no vertex element"))?;
     let vertex = &elements[v];
+    FormatError::check_count(PLY, vertex.count, max_points)?;
     let mut slots = vec![None; vertex.props.len()];
     for (axis, name) in ["x", "y", "z"].into_iter().enumerate() {
         let i = vertex
@@ -282,7 +279,8 @@ pub(super) fn read(bytes: &[u8]) -> Result<Vec<[f64; 3]>, FormatError> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{FormatError, read_points};
+    use super::super::FormatError;
+    use super::super::tests::read_points;
 
     /// Encodes `value` as PLY type `ty` in the given byte order.
     fn bin(ty: &str, value: f64, big: bool) -> Vec<u8> {
@@ -422,6 +420,31 @@ mod tests {
                 "{format}: {err}"
             );
         }
+    }
+
+    #[test]
+    fn more_vertices_than_the_limit_are_refused_before_any_is_read() {
+        // One byte per coordinate: the body holds 11 times more points than 32-byte points
+        // would; the count alone decides.
+        let header = "ply\nformat binary_little_endian 1.0\nelement vertex 1000\n\
+                      property uchar x\nproperty uchar y\nproperty uchar z\nend_header\n";
+        let bytes = [header.as_bytes(), &[7; 3000]].concat();
+        assert_eq!(super::read(&bytes, 1000).unwrap().len(), 1000);
+        let err = super::read(&bytes, 999).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                FormatError::TooManyPoints {
+                    declared: 1000,
+                    limit: 999,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        // A count beyond usize is refused the same way, not as a truncation.
+        let huge = header.replace("vertex 1000", "vertex 99999999999999999999");
+        assert!(super::read(huge.as_bytes(), 999).is_err());
     }
 
     #[test]
