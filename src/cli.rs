@@ -312,21 +312,20 @@ fn executable_dir() -> Option<PathBuf> {
         .map(Path::to_path_buf)
 }
 
-/// The explicit path if given (it must exist), else the first candidate that does.
+/// The explicit path if given (it must exist, and be `kind`: "a directory", "a file"), else
+/// the first candidate that does.
 fn first_existing(
     what: &str,
     explicit: Option<&Path>,
     candidates: Vec<PathBuf>,
-    exists: fn(&Path) -> bool,
+    (exists, kind): (fn(&Path) -> bool, &str),
 ) -> Result<PathBuf> {
     if let Some(path) = explicit {
-        return if exists(path) {
-            Ok(path.to_owned())
-        } else {
-            Err(StartError::Config(format!(
-                "{what} {} does not exist",
-                path.display()
-            )))
+        let shown = path.display();
+        return match (exists(path), path.exists()) {
+            (true, _) => Ok(path.to_owned()),
+            (false, true) => Err(StartError::Config(format!("{what} {shown} is not {kind}"))),
+            (false, false) => Err(StartError::Config(format!("{what} {shown} does not exist"))),
         };
     }
     candidates
@@ -344,7 +343,8 @@ pub fn find_model_dir(explicit: Option<&Path>) -> Result<PathBuf> {
     let mut candidates = vec![PathBuf::from("model")];
     candidates.extend(executable_dir().map(|d| d.join("../../model")));
     candidates.push(PathBuf::from("/opt/detarnet/model"));
-    first_existing("model directory", explicit, candidates, Path::is_dir)
+    let kind = (Path::is_dir as fn(&Path) -> bool, "a directory");
+    first_existing("model directory", explicit, candidates, kind)
 }
 
 /// Where the onnxruntime library is looked for; see [`ServeArgs::onnxruntime_lib`].
@@ -360,7 +360,8 @@ pub fn find_onnxruntime(explicit: Option<&Path>) -> Result<PathBuf> {
         .chain(executable_dir())
         .chain([PathBuf::from("/usr/local/lib")]);
     let candidates = dirs.map(|d| d.join(ONNXRUNTIME_LIBRARY)).collect();
-    first_existing("onnxruntime library", explicit, candidates, Path::is_file)
+    let kind = (Path::is_file as fn(&Path) -> bool, "a file");
+    first_existing("onnxruntime library", explicit, candidates, kind)
 }
 
 #[cfg(test)]

@@ -163,7 +163,7 @@ pub fn network_named(
     let library = cli::find_onnxruntime(onnxruntime_lib)?;
     let environment = model::init_runtime(&library)?;
     let dir = cli::find_model_dir(model_dir)?;
-    let files = model::discover(&dir)?;
+    let files = model::discover(&dir, name)?;
     let names: Vec<String> = files.iter().map(|f| f.card.name.clone()).collect();
     let checked = crate::service::self_checked(&environment, files, name, threads)?;
     let Some(file) = checked.into_iter().find(|f| f.card.name == name) else {

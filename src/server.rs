@@ -44,7 +44,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let library = cli::find_onnxruntime(args.onnxruntime_lib.as_deref())?;
     let environment = model::init_runtime(&library)?;
     let model_dir = cli::find_model_dir(args.model_dir.as_deref())?;
-    let files = model::discover(&model_dir)?;
+    let files = model::discover(&model_dir, &args.default_model)?;
     let limits = args.limits();
     let (workers, intra_op) = args.inference_threads();
     limits.check()?;

@@ -69,7 +69,7 @@ async fn every_shipped_variant_answers_its_own_golden_pair() {
     let server = common::start(&[]).await;
     let url = common::base_url(&server);
     let fp32 = common::golden();
-    let variants = detarnet::core::model::discover(&common::repo_path("model"))
+    let variants = detarnet::core::model::discover(&common::repo_path("model"), &fp32.model)
         .unwrap()
         .into_iter()
         .map(|found| found.card)

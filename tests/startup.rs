@@ -70,6 +70,37 @@ fn a_card_out_of_range_is_refused() {
         assert_refused(&serve(&dir, &[]), "inlier_threshold_m");
         std::fs::remove_dir_all(dir).unwrap();
     }
+    // The voxel the model was trained at must be one a scan may be preprocessed at.
+    for voxel in [0.0, -0.05, 1e9] {
+        let dir = model_dir_with("voxel", |card| card["voxel_size_m"] = voxel.into());
+        assert_refused(&serve(&dir, &[]), "voxel_size_m");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
+
+#[test]
+fn a_card_that_names_no_graph_hash_is_refused() {
+    let dir = model_dir_with("no-hash", |card| {
+        card.as_object_mut().unwrap().remove("onnx_sha256");
+    });
+    assert_refused(&serve(&dir, &[]), "onnx_sha256");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn every_shipped_card_names_its_graph_hash_and_golden_pair() {
+    let dir = common::repo_path("model");
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|e| e.to_str()) != Some("json") {
+            continue;
+        }
+        let card: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        for field in ["onnx_sha256", "golden"] {
+            assert!(card[field].is_string(), "{}: no {field}", path.display());
+        }
+    }
 }
 
 #[test]
@@ -121,6 +152,8 @@ fn a_missing_model_is_refused() {
     std::fs::remove_dir_all(dir).unwrap();
     let missing = std::env::temp_dir().join("detarnet-no-such-model-dir");
     assert_refused(&serve(&missing, &[]), "does not exist");
+    let file = common::repo_path("model/detarnet-indoor-small.json");
+    assert_refused(&serve(&file, &[]), "is not a directory");
 }
 
 #[test]
@@ -191,6 +224,49 @@ async fn a_variant_that_fails_its_self_check_is_left_out() {
     let other = common::repo_path("tests/golden/detarnet-indoor.json");
     card["golden"] = other.to_str().unwrap().into();
     std::fs::write(dir.join("wrong.json"), card.to_string()).unwrap();
+    let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
+    let info: serde_json::Value = reqwest::get(format!("{}/info", common::base_url(&server)))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(common::model_names(&info), [name]);
+    server.shutdown().await.unwrap();
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A variant whose card cannot be read, is out of range or names no graph hash is left out
+/// (its reason in the log), and the server starts with the models that load.
+#[tokio::test]
+async fn a_variant_with_a_bad_card_is_left_out() {
+    let dir = model_dir_with("bad-variants", |_| {});
+    let name = "detarnet-indoor-small";
+    let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
+    let shipped: serde_json::Value = serde_json::from_str(&text).unwrap();
+    type Edit = fn(&mut serde_json::Value);
+    let edits: [(&str, Edit); 3] = [
+        ("unreadable", |card| *card = "{not a card".into()),
+        ("no-hash", |card| {
+            card.as_object_mut().unwrap().remove("onnx_sha256");
+        }),
+        ("zero-voxel", |card| card["voxel_size_m"] = 0.0.into()),
+    ];
+    for (variant, edit) in edits {
+        std::fs::copy(
+            dir.join(format!("{name}.onnx")),
+            dir.join(format!("{variant}.onnx")),
+        )
+        .unwrap();
+        let mut card = shipped.clone();
+        card["name"] = variant.into();
+        edit(&mut card);
+        let text = match card.as_str() {
+            Some(raw) => raw.to_owned(),
+            None => card.to_string(),
+        };
+        std::fs::write(dir.join(format!("{variant}.json")), text).unwrap();
+    }
     let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
     let info: serde_json::Value = reqwest::get(format!("{}/info", common::base_url(&server)))
         .await

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::error::{Error, LoadError, Result};
+use crate::core::scan::VOXEL_RANGE;
 use crate::core::solver::INLIER_THRESHOLD_RANGE;
 
 /// Name of the graph input and outputs fixed by the ONNX contract (docs/design.md#contracts).
@@ -60,6 +61,10 @@ struct CardFields {
     input_centering: Centering,
     opset: Option<u64>,
     inlier_threshold_m: Option<f32>,
+    /// Required: a card must say which graph it describes (`check_graph_hash`).
+    onnx_sha256: String,
+    /// The voxel the model's training scans were preprocessed at, if the card says.
+    voxel_size_m: Option<f64>,
 }
 
 impl ModelCard {
@@ -71,6 +76,16 @@ impl ModelCard {
             return Err(serde::de::Error::custom(format!(
                 "inlier_threshold_m is {t}, outside {INLIER_THRESHOLD_RANGE:?} m"
             )));
+        }
+        if let Some(v) = fields.voxel_size_m
+            && !VOXEL_RANGE.contains(&v)
+        {
+            return Err(serde::de::Error::custom(format!(
+                "voxel_size_m is {v}, outside the scans' voxel range {VOXEL_RANGE:?} m"
+            )));
+        }
+        if fields.onnx_sha256.is_empty() {
+            return Err(serde::de::Error::custom("onnx_sha256 is empty"));
         }
         Ok(ModelCard {
             name: fields.name,
@@ -136,11 +151,12 @@ impl SelfCheck {
     }
 }
 
-/// A card that states `onnx_sha256` must describe the very graph beside it: a model file
-/// replaced or truncated without its card is refused rather than served under the card's name.
+/// A card's `onnx_sha256` (which `ModelCard::from_json` requires) must describe the very graph
+/// beside it: a model file replaced or truncated without its card is refused rather than served
+/// under the card's name.
 fn check_graph_hash(onnx: &Path, card: &ModelCard) -> std::result::Result<(), String> {
     let Some(expected) = card.raw.get("onnx_sha256").and_then(|v| v.as_str()) else {
-        return Ok(());
+        return Err("its card has no onnx_sha256".into());
     };
     let bytes = std::fs::read(onnx).map_err(|e| format!("{}: {e}", onnx.display()))?;
     let found: String = Sha256::digest(&bytes)
@@ -157,34 +173,25 @@ fn check_graph_hash(onnx: &Path, card: &ModelCard) -> std::result::Result<(), St
     }
 }
 
-/// Finds every `<name>.onnx` in `dir` that has a `<name>.json` card, sorted by name.
-pub fn discover(dir: &Path) -> Result<Vec<ModelFile>, LoadError> {
-    let load_err = |path: &Path, message: String| LoadError::Model {
-        path: path.to_owned(),
-        message,
-    };
+/// Finds every `<name>.onnx` in `dir` that has a `<name>.json` card, sorted by name. A model
+/// whose card or golden pair cannot be read, or whose card is out of range or does not describe
+/// its graph, is left out with the reason in the log, unless it is `default_model` (by its file
+/// name), which fails discovery: a broken variant must not keep the others from being served.
+pub fn discover(dir: &Path, default_model: &str) -> Result<Vec<ModelFile>, LoadError> {
     let mut found = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| load_err(dir, e.to_string()))? {
         let onnx = entry.map_err(|e| load_err(dir, e.to_string()))?.path();
         if onnx.extension().and_then(|e| e.to_str()) != Some("onnx") {
             continue;
         }
-        let card_path = onnx.with_extension("json");
-        if !card_path.is_file() {
-            tracing::warn!(model = %onnx.display(), "skipping model without a card");
-            continue;
+        match load_one(dir, &onnx) {
+            Ok(Some(file)) => found.push(file),
+            Ok(None) => tracing::warn!(model = %onnx.display(), "skipping model without a card"),
+            Err(e) if onnx.file_stem().and_then(|s| s.to_str()) == Some(default_model) => {
+                return Err(e);
+            }
+            Err(e) => tracing::error!(error = %e, "model left out"),
         }
-        let text =
-            std::fs::read_to_string(&card_path).map_err(|e| load_err(&card_path, e.to_string()))?;
-        let raw = serde_json::from_str(&text).map_err(|e| load_err(&card_path, e.to_string()))?;
-        let card = ModelCard::from_json(raw).map_err(|e| load_err(&card_path, e.to_string()))?;
-        check_graph_hash(&onnx, &card).map_err(|message| load_err(&card_path, message))?;
-        let self_check = SelfCheck::load(dir, &card)?.map(Arc::new);
-        found.push(ModelFile {
-            onnx,
-            card: Arc::new(card),
-            self_check,
-        });
     }
     found.sort_by(|a, b| a.card.name.cmp(&b.card.name));
     if let Some(twins) = found.windows(2).find(|w| w[0].card.name == w[1].card.name) {
@@ -204,6 +211,32 @@ pub fn discover(dir: &Path) -> Result<Vec<ModelFile>, LoadError> {
         ));
     }
     Ok(found)
+}
+
+fn load_err(path: &Path, message: String) -> LoadError {
+    LoadError::Model {
+        path: path.to_owned(),
+        message,
+    }
+}
+
+/// The model of `onnx` with its card and golden pair; None if it has no card.
+fn load_one(dir: &Path, onnx: &Path) -> Result<Option<ModelFile>, LoadError> {
+    let card_path = onnx.with_extension("json");
+    if !card_path.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&card_path).map_err(|e| load_err(&card_path, e.to_string()))?;
+    let raw = serde_json::from_str(&text).map_err(|e| load_err(&card_path, e.to_string()))?;
+    let card = ModelCard::from_json(raw).map_err(|e| load_err(&card_path, e.to_string()))?;
+    check_graph_hash(onnx, &card).map_err(|message| load_err(&card_path, message))?;
+    let self_check = SelfCheck::load(dir, &card)?.map(Arc::new);
+    Ok(Some(ModelFile {
+        onnx: onnx.to_owned(),
+        card: Arc::new(card),
+        self_check,
+    }))
 }
 
 static ENVIRONMENT: Mutex<Option<Environment>> = Mutex::new(None);
@@ -338,7 +371,8 @@ mod tests {
     fn card_keeps_unknown_fields_and_reads_centering() {
         let raw = serde_json::json!({
             "name": "m", "version": "1", "input_centering": "mean_of_both_clouds",
-            "opset": 17, "inlier_threshold_m": 0.1, "validation": {"recall": 0.9}
+            "opset": 17, "inlier_threshold_m": 0.1, "validation": {"recall": 0.9},
+            "onnx_sha256": "00", "voxel_size_m": 0.05
         });
         let card = ModelCard::from_json(raw.clone()).unwrap();
         assert_eq!(card.centering, Centering::MeanOfBothClouds);
@@ -351,7 +385,8 @@ mod tests {
     fn card_with_a_threshold_out_of_range_is_rejected() {
         for t in [0.0, -0.1, 1e-9, 1e30] {
             let raw = serde_json::json!({
-                "name": "m", "version": "1", "input_centering": "none", "inlier_threshold_m": t
+                "name": "m", "version": "1", "input_centering": "none", "inlier_threshold_m": t,
+                "onnx_sha256": "00"
             });
             let err = ModelCard::from_json(raw).unwrap_err().to_string();
             assert!(err.contains("inlier_threshold_m"), "{t}: {err}");
@@ -364,17 +399,63 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         for file in ["a", "b"] {
             std::fs::write(dir.join(format!("{file}.onnx")), b"").unwrap();
-            let card = r#"{"name": "same", "version": "1", "input_centering": "none"}"#;
+            let card = format!(
+                r#"{{"name": "same", "version": "1", "input_centering": "none",
+                    "onnx_sha256": "{EMPTY_SHA256}"}}"#
+            );
             std::fs::write(dir.join(format!("{file}.json")), card).unwrap();
         }
-        let err = discover(&dir).unwrap_err().to_string();
+        let err = discover(&dir, "a").unwrap_err().to_string();
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(err.contains("\"same\"") && err.contains("a.onnx"), "{err}");
     }
 
     #[test]
     fn card_without_centering_is_rejected() {
-        let raw = serde_json::json!({"name": "m", "version": "1"});
+        let raw = serde_json::json!({"name": "m", "version": "1", "onnx_sha256": "00"});
         assert!(ModelCard::from_json(raw).is_err());
+    }
+
+    /// The SHA-256 of no bytes.
+    const EMPTY_SHA256: &str = "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855";
+
+    #[test]
+    fn a_card_without_a_graph_hash_or_with_a_voxel_out_of_range_is_rejected() {
+        let card = |extra: serde_json::Value| {
+            let mut raw =
+                serde_json::json!({"name": "m", "version": "1", "input_centering": "none"});
+            raw.as_object_mut()
+                .unwrap()
+                .extend(extra.as_object().unwrap().clone());
+            ModelCard::from_json(raw).map_err(|e| e.to_string())
+        };
+        let no_hash = card(serde_json::json!({})).unwrap_err();
+        assert!(no_hash.contains("onnx_sha256"), "{no_hash}");
+        for voxel in [0.0, -0.05, 1e9] {
+            let err =
+                card(serde_json::json!({"onnx_sha256": "00", "voxel_size_m": voxel})).unwrap_err();
+            assert!(err.contains("voxel_size_m"), "{voxel}: {err}");
+        }
+        assert!(card(serde_json::json!({"onnx_sha256": "00", "voxel_size_m": 0.05})).is_ok());
+    }
+
+    #[test]
+    fn a_broken_variant_is_left_out_and_a_broken_default_fails_discovery() {
+        let dir = std::env::temp_dir().join(format!("detarnet-broken-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for file in ["good", "broken"] {
+            std::fs::write(dir.join(format!("{file}.onnx")), b"").unwrap();
+        }
+        let good = format!(
+            r#"{{"name": "good", "version": "1", "input_centering": "none",
+                "onnx_sha256": "{EMPTY_SHA256}"}}"#
+        );
+        std::fs::write(dir.join("good.json"), good).unwrap();
+        std::fs::write(dir.join("broken.json"), "{not a card").unwrap();
+        let found = discover(&dir, "good").map(|f| f.len());
+        let err = discover(&dir, "broken").unwrap_err().to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(found.unwrap(), 1);
+        assert!(err.contains("broken.json"), "{err}");
     }
 }

@@ -305,9 +305,10 @@ pub fn cpu_features() -> String {
     }
 }
 
-/// The models whose answer on their card's golden pair agrees with the card on this CPU. A
-/// model that disagrees is not served: it is left out, with an error in the log naming it,
-/// the CPU's features and the disagreement; if it is the default model, start-up fails.
+/// The models that load and whose answer on their card's golden pair agrees with the card on
+/// this CPU. A model that fails either is not served: it is left out, with an error in the log
+/// naming it (and for a disagreement, the CPU's features and how); if it is the default model,
+/// start-up fails.
 pub fn self_checked(
     environment: &Environment,
     files: Vec<ModelFile>,
@@ -316,29 +317,38 @@ pub fn self_checked(
 ) -> Result<Vec<ModelFile>, StartError> {
     let mut served = Vec::with_capacity(files.len());
     for file in files {
-        let Some(check) = file.self_check.clone() else {
-            served.push(file);
-            continue;
-        };
-        let mut network = Network::load(environment, &file, threads)?;
         let name = file.card.name.clone();
-        let checked = guarded(&name, || disagreement(&mut network, &check));
-        match checked
-            .map_err(|e| StartError::Config(format!("self-check of model {name:?}: {e}")))?
-        {
-            None => served.push(file),
-            Some(how) => {
-                let cpu = cpu_features();
-                tracing::error!(model = %name, cpu, disagreement = %how, "model fails its self-check on this CPU; not served");
-                if name == default_model {
-                    return Err(StartError::Config(format!(
-                        "default model {name:?} fails its self-check on this CPU ({cpu}): {how}"
-                    )));
-                }
-            }
+        match self_check(environment, &file, threads) {
+            Ok(()) => served.push(file),
+            Err(e) if name == default_model => return Err(e),
+            Err(e) => tracing::error!(model = %name, error = %e, "model left out"),
         }
     }
     Ok(served)
+}
+
+/// Loads one model and, if its card names a golden pair, checks its answer on it.
+fn self_check(
+    environment: &Environment,
+    file: &ModelFile,
+    threads: SessionThreads,
+) -> Result<(), StartError> {
+    let mut network = Network::load(environment, file, threads)?;
+    let Some(check) = file.self_check.clone() else {
+        return Ok(());
+    };
+    let name = &file.card.name;
+    let checked = guarded(name, || disagreement(&mut network, &check));
+    match checked.map_err(|e| StartError::Config(format!("self-check of model {name:?}: {e}")))? {
+        None => Ok(()),
+        Some(how) => {
+            let cpu = cpu_features();
+            tracing::error!(model = %name, cpu, disagreement = %how, "model fails its self-check on this CPU; not served");
+            Err(StartError::Config(format!(
+                "model {name:?} fails its self-check on this CPU ({cpu}): {how}"
+            )))
+        }
+    }
 }
 
 impl Engine {
