@@ -200,11 +200,18 @@ pub fn decode_pb_batch(request: pb::RegisterBatchRequest, limits: &Limits) -> Re
     })
 }
 
-/// The options of `POST /register/clouds`, all but the clouds themselves: the JSON body's other
-/// fields, and the multipart form's text parts (`src/openapi.json`).
+/// The fields of `POST /register/clouds` (`src/openapi.json`): the JSON body, and the multipart
+/// form's text parts, which are the options only (its clouds are file parts).
+///
+/// One struct refusing unknown fields, rather than the clouds in a struct that flattens the
+/// options in: serde's `flatten` buffers every field it does not know, value and all, before
+/// the refusal, where this refuses an unknown name before reading its value.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CloudsOptions {
+    /// The clouds of a JSON body; None in a form and from protobuf, which carry them apart.
+    pub source: Option<Vec<[f64; 3]>>,
+    pub target: Option<Vec<[f64; 3]>>,
     /// Metres, within `scan::VOXEL_RANGE`; default `scan::DEFAULT_VOXEL`.
     pub voxel_size: Option<f64>,
     /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
@@ -222,16 +229,6 @@ pub struct CloudsOptions {
     pub refine: bool,
     /// `consensus` (default) or `network`.
     pub estimator: Option<String>,
-}
-
-/// `POST /register/clouds` JSON body (`src/openapi.json`).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JsonCloudsRequest {
-    pub source: Vec<[f64; 3]>,
-    pub target: Vec<[f64; 3]>,
-    #[serde(flatten)]
-    pub options: CloudsOptions,
 }
 
 /// A decoded clouds request, whichever format it came in. Shared with the inference thread,
@@ -306,11 +303,15 @@ impl CloudsOptions {
 
 /// Parses and validates a `POST /register/clouds` JSON body.
 pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds> {
-    let request: JsonCloudsRequest =
+    let mut request: CloudsOptions =
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
-    let source = limits.check_cloud("source", request.source)?;
-    let target = limits.check_cloud("target", request.target)?;
-    request.options.with_clouds(source, target, limits)
+    let cloud = |what: &str, points: Option<Vec<[f64; 3]>>| {
+        let points = points.ok_or_else(|| Error::Malformed(format!("missing field `{what}`")))?;
+        limits.check_cloud(what, points)
+    };
+    let source = cloud("source", request.source.take())?;
+    let target = cloud("target", request.target.take())?;
+    request.with_clouds(source, target, limits)
 }
 
 /// Reads a `POST /register/clouds` multipart form: file parts `source` and `target` (PLY, PCD
@@ -450,6 +451,8 @@ pub fn decode_clouds_pb(
     let source = cloud_from_pb("source", request.source, limits)?;
     let target = cloud_from_pb("target", request.target, limits)?;
     let options = CloudsOptions {
+        source: None,
+        target: None,
         voxel_size: request.voxel_size,
         source_viewpoint: viewpoint_from_pb("source", request.source_viewpoint)?,
         target_viewpoint: viewpoint_from_pb("target", request.target_viewpoint)?,

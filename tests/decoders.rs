@@ -107,3 +107,24 @@ fn mutated_inputs_are_decoded_or_refused_with_a_4xx() {
         }
     }
 }
+
+/// An unknown field of a clouds body is refused at its name, before its value is read: a
+/// value that would take most of the body (and many times its size, parsed) is never parsed,
+/// which the error's position shows, and a body cut off inside it is refused the same way.
+#[test]
+fn an_unknown_clouds_field_is_refused_before_its_value_is_read() {
+    let limits = targets::default_limits();
+    let head = r#"{"source": [[0, 0, 0]], "target": [[0, 0, 1]], "junk": "#;
+    let value = format!("[{}]", vec!["[1.5, 2.5, 3.5]"; 100_000].join(","));
+    for body in [format!("{head}{value}}}"), format!("{head}{value}")] {
+        let err = detarnet::api::decode_clouds_json(body.as_bytes(), &limits).unwrap_err();
+        let message = err.to_string();
+        assert!(message.contains("unknown field `junk`"), "{message}");
+        let column: usize = message.rsplit("column ").next().unwrap().parse().unwrap();
+        assert!(column <= head.len(), "{message}");
+    }
+    // The clouds are required as before.
+    let err = detarnet::api::decode_clouds_json(br#"{"source": [[0, 0, 0]]}"#, &limits);
+    let message = err.unwrap_err().to_string();
+    assert!(message.contains("missing field `target`"), "{message}");
+}
