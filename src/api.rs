@@ -3,6 +3,7 @@
 //! one mapping of each to and from the core's types. HTTP takes protobuf bodies too, so neither
 //! adapter owns a format.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -239,6 +240,18 @@ pub struct DecodedClouds {
     pub request: Arc<CloudsRequest>,
 }
 
+/// Most parts in a `multipart/form-data` body. The form has two files and ten options, so a
+/// form of more is no request of this API, and refusing it before its parts are read bounds
+/// the work any form costs.
+pub const MAX_FORM_PARTS: usize = 32;
+
+/// The refusal of a form of more than `limit` parts (`Limits::max_form_parts`).
+pub fn too_many_form_parts(limit: usize) -> Error {
+    Error::InvalidInput(format!(
+        "the form has more than {limit} parts: send the two clouds and the options only"
+    ))
+}
+
 /// One part of a `multipart/form-data` body, as the HTTP adapter read it.
 #[derive(Debug)]
 pub struct FormPart {
@@ -320,8 +333,11 @@ pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds>
 /// `true`, `[0, 0, 1.5]`), a string option's as bare text (`sampled`); a name that is no option
 /// is refused, as the JSON body refuses an unknown field.
 pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<DecodedClouds> {
+    if parts.len() > limits.max_form_parts {
+        return Err(too_many_form_parts(limits.max_form_parts));
+    }
     let mut clouds: [Option<Cloud>; 2] = [None, None];
-    let mut texts: Vec<(String, String)> = Vec::new();
+    let mut texts: BTreeMap<String, String> = BTreeMap::new();
     for part in parts {
         let name = part
             .name
@@ -346,12 +362,12 @@ pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<Decod
             clouds[side] = Some(limits.check_cloud(&name, points)?);
             continue;
         }
-        if texts.iter().any(|(n, _)| *n == name) {
+        if texts.contains_key(&name) {
             return Err(given_twice());
         }
         let text = String::from_utf8(part.data)
             .map_err(|_| Error::InvalidInput(format!("form part {name:?} is not UTF-8 text")))?;
-        texts.push((name, text));
+        texts.insert(name, text);
     }
     let fields = texts
         .iter()

@@ -227,10 +227,10 @@ pub struct ServeArgs {
     /// 408 and its connection's buffer back.
     #[arg(long, env = "DETARNET_BODY_TIMEOUT_MS", default_value_t = 10_000, value_parser = deadline_ms())]
     pub body_timeout_ms: u64,
-    /// Most bytes of request bodies held at once, over all requests of both transports: an
-    /// HTTP body reserves its declared length (else `--max-body-bytes`) before it is read, a
-    /// gRPC message takes room as it arrives; a request that finds no room is shed (503,
-    /// `RESOURCE_EXHAUSTED`). At least `--max-body-bytes` and `--max-cloud-body-bytes`.
+    /// Most bytes of request bodies held at once, over all requests of both transports: a body
+    /// takes room as its bytes arrive, whatever it declares; a request that finds no room is
+    /// shed (503, `RESOURCE_EXHAUSTED`). At least `--max-body-bytes` and
+    /// `--max-cloud-body-bytes`.
     #[arg(long, env = "DETARNET_BODY_BUDGET_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = at_least_one())]
     pub body_budget_bytes: usize,
     /// Most connections open at once, HTTP and gRPC together; one more is closed as soon as it
@@ -291,6 +291,8 @@ impl ServeArgs {
             body_budget_bytes: self.body_budget_bytes,
             max_connections: self.max_connections,
             header_timeout_ms: self.header_timeout_ms,
+            probe_connections: crate::connections::PROBE_RESERVE,
+            max_form_parts: crate::api::MAX_FORM_PARTS,
         }
     }
 

@@ -22,7 +22,7 @@ use tracing::Level;
 use crate::api::{self, ErrorBody, FormPart, TimingMs};
 use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
-use crate::service::{Admission, BodyReservation, Engine, Limits};
+use crate::service::{Admission, BodyMeter, Engine, Limits};
 
 const PROTOBUF: &str = "application/x-protobuf";
 /// The OpenAPI description of this router, checked against real responses by the tests.
@@ -92,43 +92,64 @@ fn media_type(headers: &HeaderMap, name: header::HeaderName) -> Option<String> {
 }
 
 /// The whole body, within the route's byte limit (`limit`) and the body deadline, and its room
-/// in the body budget, reserved before it is read and held until the reservation is dropped.
+/// in the body budget, taken as its bytes arrive (`BodyMeter`) and held until the meter is
+/// dropped: a client that declares a large body and sends little holds no more than it sent.
 /// The deadline covers the whole body, not each read: a client trickling a byte at a time
-/// would otherwise hold its connection and buffer for as long as it likes. A body over the
-/// limit is read to its end and dropped (within the same deadline) before the 413, so that a
-/// client that sends it whole, without waiting for `100 Continue`, reads the answer rather
-/// than a broken pipe.
+/// would otherwise hold its connection and buffer for as long as it likes.
+///
+/// A body declared over the limit is refused before any of it is read. A client that waits
+/// for `100 Continue` gets the 413 at once (and never the `100`, since the body is not read);
+/// one that does not is likely sending it already, so its body is read to its end and dropped
+/// (within the same deadline, holding no room in the budget) before the 413, so that it reads
+/// the answer rather than a broken pipe.
 async fn receive(
     engine: &Engine,
     headers: &HeaderMap,
     body: Body,
     limit: usize,
-) -> Result<(Bytes, BodyReservation)> {
+) -> Result<(Bytes, BodyMeter)> {
     let declared = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
     let limits = engine.limits();
-    let reservation = match engine.reserve_body(declared, limit) {
-        Ok(reservation) => reservation,
-        Err(e) => return Err(refuse(body, e, limits).await),
-    };
-    let body = read_keeping(body, limit, limit, limits).await?;
-    Ok((body, reservation))
+    if declared.is_some_and(|n| n > limit as u64) {
+        let refusal = Error::BodyTooLarge { limit };
+        let waits_for_continue = headers
+            .get(header::EXPECT)
+            .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
+        if waits_for_continue {
+            return Err(refusal);
+        }
+        return match read_body(body, limit, None, limits).await {
+            Err(e @ Error::BodyTimeout(_)) => Err(e),
+            _ => Err(refusal),
+        };
+    }
+    let mut meter = engine.meter_body();
+    let body = read_body(body, limit, Some(&mut meter), limits).await?;
+    Ok((body, meter))
 }
 
-/// The body, keeping at most `keep` bytes: beyond them the rest is read and dropped, and the
-/// answer is 413 (`limit` is the limit reported).
-async fn read_keeping(body: Body, keep: usize, limit: usize, limits: &Limits) -> Result<Bytes> {
-    let mut body = body;
+/// The body within the body deadline, at most `limit` bytes of it kept, each counted in
+/// `meter` as it arrives; beyond `limit`, or without a meter, the rest is read and dropped, and
+/// the answer is 413. A full budget refuses the body (503) at the first bytes it has no room
+/// for.
+async fn read_body(
+    mut body: Body,
+    limit: usize,
+    mut meter: Option<&mut BodyMeter>,
+    limits: &Limits,
+) -> Result<Bytes> {
     let read = async {
         let mut kept = Vec::new();
-        let mut over = false;
+        let mut over = meter.is_none();
         while let Some(frame) = body.frame().await {
             let frame = frame.map_err(|e| Error::Malformed(format!("reading the body: {e}")))?;
             if let Ok(data) = frame.into_data() {
-                over |= kept.len() + data.len() > keep;
-                if !over {
+                over |= kept.len() + data.len() > limit;
+                if let Some(meter) = meter.as_deref_mut().filter(|_| !over) {
+                    meter.count(data.len())?;
                     kept.extend_from_slice(&data);
                 }
             }
@@ -142,18 +163,6 @@ async fn read_keeping(body: Body, keep: usize, limit: usize, limits: &Limits) ->
         Err(_) => Err(Error::BodyTimeout(limits.body_timeout_ms)),
         Ok(result) => result,
     }
-}
-
-/// `refusal`, once a body declared too large has been read to its end and dropped, none of it
-/// kept, since it holds no room in the body budget (see `receive`); any other refusal at
-/// once, the body unread.
-async fn refuse(body: Body, refusal: Error, limits: &Limits) -> Error {
-    if let Error::BodyTooLarge { limit } = refusal
-        && let Err(e @ Error::BodyTimeout(_)) = read_keeping(body, 0, limit, limits).await
-    {
-        return e;
-    }
-    refusal
 }
 
 /// Whether the client asks for a protobuf answer.
@@ -185,20 +194,37 @@ struct Admitted<T> {
     decode_time: Duration,
 }
 
-async fn admit_and_decode<T>(
+async fn admit_and_decode<T: Send + 'static>(
     engine: &Engine,
     head: http::request::Parts,
     body: Body,
     limit: usize,
-    decode: impl AsyncFnOnce(&str, http::request::Parts, Bytes) -> Result<T>,
+    decode: impl FnOnce(&str, http::request::Parts, Bytes) -> Result<T> + Send + 'static,
 ) -> Result<Admitted<T>> {
-    let (body, reservation) = receive(engine, &head.headers, body, limit).await?;
+    let (body, meter) = receive(engine, &head.headers, body, limit).await?;
     let started = Instant::now();
     // Before decoding: shedding must stay cheap for the server to recover from overload.
     let admission = engine.try_admit(1)?;
     let content_type = media_type(&head.headers, header::CONTENT_TYPE).unwrap_or_default();
-    let request = decode(&content_type, head, body).await?;
-    drop(reservation);
+    // Decoding takes CPU in proportion to the body (a scan file's parsing, tens of MiB of
+    // JSON), so it runs on a blocking thread: no body may hold up the runtime's other
+    // connections, `/health` among them. At most `max_in_flight` run at once, since only
+    // admitted requests decode, and each within the request's deadline. The body's room in
+    // the budget goes with it, and is given back when the decoder is done with the bytes.
+    let decoding = tokio::task::spawn_blocking(move || {
+        let decoded = decode(&content_type, head, body);
+        drop(meter);
+        decoded
+    });
+    let limits = engine.limits();
+    let request = match tokio::time::timeout(limits.request_timeout(), decoding).await {
+        Err(_) => return Err(Error::DeadlineExceeded(limits.request_timeout_ms)),
+        Ok(Err(e)) => {
+            tracing::error!(error = %e, "decoding a request body panicked");
+            return Err(Error::Internal);
+        }
+        Ok(Ok(decoded)) => decoded?,
+    };
     let decode_time = started.elapsed();
     engine.metrics().stage(Stage::Decode, decode_time);
     Ok(Admitted {
@@ -212,10 +238,10 @@ async fn admit_and_decode<T>(
 async fn register(State(engine): State<Arc<Engine>>, request: Request) -> Result<Response> {
     let (head, body) = request.into_parts();
     let answer_in_protobuf = wants_protobuf(&head.headers);
-    let limits = engine.limits();
-    let decode = async |media: &str, _, body: Bytes| match media {
-        "application/json" => api::decode_json(&body, limits),
-        PROTOBUF | "application/protobuf" => api::decode_protobuf(&body, limits),
+    let limits = *engine.limits();
+    let decode = move |media: &str, _, body: Bytes| match media {
+        "application/json" => api::decode_json(&body, &limits),
+        PROTOBUF | "application/protobuf" => api::decode_protobuf(&body, &limits),
         other => Err(Error::UnsupportedMediaType(other.to_owned())),
     };
     let admitted = admit_and_decode(&engine, head, body, limits.max_body_bytes, decode).await?;
@@ -239,11 +265,16 @@ async fn register(State(engine): State<Arc<Engine>>, request: Request) -> Result
 async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) -> Result<Response> {
     let (head, body) = request.into_parts();
     let answer_in_protobuf = wants_protobuf(&head.headers);
-    let limits = engine.limits();
-    let decode = async |media: &str, head, body: Bytes| match media {
-        "application/json" => api::decode_clouds_json(&body, limits),
-        "multipart/form-data" => api::decode_clouds_form(form_parts(head, body).await?, limits),
-        PROTOBUF | "application/protobuf" => api::decode_clouds_protobuf(&body, limits),
+    let limits = *engine.limits();
+    let decode = move |media: &str, head, body: Bytes| match media {
+        "application/json" => api::decode_clouds_json(&body, &limits),
+        "multipart/form-data" => {
+            // The body is in memory, so splitting it into parts never waits on the client.
+            let parts = form_parts(head, body, limits.max_form_parts);
+            let parts = tokio::runtime::Handle::current().block_on(parts)?;
+            api::decode_clouds_form(parts, &limits)
+        }
+        PROTOBUF | "application/protobuf" => api::decode_clouds_protobuf(&body, &limits),
         other => Err(Error::UnsupportedMediaType(other.to_owned())),
     };
     let limit = limits.max_cloud_body_bytes;
@@ -268,8 +299,13 @@ async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) ->
     Ok(with_server_timing(response, &timing))
 }
 
-/// The parts of a `multipart/form-data` body already read whole.
-async fn form_parts(head: http::request::Parts, body: Bytes) -> Result<Vec<FormPart>> {
+/// The parts of a `multipart/form-data` body already read whole; a form of more than
+/// `max_parts` is refused at the first part beyond them.
+async fn form_parts(
+    head: http::request::Parts,
+    body: Bytes,
+    max_parts: usize,
+) -> Result<Vec<FormPart>> {
     let malformed = |e: String| Error::Malformed(format!("form: {e}"));
     let request = Request::from_parts(head, Body::from(body));
     let mut form = Multipart::from_request(request, &())
@@ -281,6 +317,9 @@ async fn form_parts(head: http::request::Parts, body: Bytes) -> Result<Vec<FormP
         .await
         .map_err(|e| malformed(e.body_text()))?
     {
+        if parts.len() == max_parts {
+            return Err(api::too_many_form_parts(max_parts));
+        }
         let name = field.name().map(str::to_owned);
         let file_name = field.file_name().map(str::to_owned);
         let data = field.bytes().await.map_err(|e| malformed(e.body_text()))?;

@@ -91,7 +91,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
     let (http_addr, grpc_addr) = (http_listener.local_addr()?, grpc_listener.local_addr()?);
     let stop = CancellationToken::new();
 
-    let cap = connections::Cap::new(limits.max_connections);
+    let cap = connections::Cap::new(&limits);
     let router = crate::http::router(engine.clone());
     let http = tokio::spawn(connections::serve(
         http_listener,
@@ -122,7 +122,7 @@ pub async fn start(args: &ServeArgs) -> Result<Running> {
             .add_service(reflection)
             .add_service(crate::grpc::service(engine.clone()))
             .serve_with_incoming_shutdown(
-                connections::incoming(grpc_listener, cap),
+                connections::incoming(grpc_listener, cap, limits),
                 stop.clone().cancelled_owned(),
             ),
     );

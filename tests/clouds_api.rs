@@ -1027,3 +1027,47 @@ fn the_offline_register_refuses_what_the_service_refuses() {
         assert!(stderr.contains(&expected), "{scans:?}: {stderr}");
     }
 }
+
+/// A form of a hundred thousand tiny parts is refused with a 400 at the first part beyond the
+/// cap, and while two such forms are being read, `/health` answers as it would on an idle
+/// server: reading a form never holds up the runtime.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_form_of_many_parts_is_refused_and_health_never_waits_for_it() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let doc = openapi();
+    let names: Vec<String> = (0..100_000).map(|i| format!("o{i}")).collect();
+    let parts: Vec<Part> = names
+        .iter()
+        .map(|n| (n.as_str(), None, &b"1"[..]))
+        .collect();
+    let (content_type, body) = form(&parts);
+    let hostile = || {
+        let (url, content_type, body) = (url.clone(), content_type.clone(), body.clone());
+        tokio::spawn(async move { post(&url, &content_type, body).await })
+    };
+    let forms = [hostile(), hostile()];
+    let client = reqwest::Client::new();
+    while !forms.iter().all(|f| f.is_finished()) {
+        // Generous: an idle server answers in a millisecond.
+        let health = client
+            .get(format!("{url}/health"))
+            .timeout(std::time::Duration::from_secs(2))
+            .send()
+            .await
+            .expect("/health answers within 2 s while forms are read");
+        assert_eq!(health.status(), StatusCode::OK);
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    for form in forms {
+        let refusal = (
+            "a form of 100000 parts",
+            StatusCode::BAD_REQUEST,
+            "invalid_input",
+        );
+        let body = common::assert_refusal(form.await.unwrap(), refusal, &doc, PATH).await;
+        let message = body["error"].as_str().unwrap();
+        assert!(message.contains("more than 32 parts"), "{message}");
+    }
+    server.shutdown().await.unwrap();
+}

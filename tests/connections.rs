@@ -84,9 +84,10 @@ async fn beyond_the_connection_cap_a_connection_is_closed_and_open_ones_are_serv
     let addr = server.http_addr;
     let mut first = TcpStream::connect(addr).await.unwrap();
     let second = TcpStream::connect(addr).await.unwrap();
-    // Both are accepted and held; the third is closed as soon as it is accepted.
+    // Both are accepted and held; a third is closed as soon as it is accepted (on the gRPC
+    // port, which shares the cap: on HTTP it would take a probe's place).
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let mut third = TcpStream::connect(addr).await.unwrap();
+    let mut third = TcpStream::connect(server.grpc_addr).await.unwrap();
     until_closed(&mut third, Duration::from_secs(5)).await;
     // The open ones are still served.
     first
@@ -96,9 +97,85 @@ async fn beyond_the_connection_cap_a_connection_is_closed_and_open_ones_are_serv
     let mut answer = Vec::new();
     first.read_to_end(&mut answer).await.unwrap();
     assert!(String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"));
-    // With one of them gone, a new client gets in.
+    // With one of them gone, a new client gets in, to more than the probes.
     drop(second);
     tokio::time::sleep(Duration::from_millis(200)).await;
-    assert!(health(addr).await.contains("200"));
+    let mut fourth = TcpStream::connect(addr).await.unwrap();
+    fourth
+        .write_all(b"GET /info HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    let mut answer = Vec::new();
+    fourth.read_to_end(&mut answer).await.unwrap();
+    assert!(String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"));
+    server.shutdown().await.unwrap();
+}
+
+/// gRPC connections that never send their HTTP/2 preface lose it after the header deadline,
+/// and so does one that sends the preface and then nothing for as long as a call may last.
+#[tokio::test]
+async fn silent_and_idle_grpc_connections_are_closed() {
+    let server = common::start(&[
+        "--header-timeout-ms",
+        "400",
+        "--request-timeout-ms",
+        "300",
+        "--body-timeout-ms",
+        "300",
+    ])
+    .await;
+    let mut silent = TcpStream::connect(server.grpc_addr).await.unwrap();
+    let closed = until_closed(&mut silent, Duration::from_secs(5)).await;
+    assert!(
+        closed >= Duration::from_millis(300),
+        "cut off early: {closed:?}"
+    );
+    let mut idle = TcpStream::connect(server.grpc_addr).await.unwrap();
+    idle.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
+        .await
+        .unwrap();
+    until_closed(&mut idle, Duration::from_secs(5)).await;
+    // A real client is served all the same.
+    let mut client = common::grpc_client(&server).await;
+    let request = detarnet::api::pb::RegisterRequest {
+        correspondences: common::synthetic(64).into_iter().flatten().collect(),
+        ..Default::default()
+    };
+    assert!(client.register(request).await.is_ok());
+    server.shutdown().await.unwrap();
+}
+
+/// With every connection under the cap held by silent gRPC clients, `/health` and `/ready`
+/// still answer on connections of their own, and anything else is shed with a 503.
+#[tokio::test]
+async fn probes_are_answered_while_the_connections_are_all_taken() {
+    let server = common::start(&["--max-connections", "4", "--header-timeout-ms", "60000"]).await;
+    let mut held = Vec::new();
+    for _ in 0..4 {
+        held.push(TcpStream::connect(server.grpc_addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut extra = TcpStream::connect(server.grpc_addr).await.unwrap();
+    until_closed(&mut extra, Duration::from_secs(5)).await;
+    assert!(health(server.http_addr).await.contains("200"));
+    let mut ready = TcpStream::connect(server.http_addr).await.unwrap();
+    ready
+        .write_all(b"GET /ready HTTP/1.1\r\nhost: x\r\n\r\n")
+        .await
+        .unwrap();
+    // A probe's connection serves one request and closes.
+    let mut answer = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(5), ready.read_to_end(&mut answer));
+    read.await.expect("a probe's connection closes").unwrap();
+    assert!(String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"));
+    let mut other = TcpStream::connect(server.http_addr).await.unwrap();
+    other
+        .write_all(b"GET /info HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    let mut answer = Vec::new();
+    other.read_to_end(&mut answer).await.unwrap();
+    assert!(String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 503"));
+    drop(held);
     server.shutdown().await.unwrap();
 }

@@ -367,18 +367,23 @@ async fn the_connection_cap_counts_http_and_grpc_together() {
         .await
         .unwrap();
     let grpc = common::grpc_client(&server).await;
-    // Both places are taken: one more connection, on either port, is closed at once.
-    for addr in [server.grpc_addr, server.http_addr] {
-        let mut extra = tokio::net::TcpStream::connect(addr).await.unwrap();
-        let mut buffer = [0u8; 64];
-        let read = tokio::time::timeout(
-            std::time::Duration::from_secs(2),
-            tokio::io::AsyncReadExt::read(&mut extra, &mut buffer),
-        )
+    // Both places are taken: one more gRPC connection is closed at once, and one more HTTP
+    // connection takes a probe's place, which answers nothing but the probes.
+    let mut extra = tokio::net::TcpStream::connect(server.grpc_addr)
         .await
-        .expect("the connection over the cap is closed");
-        assert!(matches!(read, Ok(0) | Err(_)), "{read:?}");
-    }
+        .unwrap();
+    let mut buffer = [0u8; 64];
+    let read = tokio::time::timeout(
+        std::time::Duration::from_secs(2),
+        tokio::io::AsyncReadExt::read(&mut extra, &mut buffer),
+    )
+    .await
+    .expect("the connection over the cap is closed");
+    assert!(matches!(read, Ok(0) | Err(_)), "{read:?}");
+    let info = reqwest::get(format!("{}/info", common::base_url(&server)))
+        .await
+        .unwrap();
+    assert_eq!(info.status(), reqwest::StatusCode::SERVICE_UNAVAILABLE);
     // Those already open are served.
     let answer = grpc
         .clone()

@@ -592,7 +592,7 @@ async fn a_body_far_over_the_limit_sent_whole_gets_a_readable_413() {
 }
 
 #[tokio::test]
-async fn stalled_uploads_hold_no_more_than_the_body_budget() {
+async fn stalled_uploads_hold_only_what_they_sent_and_no_more_than_the_body_budget() {
     let server = common::start(&[
         "--max-body-bytes",
         "65536",
@@ -605,10 +605,19 @@ async fn stalled_uploads_hold_no_more_than_the_body_budget() {
     ])
     .await;
     let url = common::base_url(&server);
-    // Two uploads declare the largest body and stall: together they hold the whole budget.
+    // Four uploads declare the largest body, twice the budget together, and send one byte:
+    // they hold what they sent, and a normal request gets in.
     let mut stalled = Vec::new();
-    for _ in 0..2 {
+    for _ in 0..4 {
         stalled.push(stalled_upload(server.http_addr, 65536, b"{").await);
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    assert_still_serving(&url).await;
+    // Two that send all but the last byte of theirs hold the whole budget.
+    drop(stalled);
+    let mut full = Vec::new();
+    for _ in 0..2 {
+        full.push(stalled_upload(server.http_addr, 65536, &[b' '; 65535]).await);
     }
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
     let pair = json!({"correspondences": common::synthetic(64)}).to_string();
@@ -620,7 +629,33 @@ async fn stalled_uploads_hold_no_more_than_the_body_budget() {
     // Once their body deadline has passed, their room is back.
     tokio::time::sleep(std::time::Duration::from_millis(1800)).await;
     assert_still_serving(&url).await;
-    drop(stalled);
+    drop(full);
+    server.shutdown().await.unwrap();
+}
+
+/// A client that waits for `100 Continue` before sending a body declared over the route's
+/// limit gets the 413 at once, never the `100`.
+#[tokio::test]
+async fn a_body_declared_over_the_limit_is_refused_before_100_continue() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = common::start(&["--body-timeout-ms", "60000"]).await;
+    let mut stream = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    let head = format!(
+        "POST /register HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+         content-length: {}\r\nexpect: 100-continue\r\n\r\n",
+        (16 << 20) + 1
+    );
+    stream.write_all(head.as_bytes()).await.unwrap();
+    let mut answer = vec![0; 4096];
+    // Generous: the refusal needs no byte of the body, the body deadline is a minute.
+    let read = tokio::time::timeout(std::time::Duration::from_secs(5), stream.read(&mut answer))
+        .await
+        .expect("answered before the body deadline")
+        .unwrap();
+    let answer = String::from_utf8_lossy(&answer[..read]);
+    assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
     server.shutdown().await.unwrap();
 }
 

@@ -67,17 +67,24 @@ pub struct Limits {
     pub request_timeout_ms: u64,
     /// Longest the whole request body may take to arrive (HTTP).
     pub body_timeout_ms: u64,
-    /// Most bytes of request bodies held at once, over all requests of both transports: an
-    /// HTTP body reserves its declared length (or `max_body_bytes` when it declares none)
-    /// before it is read, a gRPC message takes room as it arrives (`BodyMeter`), and a request
-    /// that finds no room is shed. Stalled uploads can hold no more than this.
+    /// Most bytes of request bodies held at once, over all requests of both transports: a
+    /// body takes room as its bytes arrive (`BodyMeter`), whatever length it declares, and a
+    /// request that finds no room is shed. Stalled uploads can hold no more than this, and
+    /// each only what it has sent.
     pub body_budget_bytes: usize,
     /// Most connections open at once, HTTP and gRPC together; one more is closed as soon as
     /// it is accepted.
     pub max_connections: usize,
     /// Longest the request headers may take to arrive on an HTTP connection, from its opening
-    /// or from the previous response on it; a slower (or idle) client is disconnected.
+    /// or from the previous response on it; a slower (or idle) client is disconnected. A gRPC
+    /// connection's HTTP/2 preface has as long.
     pub header_timeout_ms: u64,
+    /// HTTP connections kept beyond `max_connections` for `/health` and `/ready`, one request
+    /// each (`connections::PROBE_RESERVE`; not a flag).
+    pub probe_connections: usize,
+    /// Most parts in a `/register/clouds` form (`api::MAX_FORM_PARTS`; not a flag): more are
+    /// refused at the first one beyond.
+    pub max_form_parts: usize,
 }
 
 impl Limits {
@@ -222,13 +229,9 @@ impl Batchable for Job {
 /// Warm-up input size: big enough to touch every kernel, small enough to start fast.
 const WARMUP_N: usize = 256;
 
-/// Room in the body budget, held while a request body is read and decoded.
-pub struct BodyReservation {
-    _room: OwnedSemaphorePermit,
-}
-
-/// Room in the body budget taken as a body arrives, for bodies whose length is known only
-/// then (gRPC messages): each byte read is counted, in whole KiB, until it is dropped.
+/// Room in the body budget taken as a body arrives (an HTTP body, a gRPC message), held while
+/// it is read and decoded: each byte read is counted, in whole KiB, until it is dropped, so a
+/// body holds only what it has sent, whatever it declares.
 pub struct BodyMeter {
     budget: Arc<Semaphore>,
     bytes: usize,
@@ -454,24 +457,6 @@ impl Engine {
                 tracing::error!("an inference thread panicked");
             }
         }
-    }
-
-    /// Reserves room in the body budget for a body of `declared` bytes (`None`: not declared,
-    /// so the most a body may be, `limit`), or refuses at once: 413 above `limit` (the route's
-    /// body limit), shed when the budget is taken. Called before the body is read; the room is
-    /// held until it is dropped.
-    pub fn reserve_body(&self, declared: Option<u64>, limit: usize) -> Result<BodyReservation> {
-        let bytes = match declared {
-            Some(n) if n > limit as u64 => return Err(Error::BodyTooLarge { limit }),
-            Some(n) => n as usize,
-            None => limit,
-        };
-        let kib = u32::try_from(bytes.div_ceil(1024).max(1)).map_err(|_| Error::Overloaded)?;
-        self.body_budget
-            .clone()
-            .try_acquire_many_owned(kib)
-            .map(|room| BodyReservation { _room: room })
-            .map_err(|_| Error::Overloaded)
     }
 
     /// A meter taking room in the body budget as a body arrives (see `BodyMeter`).
