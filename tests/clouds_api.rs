@@ -1071,3 +1071,51 @@ async fn a_form_of_many_parts_is_refused_and_health_never_waits_for_it() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// A pair sent while a maximal clouds request is being preprocessed is answered while that
+/// request still runs: scans have an inference lane of their own, so seconds of a large scan's
+/// preprocessing never keep a pair waiting.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pair_is_answered_while_a_maximal_clouds_request_runs() {
+    use std::time::Duration;
+
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    // Two clouds of a million points spread over a 20 m cube: many voxels to preprocess, far
+    // longer than the pair takes.
+    let mut rng = StdRng::seed_from_u64(29);
+    let cloud: Vec<f32> = (0..3_000_000)
+        .map(|_| rng.random_range(0.0..20.0))
+        .collect();
+    let request = pb::RegisterCloudsRequest {
+        source: cloud.clone(),
+        target: cloud,
+        ..Default::default()
+    };
+    let body = request.encode_to_vec();
+    let clouds = {
+        let url = url.clone();
+        tokio::spawn(async move { post(&url, PROTOBUF, body).await.status() })
+    };
+    // Time for the upload and the decoding; the preprocessing has begun by then.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert!(!clouds.is_finished(), "the clouds request ended too soon");
+    let pair = json!({"correspondences": common::synthetic(64)}).to_string();
+    let answer = reqwest::Client::new()
+        .post(format!("{url}/register"))
+        .header("content-type", JSON)
+        .body(pair)
+        // Generous: the pair alone takes milliseconds.
+        .timeout(Duration::from_secs(5))
+        .send()
+        .await
+        .expect("the pair is answered within 5 s");
+    assert_eq!(answer.status(), StatusCode::OK);
+    assert!(
+        !clouds.is_finished(),
+        "the pair was answered only after the clouds request"
+    );
+    // The clouds request ends at its deadline, its preprocessing stopped at its next look.
+    clouds.await.unwrap();
+    server.shutdown().await.unwrap();
+}

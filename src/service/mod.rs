@@ -1,9 +1,11 @@
 //! Scheduling around the core: admission limits, the bounded queue, inference threads that
 //! each own their sessions, batching of same-`N` work, deadlines, readiness and metrics.
 //!
-//! Two kinds of job share all of it: a pair of correspondences (`Engine::register`) and a pair
-//! of scans (`Engine::register_clouds`), which the inference thread preprocesses into
-//! correspondences itself, on the cores its sessions use, and which never batches.
+//! Two kinds of job share admission and deadlines: a pair of correspondences
+//! (`Engine::register`) and a pair of scans (`Engine::register_clouds`), which never batches.
+//! Each has its own lane: pairs go to the `--workers` inference threads, scans to one thread of
+//! their own, which preprocesses them into correspondences itself, so that seconds of a large
+//! scan's preprocessing never keep a pair waiting behind it.
 //!
 //! Inference runs on dedicated OS threads, never on the async executor: a network run takes
 //! tens of milliseconds of CPU. Each thread owns one session per model, so concurrent
@@ -273,10 +275,13 @@ pub struct Engine {
     in_flight: Arc<Semaphore>,
     /// `body_budget_bytes` in KiB.
     body_budget: Arc<Semaphore>,
+    /// Pairs, for the `workers` inference threads.
     queue: Arc<JobQueue<Job>>,
+    /// Scans, for the one thread of their lane.
+    clouds_queue: Arc<JobQueue<Job>>,
     metrics: Arc<Metrics>,
     workers: Mutex<Vec<JoinHandle<()>>>,
-    /// Inference threads still pulling work; readiness needs every one of them.
+    /// Inference threads still pulling work, both lanes'; readiness needs every one of them.
     alive: Arc<AtomicUsize>,
     draining: AtomicBool,
 }
@@ -376,13 +381,17 @@ impl Engine {
                 ))
             })?;
         let queue = Arc::new(JobQueue::new());
+        let clouds_queue = Arc::new(JobQueue::new());
         let in_flight = Arc::new(Semaphore::new(config.limits.max_in_flight));
         let body_budget = Arc::new(Semaphore::new(
             config.limits.body_budget_bytes.div_ceil(1024),
         ));
         let alive = Arc::new(AtomicUsize::new(0));
-        let mut workers = Vec::with_capacity(config.workers);
-        for index in 0..config.workers {
+        let mut workers = Vec::with_capacity(config.workers + 1);
+        let lanes = (0..config.workers)
+            .map(|index| (format!("inference-{index}"), &queue))
+            .chain([("clouds".to_owned(), &clouds_queue)]);
+        for (name, queue) in lanes {
             let mut networks = files
                 .iter()
                 .map(|f| Network::load(environment, f, config.threads))
@@ -398,12 +407,10 @@ impl Engine {
             };
             alive.fetch_add(1, Ordering::AcqRel);
             let lifeline = Lifeline(alive.clone());
-            let handle = std::thread::Builder::new()
-                .name(format!("inference-{index}"))
-                .spawn(move || {
-                    let _lifeline = lifeline;
-                    worker.run();
-                })?;
+            let handle = std::thread::Builder::new().name(name).spawn(move || {
+                let _lifeline = lifeline;
+                worker.run();
+            })?;
             workers.push(handle);
         }
         Ok(Arc::new(Engine {
@@ -413,6 +420,7 @@ impl Engine {
             in_flight,
             body_budget,
             queue,
+            clouds_queue,
             metrics,
             workers: Mutex::new(workers),
             alive,
@@ -438,7 +446,7 @@ impl Engine {
 
     /// Every inference thread alive, and not draining.
     pub fn is_ready(&self) -> bool {
-        self.alive.load(Ordering::Acquire) == self.config.workers
+        self.alive.load(Ordering::Acquire) == self.config.workers + 1
             && !self.draining.load(Ordering::Acquire)
     }
 
@@ -451,6 +459,7 @@ impl Engine {
     pub fn shutdown(&self) {
         self.begin_drain();
         self.queue.close();
+        self.clouds_queue.close();
         let workers = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
         for worker in workers {
             if worker.join().is_err() {
@@ -512,7 +521,7 @@ impl Engine {
                 (Work::Pair(Pending { request, reply }), rx)
             })
             .unzip();
-        let deadline = self.submit(model, works)?;
+        let deadline = self.submit(&self.queue, model, works)?;
         let mut results = Vec::with_capacity(replies.len());
         for reply in replies {
             results.push(self.answer(deadline, reply).await?);
@@ -532,7 +541,8 @@ impl Engine {
         debug_assert!(admission.pairs == 1);
         let model = self.model_index(model)?;
         let (reply, rx) = oneshot::channel();
-        let deadline = self.submit(model, vec![Work::Clouds(Pending { request, reply })])?;
+        let work = Work::Clouds(Pending { request, reply });
+        let deadline = self.submit(&self.clouds_queue, model, vec![work])?;
         self.answer(deadline, rx).await
     }
 
@@ -548,8 +558,14 @@ impl Engine {
         }
     }
 
-    /// Queues `works` for `model` together; returns the deadline their caller waits until.
-    fn submit(&self, model: usize, works: Vec<Work>) -> Result<tokio::time::Instant> {
+    /// Queues `works` for `model` together on `queue`; returns the deadline their caller waits
+    /// until.
+    fn submit(
+        &self,
+        queue: &JobQueue<Job>,
+        model: usize,
+        works: Vec<Work>,
+    ) -> Result<tokio::time::Instant> {
         let deadline = tokio::time::Instant::now() + self.config.limits.request_timeout();
         let enqueued = Instant::now();
         let jobs = works
@@ -560,7 +576,7 @@ impl Engine {
                 work,
             })
             .collect();
-        let depth = self.queue.push_all(jobs)?;
+        let depth = queue.push_all(jobs)?;
         self.metrics.queue_depth(depth);
         Ok(deadline)
     }
