@@ -9,7 +9,9 @@
 //! keep-alive connection closes after it too); on `stop` the listener closes and every
 //! connection finishes its request in flight, then closes; the caller bounds that wait. On
 //! gRPC, the HTTP/2 preface must arrive within `header_timeout`, and a connection on which no
-//! byte moves for as long as a call may last (`request_timeout + body_timeout`) is closed.
+//! byte moves for longer than a call may last (`request_timeout + body_timeout`, which tonic
+//! enforces, and `header_timeout` more, so that a call's own deadline always answers first) is
+//! closed.
 
 use std::io;
 use std::pin::Pin;
@@ -172,7 +174,7 @@ pub fn incoming(
     cap: Cap,
     limits: Limits,
 ) -> impl Stream<Item = io::Result<Capped>> {
-    let idle = limits.request_timeout() + limits.body_timeout();
+    let idle = limits.request_timeout() + limits.body_timeout() + limits.header_timeout();
     futures_util::stream::unfold((listener, cap), move |(listener, cap)| async move {
         let (stream, place) = cap.accept(&listener, false).await;
         let capped = Capped {
