@@ -147,8 +147,38 @@ def clouds(rng: random.Random) -> None:
         "f4.npy": npy(a),
         "f8be.npy": npy(a, ">f8"),
     }
+    readers = {"ply": "ply_file", "pcd": "pcd_file", "npy": "npy_file"}
     for name, data in files.items():
         (CORPUS / "cloud_file" / f"seed-{name}").write_bytes(data)
+        # The same file for the reader of its format, which takes it by its name.
+        (CORPUS / readers[name.rsplit(".", 1)[1]] / f"seed-{name}").write_bytes(data)
+    forms = {
+        "ply": [("source", "a.ply", files["ascii.ply"]), ("target", "b.ply", files["le.ply"])],
+        "options": [
+            ("source", "a.pcd", files["compressed.pcd"]),
+            ("target", "b.npy", files["f4.npy"]),
+            ("voxel_size", None, b"0.1"),
+            ("source_viewpoint", None, b"[0, 0, 1]"),
+            ("matching", None, b"sampled"),
+            ("refine_on_scans", None, b"false"),
+            ("estimator", None, b"network"),
+        ],
+        "sniffed": [("source", "scan", files["binary.pcd"]), ("target", "scan", files["f8be.npy"])],
+        # Past the cap on parts.
+        "many": [(f"o{i}", None, b"1") for i in range(40)],
+    }
+    for name, parts in forms.items():
+        (CORPUS / "multipart_form" / f"seed-{name}.form").write_bytes(form(parts))
+
+
+def form(parts: list[tuple[str, str | None, bytes]]) -> bytes:
+    """A `multipart/form-data` body of (name, file name or None for a text part, bytes), with
+    the boundary of `fuzz/targets.rs::FORM_CONTENT_TYPE`."""
+    out = b""
+    for name, file_name, data in parts:
+        disposition = f'form-data; name="{name}"' + (f'; filename="{file_name}"' if file_name else "")
+        out += f"--detarnet-fuzz\r\ncontent-disposition: {disposition}\r\n\r\n".encode() + data + b"\r\n"
+    return out + b"--detarnet-fuzz--\r\n"
 
 
 if __name__ == "__main__":

@@ -17,13 +17,17 @@ use prost::Message;
 /// A decoder under test: its name (the corpus folder) and the check it runs on one input.
 pub type Target = (&'static str, fn(&Limits, &[u8]));
 
-pub const TARGETS: [Target; 6] = [
+pub const TARGETS: [Target; 10] = [
     ("json_request", json_request),
     ("protobuf_request", protobuf_request),
     ("protobuf_batch", protobuf_batch),
     ("clouds_json", clouds_json),
     ("clouds_protobuf", clouds_protobuf),
     ("cloud_file", cloud_file),
+    ("ply_file", ply_file),
+    ("pcd_file", pcd_file),
+    ("npy_file", npy_file),
+    ("multipart_form", multipart_form),
 ];
 
 /// The limits a server started with no flags applies.
@@ -65,11 +69,41 @@ pub fn clouds_protobuf(limits: &Limits, data: &[u8]) {
 /// A scan file of any format, as the `source` part of a multipart form (the format sniffed
 /// from its bytes), beside a valid one-point target.
 pub fn cloud_file(limits: &Limits, data: &[u8]) {
+    scan_file(limits, data, "scan");
+}
+
+/// A PLY file: read as one by its part's file name, whatever its first bytes.
+pub fn ply_file(limits: &Limits, data: &[u8]) {
+    scan_file(limits, data, "scan.ply");
+}
+
+/// A PCD file, as `ply_file`.
+pub fn pcd_file(limits: &Limits, data: &[u8]) {
+    scan_file(limits, data, "scan.pcd");
+}
+
+/// An NPY file, as `ply_file`.
+pub fn npy_file(limits: &Limits, data: &[u8]) {
+    scan_file(limits, data, "scan.npy");
+}
+
+/// The boundary of the `multipart_form` corpus's bodies (`fuzz/seeds.py`).
+pub const FORM_CONTENT_TYPE: &str = "multipart/form-data; boundary=detarnet-fuzz";
+
+/// A whole `POST /register/clouds` `multipart/form-data` body, split into parts as the HTTP
+/// adapter splits it, then decoded as a form.
+pub fn multipart_form(limits: &Limits, data: &[u8]) {
+    let decoded = detarnet::http::decode_clouds_multipart(FORM_CONTENT_TYPE, data.to_vec(), limits);
+    check_clouds(limits, decoded);
+}
+
+/// `data` as the `source` part, named `file_name`, of a form beside a valid one-point target.
+fn scan_file(limits: &Limits, data: &[u8], file_name: &str) {
     let target = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 1\n";
     let parts = vec![
         FormPart {
             name: Some("source".into()),
-            file_name: Some("scan".into()),
+            file_name: Some(file_name.into()),
             data: data.to_vec(),
         },
         FormPart {

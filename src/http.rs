@@ -13,13 +13,14 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
+use futures_util::FutureExt;
 use http_body_util::BodyExt;
 use prost::Message;
 use serde_json::json;
 use tower_http::trace::{DefaultMakeSpan, DefaultOnFailure, DefaultOnResponse, TraceLayer};
 use tracing::Level;
 
-use crate::api::{self, ErrorBody, FormPart, TimingMs};
+use crate::api::{self, DecodedClouds, ErrorBody, FormPart, TimingMs};
 use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
 use crate::service::{Admission, BodyMeter, Engine, Limits};
@@ -266,14 +267,9 @@ async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) ->
     let (head, body) = request.into_parts();
     let answer_in_protobuf = wants_protobuf(&head.headers);
     let limits = *engine.limits();
-    let decode = move |media: &str, head, body: Bytes| match media {
+    let decode = move |media: &str, head: http::request::Parts, body: Bytes| match media {
         "application/json" => api::decode_clouds_json(&body, &limits),
-        "multipart/form-data" => {
-            // The body is in memory, so splitting it into parts never waits on the client.
-            let parts = form_parts(head, body, limits.max_form_parts);
-            let parts = tokio::runtime::Handle::current().block_on(parts)?;
-            api::decode_clouds_form(parts, &limits)
-        }
+        "multipart/form-data" => decode_form(head, body, &limits),
         PROTOBUF | "application/protobuf" => api::decode_clouds_protobuf(&body, &limits),
         other => Err(Error::UnsupportedMediaType(other.to_owned())),
     };
@@ -297,6 +293,34 @@ async fn register_clouds(State(engine): State<Arc<Engine>>, request: Request) ->
         Json(api::clouds_json(&request, result, &model, timing)).into_response()
     };
     Ok(with_server_timing(response, &timing))
+}
+
+/// A `/register/clouds` `multipart/form-data` body read whole, with `content_type` (the
+/// header's value, which names the boundary) as its one header: `decode_form`, for the fuzz
+/// targets (`fuzz/targets.rs`), which hold it to the decoders' contract. Without the route's
+/// `DefaultBodyLimit::disable()`, axum's default limit on an extracted body (2 MiB) applies,
+/// far above the fuzz inputs.
+pub fn decode_clouds_multipart(
+    content_type: &str,
+    body: impl Into<Bytes>,
+    limits: &Limits,
+) -> Result<DecodedClouds> {
+    let (head, ()) = Request::builder()
+        .header(header::CONTENT_TYPE, content_type)
+        .body(())
+        .map_err(|e| Error::Malformed(format!("form: {e}")))?
+        .into_parts();
+    decode_form(head, body.into(), limits)
+}
+
+/// A `multipart/form-data` body read whole: its parts (`form_parts`), then the form
+/// (`api::decode_clouds_form`).
+fn decode_form(head: http::request::Parts, body: Bytes, limits: &Limits) -> Result<DecodedClouds> {
+    // The body is in memory, so splitting it into parts never waits.
+    let parts = form_parts(head, body, limits.max_form_parts)
+        .now_or_never()
+        .ok_or(Error::Internal)??;
+    api::decode_clouds_form(parts, limits)
 }
 
 /// The parts of a `multipart/form-data` body already read whole; a form of more than
