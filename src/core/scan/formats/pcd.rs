@@ -169,6 +169,17 @@ pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, For
             gather([body; 3], n, &layout)
         }
         "binary_compressed" => {
+            // Everything up to the end of the last of x, y and z is decoded, so fields before
+            // them cost time in proportion to their size: bounded per point, so that the work,
+            // like the memory, is bounded by the point limit however the file is laid out.
+            let end = xyz.iter().map(|&(i, _)| offsets[i] + fields[i].size).max();
+            if let Some(end) = end.filter(|&end| end > MAX_XYZ_END) {
+                let detail = format!(
+                    "DATA binary_compressed: x, y and z end {end} bytes into a point, beyond the \
+                     first {MAX_XYZ_END}"
+                );
+                return Err(FormatError::unsupported(PCD, detail));
+            }
             // Within `max_points`, so a usize; a column beyond the data saturates, and
             // `decompress` refuses a size that is not `points` x `stride`.
             let n = points as usize;
@@ -283,13 +294,19 @@ fn decompress<const K: usize>(
         .ok_or_else(|| malformed(format!("{WHAT}: corrupt LZF data")))
 }
 
+/// How far into a `binary_compressed` point x, y and z may end: room for float64 coordinates
+/// after colour, normals, curvature and a 33-bin descriptor, far beyond what PCL writes.
+const MAX_XYZ_END: usize = 256;
+
 /// The farthest back an LZF reference reaches: 13 bits of distance, plus one.
 const LZF_WINDOW: usize = 1 << 13;
 
 /// Decompresses liblzf's format into exactly `len` bytes, of which only the ranges `keep` are
 /// kept, each in its own buffer; None if the data is corrupt. The rest passes through a window
 /// of the last `LZF_WINDOW` bytes, all a reference can reach, so that fields a reader does not
-/// need (a long descriptor per point, say) cost no memory however far they expand.
+/// need (a long descriptor per point, say) cost no memory however far they expand; and once
+/// the last kept byte is out, the rest is not decoded at all, so that fields after x, y and z
+/// (where PCL writes them) cost no time either.
 ///
 /// A control byte below 32 starts a literal run of control + 1 bytes; any other is a back
 /// reference: length (control >> 5) + 2, where 7 means a following byte adds to it, and
@@ -305,8 +322,12 @@ fn lzf_decompress<const K: usize>(
         keep,
         kept: keep.clone().map(|r| Vec::with_capacity(r.len())),
     };
+    let last_kept = keep.iter().map(|r| r.end).max().unwrap_or(0);
     let mut input = input.iter().copied();
     while let Some(ctrl) = input.next() {
+        if out.len >= last_kept && len >= last_kept {
+            return Some(out.kept);
+        }
         let ctrl = usize::from(ctrl);
         if ctrl < 32 {
             for _ in 0..=ctrl {
@@ -453,6 +474,13 @@ mod tests {
         far.extend([(1 << 5) | 0x1f, 0xff]);
         let [kept] = lzf_decompress(&far, LZF_WINDOW + 3, &[LZF_WINDOW..LZF_WINDOW + 3]).unwrap();
         assert_eq!(kept, [0, 1, 2]);
+        // Nothing after the last kept byte is decoded: here a corrupt reference.
+        let [head] = lzf_decompress(&[2, b'a', b'b', b'c', 1 << 5, 200], 6, &[0..3]).unwrap();
+        assert_eq!(head, b"abc");
+        assert_eq!(
+            lzf_decompress(&[2, b'a', b'b', b'c', 1 << 5, 200], 6, &[0..4]),
+            None
+        );
     }
 
     fn error(bytes: &[u8]) -> FormatError {
@@ -527,6 +555,33 @@ mod tests {
         let points = super::super::read_points(&bytes, None, n).unwrap();
         assert_eq!(points.len(), n);
         assert!(points.iter().all(|p| *p == [0.0; 3]));
+    }
+
+    /// x, y and z far into each point would cost the decoding of everything before them.
+    #[test]
+    fn compressed_coordinates_far_into_a_point_are_refused() {
+        let header = |pad: usize| {
+            format!(
+                "FIELDS pad x y z\nSIZE 1 4 4 4\nTYPE U F F F\nCOUNT {pad} 1 1 1\nPOINTS 1\n\
+                 DATA binary_compressed\n"
+            )
+        };
+        let file = |pad: usize| {
+            let data = vec![0; pad + 12];
+            let lzf = lzf_literals(&data);
+            let sizes = [
+                (lzf.len() as u32).to_le_bytes(),
+                (data.len() as u32).to_le_bytes(),
+            ];
+            [header(pad).as_bytes(), &sizes.concat()[..], &lzf[..]].concat()
+        };
+        assert_eq!(read_points(&file(244), None).unwrap(), [[0.0; 3]]);
+        let err = read_points(&file(245), None).unwrap_err();
+        assert!(matches!(err, FormatError::Unsupported { .. }), "{err}");
+        assert!(
+            err.to_string().contains("end 257 bytes into a point"),
+            "{err}"
+        );
     }
 
     #[test]
