@@ -3,6 +3,7 @@
 //! one mapping of each to and from the core's types. HTTP takes protobuf bodies too, so neither
 //! adapter owns a format.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -13,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::clouds::{CloudsRequest, CloudsResult};
 use crate::core::model::ModelCard;
 use crate::core::pair::MAX_ABS_COORDINATE;
-use crate::core::scan::formats::{self, Format};
+use crate::core::scan::formats::{self, Format, FormatError};
 use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
 use crate::core::solver::{
     Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, Solution, SolveOptions,
@@ -213,11 +214,18 @@ pub fn decode_pb_batch(request: pb::RegisterBatchRequest, limits: &Limits) -> Re
     })
 }
 
-/// The options of `POST /register/clouds`, all but the clouds themselves: the JSON body's other
-/// fields, and the multipart form's text parts (`src/openapi.json`).
+/// The fields of `POST /register/clouds` (`src/openapi.json`): the JSON body, and the multipart
+/// form's text parts, which are the options only (its clouds are file parts).
+///
+/// One struct refusing unknown fields, rather than the clouds in a struct that flattens the
+/// options in: serde's `flatten` buffers every field it does not know, value and all, before
+/// the refusal, where this refuses an unknown name before reading its value.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CloudsOptions {
+    /// The clouds of a JSON body; None in a form and from protobuf, which carry them apart.
+    pub source: Option<Vec<[f64; 3]>>,
+    pub target: Option<Vec<[f64; 3]>>,
     /// Metres, within `scan::VOXEL_RANGE`; default `scan::DEFAULT_VOXEL`.
     pub voxel_size: Option<f64>,
     /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
@@ -239,22 +247,24 @@ pub struct CloudsOptions {
     pub min_confidence: Option<f64>,
 }
 
-/// `POST /register/clouds` JSON body (`src/openapi.json`).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JsonCloudsRequest {
-    pub source: Vec<[f64; 3]>,
-    pub target: Vec<[f64; 3]>,
-    #[serde(flatten)]
-    pub options: CloudsOptions,
-}
-
 /// A decoded clouds request, whichever format it came in. Shared with the inference thread,
 /// which reads it, while the handler keeps it for the answer (`clouds_json`).
 #[derive(Debug)]
 pub struct DecodedClouds {
     pub model: Option<String>,
     pub request: Arc<CloudsRequest>,
+}
+
+/// Most parts in a `multipart/form-data` body. The form has two files and ten options, so a
+/// form of more is no request of this API, and refusing it before its parts are read bounds
+/// the work any form costs.
+pub const MAX_FORM_PARTS: usize = 32;
+
+/// The refusal of a form of more than `limit` parts (`Limits::max_form_parts`).
+pub fn too_many_form_parts(limit: usize) -> Error {
+    Error::InvalidInput(format!(
+        "the form has more than {limit} parts: send the two clouds and the options only"
+    ))
 }
 
 /// One part of a `multipart/form-data` body, as the HTTP adapter read it.
@@ -322,11 +332,15 @@ impl CloudsOptions {
 
 /// Parses and validates a `POST /register/clouds` JSON body.
 pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds> {
-    let request: JsonCloudsRequest =
+    let mut request: CloudsOptions =
         serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
-    let source = limits.check_cloud("source", request.source)?;
-    let target = limits.check_cloud("target", request.target)?;
-    request.options.with_clouds(source, target, limits)
+    let cloud = |what: &str, points: Option<Vec<[f64; 3]>>| {
+        let points = points.ok_or_else(|| Error::Malformed(format!("missing field `{what}`")))?;
+        limits.check_cloud(what, points)
+    };
+    let source = cloud("source", request.source.take())?;
+    let target = cloud("target", request.target.take())?;
+    request.with_clouds(source, target, limits)
 }
 
 /// Reads a `POST /register/clouds` multipart form: file parts `source` and `target` (PLY, PCD
@@ -335,8 +349,11 @@ pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds>
 /// `true`, `[0, 0, 1.5]`), a string option's as bare text (`sampled`); a name that is no option
 /// is refused, as the JSON body refuses an unknown field.
 pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<DecodedClouds> {
+    if parts.len() > limits.max_form_parts {
+        return Err(too_many_form_parts(limits.max_form_parts));
+    }
     let mut clouds: [Option<Cloud>; 2] = [None, None];
-    let mut texts: Vec<(String, String)> = Vec::new();
+    let mut texts: BTreeMap<String, String> = BTreeMap::new();
     for part in parts {
         let name = part
             .name
@@ -347,17 +364,26 @@ pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<Decod
                 return Err(given_twice());
             }
             let format = part.file_name.as_deref().and_then(Format::from_name);
-            let points = formats::read_points(&part.data, format)
-                .map_err(|e| Error::InvalidInput(format!("form part {name:?}: {e}")))?;
+            let points = formats::read_points(&part.data, format, limits.max_cloud_points)
+                .map_err(|e| match e {
+                    FormatError::TooManyPoints {
+                        declared, limit, ..
+                    } => Error::TooLarge {
+                        what: format!("number of points in the {name} cloud"),
+                        got: usize::try_from(declared).unwrap_or(usize::MAX),
+                        limit,
+                    },
+                    e => Error::InvalidInput(format!("form part {name:?}: {e}")),
+                })?;
             clouds[side] = Some(limits.check_cloud(&name, points)?);
             continue;
         }
-        if texts.iter().any(|(n, _)| *n == name) {
+        if texts.contains_key(&name) {
             return Err(given_twice());
         }
         let text = String::from_utf8(part.data)
             .map_err(|_| Error::InvalidInput(format!("form part {name:?} is not UTF-8 text")))?;
-        texts.push((name, text));
+        texts.insert(name, text);
     }
     let fields = texts
         .iter()
@@ -457,6 +483,8 @@ pub fn decode_clouds_pb(
     let source = cloud_from_pb("source", request.source, limits)?;
     let target = cloud_from_pb("target", request.target, limits)?;
     let options = CloudsOptions {
+        source: None,
+        target: None,
         voxel_size: request.voxel_size,
         source_viewpoint: viewpoint_from_pb("source", request.source_viewpoint)?,
         target_viewpoint: viewpoint_from_pb("target", request.target_viewpoint)?,

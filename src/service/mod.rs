@@ -1,9 +1,11 @@
 //! Scheduling around the core: admission limits, the bounded queue, inference threads that
 //! each own their sessions, batching of same-`N` work, deadlines, readiness and metrics.
 //!
-//! Two kinds of job share all of it: a pair of correspondences (`Engine::register`) and a pair
-//! of scans (`Engine::register_clouds`), which the inference thread preprocesses into
-//! correspondences itself, on the cores its sessions use, and which never batches.
+//! Two kinds of job share admission and deadlines: a pair of correspondences
+//! (`Engine::register`) and a pair of scans (`Engine::register_clouds`), which never batches.
+//! Each has its own lane: pairs go to the `--workers` inference threads, scans to one thread of
+//! their own, which preprocesses them into correspondences itself, so that seconds of a large
+//! scan's preprocessing never keep a pair waiting behind it.
 //!
 //! Inference runs on dedicated OS threads, never on the async executor: a network run takes
 //! tens of milliseconds of CPU. Each thread owns one session per model, so concurrent
@@ -41,7 +43,8 @@ pub struct Limits {
     /// Most bytes in one request body or gRPC message, but for clouds requests.
     pub max_body_bytes: usize,
     /// Most points in one cloud of a clouds request, as read (a file's non-finite points are
-    /// dropped before it is counted).
+    /// dropped before it is counted); a file may declare no more than this, dropped points
+    /// included, which bounds what its reader allocates before reading a point.
     pub max_cloud_points: usize,
     /// Most correspondences two scans yield with matching `both`: the network's sampled
     /// `NETWORK_N` first (so never fewer), then the other matches. Each is scored by the
@@ -66,17 +69,24 @@ pub struct Limits {
     pub request_timeout_ms: u64,
     /// Longest the whole request body may take to arrive (HTTP).
     pub body_timeout_ms: u64,
-    /// Most bytes of request bodies held at once, over all requests of both transports: an
-    /// HTTP body reserves its declared length (or `max_body_bytes` when it declares none)
-    /// before it is read, a gRPC message takes room as it arrives (`BodyMeter`), and a request
-    /// that finds no room is shed. Stalled uploads can hold no more than this.
+    /// Most bytes of request bodies held at once, over all requests of both transports: a
+    /// body takes room as its bytes arrive (`BodyMeter`), whatever length it declares, and a
+    /// request that finds no room is shed. Stalled uploads can hold no more than this, and
+    /// each only what it has sent.
     pub body_budget_bytes: usize,
     /// Most connections open at once, HTTP and gRPC together; one more is closed as soon as
     /// it is accepted.
     pub max_connections: usize,
     /// Longest the request headers may take to arrive on an HTTP connection, from its opening
-    /// or from the previous response on it; a slower (or idle) client is disconnected.
+    /// or from the previous response on it; a slower (or idle) client is disconnected. A gRPC
+    /// connection's HTTP/2 preface has as long.
     pub header_timeout_ms: u64,
+    /// HTTP connections kept beyond `max_connections` for `/health` and `/ready`, one request
+    /// each (`connections::PROBE_RESERVE`; not a flag).
+    pub probe_connections: usize,
+    /// Most parts in a `/register/clouds` form (`api::MAX_FORM_PARTS`; not a flag): more are
+    /// refused at the first one beyond.
+    pub max_form_parts: usize,
 }
 
 impl Limits {
@@ -221,13 +231,9 @@ impl Batchable for Job {
 /// Warm-up input size: big enough to touch every kernel, small enough to start fast.
 const WARMUP_N: usize = 256;
 
-/// Room in the body budget, held while a request body is read and decoded.
-pub struct BodyReservation {
-    _room: OwnedSemaphorePermit,
-}
-
-/// Room in the body budget taken as a body arrives, for bodies whose length is known only
-/// then (gRPC messages): each byte read is counted, in whole KiB, until it is dropped.
+/// Room in the body budget taken as a body arrives (an HTTP body, a gRPC message), held while
+/// it is read and decoded: each byte read is counted, in whole KiB, until it is dropped, so a
+/// body holds only what it has sent, whatever it declares.
 pub struct BodyMeter {
     budget: Arc<Semaphore>,
     bytes: usize,
@@ -269,10 +275,13 @@ pub struct Engine {
     in_flight: Arc<Semaphore>,
     /// `body_budget_bytes` in KiB.
     body_budget: Arc<Semaphore>,
+    /// Pairs, for the `workers` inference threads.
     queue: Arc<JobQueue<Job>>,
+    /// Scans, for the one thread of their lane.
+    clouds_queue: Arc<JobQueue<Job>>,
     metrics: Arc<Metrics>,
     workers: Mutex<Vec<JoinHandle<()>>>,
-    /// Inference threads still pulling work; readiness needs every one of them.
+    /// Inference threads still pulling work, both lanes'; readiness needs every one of them.
     alive: Arc<AtomicUsize>,
     draining: AtomicBool,
 }
@@ -304,9 +313,10 @@ pub fn cpu_features() -> String {
     }
 }
 
-/// The models whose answer on their card's golden pair agrees with the card on this CPU. A
-/// model that disagrees is not served: it is left out, with an error in the log naming it,
-/// the CPU's features and the disagreement; if it is the default model, start-up fails.
+/// The models that load and whose answer on their card's golden pair agrees with the card on
+/// this CPU. A model that fails either is not served: it is left out, with an error in the log
+/// naming it (and for a disagreement, the CPU's features and how); if it is the default model,
+/// start-up fails.
 pub fn self_checked(
     environment: &Environment,
     files: Vec<ModelFile>,
@@ -315,29 +325,38 @@ pub fn self_checked(
 ) -> Result<Vec<ModelFile>, StartError> {
     let mut served = Vec::with_capacity(files.len());
     for file in files {
-        let Some(check) = file.self_check.clone() else {
-            served.push(file);
-            continue;
-        };
-        let mut network = Network::load(environment, &file, threads)?;
         let name = file.card.name.clone();
-        let checked = guarded(&name, || disagreement(&mut network, &check));
-        match checked
-            .map_err(|e| StartError::Config(format!("self-check of model {name:?}: {e}")))?
-        {
-            None => served.push(file),
-            Some(how) => {
-                let cpu = cpu_features();
-                tracing::error!(model = %name, cpu, disagreement = %how, "model fails its self-check on this CPU; not served");
-                if name == default_model {
-                    return Err(StartError::Config(format!(
-                        "default model {name:?} fails its self-check on this CPU ({cpu}): {how}"
-                    )));
-                }
-            }
+        match self_check(environment, &file, threads) {
+            Ok(()) => served.push(file),
+            Err(e) if name == default_model => return Err(e),
+            Err(e) => tracing::error!(model = %name, error = %e, "model left out"),
         }
     }
     Ok(served)
+}
+
+/// Loads one model and, if its card names a golden pair, checks its answer on it.
+fn self_check(
+    environment: &Environment,
+    file: &ModelFile,
+    threads: SessionThreads,
+) -> Result<(), StartError> {
+    let mut network = Network::load(environment, file, threads)?;
+    let Some(check) = file.self_check.clone() else {
+        return Ok(());
+    };
+    let name = &file.card.name;
+    let checked = guarded(name, || disagreement(&mut network, &check));
+    match checked.map_err(|e| StartError::Config(format!("self-check of model {name:?}: {e}")))? {
+        None => Ok(()),
+        Some(how) => {
+            let cpu = cpu_features();
+            tracing::error!(model = %name, cpu, disagreement = %how, "model fails its self-check on this CPU; not served");
+            Err(StartError::Config(format!(
+                "model {name:?} fails its self-check on this CPU ({cpu}): {how}"
+            )))
+        }
+    }
 }
 
 impl Engine {
@@ -362,13 +381,17 @@ impl Engine {
                 ))
             })?;
         let queue = Arc::new(JobQueue::new());
+        let clouds_queue = Arc::new(JobQueue::new());
         let in_flight = Arc::new(Semaphore::new(config.limits.max_in_flight));
         let body_budget = Arc::new(Semaphore::new(
             config.limits.body_budget_bytes.div_ceil(1024),
         ));
         let alive = Arc::new(AtomicUsize::new(0));
-        let mut workers = Vec::with_capacity(config.workers);
-        for index in 0..config.workers {
+        let mut workers = Vec::with_capacity(config.workers + 1);
+        let lanes = (0..config.workers)
+            .map(|index| (format!("inference-{index}"), &queue))
+            .chain([("clouds".to_owned(), &clouds_queue)]);
+        for (name, queue) in lanes {
             let mut networks = files
                 .iter()
                 .map(|f| Network::load(environment, f, config.threads))
@@ -384,12 +407,10 @@ impl Engine {
             };
             alive.fetch_add(1, Ordering::AcqRel);
             let lifeline = Lifeline(alive.clone());
-            let handle = std::thread::Builder::new()
-                .name(format!("inference-{index}"))
-                .spawn(move || {
-                    let _lifeline = lifeline;
-                    worker.run();
-                })?;
+            let handle = std::thread::Builder::new().name(name).spawn(move || {
+                let _lifeline = lifeline;
+                worker.run();
+            })?;
             workers.push(handle);
         }
         Ok(Arc::new(Engine {
@@ -399,6 +420,7 @@ impl Engine {
             in_flight,
             body_budget,
             queue,
+            clouds_queue,
             metrics,
             workers: Mutex::new(workers),
             alive,
@@ -424,7 +446,7 @@ impl Engine {
 
     /// Every inference thread alive, and not draining.
     pub fn is_ready(&self) -> bool {
-        self.alive.load(Ordering::Acquire) == self.config.workers
+        self.alive.load(Ordering::Acquire) == self.config.workers + 1
             && !self.draining.load(Ordering::Acquire)
     }
 
@@ -437,30 +459,13 @@ impl Engine {
     pub fn shutdown(&self) {
         self.begin_drain();
         self.queue.close();
+        self.clouds_queue.close();
         let workers = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
         for worker in workers {
             if worker.join().is_err() {
                 tracing::error!("an inference thread panicked");
             }
         }
-    }
-
-    /// Reserves room in the body budget for a body of `declared` bytes (`None`: not declared,
-    /// so the most a body may be, `limit`), or refuses at once: 413 above `limit` (the route's
-    /// body limit), shed when the budget is taken. Called before the body is read; the room is
-    /// held until it is dropped.
-    pub fn reserve_body(&self, declared: Option<u64>, limit: usize) -> Result<BodyReservation> {
-        let bytes = match declared {
-            Some(n) if n > limit as u64 => return Err(Error::BodyTooLarge { limit }),
-            Some(n) => n as usize,
-            None => limit,
-        };
-        let kib = u32::try_from(bytes.div_ceil(1024).max(1)).map_err(|_| Error::Overloaded)?;
-        self.body_budget
-            .clone()
-            .try_acquire_many_owned(kib)
-            .map(|room| BodyReservation { _room: room })
-            .map_err(|_| Error::Overloaded)
     }
 
     /// A meter taking room in the body budget as a body arrives (see `BodyMeter`).
@@ -516,7 +521,7 @@ impl Engine {
                 (Work::Pair(Pending { request, reply }), rx)
             })
             .unzip();
-        let deadline = self.submit(model, works)?;
+        let deadline = self.submit(&self.queue, model, works)?;
         let mut results = Vec::with_capacity(replies.len());
         for reply in replies {
             results.push(self.answer(deadline, reply).await?);
@@ -536,7 +541,8 @@ impl Engine {
         debug_assert!(admission.pairs == 1);
         let model = self.model_index(model)?;
         let (reply, rx) = oneshot::channel();
-        let deadline = self.submit(model, vec![Work::Clouds(Pending { request, reply })])?;
+        let work = Work::Clouds(Pending { request, reply });
+        let deadline = self.submit(&self.clouds_queue, model, vec![work])?;
         self.answer(deadline, rx).await
     }
 
@@ -552,8 +558,14 @@ impl Engine {
         }
     }
 
-    /// Queues `works` for `model` together; returns the deadline their caller waits until.
-    fn submit(&self, model: usize, works: Vec<Work>) -> Result<tokio::time::Instant> {
+    /// Queues `works` for `model` together on `queue`; returns the deadline their caller waits
+    /// until.
+    fn submit(
+        &self,
+        queue: &JobQueue<Job>,
+        model: usize,
+        works: Vec<Work>,
+    ) -> Result<tokio::time::Instant> {
         let deadline = tokio::time::Instant::now() + self.config.limits.request_timeout();
         let enqueued = Instant::now();
         let jobs = works
@@ -564,7 +576,7 @@ impl Engine {
                 work,
             })
             .collect();
-        let depth = self.queue.push_all(jobs)?;
+        let depth = queue.push_all(jobs)?;
         self.metrics.queue_depth(depth);
         Ok(deadline)
     }
