@@ -714,12 +714,7 @@ async fn scans_above_the_clouds_limits_are_refused() {
     .await;
     let url = common::base_url(&server);
     let doc = openapi();
-    let info: Value = reqwest::get(format!("{url}/info"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info: Value = common::get_json(format!("{url}/info")).await;
     let limits = &info["limits"];
     assert_eq!(limits["max_cloud_points"], json!(1000));
     assert_eq!(limits["max_cloud_body_bytes"], json!(100_000));

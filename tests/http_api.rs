@@ -411,12 +411,7 @@ async fn bad_inputs_get_4xx_with_error_type_and_the_server_keeps_serving() {
 async fn responses_conform_to_the_openapi_document() {
     let server = common::start(&[]).await;
     let url = common::base_url(&server);
-    let doc: Value = reqwest::get(format!("{url}/openapi.json"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc: Value = common::get_json(format!("{url}/openapi.json")).await;
     assert_eq!(doc["openapi"], json!("3.1.0"));
 
     for path in ["/health", "/ready", "/info"] {
@@ -426,12 +421,7 @@ async fn responses_conform_to_the_openapi_document() {
         let body: Value = response.json().await.unwrap();
         common::assert_conforms(&doc, path, "get", status, &body);
     }
-    let info: Value = reqwest::get(format!("{url}/info"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info: Value = common::get_json(format!("{url}/info")).await;
     assert_eq!(info["default_model"], json!("detarnet-indoor-small"));
     let names = common::model_names(&info);
     assert!(
@@ -711,12 +701,7 @@ async fn several_models_are_served_by_name() {
     ])
     .await;
     let url = common::base_url(&server);
-    let info: Value = reqwest::get(format!("{url}/info"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info: Value = common::get_json(format!("{url}/info")).await;
     assert_eq!(info["default_model"], json!("detarnet-copy"));
     assert_eq!(info["models"].as_array().unwrap().len(), 2);
     let pair = common::synthetic(32);

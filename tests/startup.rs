@@ -225,12 +225,8 @@ async fn a_variant_that_fails_its_self_check_is_left_out() {
     card["golden"] = other.to_str().unwrap().into();
     std::fs::write(dir.join("wrong.json"), card.to_string()).unwrap();
     let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
-    let info: serde_json::Value = reqwest::get(format!("{}/info", common::base_url(&server)))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info: serde_json::Value =
+        common::get_json(format!("{}/info", common::base_url(&server))).await;
     assert_eq!(common::model_names(&info), [name]);
     server.shutdown().await.unwrap();
     std::fs::remove_dir_all(dir).unwrap();
@@ -268,12 +264,8 @@ async fn a_variant_with_a_bad_card_is_left_out() {
         std::fs::write(dir.join(format!("{variant}.json")), text).unwrap();
     }
     let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
-    let info: serde_json::Value = reqwest::get(format!("{}/info", common::base_url(&server)))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info: serde_json::Value =
+        common::get_json(format!("{}/info", common::base_url(&server))).await;
     assert_eq!(common::model_names(&info), [name]);
     server.shutdown().await.unwrap();
     std::fs::remove_dir_all(dir).unwrap();

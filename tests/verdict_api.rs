@@ -21,12 +21,7 @@ async fn register(url: &str, body: Value) -> Value {
 
 /// The default model's verifier, as `/info` serves its card.
 async fn verifier(url: &str) -> Value {
-    let info: Value = reqwest::get(format!("{url}/info"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info: Value = common::get_json(format!("{url}/info")).await;
     let default = info["default_model"].as_str().unwrap().to_owned();
     let model = info["models"]
         .as_array()

@@ -125,6 +125,11 @@ pub async fn post_protobuf(url: &str, message: &impl prost::Message) -> Vec<u8> 
     response.bytes().await.unwrap().to_vec()
 }
 
+/// GETs `url` and reads its body as JSON.
+pub async fn get_json(url: impl reqwest::IntoUrl) -> Value {
+    reqwest::get(url).await.unwrap().json().await.unwrap()
+}
+
 pub fn base_url(running: &Running) -> String {
     format!("http://{}", running.http_addr)
 }
