@@ -11,7 +11,7 @@ use super::model::Network;
 use super::pair::{Centre, Correspondences};
 use super::scan::icp::{self, Alignment, IcpOptions};
 use super::scan::{self, Abandoned, Cloud, Matches, Matching, NETWORK_N, Preprocessing, Scan};
-use super::solver::{DEFAULT_INLIER_THRESHOLD, SolveOptions};
+use super::solver::{self, DEFAULT_INLIER_THRESHOLD, SolveOptions};
 use super::{PairRequest, PairResult, answer, infer};
 
 /// Two scans to register, and how.
@@ -207,7 +207,8 @@ fn isometry(result: &PairResult) -> Isometry3<f64> {
 }
 
 /// Takes the refined motion into the pair's answer: R, t, and the correspondences it makes
-/// inliers (residual below the threshold), with their RMS residual.
+/// inliers (residual below the threshold), with their RMS residual, labelled as the solver
+/// labels them.
 fn relabel(
     result: &mut PairResult,
     pair: &Correspondences,
@@ -217,18 +218,9 @@ fn relabel(
     let s = &mut result.solution;
     s.rotation = motion.rotation.to_rotation_matrix().into_inner();
     s.translation = motion.translation.vector;
-    let residual = |i: usize| -> f64 {
-        let x = pair.source(i);
-        let y = pair.target(i);
-        (s.rotation * x + s.translation - y).norm()
-    };
-    let mut sum = 0.0;
-    s.inliers = (0..pair.len())
-        .filter(|&i| residual(i) < threshold)
+    s.inliers = solver::inliers_of(pair, &s.rotation, &s.translation, threshold)
+        .into_iter()
         .map(|i| i as u32)
         .collect();
-    for &i in &s.inliers {
-        sum += residual(i as usize).powi(2);
-    }
-    s.rmse = (!s.inliers.is_empty()).then(|| (sum / s.inliers.len() as f64).sqrt());
+    s.rmse = solver::rmse_of(pair, &s.rotation, &s.translation, &s.inliers);
 }

@@ -342,13 +342,7 @@ pub fn solve(
     .map(|i| i as u32)
     .collect();
 
-    let rmse = (!inliers.is_empty()).then(|| {
-        let sum: f64 = inliers
-            .iter()
-            .map(|&i| residual(pair, &rotation, &translation, i as usize).powi(2))
-            .sum();
-        (sum / inliers.len() as f64).sqrt()
-    });
+    let rmse = rmse_of(pair, &rotation, &translation, &inliers);
     if invalid.is_none() && inliers.len() < MIN_INLIERS {
         invalid = Some(Invalid::TooFewInliers);
     }
@@ -405,8 +399,9 @@ fn network_estimate(
     ))
 }
 
-/// Indices of the correspondences within `threshold` of `y = R x + t`, ascending.
-fn inliers_of(
+/// Indices of the correspondences within `threshold` of `y = R x + t`, ascending: the one
+/// labelling of inliers, the solver's and the scans' refinement's (`core::clouds`).
+pub(crate) fn inliers_of(
     pair: &Correspondences,
     r: &Matrix3<f64>,
     t: &Vector3<f64>,
@@ -415,6 +410,22 @@ fn inliers_of(
     (0..pair.len())
         .filter(|&i| residual(pair, r, t, i) < threshold)
         .collect()
+}
+
+/// RMS of `|R x + t - y|` over `inliers`; `None` without inliers.
+pub(crate) fn rmse_of(
+    pair: &Correspondences,
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    inliers: &[u32],
+) -> Option<f64> {
+    (!inliers.is_empty()).then(|| {
+        let sum: f64 = inliers
+            .iter()
+            .map(|&i| residual(pair, r, t, i as usize).powi(2))
+            .sum();
+        (sum / inliers.len() as f64).sqrt()
+    })
 }
 
 fn residual(pair: &Correspondences, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize) -> f64 {
@@ -863,13 +874,7 @@ mod tests {
                 .map(|i| i as u32)
                 .collect();
             assert_eq!(found, inliers);
-            let rmse = (!found.is_empty()).then(|| {
-                let sum: f64 = found
-                    .iter()
-                    .map(|&i| residual(&pair, &r, &t, i as usize).powi(2))
-                    .sum();
-                (sum / found.len() as f64).sqrt()
-            });
+            let rmse = rmse_of(&pair, &r, &t, &found);
             let measured = evidence::measure(
                 &pair,
                 &evidence::Measured {
