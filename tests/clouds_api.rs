@@ -352,12 +352,7 @@ async fn scans_as_files_and_as_json_register_to_the_known_motion() {
     let candidates = answer["scans"]["correspondences"].as_u64().unwrap();
     assert!(candidates > 2560 && candidates <= 10_240, "{candidates}");
 
-    let metrics = reqwest::get(format!("{url}/metrics"))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = common::metrics(&url).await;
     for needle in [
         r#"detarnet_requests_total{route="/register/clouds",status="200",transport="http"} 3"#,
         r#"detarnet_stage_seconds_count{stage="preprocessing"} 3"#,

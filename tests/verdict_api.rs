@@ -124,12 +124,7 @@ async fn a_clean_pair_is_valid_with_the_same_confidence_on_every_transport() {
         assert!(!strict.valid && !strict.reason.is_empty());
     }
 
-    let metrics = reqwest::get(format!("{url}/metrics"))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = common::metrics(&url).await;
     assert!(
         metrics.contains(r#"detarnet_verdicts_total{reason="none",valid="true"}"#),
         "{metrics}"

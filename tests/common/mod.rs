@@ -130,6 +130,16 @@ pub async fn get_json(url: impl reqwest::IntoUrl) -> Value {
     reqwest::get(url).await.unwrap().json().await.unwrap()
 }
 
+/// The Prometheus text of the server at `url`.
+pub async fn metrics(url: &str) -> String {
+    reqwest::get(format!("{url}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
 pub fn base_url(running: &Running) -> String {
     format!("http://{}", running.http_addr)
 }
