@@ -293,6 +293,7 @@ impl ServeArgs {
             header_timeout_ms: self.header_timeout_ms,
             probe_connections: crate::connections::PROBE_RESERVE,
             max_form_parts: crate::api::MAX_FORM_PARTS,
+            pcd_coordinates_within_bytes: crate::core::scan::formats::PCD_COORDINATES_WITHIN_BYTES,
         }
     }
 

@@ -87,6 +87,10 @@ pub struct Limits {
     /// Most parts in a `/register/clouds` form (`api::MAX_FORM_PARTS`; not a flag): more are
     /// refused at the first one beyond.
     pub max_form_parts: usize,
+    /// How far into a `binary_compressed` PCD point its x, y and z must end
+    /// (`formats::PCD_COORDINATES_WITHIN_BYTES`; not a flag): what comes after them is never
+    /// decompressed, so a file's cost is bounded by its point count.
+    pub pcd_coordinates_within_bytes: usize,
 }
 
 impl Limits {

@@ -11,6 +11,7 @@ mod pcd;
 mod ply;
 
 pub use depth::{Intrinsics, depth_png_points};
+pub use pcd::MAX_XYZ_END as PCD_COORDINATES_WITHIN_BYTES;
 
 /// A cloud file's format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

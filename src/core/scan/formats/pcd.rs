@@ -296,7 +296,7 @@ fn decompress<const K: usize>(
 
 /// How far into a `binary_compressed` point x, y and z may end: room for float64 coordinates
 /// after colour, normals, curvature and a 33-bin descriptor, far beyond what PCL writes.
-const MAX_XYZ_END: usize = 256;
+pub const MAX_XYZ_END: usize = 256;
 
 /// The farthest back an LZF reference reaches: 13 bits of distance, plus one.
 const LZF_WINDOW: usize = 1 << 13;
