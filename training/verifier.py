@@ -13,9 +13,9 @@ the validation sets' features predicts whether the answer is right (within the c
 tolerance of the true motion); the operating point `min_confidence` is the lowest confidence at
 which, on the validation sets, at most `--gross-target` of the valid answers are grossly wrong.
 The held-out sets then report calibration (ECE, a reliability diagram each) and the valid
-answers' precision and recall, for the network's logits and, beside them, noise logits ranked by
-the same consensus and judged by the same verifier. Answers are cached per set and logits source
-under $DETARNET_CACHE/verifier/.
+answers' precision and recall, for the network's logits and, beside them, noise logits and the
+true labels as logits, ranked by the same consensus and judged by the same verifier. Answers
+are cached per set and logits source under $DETARNET_CACHE/verifier/.
 """
 
 from __future__ import annotations
@@ -319,7 +319,9 @@ def main() -> None:
         "sets": {},
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    by_logits: dict[str, dict[str, list[dict]]] = {"net": {}, "noise": {}}
+    # The consensus ranking by the network's logits, by noise and by the true labels (its
+    # ceiling), each judged by the same verifier: what the logits add to the verdict.
+    by_logits: dict[str, dict[str, list[dict]]] = {"net": {}, "noise": {}, "labels": {}}
     for name in filter(None, args.test.split(",")):
         per = {}
         for source, sets in by_logits.items():
