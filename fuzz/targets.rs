@@ -104,12 +104,12 @@ fn scan_file(limits: &Limits, data: &[u8], file_name: &str) {
         FormPart {
             name: Some("source".into()),
             file_name: Some(file_name.into()),
-            data: data.to_vec(),
+            data: data.to_vec().into(),
         },
         FormPart {
             name: Some("target".into()),
             file_name: Some("target.ply".into()),
-            data: target.to_vec(),
+            data: target.to_vec().into(),
         },
     ];
     check_clouds(limits, api::decode_clouds_form(parts, limits));

@@ -21,7 +21,7 @@ use crate::core::solver::{
 };
 use crate::core::{PairRequest, PairResult};
 use crate::error::{Error, Result};
-use crate::service::{Limits, Registered};
+use crate::service::{Limits, Registered, RequestMemory};
 
 /// Generated from `proto/detarnet.proto`.
 pub mod pb {
@@ -31,6 +31,31 @@ pub mod pb {
     pub const FILE_DESCRIPTOR_SET: &[u8] =
         tonic::include_file_descriptor_set!("detarnet_descriptor");
 }
+
+/// The bound of `service::RequestMemory`, counted from the code of each format. A body of B
+/// bytes is read into a vector that doubles as it fills, so it has touched at most 2B when
+/// it is in; a vector that grows by pushes touches at most twice what it ends with. Then:
+///
+/// - `/register` JSON: rows of six f64, 48 bytes, from at least 14 bytes each
+///   (`[0,0,0,0,0,0],`), pushed: 2 x 48/14 B; their f32 copy, 24 bytes a row: 24/14 B;
+///   with the body's 2B, 10.6B. Protobuf (HTTP or gRPC): the body's 2B, its packed floats
+///   pushed, 2B: 4B.
+/// - `/register/clouds` form: the body's 2B, the form reader's buffer of it and each part's
+///   bytes gathered from that buffer, as a vector fills (2B each), then each file's points, 24 bytes each and reserved for the count
+///   its bytes can hold, from at least 3 bytes a point (a binary PLY or PCD of one-byte x, y,
+///   z; ASCII needs 6, NPY 12): 8B; 14B in all. JSON: the body's 2B, points of three f64
+///   from at least 8 bytes (`[0,0,0],`), pushed: 6B; 8B. Protobuf: 2B, the floats pushed
+///   (2B), the points (2B): 6B.
+/// - a `binary_compressed` PCD keeps its x, y and z columns, at most 8 bytes each, then the
+///   points: 48 bytes a declared point.
+///
+/// A body refused for its counts is refused before they are kept (`could_exceed`, the file
+/// readers' header checks, `cloud_from_pb`), holding what it had read.
+pub const REQUEST_MEMORY: RequestMemory = RequestMemory {
+    register_per_body_byte: 11,
+    clouds_per_body_byte: 14,
+    compressed_pcd_per_point_bytes: 48,
+};
 
 /// A decoded registration request, whichever format it came in.
 #[derive(Debug)]
@@ -130,12 +155,68 @@ fn options(
     })
 }
 
+/// The number of elements of an array, counted without keeping them.
+struct Count(usize);
+
+impl<'de> Deserialize<'de> for Count {
+    fn deserialize<D: de::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct Counting;
+        impl<'de> Visitor<'de> for Counting {
+            type Value = Count;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("an array")
+            }
+            fn visit_seq<A: de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> std::result::Result<Count, A::Error> {
+                let mut n = 0;
+                while seq.next_element::<de::IgnoredAny>()?.is_some() {
+                    n += 1;
+                }
+                Ok(Count(n))
+            }
+        }
+        d.deserialize_seq(Counting)
+    }
+}
+
+/// The rows of a `/register` JSON body, counted (other fields are skipped unread).
+#[derive(Deserialize)]
+struct JsonRows {
+    correspondences: Option<Count>,
+}
+
+/// The points of a `/register/clouds` JSON body, counted.
+#[derive(Deserialize)]
+struct JsonPoints {
+    source: Option<Count>,
+    target: Option<Count>,
+}
+
+/// Whether a JSON body could hold an array of more than `limit` rows: each row opens with a
+/// `[`, as does the array around them, so a body of at most `limit + 1` has too few (a scan of
+/// its bytes, which every body of an accepted size passes). A body that could is counted
+/// first (`Count`, which keeps nothing), so that too many rows are refused before any of them
+/// is kept: parsed whole, each row would hold 8 bytes a number, up to 4 times the bytes it
+/// was sent in.
+fn could_exceed(body: &[u8], limit: usize) -> bool {
+    body.iter().filter(|&&b| b == b'[').count() > limit.saturating_add(1)
+}
+
+fn malformed(e: serde_json::Error) -> Error {
+    Error::Malformed(e.to_string())
+}
+
 /// Parses and validates a JSON body. JSON has no NaN; numbers are range-checked as they are
 /// spelled (`1e39` is beyond the coordinates' range, not an infinite f32), numbers beyond f64
-/// fail to parse.
+/// fail to parse. Too many rows are refused before they are kept (`could_exceed`).
 pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
-    let request: JsonRegisterRequest =
-        serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    if could_exceed(body, limits.max_correspondences) {
+        let counted: JsonRows = serde_json::from_slice(body).map_err(malformed)?;
+        limits.check_pair_rows(counted.correspondences.map_or(0, |c| c.0))?;
+    }
+    let request: JsonRegisterRequest = serde_json::from_slice(body).map_err(malformed)?;
     let pair = PairRequest {
         pair: limits.check_pair_f64(request.correspondences.as_flattened())?,
         options: options(
@@ -272,7 +353,8 @@ pub fn too_many_form_parts(limit: usize) -> Error {
 pub struct FormPart {
     pub name: Option<String>,
     pub file_name: Option<String>,
-    pub data: Vec<u8>,
+    /// As the form reader gave it, not copied out (`REQUEST_MEMORY`).
+    pub data: prost::bytes::Bytes,
 }
 
 /// A viewpoint: the origin when absent, else finite and within the coordinates' range.
@@ -330,10 +412,16 @@ impl CloudsOptions {
     }
 }
 
-/// Parses and validates a `POST /register/clouds` JSON body.
+/// Parses and validates a `POST /register/clouds` JSON body; a cloud of too many points is
+/// refused before its points are kept (`could_exceed`).
 pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds> {
-    let mut request: CloudsOptions =
-        serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    if could_exceed(body, limits.max_cloud_points) {
+        let counted: JsonPoints = serde_json::from_slice(body).map_err(malformed)?;
+        for (what, count) in [("source", counted.source), ("target", counted.target)] {
+            limits.check_cloud_size(what, count.map_or(0, |c| c.0))?;
+        }
+    }
+    let mut request: CloudsOptions = serde_json::from_slice(body).map_err(malformed)?;
     let cloud = |what: &str, points: Option<Vec<[f64; 3]>>| {
         let points = points.ok_or_else(|| Error::Malformed(format!("missing field `{what}`")))?;
         limits.check_cloud(what, points)
@@ -381,7 +469,7 @@ pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<Decod
         if texts.contains_key(&name) {
             return Err(given_twice());
         }
-        let text = String::from_utf8(part.data)
+        let text = String::from_utf8(part.data.to_vec())
             .map_err(|_| Error::InvalidInput(format!("form part {name:?} is not UTF-8 text")))?;
         texts.insert(name, text);
     }
@@ -454,6 +542,8 @@ fn cloud_from_pb(what: &str, values: Vec<f32>, limits: &Limits) -> Result<Cloud>
             values.len()
         )));
     }
+    // Before the points are made: each takes twice the bytes of its three floats.
+    limits.check_cloud_size(what, values.len() / 3)?;
     let points = values
         .chunks_exact(3)
         .map(|p| [p[0].into(), p[1].into(), p[2].into()])

@@ -294,6 +294,7 @@ impl ServeArgs {
             probe_connections: crate::connections::PROBE_RESERVE,
             max_form_parts: crate::api::MAX_FORM_PARTS,
             pcd_coordinates_within_bytes: crate::core::scan::formats::PCD_COORDINATES_WITHIN_BYTES,
+            request_memory: crate::api::REQUEST_MEMORY,
         }
     }
 

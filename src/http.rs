@@ -350,7 +350,7 @@ async fn form_parts(
         parts.push(FormPart {
             name,
             file_name,
-            data: Vec::from(data),
+            data,
         });
     }
     Ok(parts)

@@ -79,12 +79,14 @@ fn a_card_out_of_range_is_refused() {
 }
 
 #[test]
-fn a_card_that_names_no_graph_hash_is_refused() {
-    let dir = model_dir_with("no-hash", |card| {
-        card.as_object_mut().unwrap().remove("onnx_sha256");
-    });
-    assert_refused(&serve(&dir, &[]), "onnx_sha256");
-    std::fs::remove_dir_all(dir).unwrap();
+fn a_card_that_names_no_graph_hash_or_no_golden_pair_is_refused() {
+    for field in ["onnx_sha256", "golden"] {
+        let dir = model_dir_with(&format!("no-{field}"), |card| {
+            card.as_object_mut().unwrap().remove(field);
+        });
+        assert_refused(&serve(&dir, &[]), field);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 }
 
 #[test]
@@ -232,8 +234,8 @@ async fn a_variant_that_fails_its_self_check_is_left_out() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// A variant whose card cannot be read, is out of range or names no graph hash is left out
-/// (its reason in the log), and the server starts with the models that load.
+/// A variant whose card cannot be read, is out of range or names no graph hash or golden pair is
+/// left out (its reason in the log), and the server starts with the models that load.
 #[tokio::test]
 async fn a_variant_with_a_bad_card_is_left_out() {
     let dir = model_dir_with("bad-variants", |_| {});
@@ -241,10 +243,13 @@ async fn a_variant_with_a_bad_card_is_left_out() {
     let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
     let shipped: serde_json::Value = serde_json::from_str(&text).unwrap();
     type Edit = fn(&mut serde_json::Value);
-    let edits: [(&str, Edit); 3] = [
+    let edits: [(&str, Edit); 4] = [
         ("unreadable", |card| *card = "{not a card".into()),
         ("no-hash", |card| {
             card.as_object_mut().unwrap().remove("onnx_sha256");
+        }),
+        ("no-golden", |card| {
+            card.as_object_mut().unwrap().remove("golden");
         }),
         ("zero-voxel", |card| card["voxel_size_m"] = 0.0.into()),
     ];

@@ -53,3 +53,25 @@ def twin_box_pair(seed: int):
     rest = np.setdiff1d(np.arange(len(scene)), np.concatenate([a, true]))
     match[rest] = rng.permutation(np.setdiff1d(np.arange(len(scene)), np.concatenate([b, true])))
     return np.concatenate([scene, target[match]], 1).astype(np.float32), r, t
+
+
+def spread_pair(n: int, seed: int, half_width_m: float = 400.0, inlier_ratio: float = 0.3):
+    """A pair whose source x coordinates spread over ±`half_width_m`, each at least half the even
+    spacing (2 * half_width_m / n) from the next, otherwise as `synthetic_pair`: a graph whose
+    logits follow x alone (the nan-network fixture's, log(1000 + x0)) then ranks every
+    correspondence apart by far more than float32 rounding on any CPU, so the consensus's answer
+    on it is pinned; on an indoor pair those logits tie within ulps.
+
+    Returns correspondences [N, 6] float32, R [3, 3], t [3] (y ≈ R x + t), labels [N] uint8.
+    """
+    rng = np.random.default_rng(seed)
+    spacing = 2 * half_width_m / n
+    x0 = -half_width_m + spacing * (np.arange(n) + 0.5) + rng.uniform(-spacing / 4, spacing / 4, size=n)
+    x = np.c_[rng.permutation(x0), rng.uniform(-half_width_m, half_width_m, size=(n, 2))]
+    r = uniform_rotation(rng)
+    t = rng.uniform(-5.0, 5.0, size=3)
+    y = x @ r.T + t + rng.normal(scale=0.01, size=(n, 3))
+    outliers = rng.random(n) >= inlier_ratio
+    y[outliers] = rng.uniform(-half_width_m, half_width_m, size=(outliers.sum(), 3)) + t
+    labels = (np.linalg.norm(x @ r.T + t - y, axis=1) < 0.1).astype(np.uint8)
+    return np.concatenate([x, y], 1).astype(np.float32), r, t, labels

@@ -297,13 +297,21 @@ def twin_pairs(onnx_path: Path, sets: dict[str, int] = TWIN_SETS, n: int = TWIN_
     }
 
 
-def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: float = 1e-4) -> None:
+def write_golden(
+    net,
+    name: str,
+    centering: str,
+    path: Path,
+    logit_tolerance: float = 1e-4,
+    correspondences: np.ndarray | None = None,
+) -> None:
     """`net`: an eval-mode DetarNet, or anything called like one (an OnnxNetwork on an export).
+    The pair: `correspondences`, else the constructed indoor pair every export shares.
     Transforms must match to 1e-4; logits to `logit_tolerance`."""
-    corr = synthetic_pair(GOLDEN_N, seed=7)[0]
+    corr = synthetic_pair(GOLDEN_N, seed=7)[0] if correspondences is None else correspondences
     golden = {
         "model": name,
-        "n": GOLDEN_N,
+        "n": len(corr),
         "input_centering": centering,
         "inlier_threshold_m": INLIER_THRESHOLD_M,
         "correspondences": corr.tolist(),

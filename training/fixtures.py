@@ -3,6 +3,10 @@
 `tests/fixtures/nan-network/` holds a model with DetarNet's input and outputs whose logits are
 `log(1000 + x0)`: finite for every source x coordinate above -1000 m, NaN below it. The service
 must answer such a pair `valid: false`, reason `network_non_finite`, with no NaN on the wire.
+Like every card, its card names a golden pair (`golden.json` beside it, written by the export's
+`write_golden` through onnxruntime): a pair spread over hundreds of metres
+(`constructed.spread_pair`), finite everywhere, on which those logits rank every correspondence
+apart, so the answer the service must give on it at start-up is the same on every CPU.
 """
 
 from __future__ import annotations
@@ -15,10 +19,13 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from training.export import OPSET
+from training.constructed import spread_pair
+from training.evaluate import OnnxNetwork
+from training.export import OPSET, write_golden
 
 NAN_NETWORK = Path("tests/fixtures/nan-network")
 NAN_BELOW_M = -1000.0
+GOLDEN_N = 256
 
 
 def nan_network() -> onnx.ModelProto:
@@ -62,6 +69,9 @@ def write_nan_network(directory: Path = NAN_NETWORK) -> list[Path]:
     graph = directory / f"{name}.onnx"
     data = nan_network().SerializeToString()
     graph.write_bytes(data)
+    golden = directory / "golden.json"
+    pair = spread_pair(GOLDEN_N, seed=17)[0]
+    write_golden(OnnxNetwork(graph, threads=1), name, "none", golden, correspondences=pair)
     card = {
         "name": name,
         "version": "0.0.0",
@@ -71,10 +81,12 @@ def write_nan_network(directory: Path = NAN_NETWORK) -> list[Path]:
         "opset": OPSET,
         "input_centering": "none",
         "inlier_threshold_m": 0.1,
+        # Resolved against the folder above the model directory, as a shipped card's is.
+        "golden": f"{NAN_NETWORK.name}/{golden.name}",
     }
     card_path = directory / f"{name}.json"
     card_path.write_text(json.dumps(card, indent=2) + "\n")
-    return [graph, card_path]
+    return [graph, card_path, golden]
 
 
 if __name__ == "__main__":

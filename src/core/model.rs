@@ -67,6 +67,8 @@ struct CardFields {
     verifier: Option<Verifier>,
     /// Required: a card must say which graph it describes (`check_graph_hash`).
     onnx_sha256: String,
+    /// Required: the pair whose answer the model must give before it is served (`SelfCheck`).
+    golden: String,
     /// The voxel the model's training scans were preprocessed at, if the card says.
     voxel_size_m: Option<f64>,
 }
@@ -94,6 +96,9 @@ impl ModelCard {
         if fields.onnx_sha256.is_empty() {
             return Err(serde::de::Error::custom("onnx_sha256 is empty"));
         }
+        if fields.golden.is_empty() {
+            return Err(serde::de::Error::custom("golden is empty"));
+        }
         Ok(ModelCard {
             name: fields.name,
             version: fields.version,
@@ -111,13 +116,13 @@ impl ModelCard {
 pub struct ModelFile {
     pub onnx: PathBuf,
     pub card: Arc<ModelCard>,
-    pub self_check: Option<Arc<SelfCheck>>,
+    pub self_check: Arc<SelfCheck>,
 }
 
-/// The answer a model must give on its card's golden pair (`"golden"`, a path relative to the
-/// directory above the model directory, as `model/` and `tests/golden/` sit in the repository;
-/// written by `training/export.py`): the service's default answer and the logits, within the
-/// file's tolerances. A quantised variant names its fp32 source's file and states its own,
+/// The answer a model must give on its card's golden pair (`"golden"`, which every card must
+/// name: a path relative to the directory above the model directory, as `model/` and
+/// `tests/golden/` sit in the repository; written by `training/export.py`): the service's
+/// default answer and the logits, within the file's tolerances. A quantised variant names its fp32 source's file and states its own,
 /// looser logit tolerance (`quantization.logit_tolerance`).
 #[derive(Debug, Clone, Deserialize)]
 pub struct SelfCheck {
@@ -137,10 +142,9 @@ fn rows<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Vec<f32>,
 }
 
 impl SelfCheck {
-    fn load(model_dir: &Path, card: &ModelCard) -> Result<Option<Self>, LoadError> {
-        let Some(relative) = card.raw.get("golden").and_then(|g| g.as_str()) else {
-            return Ok(None);
-        };
+    fn load(model_dir: &Path, card: &ModelCard) -> Result<Self, LoadError> {
+        // `ModelCard::from_json` has required the field.
+        let relative = card.raw["golden"].as_str().unwrap_or_default();
         let base = model_dir.parent().unwrap_or(model_dir);
         let path = base.join(relative);
         let fail = |message: String| LoadError::Model {
@@ -155,7 +159,7 @@ impl SelfCheck {
         if let Some(looser) = card.raw["quantization"]["logit_tolerance"].as_f64() {
             check.logit_tolerance = looser;
         }
-        Ok(Some(check))
+        Ok(check)
     }
 }
 
@@ -239,7 +243,7 @@ fn load_one(dir: &Path, onnx: &Path) -> Result<Option<ModelFile>, LoadError> {
     let raw = serde_json::from_str(&text).map_err(|e| load_err(&card_path, e.to_string()))?;
     let card = ModelCard::from_json(raw).map_err(|e| load_err(&card_path, e.to_string()))?;
     check_graph_hash(onnx, &card).map_err(|message| load_err(&card_path, message))?;
-    let self_check = SelfCheck::load(dir, &card)?.map(Arc::new);
+    let self_check = Arc::new(SelfCheck::load(dir, &card)?);
     Ok(Some(ModelFile {
         onnx: onnx.to_owned(),
         card: Arc::new(card),
@@ -380,7 +384,7 @@ mod tests {
         let raw = serde_json::json!({
             "name": "m", "version": "1", "input_centering": "mean_of_both_clouds",
             "opset": 17, "inlier_threshold_m": 0.1, "validation": {"recall": 0.9},
-            "onnx_sha256": "00", "voxel_size_m": 0.05
+            "onnx_sha256": "00", "golden": "g.json", "voxel_size_m": 0.05
         });
         let card = ModelCard::from_json(raw.clone()).unwrap();
         assert_eq!(card.centering, Centering::MeanOfBothClouds);
@@ -394,11 +398,21 @@ mod tests {
         for t in [0.0, -0.1, 1e-9, 1e30] {
             let raw = serde_json::json!({
                 "name": "m", "version": "1", "input_centering": "none", "inlier_threshold_m": t,
-                "onnx_sha256": "00"
+                "onnx_sha256": "00", "golden": "g.json"
             });
             let err = ModelCard::from_json(raw).unwrap_err().to_string();
             assert!(err.contains("inlier_threshold_m"), "{t}: {err}");
         }
+    }
+
+    /// A card of `name` for a graph of no bytes, naming a golden pair written by the export.
+    fn card_of_an_empty_graph(name: &str) -> String {
+        serde_json::json!({
+            "name": name, "version": "1", "input_centering": "none",
+            "onnx_sha256": EMPTY_SHA256,
+            "golden": concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/detarnet-indoor-small.json"),
+        })
+        .to_string()
     }
 
     #[test]
@@ -407,11 +421,8 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         for file in ["a", "b"] {
             std::fs::write(dir.join(format!("{file}.onnx")), b"").unwrap();
-            let card = format!(
-                r#"{{"name": "same", "version": "1", "input_centering": "none",
-                    "onnx_sha256": "{EMPTY_SHA256}"}}"#
-            );
-            std::fs::write(dir.join(format!("{file}.json")), card).unwrap();
+            std::fs::write(dir.join(format!("{file}.json")), card_of_an_empty_graph("same"))
+                .unwrap();
         }
         let err = discover(&dir, "a").unwrap_err().to_string();
         std::fs::remove_dir_all(&dir).unwrap();
@@ -420,7 +431,9 @@ mod tests {
 
     #[test]
     fn card_without_centering_is_rejected() {
-        let raw = serde_json::json!({"name": "m", "version": "1", "onnx_sha256": "00"});
+        let raw = serde_json::json!({
+            "name": "m", "version": "1", "onnx_sha256": "00", "golden": "g.json"
+        });
         assert!(ModelCard::from_json(raw).is_err());
     }
 
@@ -428,7 +441,7 @@ mod tests {
     const EMPTY_SHA256: &str = "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855";
 
     #[test]
-    fn a_card_without_a_graph_hash_or_with_a_voxel_out_of_range_is_rejected() {
+    fn a_card_without_a_graph_hash_or_golden_pair_or_with_a_voxel_out_of_range_is_rejected() {
         let card = |extra: serde_json::Value| {
             let mut raw =
                 serde_json::json!({"name": "m", "version": "1", "input_centering": "none"});
@@ -437,33 +450,58 @@ mod tests {
                 .extend(extra.as_object().unwrap().clone());
             ModelCard::from_json(raw).map_err(|e| e.to_string())
         };
-        let no_hash = card(serde_json::json!({})).unwrap_err();
+        let no_hash = card(serde_json::json!({"golden": "g.json"})).unwrap_err();
         assert!(no_hash.contains("onnx_sha256"), "{no_hash}");
+        for golden in [serde_json::json!({}), serde_json::json!({"golden": ""})] {
+            let mut fields = serde_json::json!({"onnx_sha256": "00"});
+            fields
+                .as_object_mut()
+                .unwrap()
+                .extend(golden.as_object().unwrap().clone());
+            let err = card(fields).unwrap_err();
+            assert!(err.contains("golden"), "{golden}: {err}");
+        }
+        let named = serde_json::json!({"onnx_sha256": "00", "golden": "g.json"});
         for voxel in [0.0, -0.05, 1e9] {
-            let err =
-                card(serde_json::json!({"onnx_sha256": "00", "voxel_size_m": voxel})).unwrap_err();
+            let mut fields = named.clone();
+            fields["voxel_size_m"] = voxel.into();
+            let err = card(fields).unwrap_err();
             assert!(err.contains("voxel_size_m"), "{voxel}: {err}");
         }
-        assert!(card(serde_json::json!({"onnx_sha256": "00", "voxel_size_m": 0.05})).is_ok());
+        let mut fields = named;
+        fields["voxel_size_m"] = 0.05.into();
+        assert!(card(fields).is_ok());
     }
 
     #[test]
     fn a_broken_variant_is_left_out_and_a_broken_default_fails_discovery() {
         let dir = std::env::temp_dir().join(format!("detarnet-broken-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        for file in ["good", "broken"] {
+        let mut unchecked: serde_json::Value =
+            serde_json::from_str(&card_of_an_empty_graph("unchecked")).unwrap();
+        unchecked.as_object_mut().unwrap().remove("golden");
+        let mut lost: serde_json::Value =
+            serde_json::from_str(&card_of_an_empty_graph("lost")).unwrap();
+        lost["golden"] = "no/such/golden.json".into();
+        let cards = [
+            ("good", card_of_an_empty_graph("good")),
+            ("broken", "{not a card".to_owned()),
+            ("unchecked", unchecked.to_string()),
+            ("lost", lost.to_string()),
+        ];
+        for (file, card) in &cards {
             std::fs::write(dir.join(format!("{file}.onnx")), b"").unwrap();
+            std::fs::write(dir.join(format!("{file}.json")), card).unwrap();
         }
-        let good = format!(
-            r#"{{"name": "good", "version": "1", "input_centering": "none",
-                "onnx_sha256": "{EMPTY_SHA256}"}}"#
-        );
-        std::fs::write(dir.join("good.json"), good).unwrap();
-        std::fs::write(dir.join("broken.json"), "{not a card").unwrap();
         let found = discover(&dir, "good").map(|f| f.len());
-        let err = discover(&dir, "broken").unwrap_err().to_string();
+        let errors: Vec<String> = ["broken", "unchecked", "lost"]
+            .iter()
+            .map(|default| discover(&dir, default).unwrap_err().to_string())
+            .collect();
         std::fs::remove_dir_all(&dir).unwrap();
         assert_eq!(found.unwrap(), 1);
-        assert!(err.contains("broken.json"), "{err}");
+        assert!(errors[0].contains("broken.json"), "{}", errors[0]);
+        assert!(errors[1].contains("golden"), "{}", errors[1]);
+        assert!(errors[2].contains("the golden pair of model \"lost\""), "{}", errors[2]);
     }
 }

@@ -91,6 +91,23 @@ pub struct Limits {
     /// (`formats::PCD_COORDINATES_WITHIN_BYTES`; not a flag): what comes after them is never
     /// decompressed, so a file's cost is bounded by its point count.
     pub pcd_coordinates_within_bytes: usize,
+    /// The most memory a decoded request holds, per byte of its body (`api::REQUEST_MEMORY`;
+    /// not a flag).
+    pub request_memory: RequestMemory,
+}
+
+/// What a request holds from its first byte until its registration begins, the body and
+/// everything decoded from it, counted as if no buffer were freed or reused on the way: at
+/// most `*_per_body_byte` times its body, and for each `binary_compressed` PCD file part
+/// `compressed_pcd_per_point_bytes` per point its header declares besides (LZF packs up to
+/// 88 bytes in 3, so those points are bounded by `max_cloud_points`, not by the body).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RequestMemory {
+    /// `POST /register`, gRPC `Register` and `RegisterBatch`.
+    pub register_per_body_byte: usize,
+    /// `POST /register/clouds` and gRPC `RegisterClouds`.
+    pub clouds_per_body_byte: usize,
+    pub compressed_pcd_per_point_bytes: usize,
 }
 
 impl Limits {
@@ -108,22 +125,24 @@ impl Limits {
 
     /// Checks a decoded pair against the limits.
     pub fn check_pair(&self, values: Vec<f32>) -> Result<Correspondences> {
-        self.check_pair_size(values.len())?;
+        self.check_pair_rows(values.len() / 6)?;
         Ok(Correspondences::new(values)?)
     }
 
     /// As `check_pair`, for the numbers a JSON body spells (`Correspondences::from_f64`).
     pub fn check_pair_f64(&self, values: &[f64]) -> Result<Correspondences> {
-        self.check_pair_size(values.len())?;
+        self.check_pair_rows(values.len() / 6)?;
         Ok(Correspondences::from_f64(values)?)
     }
 
-    fn check_pair_size(&self, numbers: usize) -> Result<()> {
+    /// A pair of `rows` correspondences; checked before they are kept where the format says
+    /// how many there are.
+    pub fn check_pair_rows(&self, rows: usize) -> Result<()> {
         let limit = self.max_correspondences;
-        if numbers / 6 > limit {
+        if rows > limit {
             return Err(Error::TooLarge {
                 what: "number of correspondences".into(),
-                got: numbers / 6,
+                got: rows,
                 limit,
             });
         }
@@ -132,15 +151,22 @@ impl Limits {
 
     /// Checks a decoded cloud against the limits; `what` names it ("source", "target").
     pub fn check_cloud(&self, what: &str, points: Vec<[f64; 3]>) -> Result<Cloud> {
+        self.check_cloud_size(what, points.len())?;
+        Ok(Cloud::new(what, points)?)
+    }
+
+    /// A cloud of `points` points; checked before they are made where the format says how
+    /// many there are.
+    pub fn check_cloud_size(&self, what: &str, points: usize) -> Result<()> {
         let limit = self.max_cloud_points;
-        if points.len() > limit {
+        if points > limit {
             return Err(Error::TooLarge {
                 what: format!("number of points in the {what} cloud"),
-                got: points.len(),
+                got: points,
                 limit,
             });
         }
-        Ok(Cloud::new(what, points)?)
+        Ok(())
     }
 
     /// Settings that could never be met: a body the budget cannot hold would be shed forever.
@@ -339,18 +365,15 @@ pub fn self_checked(
     Ok(served)
 }
 
-/// Loads one model and, if its card names a golden pair, checks its answer on it.
+/// Loads one model and checks its answer on its card's golden pair.
 fn self_check(
     environment: &Environment,
     file: &ModelFile,
     threads: SessionThreads,
 ) -> Result<(), StartError> {
     let mut network = Network::load(environment, file, threads)?;
-    let Some(check) = file.self_check.clone() else {
-        return Ok(());
-    };
     let name = &file.card.name;
-    let checked = guarded(name, || disagreement(&mut network, &check));
+    let checked = guarded(name, || disagreement(&mut network, &file.self_check));
     match checked.map_err(|e| StartError::Config(format!("self-check of model {name:?}: {e}")))? {
         None => Ok(()),
         Some(how) => {

@@ -265,3 +265,60 @@ pub fn synthetic(n: usize) -> Vec<[f32; 6]> {
         })
         .collect()
 }
+
+/// `detarnet serve` as a child process (the binary cargo built for the tests) on ephemeral
+/// ports with `extra` flags, its JSON log read until it is ready; killed if still running
+/// when dropped.
+pub struct Spawned {
+    pub child: std::process::Child,
+    /// `host:port` of each transport.
+    pub http: String,
+    pub grpc: String,
+}
+
+pub fn spawn(extra: &[&str]) -> Spawned {
+    use std::io::{BufRead, BufReader};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_detarnet"))
+        .args(["serve", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0"])
+        .args(["--log-format", "json"])
+        .arg("--model-dir")
+        .arg(repo_path("model"))
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("binary starts");
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let (mut http, mut grpc, mut ready) = (None, None, false);
+    while !(ready && http.is_some()) {
+        let line = lines.next().expect("server logs until ready").unwrap();
+        let log: Value = serde_json::from_str(&line).expect("json logs");
+        let fields = &log["fields"];
+        if fields["message"] == "listening" {
+            http = fields["http_addr"].as_str().map(str::to_owned);
+            grpc = fields["grpc_addr"].as_str().map(str::to_owned);
+        }
+        ready |= fields["message"] == "ready";
+    }
+    // Keep reading logs so the child never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
+    Spawned {
+        child,
+        http: http.unwrap(),
+        grpc: grpc.unwrap(),
+    }
+}
+
+impl Spawned {
+    pub fn wait(&mut self) -> std::process::ExitStatus {
+        self.child.wait().unwrap()
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
