@@ -3,6 +3,7 @@ use, stopped with SIGTERM; and the server's own stage timings from `/metrics` (s
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import time
@@ -11,7 +12,8 @@ from pathlib import Path
 from typing import Self
 
 ROOT = Path(__file__).resolve().parent.parent
-BIN = ROOT / "target" / "release" / "detarnet"
+# Where `cargo build --release` (bench/all.sh) puts the binary.
+BIN = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release" / "detarnet"
 
 
 def free_port() -> int:

@@ -70,7 +70,11 @@ fn lzf_zeros(len: usize) -> Vec<u8> {
     while left > 0 {
         let run = left.min(264);
         match run {
-            1 | 2 => lzf.extend([run as u8 - 1].into_iter().chain(std::iter::repeat_n(0, run))),
+            1 | 2 => lzf.extend(
+                [run as u8 - 1]
+                    .into_iter()
+                    .chain(std::iter::repeat_n(0, run)),
+            ),
             3..=8 => lzf.extend([((run - 2) as u8) << 5, 0]),
             _ => lzf.extend([0xE0, (run - 9) as u8, 0]),
         }
@@ -100,8 +104,10 @@ fn form(parts: &[(&str, Option<&str>, &[u8])]) -> (String, Vec<u8>) {
     for (name, file_name, data) in parts {
         let file = file_name.map_or(String::new(), |f| format!("; filename=\"{f}\""));
         body.extend(
-            format!("--{boundary}\r\ncontent-disposition: form-data; name=\"{name}\"{file}\r\n\r\n")
-                .bytes(),
+            format!(
+                "--{boundary}\r\ncontent-disposition: form-data; name=\"{name}\"{file}\r\n\r\n"
+            )
+            .bytes(),
         );
         body.extend_from_slice(data);
         body.extend(b"\r\n");
@@ -136,7 +142,10 @@ async fn a_body_of_too_many_rows_holds_no_more_than_its_bytes() {
     let cases = [
         (
             "/register",
-            format!(r#"{{"correspondences": [{}]}}"#, short_rows(max_body / 14 - 3, 6)),
+            format!(
+                r#"{{"correspondences": [{}]}}"#,
+                short_rows(max_body / 14 - 3, 6)
+            ),
         ),
         (
             "/register/clouds",
@@ -154,19 +163,73 @@ async fn a_body_of_too_many_rows_holds_no_more_than_its_bytes() {
         })
         .await;
         let (status, answer) = answer.unwrap();
-        assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "{answer}");
+        assert_eq!(
+            status,
+            reqwest::StatusCode::UNPROCESSABLE_ENTITY,
+            "{answer}"
+        );
         assert_eq!(answer["error_type"], "too_large", "{answer}");
         assert_within(&format!("{route}, too many rows"), grown, 3 * bytes, bytes);
     }
 }
 
+/// A request as the test sends it.
+enum Call {
+    Http {
+        route: &'static str,
+        content_type: String,
+        body: Vec<u8>,
+    },
+    GrpcClouds(pb::RegisterCloudsRequest),
+    GrpcPair(pb::RegisterRequest),
+}
+
+impl Call {
+    fn bytes(&self) -> usize {
+        match self {
+            Call::Http { body, .. } => body.len(),
+            Call::GrpcClouds(m) => m.encoded_len(),
+            Call::GrpcPair(m) => m.encoded_len(),
+        }
+    }
+
+    /// Sends it to `server` and asserts the refusal of its unknown model (404 `unknown_model`,
+    /// gRPC NOT_FOUND), which comes once it has been decoded whole.
+    async fn send(self, server: &common::Spawned) {
+        let grpc = || async {
+            RegistrationClient::connect(format!("http://{}", server.grpc))
+                .await
+                .unwrap()
+                .max_encoding_message_size(usize::MAX)
+        };
+        let refusal = match self {
+            Call::Http {
+                route,
+                content_type,
+                body,
+            } => {
+                let url = format!("http://{}{route}", server.http);
+                let (status, answer) = post(&url, &content_type, body).await;
+                assert_eq!(status, reqwest::StatusCode::NOT_FOUND, "{answer}");
+                assert_eq!(answer["error_type"], "unknown_model", "{answer}");
+                return;
+            }
+            Call::GrpcClouds(m) => grpc().await.register_clouds(m).await.err(),
+            Call::GrpcPair(m) => grpc().await.register(m).await.err(),
+        };
+        let status = refusal.expect("an unknown model is refused");
+        assert_eq!(status.code(), tonic::Code::NotFound, "{status:?}");
+    }
+}
+
 /// Every route and format at its largest body and its densest rows or points, decoded whole:
-/// within `limits.request_memory` of `/info`.
+/// within `limits.request_memory` of `/info`. Each on a server of its own, so that no request
+/// finds memory an earlier one left to the allocator.
 #[tokio::test]
 async fn a_request_at_the_largest_bodies_holds_within_the_stated_bound() {
     // Limits that admit the densest body of each route at its largest size, so the decoding is
     // measured at its worst; a model the server lacks then refuses each one (404) unregistered.
-    let server = common::spawn(&[
+    let flags = [
         "--max-correspondences",
         "1300000",
         "--max-cloud-points",
@@ -175,10 +238,10 @@ async fn a_request_at_the_largest_bodies_holds_within_the_stated_bound() {
         "120000",
         "--body-timeout-ms",
         "120000",
-    ]);
-    let pid = server.child.id();
-    let url = format!("http://{}", server.http);
-    let info: Value = common::get_json(format!("{url}/info")).await;
+    ];
+    let server = common::spawn(&flags);
+    let info: Value = common::get_json(format!("http://{}/info", server.http)).await;
+    drop(server);
     let limits = &info["limits"];
     let bound = &limits["request_memory"];
     let per_byte = |key: &str| bound[key].as_u64().unwrap() as usize;
@@ -189,11 +252,12 @@ async fn a_request_at_the_largest_bodies_holds_within_the_stated_bound() {
     let per_compressed_point = per_byte("compressed_pcd_per_point_bytes");
     let max_body = limits["max_body_bytes"].as_u64().unwrap() as usize;
     let max_cloud_body = limits["max_cloud_body_bytes"].as_u64().unwrap() as usize;
-    let unknown = |status: reqwest::StatusCode, answer: &Value| {
-        assert_eq!(status, reqwest::StatusCode::NOT_FOUND, "{answer}");
-        assert_eq!(answer["error_type"], "unknown_model", "{answer}");
-    };
 
+    let http = |route, content_type: &str, body: String| Call::Http {
+        route,
+        content_type: content_type.to_owned(),
+        body: body.into_bytes(),
+    };
     let pairs = format!(
         r#"{{"model": "none", "correspondences": [{}]}}"#,
         short_rows(max_body / 14 - 3, 6)
@@ -212,59 +276,18 @@ async fn a_request_at_the_largest_bodies_holds_within_the_stated_bound() {
         ..Default::default()
     };
     let ply_points = (max_cloud_body - 4096) / 6;
-    let (ply_form_type, ply_form) = form(&[
+    let (ply_type, ply_form) = form(&[
         ("model", None, b"none"),
         ("source", Some("s.ply"), &uchar_ply(ply_points, 1)),
         ("target", Some("t.ply"), &uchar_ply(ply_points, 2)),
     ]);
     let pcd_points = 1_000_000;
     let pcd = compressed_pcd(pcd_points);
-    let (pcd_form_type, pcd_form) = form(&[
+    let (pcd_type, pcd_form) = form(&[
         ("model", None, b"none"),
         ("source", Some("s.pcd"), &pcd),
         ("target", Some("t.pcd"), &pcd),
     ]);
-
-    let http_cases = [
-        ("/register JSON", "/register", "application/json", pairs.into_bytes(), register, 0),
-        ("/register/clouds JSON", "/register/clouds", "application/json", clouds_json.into_bytes(), clouds, 0),
-        ("/register/clouds protobuf", "/register/clouds", common::PROTOBUF, cloud_pb.encode_to_vec(), clouds, 0),
-        ("/register/clouds form, uchar PLY", "/register/clouds", ply_form_type.as_str(), ply_form, clouds, 0),
-        (
-            "/register/clouds form, binary_compressed PCD",
-            "/register/clouds",
-            pcd_form_type.as_str(),
-            pcd_form,
-            clouds,
-            2 * pcd_points * per_compressed_point,
-        ),
-    ];
-    for (what, route, content_type, body, per_body_byte, besides) in http_cases {
-        let bytes = body.len();
-        let mut answer = None;
-        let grown = peak_growth(pid, async {
-            answer = Some(post(&format!("{url}{route}"), content_type, body).await);
-        })
-        .await;
-        let (status, answer) = answer.unwrap();
-        unknown(status, &answer);
-        assert_within(what, grown, per_body_byte * bytes + besides, bytes);
-    }
-
-    let mut client = RegistrationClient::connect(format!("http://{}", server.grpc))
-        .await
-        .unwrap()
-        .max_encoding_message_size(usize::MAX);
-    let bytes = cloud_pb.encoded_len();
-    let mut refusal = None;
-    let grown = peak_growth(pid, async {
-        refusal = client.register_clouds(cloud_pb.clone()).await.err();
-    })
-    .await;
-    let status = refusal.take().expect("an unknown model is refused");
-    assert_eq!(status.code(), tonic::Code::NotFound, "{status:?}");
-    assert_within("gRPC RegisterClouds", grown, clouds * bytes, bytes);
-
     let pair_pb = pb::RegisterRequest {
         model: "none".into(),
         correspondences: (0..(max_body - 64) / 24 * 6)
@@ -272,12 +295,53 @@ async fn a_request_at_the_largest_bodies_holds_within_the_stated_bound() {
             .collect(),
         ..Default::default()
     };
-    let bytes = pair_pb.encoded_len();
-    let grown = peak_growth(pid, async {
-        refusal = client.register(pair_pb.clone()).await.err();
-    })
-    .await;
-    let status = refusal.expect("an unknown model is refused");
-    assert_eq!(status.code(), tonic::Code::NotFound, "{status:?}");
-    assert_within("gRPC Register", grown, register * bytes, bytes);
+    let form_call = |content_type: String, body| Call::Http {
+        route: "/register/clouds",
+        content_type,
+        body,
+    };
+    let cases = [
+        (
+            "/register JSON",
+            http("/register", "application/json", pairs),
+            register,
+            0,
+        ),
+        (
+            "/register/clouds JSON",
+            http("/register/clouds", "application/json", clouds_json),
+            clouds,
+            0,
+        ),
+        (
+            "/register/clouds protobuf",
+            Call::Http {
+                route: "/register/clouds",
+                content_type: common::PROTOBUF.to_owned(),
+                body: cloud_pb.encode_to_vec(),
+            },
+            clouds,
+            0,
+        ),
+        (
+            "/register/clouds form, uchar PLY",
+            form_call(ply_type, ply_form),
+            clouds,
+            0,
+        ),
+        (
+            "/register/clouds form, binary_compressed PCD",
+            form_call(pcd_type, pcd_form),
+            clouds,
+            2 * pcd_points * per_compressed_point,
+        ),
+        ("gRPC RegisterClouds", Call::GrpcClouds(cloud_pb), clouds, 0),
+        ("gRPC Register", Call::GrpcPair(pair_pb), register, 0),
+    ];
+    for (what, call, per_body_byte, besides) in cases {
+        let server = common::spawn(&flags);
+        let bytes = call.bytes();
+        let grown = peak_growth(server.child.id(), call.send(&server)).await;
+        assert_within(what, grown, per_body_byte * bytes + besides, bytes);
+    }
 }
