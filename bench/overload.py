@@ -1,17 +1,21 @@
-"""Overload and soak on the release server: HTTP JSON at N = 2560.
+"""Overload and soak on the release server: HTTP JSON at N = 2560, then gRPC `Register` at the
+same N and the clouds route over HTTP and gRPC (`RegisterClouds`; the golden pair's 512
+source and target points as the two clouds).
 
-    python bench/overload.py                       # ~18 min, writes bench/results/overload.json
+    python bench/overload.py                       # ~24 min, writes bench/results/overload.json
     python bench/overload.py --soak-s 20 --overload-s 10 --baseline-s 5   # smoke
     python bench/overload.py -- --max-in-flight 2  # flags after -- go to `detarnet serve`
 
-Four phases against one instance:
+Four phases against one instance, the first three for each kind of request in turn (HTTP
+JSON's at the top level of the output, the others' under `kinds`):
 1. baseline: one closed-loop client, the unloaded latency (p50, p99);
 2. capacity: eight closed-loop clients; the capacity is the most answers per second of this
    phase and the baseline (one client may already keep every core busy);
-3. overload: `--clients` (256) closed-loop clients, each honouring `Retry-After` (1 s) when shed:
-   shed answers must be 503 with `Retry-After`, admitted ones keep their latency, nothing fails;
-4. soak: an open-loop arrival rate of `--soak-fraction` (0.8) of capacity for `--soak-s` (900 s),
-   RSS sampled every 10 s: zero errors, RSS flat.
+3. overload: `--clients` (256) closed-loop clients, each honouring `Retry-After` (1 s; gRPC's
+   RESOURCE_EXHAUSTED is waited out for 1 s alike) when shed: shed answers must be 503 with
+   `Retry-After` (RESOURCE_EXHAUSTED), admitted ones keep their latency, nothing fails;
+4. soak (HTTP JSON): an open-loop arrival rate of `--soak-fraction` (0.8) of capacity for
+   `--soak-s` (900 s), RSS sampled every 10 s: zero errors, RSS flat.
 Every answer other than 200 / 503-with-Retry-After counts as an error, connection failures too.
 Beside the client's view, each phase reports the server's own mean time per admitted request by
 stage (queue, inference, solve, total; from `/metrics`), since the load generator shares the
@@ -28,17 +32,18 @@ import queue
 import sys
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from load import run_point, summary
 from server import ROOT, Server, proc_kib, server_means_ms, stage_totals
-from wire import JSON, body, http_client
+from wire import JSON, PROTOBUF, body, clouds_body, grpc_client, http_client
 
 
-def closed_loop(port: int, payload: bytes, clients: int, seconds: float, pid: int) -> dict:
+def closed_loop(make_client, clients: int, seconds: float, pid: int) -> dict:
     """Closed-loop clients that honour Retry-After when shed (`load.run_point`)."""
-    return run_point(lambda: http_client(port, payload), clients, seconds, None, pid)
+    return run_point(make_client, clients, seconds, None, pid)
 
 
 def open_loop(
@@ -98,6 +103,7 @@ def main() -> None:
     args = ap.parse_args()
     flags = [f for f in args.serve_flags if f != "--"]
     payload = body(args.n, JSON)
+    pair_pb, clouds_json, clouds_pb = body(args.n, PROTOBUF), clouds_body(JSON), clouds_body(PROTOBUF)
     result = {
         "meta": {
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -116,32 +122,44 @@ def main() -> None:
     }
     with Server(flags) as server:
         result["meta"]["rss_after_ready_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
-        phases = [
-            ("baseline", lambda: closed_loop(server.http, payload, 1, args.baseline_s, server.pid)),
-            ("capacity", lambda: closed_loop(server.http, payload, 8, args.capacity_s, server.pid)),
-            (
-                "overload",
-                lambda: closed_loop(server.http, payload, args.clients, args.overload_s, server.pid),
-            ),
-            (
-                "soak",
-                lambda: open_loop(
-                    server.http, payload, args.soak_fraction * capacity(result), args.soak_s, server.pid
-                ),
-            ),
-        ]
-        for name, run in phases:
+        kinds = {
+            "http_json": lambda: http_client(server.http, payload),
+            "grpc": lambda: grpc_client(server.grpc, pair_pb),
+            "clouds_http": lambda: http_client(server.http, clouds_json, path="/register/clouds"),
+            "clouds_grpc": lambda: grpc_client(server.grpc, clouds_pb, "RegisterClouds"),
+        }
+        result["kinds"] = {}
+
+        def phase(into: dict, kind: str, name: str, run) -> None:
             before = stage_totals(server.http)
-            result[name] = run()
-            result[name]["server_mean_ms"] = server_means_ms(before, stage_totals(server.http))
-            shown = {k: v for k, v in result[name].items() if k != "rss_mib"}
-            print(name, json.dumps(shown), flush=True)
+            into[name] = run()
+            into[name]["server_mean_ms"] = server_means_ms(before, stage_totals(server.http))
+            shown = {k: v for k, v in into[name].items() if k != "rss_mib"}
+            print(kind, name, json.dumps(shown), flush=True)
+
+        for kind, make_client in kinds.items():
+            into = result if kind == "http_json" else result["kinds"].setdefault(kind, {})
+            for name, clients, seconds in [
+                ("baseline", 1, args.baseline_s),
+                ("capacity", 8, args.capacity_s),
+                ("overload", args.clients, args.overload_s),
+            ]:
+                phase(into, kind, name, partial(closed_loop, make_client, clients, seconds, server.pid))
+            if kind == "http_json":
+                rate = args.soak_fraction * capacity(result)
+                phase(
+                    into,
+                    kind,
+                    "soak",
+                    partial(open_loop, server.http, payload, rate, args.soak_s, server.pid),
+                )
         result["meta"]["rss_end_mib"] = round(proc_kib(server.pid, "VmRSS") / 1024, 1)
         result["meta"]["rss_peak_mib"] = round(proc_kib(server.pid, "VmHWM") / 1024, 1)
-    base, over = result["baseline"], result["overload"]
-    result["overload_p99_over_baseline_p99"] = (
-        round(over["p99_ms"] / base["p99_ms"], 2) if over["p99_ms"] else None
-    )
+    for into in [result, *result["kinds"].values()]:
+        base, over = into["baseline"], into["overload"]
+        into["overload_p99_over_baseline_p99"] = (
+            round(over["p99_ms"] / base["p99_ms"], 2) if over["p99_ms"] and base["p99_ms"] else None
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}; overload p99 / baseline p99 = {result['overload_p99_over_baseline_p99']}")

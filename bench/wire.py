@@ -52,15 +52,27 @@ def body(n: int, ctype: str) -> bytes:
     return request.SerializeToString()
 
 
-def http_client(port: int, payload: bytes, ctype: str = JSON):
-    """One keep-alive connection; each call -> (outcome, ms, retry_after_s), the outcome "ok",
-    "shed" (503 with Retry-After) or "error" (anything else, a broken connection too)."""
+def clouds_body(ctype: str) -> bytes:
+    """A clouds request (`/register/clouds`, `RegisterClouds`) in `ctype`: the golden pair's
+    source points as the source cloud and its target points as the target (512 each)."""
+    r = rows(512)
+    source, target = [row[:3] for row in r], [row[3:] for row in r]
+    if ctype == JSON:
+        return json.dumps({"source": source, "target": target}).encode()
+    flat = [[v for p in cloud for v in p] for cloud in (source, target)]
+    return stubs().RegisterCloudsRequest(source=flat[0], target=flat[1]).SerializeToString()
+
+
+def http_client(port: int, payload: bytes, ctype: str = JSON, path: str = "/register"):
+    """One keep-alive connection posting to `path`; each call -> (outcome, ms, retry_after_s),
+    the outcome "ok", "shed" (503 with Retry-After) or "error" (anything else, a broken
+    connection too)."""
     conn = [http.client.HTTPConnection("127.0.0.1", port, timeout=60)]
 
     def call() -> tuple[str, float, float]:
         t0 = time.perf_counter()
         try:
-            conn[0].request("POST", "/register", body=payload, headers={"Content-Type": ctype})
+            conn[0].request("POST", path, body=payload, headers={"Content-Type": ctype})
             resp = conn[0].getresponse()
             resp.read()
         except (OSError, http.client.HTTPException):
@@ -78,12 +90,12 @@ def http_client(port: int, payload: bytes, ctype: str = JSON):
     return call
 
 
-def grpc_client(port: int, payload: bytes):
-    """One channel calling Register with the protobuf `payload`; each call as `http_client`'s."""
+def grpc_client(port: int, payload: bytes, method: str = "Register"):
+    """One channel calling `method` with the protobuf `payload`; each call as `http_client`'s."""
     import grpc
 
     channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-    register = channel.unary_unary("/detarnet.v1.Registration/Register")  # raw bytes both ways
+    register = channel.unary_unary(f"/detarnet.v1.Registration/{method}")  # raw bytes both ways
 
     def call() -> tuple[str, float, float]:
         t0 = time.perf_counter()
