@@ -395,11 +395,13 @@ ROWS = {
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("rows", nargs="*", default=list(ROWS), choices=list(ROWS))
+    ap.add_argument("rows", nargs="*", help=f"rows to run, of {' '.join(ROWS)} (default every one)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "hostile.json")
     args = ap.parse_args()
+    if unknown := set(args.rows) - set(ROWS):
+        ap.error(f"no row {', '.join(sorted(unknown))}")
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
-    for row in args.rows:
+    for row in args.rows or list(ROWS):
         results[row] = ROWS[row]()
         print(row, json.dumps(results[row]), flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
