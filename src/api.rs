@@ -963,4 +963,72 @@ mod tests {
             "{err}"
         );
     }
+
+    fn limits(rows: usize, points: usize) -> Limits {
+        use clap::Parser;
+        let (rows, points) = (rows.to_string(), points.to_string());
+        let argv = ["detarnet", "serve", "--max-correspondences", &rows];
+        let argv = [&argv[..], &["--max-cloud-points", &points]].concat();
+        let crate::cli::Command::Serve(args) = crate::cli::Cli::parse_from(argv).command else {
+            unreachable!("serve parses as serve")
+        };
+        args.limits()
+    }
+
+    #[test]
+    fn rows_beyond_the_limit_are_counted_and_refused_before_they_are_kept() {
+        let limits = limits(4, 3);
+        let rows = |n: usize, numbers: usize| {
+            let row = format!("[{}]", vec!["0.5"; numbers].join(","));
+            vec![row; n].join(",")
+        };
+        let pair = |body: String| decode_json(body.as_bytes(), &limits);
+        assert!(pair(format!(r#"{{"correspondences": [{}]}}"#, rows(4, 6))).is_ok());
+        let too_many = pair(format!(r#"{{"correspondences": [{}]}}"#, rows(5, 6)));
+        assert!(
+            matches!(
+                too_many,
+                Err(Error::TooLarge {
+                    got: 5,
+                    limit: 4,
+                    ..
+                })
+            ),
+            "{too_many:?}"
+        );
+        // Brackets inside a string are no rows: the body is counted, and decoded.
+        let named = format!(
+            r#"{{"model": "[[[[[[[[", "correspondences": [{}]}}"#,
+            rows(4, 6)
+        );
+        assert_eq!(pair(named).unwrap().model.as_deref(), Some("[[[[[[[["));
+        // A body that is no request is refused as the whole parse would refuse it.
+        let err = pair("[[[[[[[[".into()).unwrap_err();
+        assert!(matches!(err, Error::Malformed(_)), "{err:?}");
+
+        let clouds = |source: usize, target: usize| {
+            let body = format!(
+                r#"{{"source": [{}], "target": [{}]}}"#,
+                rows(source, 3),
+                rows(target, 3)
+            );
+            decode_clouds_json(body.as_bytes(), &limits)
+        };
+        assert!(clouds(3, 3).is_ok());
+        for (source, target, side) in [(4, 3, "source"), (3, 4, "target")] {
+            let err = clouds(source, target).unwrap_err();
+            let Error::TooLarge { what, got: 4, .. } = &err else {
+                panic!("{err:?}")
+            };
+            assert!(what.contains(side), "{what}");
+        }
+        let pb = |n: usize| pb::RegisterCloudsRequest {
+            source: vec![0.5; 3 * n],
+            target: vec![0.5; 9],
+            ..Default::default()
+        };
+        assert!(decode_clouds_pb(pb(3), &limits).is_ok());
+        let err = decode_clouds_pb(pb(4), &limits).unwrap_err();
+        assert!(matches!(err, Error::TooLarge { got: 4, .. }), "{err:?}");
+    }
 }

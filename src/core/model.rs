@@ -421,8 +421,11 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         for file in ["a", "b"] {
             std::fs::write(dir.join(format!("{file}.onnx")), b"").unwrap();
-            std::fs::write(dir.join(format!("{file}.json")), card_of_an_empty_graph("same"))
-                .unwrap();
+            std::fs::write(
+                dir.join(format!("{file}.json")),
+                card_of_an_empty_graph("same"),
+            )
+            .unwrap();
         }
         let err = discover(&dir, "a").unwrap_err().to_string();
         std::fs::remove_dir_all(&dir).unwrap();
@@ -502,6 +505,10 @@ mod tests {
         assert_eq!(found.unwrap(), 1);
         assert!(errors[0].contains("broken.json"), "{}", errors[0]);
         assert!(errors[1].contains("golden"), "{}", errors[1]);
-        assert!(errors[2].contains("the golden pair of model \"lost\""), "{}", errors[2]);
+        assert!(
+            errors[2].contains("the golden pair of model \"lost\""),
+            "{}",
+            errors[2]
+        );
     }
 }
