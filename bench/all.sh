@@ -28,6 +28,7 @@ if [ "${SMOKE:-0}" = 1 ]; then
     --out "$out/overload.json"
   "$py" bench/slow_clients.py --out "$out/slow_clients.json" -- --header-timeout-ms 1000 --body-timeout-ms 1000 \
     --request-timeout-ms 2000
+  "$py" bench/hostile.py 3 7 --out "$out/hostile.json"
   "$py" bench/binaries.py target/release/detarnet target/release/detarnet --rounds 1 --requests 3 --clients 1 --n 512
   LOAD_ARGS="--duration 0.5 --concurrency 1 --sizes 512" OUT=$out/models-paired bench/models_paired.sh 1 detarnet-indoor-small
   "$py" bench/scans.py --rounds 1 --big 20000 --points 5000 --duration 0.5 --out "$out/scans.json"
