@@ -55,6 +55,8 @@ pub struct JsonRegisterRequest {
     pub estimator: Option<String>,
     /// The confidence at which the answer is valid, 0..1; default the model card's.
     pub min_confidence: Option<f64>,
+    /// Search again, wider, where the first answer is not valid; default true.
+    pub second_pass: Option<bool>,
     #[serde(default)]
     pub return_logits: bool,
 }
@@ -104,6 +106,7 @@ fn options(
     refine: bool,
     estimator: Option<&str>,
     min_confidence: Option<f64>,
+    second_pass: Option<bool>,
 ) -> Result<SolveOptions> {
     let inlier_threshold = inlier_threshold.map(Threshold::metres).transpose()?;
     if let Some(c) = min_confidence
@@ -126,6 +129,7 @@ fn options(
         refine,
         estimator,
         min_confidence,
+        second_pass: second_pass.unwrap_or(true),
         ..SolveOptions::default()
     })
 }
@@ -143,6 +147,7 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
             request.refine,
             request.estimator.as_deref(),
             request.min_confidence,
+            request.second_pass,
         )?,
     };
     Ok(Decoded {
@@ -160,6 +165,7 @@ fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairReq
             request.refine,
             unset_if_empty(&request.estimator),
             request.min_confidence,
+            request.second_pass,
         )?,
     })
 }
@@ -245,6 +251,7 @@ pub struct CloudsOptions {
     pub estimator: Option<String>,
     /// As in `POST /register`.
     pub min_confidence: Option<f64>,
+    pub second_pass: Option<bool>,
 }
 
 /// A decoded clouds request, whichever format it came in. Shared with the inference thread,
@@ -255,7 +262,7 @@ pub struct DecodedClouds {
     pub request: Arc<CloudsRequest>,
 }
 
-/// Most parts in a `multipart/form-data` body. The form has two files and ten options, so a
+/// Most parts in a `multipart/form-data` body. The form has two files and twelve options, so a
 /// form of more is no request of this API, and refusing it before its parts are read bounds
 /// the work any form costs.
 pub const MAX_FORM_PARTS: usize = 32;
@@ -321,6 +328,7 @@ impl CloudsOptions {
                 self.refine,
                 self.estimator.as_deref(),
                 self.min_confidence,
+                self.second_pass,
             )?,
         };
         Ok(DecodedClouds {
@@ -496,6 +504,7 @@ pub fn decode_clouds_pb(
         refine: request.refine,
         estimator: unset_if_empty(&request.estimator).map(str::to_owned),
         min_confidence: request.min_confidence,
+        second_pass: request.second_pass,
     };
     options.with_clouds(source, target, limits)
 }
@@ -620,6 +629,8 @@ pub struct JsonRegisterResponse {
     pub explanation: Option<String>,
     /// `network` or `consensus`: the hypothesis the answer came from.
     pub source: &'static str,
+    /// `first` or `second`: the search that gave the answer (`core::Pass`).
+    pub search_pass: &'static str,
     pub model: ModelRef,
     pub timing_ms: TimingMs,
 }
@@ -664,6 +675,7 @@ fn registration_json(
         reason: s.invalid.map(|r| r.as_str()),
         explanation: result.explanation,
         source: s.source.as_str(),
+        search_pass: result.pass.as_str(),
         model: ModelRef::of(model),
         timing_ms: timing,
     }
@@ -701,6 +713,7 @@ fn registration_pb(
         reason: s.invalid.map(|r| r.as_str().to_owned()).unwrap_or_default(),
         explanation: result.explanation.unwrap_or_default(),
         source: s.source.as_str().to_owned(),
+        search_pass: result.pass.as_str().to_owned(),
         model: Some(pb::ModelRef {
             name: model.name.clone(),
             version: model.version.clone(),

@@ -9,6 +9,7 @@ use anyhow::{Context, Result, bail};
 
 use crate::api::{self, TimingMs};
 use crate::cli::{self, CorrespondencesArgs, FeaturesArgs, RegisterArgs, ScanArgs};
+use crate::core::Pass;
 use crate::core::clouds::{CloudsRequest, register_clouds};
 use crate::core::model::{self, Network, SessionThreads};
 use crate::core::scan::formats::{self, Format, Intrinsics};
@@ -126,9 +127,13 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
     matrix.push_str("0 0 0 1\n");
     print(&matrix)?;
     eprintln!(
-        "valid: {}, confidence {:.3}{}, fitness {:.3}, inlier_rmse {:.4} m, {} correspondences, {} inliers",
+        "valid: {}, confidence {:.3}{}{}, fitness {:.3}, inlier_rmse {:.4} m, {} correspondences, {} inliers",
         s.invalid.is_none(),
         result.pair.confidence,
+        match result.pair.pass {
+            Pass::First => "",
+            Pass::Second => ", from the second search",
+        },
         result
             .pair
             .explanation

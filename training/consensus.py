@@ -147,6 +147,16 @@ class Overlap:
         return self.forward(r, t) + self.backward(r, t)
 
 
+def _squared_distances(points: np.ndarray) -> np.ndarray:
+    """[M, M] squared distances, summed per coordinate in x, y, z order as the Rust twin's."""
+    total = None
+    for k in range(3):
+        d = points[:, k, None] - points[None, :, k]
+        d *= d
+        total = d if total is None else np.add(total, d, out=total)
+    return total
+
+
 def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
     """[M, M] bool: pairs whose distance is kept within `threshold` (never a point with itself).
 
@@ -155,8 +165,7 @@ def compatibility(x: np.ndarray, y: np.ndarray, threshold: float) -> np.ndarray:
     float32, the precision of the coordinates as sent.
     """
     x, y = x.astype(np.float32), y.astype(np.float32)
-    p = ((x[:, None] - x[None]) ** 2).sum(2)
-    q = ((y[:, None] - y[None]) ** 2).sum(2)
+    p, q = _squared_distances(x), _squared_distances(y)
     s = p + q - np.float32(threshold * threshold)
     compatible = (s < 0) | (s * s < 4 * p * q)
     np.fill_diagonal(compatible, False)

@@ -20,7 +20,7 @@ use nalgebra::Vector3;
 use error::Result;
 use model::{Network, SelfCheck};
 use pair::{Centre, Correspondences};
-use solver::{Solution, SolveOptions};
+use solver::{Estimator, Search, Solution, SolveOptions};
 use verdict::{Verdict, Verifier};
 
 /// One pair to register, with its solver options.
@@ -44,7 +44,26 @@ pub struct PairResult {
     pub confidence: f64,
     /// Why the answer is not valid, in words; `None` when valid.
     pub explanation: Option<String>,
+    /// The search that gave the answer.
+    pub pass: Pass,
     pub solve_time: Duration,
+}
+
+/// Which search gave the answer: the first, or the wide one (`Search::WIDE`) spent where the
+/// first answer was not valid and taken where the verifier rates it higher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pass {
+    First,
+    Second,
+}
+
+impl Pass {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Pass::First => "first",
+            Pass::Second => "second",
+        }
+    }
 }
 
 /// Runs pairs of one common `N` through `network` as one batch, then solves each.
@@ -130,6 +149,7 @@ fn answer(
             logits: Vec::new(),
             inlier_probability: Vec::new(),
             confidence: 0.0,
+            pass: Pass::First,
             solve_time: started.elapsed(),
         };
     }
@@ -138,8 +158,28 @@ fn answer(
         translation[1].into(),
         translation[2].into(),
     );
-    let mut solution = solver::solve(&request.pair, centre, &t, logits, options);
-    let verdict = Verdict::of(&solution, verifier, options.min_confidence);
+    let solve = |options: &SolveOptions| {
+        let solution = solver::solve(&request.pair, centre, &t, logits, options);
+        let verdict = Verdict::of(&solution, verifier, options.min_confidence);
+        (solution, verdict)
+    };
+    let (mut solution, mut verdict) = solve(options);
+    let mut pass = Pass::First;
+    // A pair whose first answer is not valid gets a wider search; the answer the verifier
+    // rates higher stands (`bench/second_pass.py` measures what this buys, and costs).
+    if verdict.invalid.is_some()
+        && options.second_pass
+        && options.estimator == Estimator::Consensus
+        && verifier.is_some()
+    {
+        let (second, judged) = solve(&SolveOptions {
+            search: Search::WIDE,
+            ..*options
+        });
+        if judged.confidence > verdict.confidence {
+            (solution, verdict, pass) = (second, judged, Pass::Second);
+        }
+    }
     solution.invalid = verdict.invalid;
     PairResult {
         solution,
@@ -148,6 +188,7 @@ fn answer(
         inlier_probability: logits.iter().map(|l| 1.0 / (1.0 + (-l).exp())).collect(),
         confidence: verdict.confidence,
         explanation: verdict.explanation,
+        pass,
         solve_time: started.elapsed(),
     }
 }

@@ -45,6 +45,7 @@ pub struct Metrics {
     sources: IntCounterVec,
     searches_skipped: IntCounter,
     verdicts: IntCounterVec,
+    passes: IntCounterVec,
     confidence: Histogram,
     clouds: IntCounterVec,
 }
@@ -100,6 +101,14 @@ impl Metrics {
             &["valid", "reason"],
         )
         .expect("valid metric");
+        let passes = IntCounterVec::new(
+            Opts::new(
+                "detarnet_search_passes_total",
+                "Answers, by the search that gave them (first, or the second, wider one)",
+            ),
+            &["pass"],
+        )
+        .expect("valid metric");
         let confidence = Histogram::with_opts(
             HistogramOpts::new(
                 "detarnet_confidence",
@@ -125,6 +134,7 @@ impl Metrics {
             Box::new(sources.clone()),
             Box::new(searches_skipped.clone()),
             Box::new(verdicts.clone()),
+            Box::new(passes.clone()),
             Box::new(confidence.clone()),
             Box::new(clouds.clone()),
         ] {
@@ -141,6 +151,7 @@ impl Metrics {
             sources,
             searches_skipped,
             verdicts,
+            passes,
             confidence,
             clouds,
         }
@@ -173,6 +184,7 @@ impl Metrics {
             Some(reason) => ("false", reason.as_str()),
         };
         self.verdicts.with_label_values(&[valid, reason]).inc();
+        self.passes.with_label_values(&[result.pass.as_str()]).inc();
         self.confidence.observe(result.confidence);
     }
 

@@ -59,6 +59,7 @@ class Registration:
     reason: str | None  # a code (README: "Verdict"); None when valid
     explanation: str | None  # the reason in words, quoting the evidence
     source: str  # "network" or "consensus": the hypothesis the answer came from
+    search_pass: str  # "first" or "second": the search that gave the answer
     model: dict
     timing_ms: dict
     logits: np.ndarray | None = None
@@ -78,6 +79,7 @@ class Registration:
             reason=answer["reason"],
             explanation=answer["explanation"],
             source=answer["source"],
+            search_pass=answer["search_pass"],
             model=answer["model"],
             timing_ms=answer["timing_ms"],
             logits=None if answer.get("logits") is None else np.array(answer["logits"], dtype=np.float32),
@@ -174,6 +176,7 @@ class Client:
         estimator: str | None = None,
         inlier_threshold: float | None = None,
         min_confidence: float | None = None,
+        second_pass: bool | None = None,
         refine: bool = False,
         return_logits: bool = False,
     ) -> Registration:
@@ -185,6 +188,7 @@ class Client:
             "estimator": estimator,
             "inlier_threshold": inlier_threshold,
             "min_confidence": min_confidence,
+            "second_pass": second_pass,
         }
         body.update({k: v for k, v in options.items() if v is not None})
         if refine:
@@ -208,6 +212,7 @@ class Client:
         estimator: str | None = None,
         inlier_threshold: float | None = None,
         min_confidence: float | None = None,
+        second_pass: bool | None = None,
     ) -> CloudsRegistration:
         """Registers two whole scans ([N, 3] arrays, array-likes or Open3D point clouds): the
         server preprocesses them (voxel grid, normals, FPFH matches), registers the matches and
@@ -224,6 +229,7 @@ class Client:
             "return_correspondences": return_correspondences or None,
             "inlier_threshold": inlier_threshold,
             "min_confidence": min_confidence,
+            "second_pass": second_pass,
         }
         texts = {k: json.dumps(np.asarray(v).tolist()) for k, v in values.items() if v is not None}
         names = {"matching": matching, "model": model, "estimator": estimator}

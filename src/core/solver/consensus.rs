@@ -27,6 +27,32 @@ pub(super) const CONSENSUS_SKIP_SUPPORT: f64 = 0.15;
 /// a repeated object's motion can have the support, not the overlap.
 pub(super) const CONSENSUS_SKIP_OVERLAP: f64 = 0.4;
 
+/// How wide the consensus searches: how many candidates, how many of them seed a hypothesis,
+/// and whether the network's estimate may be the answer without any search.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Search {
+    pub candidates: usize,
+    pub seeds: usize,
+    pub may_skip: bool,
+}
+
+impl Search {
+    /// Every request's first search.
+    pub const FIRST: Search = Search {
+        candidates: CONSENSUS_CANDIDATES,
+        seeds: CONSENSUS_SEEDS,
+        may_skip: true,
+    };
+    /// The second, where the first answer is not valid (`core::answer`): every correspondence
+    /// of the network's N a candidate, four times the seeds, and the network's estimate only as
+    /// a contender. Low-inlier pairs are where the first misses: their few inliers rank low.
+    pub const WIDE: Search = Search {
+        candidates: 2560,
+        seeds: 1024,
+        may_skip: false,
+    };
+}
+
 /// The consensus's answer: the motion, the hypothesis it came from, whether the search ran
 /// (false where the network's estimate verified first), and the best rival it scored
 /// (`evidence::Rival`).
@@ -46,10 +72,11 @@ pub(super) fn consensus(
     threads: usize,
     network: Option<Motion>,
     overlap: &Overlap,
+    search: Search,
 ) -> Result<Found, Invalid> {
     with_fastest_instructions(
         #[inline(always)]
-        || consensus_portable(pair, logits, threshold, threads, network, overlap),
+        || consensus_portable(pair, logits, threshold, threads, network, overlap, search),
     )
 }
 
@@ -69,6 +96,7 @@ pub(super) fn consensus_portable(
     threads: usize,
     network: Option<Motion>,
     overlap: &Overlap,
+    search: Search,
 ) -> Result<Found, Invalid> {
     let parts = threads.max(1);
     let columns = &Columns::of(pair);
@@ -81,12 +109,13 @@ pub(super) fn consensus_portable(
         (r, t, support, shares)
     });
     if let Some((r, t, support, shares)) = network
+        && search.may_skip
         && support >= CONSENSUS_SKIP_SUPPORT * pair.len() as f64
         && 0.5 * shares >= CONSENSUS_SKIP_OVERLAP
     {
         return Ok(((r, t), Source::Network, false, None));
     }
-    let candidates = &candidates_of(logits);
+    let candidates = &candidates_of(logits, search.candidates);
     let compatible = &Compatibility::new(pair, candidates, threshold, parts);
     let shares = in_parts(
         parts,
@@ -97,6 +126,7 @@ pub(super) fn consensus_portable(
                 columns,
                 compatible,
                 candidates,
+                search.seeds,
                 threshold,
                 (part, parts),
             )
@@ -194,7 +224,7 @@ fn rival_of(
     })
 }
 
-/// The hypotheses of seeds `part`, `part + parts`, ...: each seed fitted with its best-ranked
+/// The hypotheses of seeds `part`, `part + parts`, ... (the first `seeds` candidates): each seed fitted with its best-ranked
 /// compatible neighbours, scored by MSAC. Also whether any of their sets was degenerate.
 #[inline(always)]
 pub(super) fn seed_hypotheses(
@@ -202,10 +232,11 @@ pub(super) fn seed_hypotheses(
     columns: &Columns,
     compatible: &Compatibility,
     candidates: &[usize],
+    seeds: usize,
     threshold: f64,
     (part, parts): (usize, usize),
 ) -> (Vec<Hypothesis>, bool) {
-    let seeds = candidates.len().min(CONSENSUS_SEEDS);
+    let seeds = candidates.len().min(seeds);
     let mut hypotheses = Vec::with_capacity(seeds.div_ceil(parts));
     let mut degenerate = false;
     let mut ranked = Vec::with_capacity(candidates.len());
@@ -317,16 +348,15 @@ pub(super) fn polish(
     (rotation, translation)
 }
 
-/// Candidate indices in seed order: the best-scored half of `CONSENSUS_CANDIDATES` (ties by
-/// index) interleaved with an even spread over the others (ascending index, every
+/// Candidate indices in seed order: the best-scored half of `count` (ties by index) interleaved with an even spread over the others (ascending index, every
 /// `(L-1)/(M-1)`-th). The spread keeps inliers the network ranks low within reach
 /// (training/README.md measures the mix against the best-scored alone).
-pub(super) fn candidates_of(logits: &[f32]) -> Vec<usize> {
+pub(super) fn candidates_of(logits: &[f32], count: usize) -> Vec<usize> {
     let mut ranked: Vec<usize> = (0..logits.len()).collect();
     ranked.sort_by(|&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
-    let (top, rest) = ranked.split_at_mut(logits.len().min(CONSENSUS_CANDIDATES / 2));
+    let (top, rest) = ranked.split_at_mut(logits.len().min(count / 2));
     rest.sort_unstable();
-    let room = CONSENSUS_CANDIDATES - top.len();
+    let room = count - top.len();
     let spread: Vec<usize> = if rest.len() > room {
         (0..room)
             .map(|k| rest[k * (rest.len() - 1) / (room - 1)])

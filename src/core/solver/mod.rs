@@ -45,7 +45,7 @@ use compatibility::*;
 use consensus::*;
 use fit::*;
 
-pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS};
+pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS, Search};
 pub use evidence::{Evidence, Rival};
 
 /// Consensus and refinement label by residual; without a threshold in the request or the
@@ -107,6 +107,10 @@ pub struct SolveOptions {
     pub threads: usize,
     /// The confidence at which the answer is `valid` (`core::verdict`); the card's when `None`.
     pub min_confidence: Option<f64>,
+    /// How wide the consensus searches.
+    pub search: Search,
+    /// Where the answer is not valid, search once more with `Search::WIDE` (`core::answer`).
+    pub second_pass: bool,
 }
 
 impl Default for SolveOptions {
@@ -117,6 +121,8 @@ impl Default for SolveOptions {
             estimator: Estimator::default(),
             threads: 1,
             min_confidence: None,
+            search: Search::FIRST,
+            second_pass: true,
         }
     }
 }
@@ -315,6 +321,7 @@ pub fn solve(
                 options.threads,
                 network,
                 overlap,
+                options.search,
             ),
         }
     };
@@ -490,7 +497,7 @@ mod tests {
         }
     }
 
-    /// The consensus with the overlap `solve` gives it.
+    /// The first consensus search with the overlap `solve` gives it.
     fn search(
         pair: &Correspondences,
         logits: &[f32],
@@ -498,8 +505,19 @@ mod tests {
         threads: usize,
         network: Option<Motion>,
     ) -> Result<Found, Invalid> {
+        search_with(pair, logits, threshold, threads, network, Search::FIRST)
+    }
+
+    fn search_with(
+        pair: &Correspondences,
+        logits: &[f32],
+        threshold: f64,
+        threads: usize,
+        network: Option<Motion>,
+        breadth: Search,
+    ) -> Result<Found, Invalid> {
         let overlap = Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * threshold);
-        consensus(pair, logits, threshold, threads, network, &overlap)
+        consensus(pair, logits, threshold, threads, network, &overlap, breadth)
     }
 
     const ESTIMATORS: [Estimator; 2] = [Estimator::Network, Estimator::Consensus];
@@ -858,8 +876,16 @@ mod tests {
             });
             let threshold = f64::from(threshold);
             let overlap = Overlap::new(&pair, CONSENSUS_OVERLAP_RADIUS * threshold);
-            let ((r, t), source, searched, rival) =
-                consensus(&pair, &logits, threshold, threads, network, &overlap).unwrap();
+            let ((r, t), source, searched, rival) = consensus(
+                &pair,
+                &logits,
+                threshold,
+                threads,
+                network,
+                &overlap,
+                Search::FIRST,
+            )
+            .unwrap();
             assert_eq!(source.as_str(), case["source"].as_str().unwrap());
             let rotation = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let translation = Vector3::from_column_slice(&numbers(&case["translation"]));
@@ -931,7 +957,7 @@ mod tests {
     fn candidates_interleave_the_best_with_a_spread_over_the_rest() {
         // Logits rising with the index: the best are the last 512 indices.
         let logits: Vec<f32> = (0..3000).map(|i| i as f32).collect();
-        let order = candidates_of(&logits);
+        let order = candidates_of(&logits, CONSENSUS_CANDIDATES);
         assert_eq!(order.len(), CONSENSUS_CANDIDATES);
         assert_eq!(&order[..4], &[2999, 0, 2998, 4]); // 4 = 1 * 2487 / 511
         assert_eq!(order[CONSENSUS_CANDIDATES - 1], 2487);
@@ -940,7 +966,7 @@ mod tests {
         unique.dedup();
         assert_eq!(unique.len(), order.len());
         // Fewer correspondences than candidates: every one, the best first.
-        let small = candidates_of(&logits[..600]);
+        let small = candidates_of(&logits[..600], CONSENSUS_CANDIDATES);
         assert_eq!(small.len(), 600);
         assert_eq!(&small[..3], &[599, 0, 598]);
         // The spread (indices 0..88) runs out first; the best-scored continue alone.
@@ -984,7 +1010,8 @@ mod tests {
                     0.1,
                     1,
                     None,
-                    &Overlap::new(&case.pair, CONSENSUS_OVERLAP_RADIUS * 0.1)
+                    &Overlap::new(&case.pair, CONSENSUS_OVERLAP_RADIUS * 0.1),
+                    Search::FIRST,
                 )
             );
         }
@@ -999,11 +1026,15 @@ mod tests {
             let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.1);
             // With and without the network's hypothesis (here the truth, a little off).
             let network = Some((case.rotation, case.translation + Vector3::repeat(0.01)));
-            for network in [None, network] {
-                let alone = search(&case.pair, &logits, 0.1, 1, network);
+            for (network, breadth) in [None, network]
+                .into_iter()
+                .flat_map(|n| [(n, Search::FIRST), (n, Search::WIDE)])
+            {
+                let alone = search_with(&case.pair, &logits, 0.1, 1, network, breadth);
                 assert!(alone.is_ok());
                 for threads in [2, 3, 8] {
-                    assert_eq!(search(&case.pair, &logits, 0.1, threads, network), alone);
+                    let parted = search_with(&case.pair, &logits, 0.1, threads, network, breadth);
+                    assert_eq!(parted, alone);
                 }
             }
         }
@@ -1040,6 +1071,53 @@ mod tests {
         let (fit, source, ..) = search(&case.pair, &logits, 0.1, 1, Some(network)).unwrap();
         assert_eq!(source, Source::Network);
         assert!(right(&fit), "polished onto its inliers: {fit:?}");
+    }
+
+    #[test]
+    fn the_wide_search_finds_the_inliers_the_first_misses() {
+        // 25 inliers among 2560, ranked below every outlier, at indices 1, 5, 9, ...; the 512
+        // best-scored are the last 512 rows, so the first search's even spread over the rest
+        // takes rows 0, 4, 8, ... and not one inlier. The wide search holds every row and seeds
+        // from the low-ranked half too, so a seed's neighbours are its fellow inliers.
+        let mut rng = StdRng::seed_from_u64(41);
+        let n = 2560;
+        let case = case(&mut rng, n, n - 25);
+        let inlier_at = |k: usize| 4 * k + 1;
+        let mut order: Vec<usize> = (25..n).collect();
+        for k in 0..25 {
+            order.insert(inlier_at(k), k);
+        }
+        let rows: Vec<f32> = order
+            .iter()
+            .flat_map(|&i| case.pair.row(i).to_vec())
+            .collect();
+        let pair = Correspondences::new(rows).unwrap();
+        let logits: Vec<f32> = (0..n)
+            .map(|i| match i {
+                _ if order[i] < 25 => -10.0,
+                _ if i >= n - 512 => rng.random_range(2.0..3.0),
+                _ => rng.random_range(-1.0..1.0),
+            })
+            .collect();
+        let right = |(r, t): &(Matrix3<f64>, Vector3<f64>)| {
+            (r - case.rotation).abs().max() < 1e-6 && (t - case.translation).norm() < 1e-6
+        };
+        let first = search(&pair, &logits, 0.1, 1, None);
+        assert!(first.as_ref().is_ok_and(|(fit, ..)| !right(fit)) || first.is_err());
+        let (fit, source, searched, _) =
+            search_with(&pair, &logits, 0.1, 1, None, Search::WIDE).unwrap();
+        assert_eq!((source, searched), (Source::Consensus, true));
+        assert!(right(&fit), "{fit:?}");
+    }
+
+    #[test]
+    fn the_wide_search_searches_even_where_the_networks_estimate_verifies() {
+        let mut rng = StdRng::seed_from_u64(47);
+        let case = case(&mut rng, 600, 300);
+        let network = Some((case.rotation, case.translation));
+        let (.., searched, _) =
+            search_with(&case.pair, &case.logits, 0.1, 1, network, Search::WIDE).unwrap();
+        assert!(searched);
     }
 
     #[test]
