@@ -36,7 +36,8 @@ import torch
 
 from training import metrics
 from training.datasets import load_sets
-from training.evaluate import OnnxNetwork, open3d_pair, run_network
+from training.evaluate import open3d_pair, run_network
+from training.graph import OnnxNetwork
 from training.model import DetarNet, ModelConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

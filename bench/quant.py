@@ -26,7 +26,8 @@ from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from training import metrics
 from training.datasets import load_sets
-from training.evaluate import OnnxNetwork, run_network
+from training.evaluate import run_network
+from training.graph import OnnxNetwork
 from training.quantize import centred
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -27,6 +27,8 @@ from training import datasets, metrics, realscans
 from training import features as F
 from training.consensus import consensus_or, fit
 from training.datasets import load_sets
+from training.export import load_checkpoint
+from training.graph import OnnxNetwork
 from training.model import register
 
 INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
@@ -34,22 +36,6 @@ INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
 KINDS = {0: "frame pairs", 1: "fragment pairs"}
 # Pairs below this share of true inliers are reported apart: where a ranking is needed most.
 LOW_INLIER_RATIO = 0.05
-
-
-class OnnxNetwork:
-    """Callable like DetarNet (centred [B, N, 6] -> translation, logits) over an onnxruntime session."""
-
-    def __init__(self, path: Path, threads: int, spinning: bool = True):
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-
-    def __call__(self, centred: torch.Tensor):
-        t, logits = self.session.run(["translation", "logits"], {"correspondences": centred.numpy()})
-        return torch.from_numpy(t), torch.from_numpy(logits)
 
 
 def write_real_sets(min_overlap: float = 0.3) -> list[str]:
@@ -341,8 +327,6 @@ def main() -> None:
         net = OnnxNetwork(args.onnx, args.threads)
         centering = json.loads(args.onnx.with_suffix(".json").read_text())["input_centering"]
     else:
-        from training.export import load_checkpoint
-
         net, ckpt = load_checkpoint(args.checkpoint)
         net.eval()
         centering = ckpt["train_config"]["input_centering"]

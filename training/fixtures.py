@@ -15,7 +15,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from training.export import OPSET
+from training.graph import OPSET
 
 NAN_NETWORK = Path("tests/fixtures/nan-network")
 NAN_BELOW_M = -1000.0

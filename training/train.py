@@ -22,7 +22,7 @@ import torch
 
 from training import datasets, metrics
 from training.consensus import consensus_or
-from training.export import load_onnx_weights
+from training.graph import load_onnx_weights
 from training.model import (
     DEFAULT_CENTERING,
     DetarNet,
@@ -67,7 +67,7 @@ class TrainConfig:
     loss_weights: dict = field(default_factory=dict)
     # Fine-tuning: start from an exported model (ONNX, e.g. the shipped one) instead of random
     # weights when the run folder has no checkpoint yet. Its batch norms come back folded
-    # (export.load_onnx_weights), so they must stay frozen: running statistics fixed, scale
+    # (graph.load_onnx_weights), so they must stay frozen: running statistics fixed, scale
     # and shift still learnt.
     init_from: str = ""
     freeze_batch_norm: bool = False

@@ -28,7 +28,8 @@ import numpy as np
 
 from training import datasets, metrics
 from training.consensus import consensus, evidence
-from training.evaluate import OnnxNetwork, network_outputs, replaced_logits
+from training.evaluate import LOW_INLIER_RATIO, network_outputs, replaced_logits
+from training.graph import OnnxNetwork
 
 FEATURES = (
     "log_inliers",
@@ -282,8 +283,6 @@ def reliability_diagram(name: str, reports: dict[str, dict], path: Path) -> None
 
 def low_inlier_rows(rows_by_set: dict[str, list[dict]]) -> list[dict]:
     """The held-out pairs under `evaluate.LOW_INLIER_RATIO` true inliers, pooled."""
-    from training.evaluate import LOW_INLIER_RATIO
-
     return [r for rows in rows_by_set.values() for r in rows if r.get("inlier_ratio", 0.0) < LOW_INLIER_RATIO]
 
 

@@ -15,7 +15,7 @@ from training.consensus import (
     msac,
 )
 from training.constructed import synthetic_pair, twin_box_pair
-from training.export import (
+from training.golden import (
     CONSENSUS_GOLDEN,
     TWIN_GOLDEN,
     consensus_case,

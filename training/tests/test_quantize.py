@@ -12,8 +12,9 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from training import export, quantize
+from training import quantize
 from training.constructed import synthetic_pair
+from training.graph import export_onnx
 from training.model import DetarNet
 
 
@@ -44,7 +45,7 @@ def test_weight_bytes_cannot_saturate_a_16_bit_pair_sum():
 def both(tmp_path_factory):
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("int8") / "m.onnx"
-    export.export_onnx(DetarNet().eval(), path)
+    export_onnx(DetarNet().eval(), path)
     fp32 = onnx.load(path)
     pairs = np.stack([synthetic_pair(512, seed=s)[0] for s in range(4)])
     int8 = quantize.quantise(fp32, quantize.calibrate(fp32, pairs, "per_cloud_mean"))

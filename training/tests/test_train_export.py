@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from training import export
+from training.graph import export_onnx, load_onnx_weights
 from training.model import DetarNet, ModelConfig, batch_norms
 from training.train import TrainConfig, train
 
@@ -35,7 +35,7 @@ def exported(tmp_path_factory):
     torch.manual_seed(0)
     net = DetarNet().eval()
     path = tmp_path_factory.mktemp("onnx") / "m.onnx"
-    export.export_onnx(net, path)
+    export_onnx(net, path)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 2
     return net, ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]), path
@@ -54,7 +54,7 @@ def test_onnx_matches_pytorch(exported, b, n):
 
 def test_export_shares_one_layer_norm_scale(exported):
     # Every context normalisation reads the same all-ones scale; no Shape / Expand remains to
-    # build one per node (export.share_layer_norm_scale). The parity test above runs this graph.
+    # build one per node (graph.share_layer_norm_scale). The parity test above runs this graph.
     graph = onnx.load(str(exported[2])).graph
     norms = [n for n in graph.node if n.op_type == "LayerNormalization"]
     assert len(norms) == 20  # 2 per CFD layer, each over both clouds stacked
@@ -97,7 +97,7 @@ def small_export(tmp_path_factory):
             bn.running_mean.normal_()
             bn.running_var.uniform_(0.5, 2.0)
     path = tmp_path_factory.mktemp("small") / "small.onnx"
-    export.export_onnx(net.eval(), path)
+    export_onnx(net.eval(), path)
     return net, path
 
 
@@ -105,13 +105,13 @@ def test_exported_weights_load_back(small_export):
     original, path = small_export
     torch.manual_seed(4)
     restored = DetarNet(ModelConfig(**SMALL))
-    assert export.load_onnx_weights(restored, path) < 1e-4
+    assert load_onnx_weights(restored, path) < 1e-4
     x = torch.from_numpy(np.random.default_rng(5).normal(size=(2, 300, 6)).astype(np.float32))
     with torch.no_grad():
         for a, b in zip(original.eval()(x), restored.eval()(x), strict=True):
             assert (a - b).abs().max() < 1e-4
     with pytest.raises(ValueError):  # another architecture has no home in this graph
-        export.load_onnx_weights(DetarNet(ModelConfig(**{**SMALL, "cfd_layers": 3})), path)
+        load_onnx_weights(DetarNet(ModelConfig(**{**SMALL, "cfd_layers": 3})), path)
 
 
 def test_fine_tuning_starts_from_an_exported_model(synthetic_cache, small_export):
@@ -134,5 +134,5 @@ def test_fine_tuning_starts_from_an_exported_model(synthetic_cache, small_export
     running_vars = [v for k, v in state.items() if k.endswith("running_var")]
     assert all(torch.allclose(v, torch.full_like(v, 1 - 1e-3)) for v in running_vars)  # frozen
     restored = DetarNet(ModelConfig(**SMALL))
-    export.load_onnx_weights(restored, path)
+    load_onnx_weights(restored, path)
     assert (state["embed.weight"] - restored.embed.weight).abs().max() > 0  # it trained
