@@ -7,7 +7,7 @@ weighted SVD), or from a training checkpoint. RANSAC is the expensive baseline (
 iterations a pair), so `--baseline-pairs` bounds how many pairs the baselines see; the model is
 always scored on those same pairs too, so the comparison is like for like, and `--every` spreads
 them over a set's rooms. Every method is also scored by pair kind (frame pairs, fragment pairs),
-the split of the issue's real-data figures. The baselines run with the settings their papers use
+the split of the published real-data figures. The baselines run with the settings their papers use
 (`OPEN3D_SETTINGS`); `bench/peers.py` runs them through the same `open3d_pair`.
 """
 
@@ -32,7 +32,7 @@ from training.graph import OnnxNetwork
 from training.model import register
 
 INLIER_BINS = [0.0, 0.025, 0.05, 0.10, 0.20, 0.40, 1.01]
-# `kind` of a pair in the shards (features.Pair): the issue's real-data bars are per kind.
+# `kind` of a pair in the shards (features.Pair): the published real-data figures are per kind.
 KINDS = {0: "frame pairs", 1: "fragment pairs"}
 # Pairs below this share of true inliers are reported apart: where a ranking is needed most.
 LOW_INLIER_RATIO = 0.05
@@ -158,8 +158,8 @@ OPEN3D_SETTINGS = {
     "ransac": {"ransac_n": 3, "max_iteration": 50000, "confidence": 0.999},
     # FGR as its paper runs it: graduated non-convexity down to the threshold, in metres. Open3D's
     # Python defaults are decrease_mu=False (the kernel never narrows from the cloud's scale) and
-    # use_absolute_scale=False (the threshold is a fraction of the clouds' size, not metres): on
-    # the first 256 val4 pairs those gave recall 0.23 against 0.72 with these (training/README.md).
+    # use_absolute_scale=False (the threshold is a fraction of the clouds' size, not metres), which
+    # undo the method (docs/experiments/2026-12-16-indoor-0.2.0.md, "The FGR baseline, corrected").
     "fgr": {"use_absolute_scale": True, "decrease_mu": True},
 }
 
