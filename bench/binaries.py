@@ -1,5 +1,5 @@
 """A/B of two detarnet binaries under the same short HTTP load, e.g. the generic release build
-against one built for this CPU (docker/README.md, "Building for one CPU"):
+against one built for this CPU (docker/README.md, "`-C target-cpu=native`"):
 
     RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR=/tmp/native cargo build --release --locked
     python bench/binaries.py target/release/detarnet /tmp/native/release/detarnet --rounds 4

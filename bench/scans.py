@@ -1,4 +1,4 @@
-"""Scans in (BENCHMARKS.md section 13), three measurements:
+"""Scans in (BENCHMARKS.md, "Scans in"), three measurements:
 
 1. the preprocessing of one Kinect-class depth frame (`benches/data/frame-a.png`), stage by
    stage, by the service's code (`detarnet features`, its own stage times) and by Open3D 0.20
