@@ -304,6 +304,7 @@ async fn scans_as_files_and_as_json_register_to_the_known_motion() {
         ("inlier_threshold", "0.1"),
         ("refine", "true"),
         ("estimator", "consensus"),
+        ("second_pass", "false"),
     ]
     .map(|(n, v)| (n.to_owned(), v.as_bytes().to_vec()))
     .into();
@@ -317,6 +318,7 @@ async fn scans_as_files_and_as_json_register_to_the_known_motion() {
     assert_eq!(response.status(), StatusCode::OK);
     let answer: Value = response.json().await.unwrap();
     assert_registers_the_room(&answer, source.len());
+    assert_eq!(answer["search_pass"], json!("first"));
     let scans = &answer["scans"];
     assert_eq!(scans["matching"], json!("sampled"));
     assert_eq!(scans["correspondences"], json!(2560));

@@ -82,6 +82,7 @@ async fn a_clean_pair_is_valid_with_the_same_confidence_on_every_transport() {
     assert_eq!(json_answer["valid"], json!(true), "{json_answer:#}");
     assert_eq!(json_answer["reason"], Value::Null);
     assert_eq!(json_answer["explanation"], Value::Null);
+    assert_eq!(json_answer["search_pass"], json!("first"));
     let confidence = json_answer["confidence"].as_f64().unwrap();
     assert!(
         confidence >= min_confidence,
@@ -100,28 +101,42 @@ async fn a_clean_pair_is_valid_with_the_same_confidence_on_every_transport() {
         assert!(answer.valid);
         assert_eq!(answer.confidence, confidence);
         assert!(answer.reason.is_empty() && answer.explanation.is_empty());
+        assert_eq!(answer.search_pass, "first");
     }
 
     // A request may ask for its own operating point; above the answer's confidence it is not
-    // valid, and says why.
+    // valid, and says why. Without the second pass the answer is the first search's; with it
+    // the wide search's answer stands only where the verifier rates it higher.
     if confidence < 1.0 {
-        let strict = register(
-            &url,
-            json!({"correspondences": golden.correspondences, "min_confidence": 1.0}),
-        )
-        .await;
-        assert_eq!(strict["valid"], json!(false));
-        assert_eq!(strict["confidence"].as_f64().unwrap(), confidence);
-        assert!(strict["explanation"].is_string());
+        let strict = json!({"correspondences": golden.correspondences, "min_confidence": 1.0});
+        let mut first_only = strict.clone();
+        first_only["second_pass"] = json!(false);
+        let first_only = register(&url, first_only).await;
+        assert_eq!(first_only["valid"], json!(false));
+        assert_eq!(first_only["confidence"].as_f64().unwrap(), confidence);
+        assert_eq!(first_only["search_pass"], json!("first"));
+        assert!(first_only["explanation"].is_string());
+        let both = register(&url, strict).await;
+        assert_eq!(both["valid"], json!(false));
+        match both["search_pass"].as_str().unwrap() {
+            "first" => assert_eq!(both["confidence"].as_f64().unwrap(), confidence),
+            "second" => assert!(both["confidence"].as_f64().unwrap() > confidence),
+            other => panic!("search_pass {other}"),
+        }
         let strict = grpc
             .register(pb::RegisterRequest {
                 min_confidence: Some(1.0),
+                second_pass: Some(false),
                 ..request
             })
             .await
             .unwrap()
             .into_inner();
         assert!(!strict.valid && !strict.reason.is_empty());
+        assert_eq!(
+            (strict.confidence, strict.search_pass.as_str()),
+            (confidence, "first")
+        );
     }
 
     let metrics = common::metrics(&url).await;
@@ -130,6 +145,42 @@ async fn a_clean_pair_is_valid_with_the_same_confidence_on_every_transport() {
         "{metrics}"
     );
     assert!(metrics.contains("detarnet_confidence_bucket"), "{metrics}");
+    assert!(
+        metrics.contains(r#"detarnet_search_passes_total{pass="first"}"#),
+        "{metrics}"
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn the_second_pass_is_a_request_option_of_every_route_and_checked() {
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let golden = common::golden();
+    let client = reqwest::Client::new();
+    let refused = client
+        .post(format!("{url}/register"))
+        .json(&json!({"correspondences": golden.correspondences, "second_pass": "yes"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(refused.status(), StatusCode::BAD_REQUEST);
+    // The scans route takes it too (as a form's text part: tests/clouds_api.rs).
+    let cloud: Vec<[f32; 3]> = room_points(600);
+    let target: Vec<[f32; 3]> = cloud
+        .iter()
+        .map(|&p| moved(p, 5.0, [0.1, 0.0, 0.0]))
+        .collect();
+    let answer: Value = client
+        .post(format!("{url}/register/clouds"))
+        .json(&json!({"source": cloud, "target": target, "second_pass": false}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(answer["search_pass"], json!("first"), "{answer:#}");
     server.shutdown().await.unwrap();
 }
 

@@ -1,0 +1,170 @@
+"""What the second, wider search buys and costs: every pair of generated sets with known motion
+through the release server's `/register`, answered twice, with the second pass off, and with it
+forced (`min_confidence` 1, so that no first answer is valid and the wide search always runs, its
+answer taken where the verifier rates it higher). From the two, the service's answer at any
+operating point follows: the first where it is valid there, else the wide one where it was taken.
+
+    python bench/second_pass.py --sets hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test \\
+        --val verify-val-fragments,verify-val-gaps,verify-val-adjacent --out bench/results/second_pass.json
+
+Per set, at the default model card's operating point, first pass alone and both: right answers,
+valid ones, valid and right, valid and grossly wrong, valid recall (valid and right over right),
+ECE; how many answers the second pass gave; and the wide search's time (solve time with it forced
+minus without, per pair). The validation sets show that the card's operating point, chosen on
+first answers, still holds its gross-error target with both passes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+from bench.server import Server
+from training import datasets, metrics
+from training.evaluate import LOW_INLIER_RATIO
+from training.verifier import GROSS, TOLERANCE, calibration
+
+# The reasons that say no answer was judged by the regression (a gate's, or the solver's): such an
+# answer is valid at no operating point.
+UNJUDGED = {
+    "planar_inliers",
+    "ambiguous",
+    "scene_smaller_than_threshold",
+    "too_few_correspondences",
+    "zero_weight",
+    "degenerate_geometry",
+    "rank_deficient",
+    "too_few_inliers",
+    "non_finite",
+    "network_non_finite",
+    "unverified",
+}
+
+
+def post(port: int, body: dict) -> dict:
+    request = urllib.request.Request(
+        f"http://127.0.0.1:{port}/register",
+        data=json.dumps(body).encode(),
+        headers={"content-type": "application/json"},
+    )
+    with urllib.request.urlopen(request, timeout=120) as r:
+        return json.load(r)
+
+
+def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray) -> dict:
+    re = float(metrics.rotation_error_deg(rotation.astype(np.float64), np.array(answer["rotation"])))
+    te = float(metrics.translation_error(translation, np.array(answer["translation"])))
+    return {
+        "confidence": answer["confidence"],
+        "judged": answer["reason"] not in UNJUDGED,
+        "right": re < TOLERANCE["rotation_deg"] and te < TOLERANCE["translation_m"],
+        "gross": re > GROSS["rotation_deg"] or te > GROSS["translation_m"],
+        "pass": answer["search_pass"],
+        "solve_ms": answer["timing_ms"]["solve"],
+    }
+
+
+def answered(port: int, name: str, limit: int | None) -> list[dict]:
+    data = datasets.load_sets([name])
+    rows = []
+    for i, pair in enumerate(data["correspondences"][:limit]):
+        rows_json = pair.astype(np.float64).tolist()
+        truth = (data["rotation"][i], data["translation"][i])
+        first = post(port, {"correspondences": rows_json, "second_pass": False})
+        forced = post(port, {"correspondences": rows_json, "min_confidence": 1.0})
+        rows.append(
+            {
+                "first": scored(first, *truth),
+                "forced": scored(forced, *truth),
+                "inlier_ratio": float(data["labels"][i].mean()),
+            }
+        )
+    return rows
+
+
+def at(rows: list[dict], min_confidence: float, both: bool) -> tuple[list[dict], np.ndarray]:
+    """The service's answers at `min_confidence`, with the second pass or without, and which
+    are the second's."""
+    final, second = [], []
+    for r in rows:
+        first, forced = r["first"], r["forced"]
+        valid = first["judged"] and first["confidence"] >= min_confidence
+        take = both and not valid and forced["pass"] == "second"
+        final.append({**(forced if take else first), "inlier_ratio": r["inlier_ratio"]})
+        second.append(take)
+    return final, np.array(second, dtype=bool)
+
+
+def summary(final: list[dict], second: np.ndarray, min_confidence: float) -> dict:
+    right = np.array([a["right"] for a in final])
+    gross = np.array([a["gross"] for a in final])
+    confidence = np.array([a["confidence"] for a in final])
+    valid = np.array([a["judged"] for a in final]) & (confidence >= min_confidence)
+    return {
+        "answers": len(final),
+        "right": int(right.sum()),
+        "valid": int(valid.sum()),
+        "valid_right": int((valid & right).sum()),
+        "valid_gross": int((valid & gross).sum()),
+        "valid_gross_share": float(gross[valid].mean()) if valid.any() else None,
+        "valid_recall": float(valid[right].mean()) if right.any() else None,
+        "ece": calibration(confidence, right)["ece"],
+        "second": int(second.sum()),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sets", required=True, help="comma-separated held-out sets")
+    ap.add_argument("--val", default="", help="comma-separated validation sets (the operating point's check)")
+    ap.add_argument("--limit", type=int, default=None, help="pairs per set (smoke runs)")
+    ap.add_argument("--out", type=Path, default=Path("bench/results/second_pass.json"))
+    args = ap.parse_args()
+    results: dict = {"sets": {}, "validation": {}}
+    with Server() as server:
+        with urllib.request.urlopen(f"http://127.0.0.1:{server.http}/info") as r:
+            info = json.load(r)
+        default = next(m for m in info["models"] if m["name"] == info["default_model"])
+        c = default["card"]["verifier"]["min_confidence"]
+        results["model"], results["min_confidence"] = default["name"], c
+        held_out = {}
+        for group, names in (("validation", args.val), ("sets", args.sets)):
+            for name in filter(None, names.split(",")):
+                rows = answered(server.http, name, args.limit)
+                if group == "sets":
+                    held_out[name] = rows
+                wide_ms = [r["forced"]["solve_ms"] - r["first"]["solve_ms"] for r in rows]
+                results[group][name] = {
+                    "first": summary(*at(rows, c, both=False), c),
+                    "both": summary(*at(rows, c, both=True), c),
+                    "wide_search_ms_median": statistics.median(wide_ms),
+                    "wide_search_ms_p90": float(np.percentile(wide_ms, 90)),
+                }
+    low = [r for rows in held_out.values() for r in rows if r["inlier_ratio"] < LOW_INLIER_RATIO]
+    if low:
+        results["sets"]["low-inlier"] = {
+            "first": summary(*at(low, c, both=False), c),
+            "both": summary(*at(low, c, both=True), c),
+        }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+    for group in ("validation", "sets"):
+        for name, per in results[group].items():
+            for passes in ("first", "both"):
+                s = per[passes]
+                print(
+                    f"{group:10s} {name:22s} {passes:5s} right {s['right']:4d} valid {s['valid']:4d}"
+                    f" valid&right {s['valid_right']:4d} valid&gross {s['valid_gross']:3d}"
+                    f" recall {s['valid_recall'] or 0:.3f} ECE {s['ece']:.3f} second {s['second']:3d}"
+                )
+            if "wide_search_ms_median" in per:
+                print(f"{'':33s} wide search {per['wide_search_ms_median']:.1f} ms median, p90 {per['wide_search_ms_p90']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
