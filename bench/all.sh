@@ -30,6 +30,7 @@ if [ "${SMOKE:-0}" = 1 ]; then
   "$py" bench/binaries.py target/release/detarnet target/release/detarnet --rounds 1 --requests 3 --clients 1 --n 512
   LOAD_ARGS="--duration 0.5 --concurrency 1 --sizes 512" OUT=$out/models-paired bench/models_paired.sh 1 detarnet-indoor-small
   "$py" bench/scans.py --rounds 1 --big 20000 --points 5000 --duration 0.5 --out "$out/scans.json"
+  "$py" bench/second_pass.py --sets bench-smoke --limit 2 --out "$out/second_pass.json"
   "$py" bench/plots.py "$out"
   "$py" bench/tables.py "$out" > "$out/tables.md"
   exit 0
@@ -49,4 +50,6 @@ bench/models_paired.sh  # every shipped model as the default, in turn
 "$py" bench/peers.py
 "$py" bench/peers.py --onnx "$small" --ransac-pairs 1 --ransac-budget-s 1 --out bench/results/peers-small.json
 "$py" bench/scans.py
+"$py" bench/second_pass.py --sets hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test \
+  --val verify-val-fragments,verify-val-gaps,verify-val-adjacent
 "$py" bench/plots.py

@@ -163,7 +163,9 @@ def main() -> None:
                     f" recall {s['valid_recall'] or 0:.3f} ECE {s['ece']:.3f} second {s['second']:3d}"
                 )
             if "wide_search_ms_median" in per:
-                print(f"{'':33s} wide search {per['wide_search_ms_median']:.1f} ms median, p90 {per['wide_search_ms_p90']:.1f}")
+                print(
+                    f"{'':33s} wide search {per['wide_search_ms_median']:.1f} ms median, p90 {per['wide_search_ms_p90']:.1f}"
+                )
 
 
 if __name__ == "__main__":
