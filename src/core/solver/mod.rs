@@ -1000,20 +1000,22 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(31);
         for (n, outliers) in [(600, 400), (2560, 2400)] {
             let (case, logits) = poorly_ranked(&mut rng, n, outliers, 0.2);
-            let dispatched = search(&case.pair, &logits, 0.1, 1, None);
-            assert!(dispatched.is_ok());
-            assert_eq!(
-                dispatched,
-                consensus_portable(
-                    &case.pair,
-                    &logits,
-                    0.1,
-                    1,
-                    None,
-                    &Overlap::new(&case.pair, CONSENSUS_OVERLAP_RADIUS * 0.1),
-                    Search::FIRST,
-                )
-            );
+            for breadth in [Search::FIRST, Search::WIDE] {
+                let dispatched = search_with(&case.pair, &logits, 0.1, 1, None, breadth);
+                assert!(dispatched.is_ok());
+                assert_eq!(
+                    dispatched,
+                    consensus_portable(
+                        &case.pair,
+                        &logits,
+                        0.1,
+                        1,
+                        None,
+                        &Overlap::new(&case.pair, CONSENSUS_OVERLAP_RADIUS * 0.1),
+                        breadth,
+                    )
+                );
+            }
         }
     }
 
