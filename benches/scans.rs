@@ -66,7 +66,7 @@ fn benches(c: &mut Criterion) {
                 target: b.clone(),
                 source_viewpoint: [0.0; 3],
                 target_viewpoint: [0.0; 3],
-                preprocessing: p,
+                voxel: Some(p.voxel),
                 matching,
                 max_candidates: 4 * scan::NETWORK_N,
                 refine_on_scans: icp,

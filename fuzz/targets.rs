@@ -125,7 +125,11 @@ fn check_clouds(limits: &Limits, decoded: Result<DecodedClouds>) {
                     assert!(v.is_finite() && v.abs() <= f64::from(MAX_ABS_COORDINATE));
                 }
             }
-            assert!(detarnet::core::scan::VOXEL_RANGE.contains(&request.preprocessing.voxel));
+            assert!(
+                request
+                    .voxel
+                    .is_none_or(|v| detarnet::core::scan::VOXEL_RANGE.contains(&v))
+            );
         }
         Err(e) => refused(&e),
     }

@@ -15,7 +15,7 @@ use crate::core::clouds::{CloudsRequest, CloudsResult};
 use crate::core::model::ModelCard;
 use crate::core::pair::MAX_ABS_COORDINATE;
 use crate::core::scan::formats::{self, Format, FormatError};
-use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
+use crate::core::scan::{Cloud, Matching, VOXEL_RANGE};
 use crate::core::solver::{
     Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, Solution, SolveOptions,
 };
@@ -226,7 +226,8 @@ pub struct CloudsOptions {
     /// The clouds of a JSON body; None in a form and from protobuf, which carry them apart.
     pub source: Option<Vec<[f64; 3]>>,
     pub target: Option<Vec<[f64; 3]>>,
-    /// Metres, within `scan::VOXEL_RANGE`; default `scan::DEFAULT_VOXEL`.
+    /// Metres, within `scan::VOXEL_RANGE`; default the model card's `voxel_size_m`, else
+    /// `scan::DEFAULT_VOXEL` (`core::clouds::register_clouds`).
     pub voxel_size: Option<f64>,
     /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
     pub source_viewpoint: Option<[f64; 3]>,
@@ -290,8 +291,9 @@ fn viewpoint(what: &str, given: Option<[f64; 3]>) -> Result<[f64; 3]> {
 impl CloudsOptions {
     /// Checks the options and joins them to the two validated clouds.
     fn with_clouds(self, source: Cloud, target: Cloud, limits: &Limits) -> Result<DecodedClouds> {
-        let voxel = self.voxel_size.unwrap_or(scan::DEFAULT_VOXEL);
-        if !VOXEL_RANGE.contains(&voxel) {
+        if let Some(voxel) = self.voxel_size
+            && !VOXEL_RANGE.contains(&voxel)
+        {
             return Err(Error::InvalidInput(format!(
                 "voxel_size must be between {} and {} metres, got {voxel}",
                 VOXEL_RANGE.start(),
@@ -311,7 +313,7 @@ impl CloudsOptions {
             target,
             source_viewpoint: viewpoint("source", self.source_viewpoint)?,
             target_viewpoint: viewpoint("target", self.target_viewpoint)?,
-            preprocessing: Preprocessing::for_voxel(voxel),
+            voxel: self.voxel_size,
             matching,
             max_candidates: limits.max_candidates,
             refine_on_scans: self.refine_on_scans.unwrap_or(true),
@@ -728,6 +730,8 @@ pub struct Scans {
     /// Points of each cloud as read (a file's non-finite points dropped).
     pub source_points: usize,
     pub target_points: usize,
+    /// The voxel size the scans were preprocessed at: the request's, else the card's.
+    pub voxel_size: f64,
     /// Voxels of each scan after the grid.
     pub source_voxels: usize,
     pub target_voxels: usize,
@@ -745,6 +749,7 @@ impl Scans {
         Scans {
             source_points: request.source.len(),
             target_points: request.target.len(),
+            voxel_size: result.voxel_size,
             source_voxels: result.source_voxels,
             target_voxels: result.target_voxels,
             correspondences: result.pair.correspondences,
@@ -823,6 +828,7 @@ pub fn clouds_pb(
             sampled: scans.sampled as u32,
             matching: scans.matching.to_owned(),
             refined_iterations: scans.refined_iterations.map(|n| n as u32),
+            voxel_size: scans.voxel_size,
         }),
         correspondences: result.correspondences.unwrap_or_default(),
     }

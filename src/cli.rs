@@ -46,9 +46,10 @@ pub enum Command {
 /// How a scan file is read and preprocessed (docs/design.md#scans-in).
 #[derive(Debug, Clone, Args)]
 pub struct ScanArgs {
-    /// Voxel size in metres; normals use 2 voxels, FPFH 5.
-    #[arg(long, default_value_t = crate::core::scan::DEFAULT_VOXEL)]
-    pub voxel: f64,
+    /// Voxel size in metres; normals use 2 voxels, FPFH 5. Absent: `register` takes the model
+    /// card's `voxel_size_m`, the others (and a card without one) 0.05.
+    #[arg(long)]
+    pub voxel: Option<f64>,
     /// Where the source sensor was, `x,y,z` in the source file's frame (normals face it).
     #[arg(long, default_value = "0,0,0", value_parser = parse_xyz)]
     pub source_viewpoint: [f64; 3],

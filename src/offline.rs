@@ -74,16 +74,25 @@ fn read_file(path: &Path, limit: usize) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
-fn preprocessing(args: &ScanArgs) -> Result<Preprocessing> {
-    if !scan::VOXEL_RANGE.contains(&args.voxel) {
+/// `--voxel` when given, range-checked.
+fn voxel(args: &ScanArgs) -> Result<Option<f64>> {
+    if let Some(v) = args.voxel
+        && !scan::VOXEL_RANGE.contains(&v)
+    {
         bail!(
-            "--voxel must be between {} and {} metres, got {}",
+            "--voxel must be between {} and {} metres, got {v}",
             scan::VOXEL_RANGE.start(),
             scan::VOXEL_RANGE.end(),
-            args.voxel
         );
     }
-    Ok(Preprocessing::for_voxel(args.voxel))
+    Ok(args.voxel)
+}
+
+/// The preprocessing of the commands without a model: `--voxel`, else the indoor default.
+fn preprocessing(args: &ScanArgs) -> Result<Preprocessing> {
+    Ok(Preprocessing::for_voxel(
+        voxel(args)?.unwrap_or(scan::DEFAULT_VOXEL),
+    ))
 }
 
 fn matching(args: &ScanArgs) -> Matching {
@@ -94,14 +103,14 @@ fn matching(args: &ScanArgs) -> Matching {
 pub fn register(args: &RegisterArgs) -> Result<()> {
     let source = read_cloud(&args.source, "source", &args.scan)?;
     let target = read_cloud(&args.target, "target", &args.scan)?;
-    let preprocessing = preprocessing(&args.scan)?;
+    let voxel = voxel(&args.scan)?;
     let mut network = load_network(args)?;
     let request = CloudsRequest {
         source,
         target,
         source_viewpoint: args.scan.source_viewpoint,
         target_viewpoint: args.scan.target_viewpoint,
-        preprocessing,
+        voxel,
         matching: matching(&args.scan),
         max_candidates: args.scan.max_candidates,
         refine_on_scans: !args.no_icp,

@@ -842,7 +842,7 @@ async fn scans_above_the_clouds_limits_are_refused() {
 fn an_abandoned_registration_stops_at_its_next_look() {
     use detarnet::core::clouds::{CloudsRequest, register_clouds};
     use detarnet::core::model::SessionThreads;
-    use detarnet::core::scan::{Cloud, Matching, NETWORK_N, Preprocessing};
+    use detarnet::core::scan::{Cloud, Matching, NETWORK_N};
     use detarnet::offline;
     use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -857,7 +857,7 @@ fn an_abandoned_registration_stops_at_its_next_look() {
         source: Cloud::new("source", source).unwrap(),
         source_viewpoint: VIEWPOINT,
         target_viewpoint: target_viewpoint(),
-        preprocessing: Preprocessing::for_voxel(0.05),
+        voxel: Some(0.05),
         matching: Matching::Both,
         max_candidates: 4 * NETWORK_N,
         refine_on_scans: true,

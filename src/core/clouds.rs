@@ -23,7 +23,9 @@ pub struct CloudsRequest {
     /// frame in camera coordinates.
     pub source_viewpoint: [f64; 3],
     pub target_viewpoint: [f64; 3],
-    pub preprocessing: Preprocessing,
+    /// The grid, in metres (normals 2 voxels, FPFH 5); `None`: the model card's
+    /// `voxel_size_m`, else `scan::DEFAULT_VOXEL`.
+    pub voxel: Option<f64>,
     pub matching: Matching,
     /// Most correspondences the consensus weighs (`Matching::Both`).
     pub max_candidates: usize,
@@ -43,6 +45,8 @@ pub struct CloudsResult {
     pub pair: PairResult,
     /// Rows `x, y, z, x', y', z'` when asked for.
     pub correspondences: Option<Vec<f32>>,
+    /// The voxel size the scans were preprocessed at.
+    pub voxel_size: f64,
     /// Voxels of each scan after the grid.
     pub source_voxels: usize,
     pub target_voxels: usize,
@@ -69,7 +73,11 @@ pub fn register_clouds(
 ) -> Result<Option<CloudsResult>> {
     let threads = network.threads().intra_op;
     let started = Instant::now();
-    let p = &request.preprocessing;
+    let voxel = request
+        .voxel
+        .or(network.card().voxel_size)
+        .unwrap_or(scan::DEFAULT_VOXEL);
+    let p = &Preprocessing::for_voxel(voxel);
     let scan = |cloud, viewpoint| Scan::new(cloud, viewpoint, p, threads, abandoned);
     let Some(source) = scan(&request.source, request.source_viewpoint) else {
         return Ok(None);
@@ -156,6 +164,7 @@ pub fn register_clouds(
                 .collect()
         }),
         pair: result,
+        voxel_size: voxel,
         source_voxels: source.len(),
         target_voxels: target.len(),
         sampled: matches.sampled,

@@ -53,6 +53,9 @@ pub struct ModelCard {
     pub inlier_threshold: Option<f32>,
     /// How far to trust an answer (`core::verdict`); a card without one answers `unverified`.
     pub verifier: Option<Arc<Verifier>>,
+    /// The voxel the model's training scans were preprocessed at, in metres: the scans' grid
+    /// when a clouds request sets none.
+    pub voxel_size: Option<f64>,
     /// The card as written, passed through to `/info`.
     pub raw: serde_json::Value,
 }
@@ -101,6 +104,7 @@ impl ModelCard {
             opset: fields.opset,
             inlier_threshold: fields.inlier_threshold_m,
             verifier: fields.verifier.map(Arc::new),
+            voxel_size: fields.voxel_size_m,
             raw,
         })
     }

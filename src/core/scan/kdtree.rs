@@ -7,10 +7,15 @@
 //! depends on how the tree happened to split: it is what a brute-force scan sorted the same way
 //! would return.
 
-use std::cmp::Ordering;
+use std::cmp::{Ordering, Reverse};
+use std::collections::BinaryHeap;
 
-/// Points per leaf: small enough that leaves are scanned in a few cache lines.
-const LEAF: usize = 8;
+/// Points per leaf: in 3-D small enough that leaves are scanned in a few cache lines; in many
+/// dimensions larger, so that a bounded walk (`nearest_within_checks`) spends its budget on
+/// points rather than on the branches between leaves.
+const fn leaf<const D: usize>() -> usize {
+    if D > BOUNDED_FROM { 32 } else { 8 }
+}
 
 #[derive(Debug, Clone)]
 enum Node {
@@ -71,7 +76,7 @@ impl<const D: usize> KdTree<D> {
         let mut tree = Self {
             points,
             order: (0..n as u32).collect(),
-            nodes: Vec::with_capacity(2 * n / LEAF + 1),
+            nodes: Vec::with_capacity(2 * n / leaf::<D>() + 1),
             widest_first,
         };
         if n > 0 {
@@ -95,7 +100,7 @@ impl<const D: usize> KdTree<D> {
 
     fn build(&mut self, start: usize, end: usize) -> u32 {
         let id = self.nodes.len() as u32;
-        if end - start <= LEAF {
+        if end - start <= leaf::<D>() {
             self.nodes.push(Node::Leaf {
                 start: start as u32,
                 end: end as u32,
@@ -238,6 +243,107 @@ impl<const D: usize> KdTree<D> {
             }
         }
     }
+}
+
+impl<const D: usize> KdTree<D> {
+    /// The nearest point among those a best-bin-first walk measures (Beis and Lowe): the
+    /// query's own leaf first, then always the unvisited branch nearest the query, until the
+    /// next is farther than the best point found (the answer is then exact, ties by index
+    /// included) or `checks` points have been measured (the answer is then a near one; the
+    /// last leaf is finished). Its cost is bounded whatever the points, where an exact search
+    /// in many dimensions, or among near-identical points, visits most of the tree. Branches
+    /// are ranked by `(bound, node)`, so the walk and its answer are the same on every run.
+    pub fn nearest_within_checks(&self, query: &[f64; D], checks: usize) -> Option<Neighbour> {
+        if self.points.is_empty() {
+            return None;
+        }
+        // A branch's bound is the incremental distance of `search`: per axis the query's
+        // distance to the last plane crossed on it, summed. Each crossing is a link to the
+        // crossing before it (`Link`), so a branch carries one index, not a copy of the sums.
+        let mut links: Vec<Link> = Vec::new();
+        let mut branches = BinaryHeap::new();
+        branches.push(Reverse((0u64, 0u32, NO_LINK)));
+        let mut best: Option<Neighbour> = None;
+        let mut measured = 0;
+        while let Some(Reverse((bound_bits, mut node, link))) = branches.pop() {
+            let lower2 = f64::from_bits(bound_bits);
+            // The same slack as `search`: never stop on a bound that rounds a hair high.
+            if measured >= checks || best.is_some_and(|b| lower2 * (1.0 - 1e-9) > b.distance2) {
+                break;
+            }
+            loop {
+                match self.nodes[node as usize] {
+                    Node::Leaf { start, end } => {
+                        for &i in &self.order[start as usize..end as usize] {
+                            measured += 1;
+                            let limit = best.map_or(f64::INFINITY, |b| b.distance2);
+                            let Some(distance2) =
+                                self.distance2_within(&self.points[i as usize], query, limit)
+                            else {
+                                continue;
+                            };
+                            let candidate = Neighbour {
+                                index: i as usize,
+                                distance2,
+                            };
+                            if best.is_none_or(|b| candidate.rank(&b) == Ordering::Less) {
+                                best = Some(candidate);
+                            }
+                        }
+                        break;
+                    }
+                    Node::Split {
+                        axis,
+                        value,
+                        left,
+                        right,
+                    } => {
+                        let diff = query[axis as usize] - value;
+                        let (near, far) = if diff <= 0.0 {
+                            (left, right)
+                        } else {
+                            (right, left)
+                        };
+                        let far2 = lower2 - offset_on(&links, link, axis) + diff * diff;
+                        // A branch beyond the best point found so far can hold no nearer one.
+                        if best.is_none_or(|b| far2 * (1.0 - 1e-9) <= b.distance2) {
+                            links.push(Link {
+                                previous: link,
+                                axis,
+                                offset2: diff * diff,
+                            });
+                            let far_link = links.len() as u32 - 1;
+                            branches.push(Reverse((far2.to_bits(), far, far_link)));
+                        }
+                        node = near;
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// One plane a branch of `nearest_within_checks` lies beyond: its axis, the query's squared
+/// distance to it, and the crossing before it on the way from the root.
+struct Link {
+    previous: u32,
+    axis: u8,
+    offset2: f64,
+}
+
+const NO_LINK: u32 = u32::MAX;
+
+/// The squared distance to the last plane crossed on `axis` on the way to `link`, 0 if none.
+fn offset_on(links: &[Link], mut link: u32, axis: u8) -> f64 {
+    while link != NO_LINK {
+        let l = &links[link as usize];
+        if l.axis == axis {
+            return l.offset2;
+        }
+        link = l.previous;
+    }
+    0.0
 }
 
 /// One query's state while it walks the tree. `found` is unsorted; once it has held `max_nn`

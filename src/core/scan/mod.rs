@@ -171,7 +171,8 @@ impl Scan {
     }
 
     /// For each of `queries` (indices into this scan), the nearest point of `other` in FPFH
-    /// space (Euclidean in 33-D, ties to the lower index).
+    /// space (Euclidean in 33-D, ties to the lower index) among the `MATCH_CHECKS` that a
+    /// best-bin-first walk measures: the exact one where the walk ends within them.
     fn matches(
         &self,
         other: &Scan,
@@ -184,7 +185,7 @@ impl Scan {
                 .map(|q| {
                     other
                         .fpfh_tree
-                        .nearest(&self.fpfh()[queries[q]], f64::INFINITY)
+                        .nearest_within_checks(&self.fpfh()[queries[q]], MATCH_CHECKS)
                         .map_or(0, |n| n.index)
                 })
                 .collect()
@@ -268,26 +269,28 @@ pub fn correspondences(
             sampled: NETWORK_N,
         });
     }
-    let forward = source.matches(target, &(0..m).collect::<Vec<_>>(), threads, abandoned)?;
+    let mut forward_queries = queried(m);
+    forward_queries.extend(&sampled);
+    forward_queries.sort_unstable();
+    forward_queries.dedup();
+    let forward = nearest_of(source, target, &forward_queries, threads, abandoned)?;
     let mut pairs: Vec<(u32, u32)> = sampled
         .iter()
-        .map(|&s| (s as u32, forward[s] as u32))
+        .map(|&s| (s as u32, forward[s]))
         .collect();
     let n_sampled = pairs.len();
-    let queries: Vec<usize> = (0..target.len()).collect();
-    let backward = target.matches(source, &queries, threads, abandoned)?;
+    let backward = nearest_of(target, source, &queried(target.len()), threads, abandoned)?;
     let mut taken = std::collections::HashSet::with_capacity(m + target.len());
     taken.extend(pairs.iter().copied());
     let mut mutual = Vec::new();
     let mut one_sided = Vec::new();
-    let forward_pairs = forward.iter().enumerate().map(|(s, &t)| (s, t));
-    let backward_pairs = backward.iter().enumerate().map(|(t, &s)| (s, t));
-    for (s, t) in forward_pairs.chain(backward_pairs) {
-        let pair = (s as u32, t as u32);
-        if !taken.insert(pair) {
+    let forward_pairs = forward.iter().enumerate().map(|(s, &t)| (s as u32, t));
+    let backward_pairs = backward.iter().enumerate().map(|(t, &s)| (s, t as u32));
+    for pair @ (s, t) in forward_pairs.chain(backward_pairs) {
+        if s == UNQUERIED || t == UNQUERIED || !taken.insert(pair) {
             continue;
         }
-        if forward[s] == t && backward[t] == s {
+        if forward[s as usize] == t && backward[t as usize] == s {
             mutual.push(pair);
         } else {
             one_sided.push(pair);
@@ -299,6 +302,47 @@ pub fn correspondences(
         pairs,
         sampled: n_sampled,
     })
+}
+
+/// Descriptors one matching query measures at most (`KdTree::nearest_within_checks`): the
+/// exact nearest neighbour for most queries, and a bound on the cost of every scan, where an
+/// exact search among near-identical descriptors (sparse points at small radii) visits every
+/// one of them. BENCHMARKS.md#scans-matching has the recall and cost against exact matching.
+pub const MATCH_CHECKS: usize = 512;
+
+/// Most voxels of one scan that `Matching::Both` looks up, evenly strided over the grid's
+/// order beyond it (the sampled ones are always among them): with `MATCH_CHECKS` it bounds
+/// the matching of the largest scans the service takes, and the consensus weighs at most
+/// `max_candidates` of the matches anyway.
+pub const MAX_QUERIES: usize = 32_768;
+
+/// Marks a voxel `Matching::Both` did not look up (beyond `MAX_QUERIES`).
+const UNQUERIED: u32 = u32::MAX;
+
+/// The voxels of an `n`-voxel scan that `Matching::Both` looks up.
+fn queried(n: usize) -> Vec<usize> {
+    if n <= MAX_QUERIES {
+        (0..n).collect()
+    } else {
+        (0..MAX_QUERIES).map(|i| i * n / MAX_QUERIES).collect()
+    }
+}
+
+/// For every voxel of `from`, its match in `to` where it is among `queries` (sorted), else
+/// `UNQUERIED`.
+fn nearest_of(
+    from: &Scan,
+    to: &Scan,
+    queries: &[usize],
+    threads: usize,
+    abandoned: Abandoned,
+) -> Option<Vec<u32>> {
+    let found = from.matches(to, queries, threads, abandoned)?;
+    let mut all = vec![UNQUERIED; from.len()];
+    for (&q, t) in queries.iter().zip(found) {
+        all[q] = t as u32;
+    }
+    Some(all)
 }
 
 /// Says whether the caller of a long computation has gone (`core::clouds::register_clouds`);
