@@ -369,6 +369,59 @@ async fn scans_as_files_and_as_json_register_to_the_known_motion() {
 }
 
 #[tokio::test]
+async fn a_request_without_a_voxel_size_takes_the_model_cards() {
+    // The default model with a card that says 0.1 m voxels instead of the shipped 0.05.
+    let dir = std::env::temp_dir().join(format!("detarnet-card-voxel-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let name = "detarnet-indoor-small";
+    let shipped = common::repo_path("model");
+    std::fs::copy(
+        shipped.join(format!("{name}.onnx")),
+        dir.join(format!("{name}.onnx")),
+    )
+    .unwrap();
+    let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
+    let mut card: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(card["voxel_size_m"], json!(0.05), "the shipped card's voxel");
+    let golden = common::repo_path(card["golden"].as_str().unwrap());
+    card["golden"] = golden.to_str().unwrap().into();
+    card["voxel_size_m"] = json!(0.1);
+    std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
+    let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
+    let url = common::base_url(&server);
+    let source = room();
+    let request = |voxel: Option<f64>| {
+        let mut body = json!({
+            "model": name,
+            "source": source,
+            "target": moved(&source),
+            "source_viewpoint": VIEWPOINT,
+            "target_viewpoint": target_viewpoint(),
+        });
+        if let Some(v) = voxel {
+            body["voxel_size"] = json!(v);
+        }
+        body.to_string()
+    };
+    let mut scans = Vec::new();
+    for voxel in [None, Some(0.1), Some(0.05)] {
+        let response = post(&url, JSON, request(voxel)).await;
+        assert_eq!(response.status(), StatusCode::OK, "{voxel:?}");
+        let answer: Value = response.json().await.unwrap();
+        common::assert_conforms(&openapi(), PATH, "post", StatusCode::OK, &answer);
+        scans.push(answer["scans"].clone());
+    }
+    // Unset, the card's 0.1: the very grid of a request that says 0.1, coarser than 0.05's.
+    assert_eq!(scans[0]["voxel_size"], json!(0.1), "{}", scans[0]);
+    assert_eq!(scans[0], scans[1]);
+    assert_eq!(scans[2]["voxel_size"], json!(0.05));
+    let voxels = |s: &Value| s["source_voxels"].as_u64().unwrap();
+    assert!(voxels(&scans[0]) < voxels(&scans[2]), "{scans:?}");
+    server.shutdown().await.unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
 async fn grpc_register_clouds_gives_the_http_answer() {
     let server = common::start(&[]).await;
     let url = common::base_url(&server);

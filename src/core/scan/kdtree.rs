@@ -507,6 +507,36 @@ mod tests {
     }
 
     #[test]
+    fn a_bounded_walk_is_exact_within_its_budget_and_near_beyond_it() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let mut descriptor = || -> [f64; 33] {
+            std::array::from_fn(|_| rng.random_range(0.0..10.0f64).round())
+        };
+        let mut points: Vec<[f64; 33]> = (0..3000).map(|_| descriptor()).collect();
+        points.extend_from_within(..200);
+        let tree = KdTree::new(&points);
+        let queries: Vec<[f64; 33]> = (0..200).map(|_| descriptor()).collect();
+        let mut found = 0;
+        for q in &queries {
+            let exact = brute(&points, q, f64::INFINITY, 1)[0];
+            // A budget beyond every point: the exact answer, ties by index.
+            assert_eq!(tree.nearest_within_checks(q, points.len()), Some(exact));
+            // A small one: a real point at its real distance, never nearer than the exact one.
+            let near = tree.nearest_within_checks(q, 64).unwrap();
+            assert_eq!(near.distance2, distance2(&points[near.index], q));
+            assert!(near.rank(&exact) != Ordering::Less);
+            found += usize::from(near == exact);
+        }
+        assert!(found < queries.len(), "64 checks of 3200 find every exact neighbour");
+        // Among identical points every one ties: the walk stops at its budget with the first.
+        let same = KdTree::new(&vec![[1.0; 33]; 5000]);
+        let first = same.nearest_within_checks(&[1.0; 33], 64).unwrap();
+        assert_eq!(first.distance2, 0.0);
+        assert_eq!(same.nearest_within_checks(&[1.0; 33], usize::MAX).unwrap().index, 0);
+        assert!(KdTree::<33>::new(&[]).nearest_within_checks(&[0.0; 33], 8).is_none());
+    }
+
+    #[test]
     fn empty_and_degenerate_trees_answer_nothing_or_everything() {
         let empty = KdTree::<3>::new(&[]);
         assert!(empty.nearest(&[0.0; 3], f64::INFINITY).is_none());
