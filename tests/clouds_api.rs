@@ -382,7 +382,11 @@ async fn a_request_without_a_voxel_size_takes_the_model_cards() {
     .unwrap();
     let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
     let mut card: Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(card["voxel_size_m"], json!(0.05), "the shipped card's voxel");
+    assert_eq!(
+        card["voxel_size_m"],
+        json!(0.05),
+        "the shipped card's voxel"
+    );
     let golden = common::repo_path(card["golden"].as_str().unwrap());
     card["golden"] = golden.to_str().unwrap().into();
     card["voxel_size_m"] = json!(0.1);

@@ -509,9 +509,8 @@ mod tests {
     #[test]
     fn a_bounded_walk_is_exact_within_its_budget_and_near_beyond_it() {
         let mut rng = StdRng::seed_from_u64(11);
-        let mut descriptor = || -> [f64; 33] {
-            std::array::from_fn(|_| rng.random_range(0.0..10.0f64).round())
-        };
+        let mut descriptor =
+            || -> [f64; 33] { std::array::from_fn(|_| rng.random_range(0.0..10.0f64).round()) };
         let mut points: Vec<[f64; 33]> = (0..3000).map(|_| descriptor()).collect();
         points.extend_from_within(..200);
         let tree = KdTree::new(&points);
@@ -527,13 +526,25 @@ mod tests {
             assert!(near.rank(&exact) != Ordering::Less);
             found += usize::from(near == exact);
         }
-        assert!(found < queries.len(), "64 checks of 3200 find every exact neighbour");
+        assert!(
+            found < queries.len(),
+            "64 checks of 3200 find every exact neighbour"
+        );
         // Among identical points every one ties: the walk stops at its budget with the first.
         let same = KdTree::new(&vec![[1.0; 33]; 5000]);
         let first = same.nearest_within_checks(&[1.0; 33], 64).unwrap();
         assert_eq!(first.distance2, 0.0);
-        assert_eq!(same.nearest_within_checks(&[1.0; 33], usize::MAX).unwrap().index, 0);
-        assert!(KdTree::<33>::new(&[]).nearest_within_checks(&[0.0; 33], 8).is_none());
+        assert_eq!(
+            same.nearest_within_checks(&[1.0; 33], usize::MAX)
+                .unwrap()
+                .index,
+            0
+        );
+        assert!(
+            KdTree::<33>::new(&[])
+                .nearest_within_checks(&[0.0; 33], 8)
+                .is_none()
+        );
     }
 
     #[test]

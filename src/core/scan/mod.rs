@@ -274,10 +274,7 @@ pub fn correspondences(
     forward_queries.sort_unstable();
     forward_queries.dedup();
     let forward = nearest_of(source, target, &forward_queries, threads, abandoned)?;
-    let mut pairs: Vec<(u32, u32)> = sampled
-        .iter()
-        .map(|&s| (s as u32, forward[s]))
-        .collect();
+    let mut pairs: Vec<(u32, u32)> = sampled.iter().map(|&s| (s as u32, forward[s])).collect();
     let n_sampled = pairs.len();
     let backward = nearest_of(target, source, &queried(target.len()), threads, abandoned)?;
     let mut taken = std::collections::HashSet::with_capacity(m + target.len());
