@@ -15,7 +15,7 @@ use crate::core::clouds::{CloudsRequest, CloudsResult};
 use crate::core::model::ModelCard;
 use crate::core::pair::MAX_ABS_COORDINATE;
 use crate::core::scan::formats::{self, Format, FormatError};
-use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
+use crate::core::scan::{Cloud, Matching, VOXEL_RANGE};
 use crate::core::solver::{
     Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, Solution, SolveOptions,
 };
@@ -80,6 +80,8 @@ pub struct JsonRegisterRequest {
     pub estimator: Option<String>,
     /// The confidence at which the answer is valid, 0..1; default the model card's.
     pub min_confidence: Option<f64>,
+    /// Search again, wider, where the first answer is not valid; default true.
+    pub second_pass: Option<bool>,
     #[serde(default)]
     pub return_logits: bool,
 }
@@ -129,6 +131,7 @@ fn options(
     refine: bool,
     estimator: Option<&str>,
     min_confidence: Option<f64>,
+    second_pass: Option<bool>,
 ) -> Result<SolveOptions> {
     let inlier_threshold = inlier_threshold.map(Threshold::metres).transpose()?;
     if let Some(c) = min_confidence
@@ -151,6 +154,7 @@ fn options(
         refine,
         estimator,
         min_confidence,
+        second_pass: second_pass.unwrap_or(true),
         ..SolveOptions::default()
     })
 }
@@ -224,6 +228,7 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
             request.refine,
             request.estimator.as_deref(),
             request.min_confidence,
+            request.second_pass,
         )?,
     };
     Ok(Decoded {
@@ -241,6 +246,7 @@ fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairReq
             request.refine,
             unset_if_empty(&request.estimator),
             request.min_confidence,
+            request.second_pass,
         )?,
     })
 }
@@ -307,7 +313,8 @@ pub struct CloudsOptions {
     /// The clouds of a JSON body; None in a form and from protobuf, which carry them apart.
     pub source: Option<Vec<[f64; 3]>>,
     pub target: Option<Vec<[f64; 3]>>,
-    /// Metres, within `scan::VOXEL_RANGE`; default `scan::DEFAULT_VOXEL`.
+    /// Metres, within `scan::VOXEL_RANGE`; default the model card's `voxel_size_m`, else
+    /// `scan::DEFAULT_VOXEL` (`core::clouds::register_clouds`).
     pub voxel_size: Option<f64>,
     /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
     pub source_viewpoint: Option<[f64; 3]>,
@@ -326,6 +333,7 @@ pub struct CloudsOptions {
     pub estimator: Option<String>,
     /// As in `POST /register`.
     pub min_confidence: Option<f64>,
+    pub second_pass: Option<bool>,
 }
 
 /// A decoded clouds request, whichever format it came in. Shared with the inference thread,
@@ -336,7 +344,7 @@ pub struct DecodedClouds {
     pub request: Arc<CloudsRequest>,
 }
 
-/// Most parts in a `multipart/form-data` body. The form has two files and ten options, so a
+/// Most parts in a `multipart/form-data` body. The form has two files and twelve options, so a
 /// form of more is no request of this API, and refusing it before its parts are read bounds
 /// the work any form costs.
 pub const MAX_FORM_PARTS: usize = 32;
@@ -372,8 +380,9 @@ fn viewpoint(what: &str, given: Option<[f64; 3]>) -> Result<[f64; 3]> {
 impl CloudsOptions {
     /// Checks the options and joins them to the two validated clouds.
     fn with_clouds(self, source: Cloud, target: Cloud, limits: &Limits) -> Result<DecodedClouds> {
-        let voxel = self.voxel_size.unwrap_or(scan::DEFAULT_VOXEL);
-        if !VOXEL_RANGE.contains(&voxel) {
+        if let Some(voxel) = self.voxel_size
+            && !VOXEL_RANGE.contains(&voxel)
+        {
             return Err(Error::InvalidInput(format!(
                 "voxel_size must be between {} and {} metres, got {voxel}",
                 VOXEL_RANGE.start(),
@@ -393,7 +402,7 @@ impl CloudsOptions {
             target,
             source_viewpoint: viewpoint("source", self.source_viewpoint)?,
             target_viewpoint: viewpoint("target", self.target_viewpoint)?,
-            preprocessing: Preprocessing::for_voxel(voxel),
+            voxel: self.voxel_size,
             matching,
             max_candidates: limits.max_candidates,
             refine_on_scans: self.refine_on_scans.unwrap_or(true),
@@ -403,6 +412,7 @@ impl CloudsOptions {
                 self.refine,
                 self.estimator.as_deref(),
                 self.min_confidence,
+                self.second_pass,
             )?,
         };
         Ok(DecodedClouds {
@@ -586,6 +596,7 @@ pub fn decode_clouds_pb(
         refine: request.refine,
         estimator: unset_if_empty(&request.estimator).map(str::to_owned),
         min_confidence: request.min_confidence,
+        second_pass: request.second_pass,
     };
     options.with_clouds(source, target, limits)
 }
@@ -710,6 +721,8 @@ pub struct JsonRegisterResponse {
     pub explanation: Option<String>,
     /// `network` or `consensus`: the hypothesis the answer came from.
     pub source: &'static str,
+    /// `first` or `second`: the search that gave the answer (`core::Pass`).
+    pub search_pass: &'static str,
     pub model: ModelRef,
     pub timing_ms: TimingMs,
 }
@@ -754,6 +767,7 @@ fn registration_json(
         reason: s.invalid.map(|r| r.as_str()),
         explanation: result.explanation,
         source: s.source.as_str(),
+        search_pass: result.pass.as_str(),
         model: ModelRef::of(model),
         timing_ms: timing,
     }
@@ -791,6 +805,7 @@ fn registration_pb(
         reason: s.invalid.map(|r| r.as_str().to_owned()).unwrap_or_default(),
         explanation: result.explanation.unwrap_or_default(),
         source: s.source.as_str().to_owned(),
+        search_pass: result.pass.as_str().to_owned(),
         model: Some(pb::ModelRef {
             name: model.name.clone(),
             version: model.version.clone(),
@@ -818,6 +833,8 @@ pub struct Scans {
     /// Points of each cloud as read (a file's non-finite points dropped).
     pub source_points: usize,
     pub target_points: usize,
+    /// The voxel size the scans were preprocessed at: the request's, else the card's.
+    pub voxel_size: f64,
     /// Voxels of each scan after the grid.
     pub source_voxels: usize,
     pub target_voxels: usize,
@@ -835,6 +852,7 @@ impl Scans {
         Scans {
             source_points: request.source.len(),
             target_points: request.target.len(),
+            voxel_size: result.voxel_size,
             source_voxels: result.source_voxels,
             target_voxels: result.target_voxels,
             correspondences: result.pair.correspondences,
@@ -913,6 +931,7 @@ pub fn clouds_pb(
             sampled: scans.sampled as u32,
             matching: scans.matching.to_owned(),
             refined_iterations: scans.refined_iterations.map(|n| n as u32),
+            voxel_size: scans.voxel_size,
         }),
         correspondences: result.correspondences.unwrap_or_default(),
     }

@@ -3,8 +3,8 @@
 `tests/fixtures/nan-network/` holds a model with DetarNet's input and outputs whose logits are
 `log(1000 + x0)`: finite for every source x coordinate above -1000 m, NaN below it. The service
 must answer such a pair `valid: false`, reason `network_non_finite`, with no NaN on the wire.
-Like every card, its card names a golden pair (`golden.json` beside it, written by the export's
-`write_golden` through onnxruntime): a pair spread over hundreds of metres
+Like every card, its card names a golden pair (`golden.json` beside it, written by
+`golden.write_golden` through onnxruntime, as the exports' are): a pair spread over hundreds of metres
 (`constructed.spread_pair`), finite everywhere, on which those logits rank every correspondence
 apart, so the answer the service must give on it at start-up is the same on every CPU.
 """
@@ -20,8 +20,8 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from training.constructed import spread_pair
-from training.evaluate import OnnxNetwork
-from training.export import OPSET, write_golden
+from training.golden import write_golden
+from training.graph import OPSET, OnnxNetwork
 
 NAN_NETWORK = Path("tests/fixtures/nan-network")
 NAN_BELOW_M = -1000.0
