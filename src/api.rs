@@ -41,9 +41,9 @@ pub mod pb {
 ///   with the body's 2B, 10.6B. Protobuf (HTTP or gRPC): the body's 2B, its packed floats
 ///   pushed, 2B: 4B.
 /// - `/register/clouds` form: the body's 2B, the form reader's buffer of it and each part's
-///   bytes gathered from that buffer, as a vector fills (2B each), then each file's points, 24 bytes each and reserved for the count
-///   its bytes can hold, from at least 3 bytes a point (a binary PLY or PCD of one-byte x, y,
-///   z; ASCII needs 6, NPY 12): 8B; 14B in all. JSON: the body's 2B, points of three f64
+///   bytes gathered from that buffer, as a vector fills (2B each), then each file's points,
+///   24 bytes each and reserved for the count its bytes can hold, from at least 3 bytes a
+///   point (a binary PLY or PCD of one-byte x, y, z; ASCII needs 6, NPY 12): 8B; 14B in all. JSON: the body's 2B, points of three f64
 ///   from at least 8 bytes (`[0,0,0],`), pushed: 6B; 8B. Protobuf: 2B, the floats pushed
 ///   (2B), the points (2B): 6B.
 /// - a `binary_compressed` PCD keeps its x, y and z columns, at most 8 bytes each, then the
@@ -199,8 +199,8 @@ struct JsonPoints {
 }
 
 /// Whether a JSON body could hold an array of more than `limit` rows: each row opens with a
-/// `[`, as does the array around them, so a body of at most `limit + 1` has too few (a scan of
-/// its bytes, which every body of an accepted size passes). A body that could is counted
+/// `[`, as does the array around them, so a body with at most `limit + 1` of them has too few
+/// (a scan of its bytes, which every body of an accepted size passes). A body that could is counted
 /// first (`Count`, which keeps nothing), so that too many rows are refused before any of them
 /// is kept: parsed whole, each row would hold 8 bytes a number, up to 4 times the bytes it
 /// was sent in.
