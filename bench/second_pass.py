@@ -140,6 +140,7 @@ def main() -> None:
                     held_out[name] = rows
                 wide_ms = [r["forced"]["solve_ms"] - r["first"]["solve_ms"] for r in rows]
                 results[group][name] = {
+                    "rows": rows,
                     "first": summary(*at(rows, c, both=False), c),
                     "both": summary(*at(rows, c, both=True), c),
                     "wide_search_ms_median": statistics.median(wide_ms),
