@@ -18,17 +18,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
+import tempfile
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 
-from bench.server import Server
+from bench.server import ROOT, Server
 from training import datasets, metrics
 from training.evaluate import LOW_INLIER_RATIO
 from training.verifier import GROSS, TOLERANCE, calibration
 
+MODELS = ROOT / "model"
 # The reasons that say no answer was judged by the regression (a gate's, or the solver's): such an
 # answer is valid at no operating point.
 UNJUDGED = {
@@ -87,24 +90,38 @@ def answered(port: int, name: str, limit: int | None) -> list[dict]:
     return rows
 
 
-def at(rows: list[dict], min_confidence: float, both: bool) -> tuple[list[dict], np.ndarray]:
-    """The service's answers at `min_confidence`, with the second pass or without, and which
-    are the second's."""
+def at(rows: list[dict], min_confidence: float, second_point: float | None) -> tuple[list[dict], np.ndarray]:
+    """The service's answers at `min_confidence` (`core::answer`), with the second pass at its
+    operating point `second_point` or (None) without it, and which are the second's; each
+    answer with the point it is valid at."""
     final, second = [], []
     for r in rows:
         first, forced = r["first"], r["forced"]
         valid = first["judged"] and first["confidence"] >= min_confidence
-        take = both and not valid and forced["pass"] == "second"
-        final.append({**(forced if take else first), "inlier_ratio": r["inlier_ratio"]})
+        take = second_point is not None and not valid and forced["pass"] == "second"
+        point = max(second_point, min_confidence) if take else min_confidence
+        final.append({**(forced if take else first), "point": point, "inlier_ratio": r["inlier_ratio"]})
         second.append(take)
     return final, np.array(second, dtype=bool)
 
 
-def summary(final: list[dict], second: np.ndarray, min_confidence: float) -> dict:
+def second_operating_point(rows: list[dict], min_confidence: float, target: float) -> float:
+    """The lowest point, at least `min_confidence`, at which at most `target` of the second
+    pass's valid answers on these (validation) pairs are grossly wrong."""
+    for c in np.round(np.arange(min_confidence, 1.0, 0.01), 2):
+        final, second = at(rows, min_confidence, float(c))
+        valid = [a for a, s in zip(final, second, strict=True) if s and a["judged"] and a["confidence"] >= c]
+        if not valid or np.mean([a["gross"] for a in valid]) <= target:
+            return float(c)
+    return 1.0
+
+
+def summary(final: list[dict], second: np.ndarray) -> dict:
     right = np.array([a["right"] for a in final])
     gross = np.array([a["gross"] for a in final])
     confidence = np.array([a["confidence"] for a in final])
-    valid = np.array([a["judged"] for a in final]) & (confidence >= min_confidence)
+    points = np.array([a["point"] for a in final])
+    valid = np.array([a["judged"] for a in final]) & (confidence >= points)
     return {
         "answers": len(final),
         "right": int(right.sum()),
@@ -118,42 +135,81 @@ def summary(final: list[dict], second: np.ndarray, min_confidence: float) -> dic
     }
 
 
+def served(names: list[str], limit: int | None) -> tuple[dict[str, list[dict]], float]:
+    """Every pair of `names` answered by the release server (`answered`), and the default card's
+    operating point. The server runs on a copy of model/ whose cards have a second-pass point
+    (their own operating point where they have none): a card without one has no second search."""
+    with tempfile.TemporaryDirectory() as root:
+        # Cards name their golden pairs relative to the model directory's parent.
+        models = Path(root) / "model"
+        shutil.copytree(MODELS, models)
+        (Path(root) / "tests").symlink_to(ROOT / "tests")
+        for card_path in models.glob("*.json"):
+            card = json.loads(card_path.read_text())
+            if "verifier" in card:
+                card["verifier"].setdefault("second_pass_min_confidence", card["verifier"]["min_confidence"])
+                card_path.write_text(json.dumps(card))
+        with Server(model_dir=models) as server:
+            with urllib.request.urlopen(f"http://127.0.0.1:{server.http}/info") as r:
+                info = json.load(r)
+            default = next(m for m in info["models"] if m["name"] == info["default_model"])
+            c = default["card"]["verifier"]["min_confidence"]
+            return {name: answered(server.http, name, limit) for name in names}, c
+
+
+def report(rows: list[dict], c: float, second_point: float) -> dict:
+    wide_ms = [r["forced"]["solve_ms"] - r["first"]["solve_ms"] for r in rows]
+    return {
+        "first": summary(*at(rows, c, None)),
+        "both": summary(*at(rows, c, second_point)),
+        "wide_search_ms_median": statistics.median(wide_ms),
+        "wide_search_ms_p90": float(np.percentile(wide_ms, 90)),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", required=True, help="comma-separated held-out sets")
-    ap.add_argument("--val", default="", help="comma-separated validation sets (the operating point's check)")
+    ap.add_argument("--val", default="", help="comma-separated validation sets (the second pass's point)")
     ap.add_argument("--limit", type=int, default=None, help="pairs per set (smoke runs)")
+    ap.add_argument("--gross-target", type=float, default=0.005, help="grossly wrong share, validation")
+    ap.add_argument(
+        "--reuse", type=Path, nargs="*", default=[], help="earlier outputs whose answers to reuse"
+    )
+    ap.add_argument("--card", type=Path, help="write the second pass's point into this model card")
     ap.add_argument("--out", type=Path, default=Path("bench/results/second_pass.json"))
     args = ap.parse_args()
-    results: dict = {"sets": {}, "validation": {}}
-    with Server() as server:
-        with urllib.request.urlopen(f"http://127.0.0.1:{server.http}/info") as r:
-            info = json.load(r)
-        default = next(m for m in info["models"] if m["name"] == info["default_model"])
-        c = default["card"]["verifier"]["min_confidence"]
-        results["model"], results["min_confidence"] = default["name"], c
-        held_out = {}
-        for group, names in (("validation", args.val), ("sets", args.sets)):
-            for name in filter(None, names.split(",")):
-                rows = answered(server.http, name, args.limit)
-                if group == "sets":
-                    held_out[name] = rows
-                wide_ms = [r["forced"]["solve_ms"] - r["first"]["solve_ms"] for r in rows]
-                results[group][name] = {
-                    "rows": rows,
-                    "first": summary(*at(rows, c, both=False), c),
-                    "both": summary(*at(rows, c, both=True), c),
-                    "wide_search_ms_median": statistics.median(wide_ms),
-                    "wide_search_ms_p90": float(np.percentile(wide_ms, 90)),
-                }
-    low = [r for rows in held_out.values() for r in rows if r["inlier_ratio"] < LOW_INLIER_RATIO]
+    val, held_out = list(filter(None, args.val.split(","))), list(filter(None, args.sets.split(",")))
+    rows: dict[str, list[dict]] = {}
+    c = None
+    for earlier in args.reuse:
+        old = json.loads(earlier.read_text())
+        c = old["min_confidence"]
+        rows.update({k: v for k, v in old["rows"].items() if k in val + held_out})
+    missing = [n for n in val + held_out if n not in rows]
+    if missing:
+        answers, c = served(missing, args.limit)
+        rows.update(answers)
+    pooled_val = [r for n in val for r in rows[n]]
+    second_point = second_operating_point(pooled_val, c, args.gross_target) if pooled_val else c
+    results: dict = {
+        "min_confidence": c,
+        "second_pass_min_confidence": second_point,
+        "sets": {},
+        "validation": {},
+    }
+    for group, names in (("validation", val), ("sets", held_out)):
+        for name in names:
+            results[group][name] = report(rows[name], c, second_point)
+    low = [r for n in held_out for r in rows[n] if r["inlier_ratio"] < LOW_INLIER_RATIO]
     if low:
-        results["sets"]["low-inlier"] = {
-            "first": summary(*at(low, c, both=False), c),
-            "both": summary(*at(low, c, both=True), c),
-        }
+        results["sets"]["low-inlier"] = report(low, c, second_point)
+    results["rows"] = rows
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
+    args.out.write_text(json.dumps(results))
+    print(
+        f"min_confidence {c}, second pass valid at {second_point} (chosen on {len(pooled_val)} validation pairs)"
+    )
     for group in ("validation", "sets"):
         for name, per in results[group].items():
             for passes in ("first", "both"):
@@ -163,10 +219,14 @@ def main() -> None:
                     f" valid&right {s['valid_right']:4d} valid&gross {s['valid_gross']:3d}"
                     f" recall {s['valid_recall'] or 0:.3f} ECE {s['ece']:.3f} second {s['second']:3d}"
                 )
-            if "wide_search_ms_median" in per:
-                print(
-                    f"{'':33s} wide search {per['wide_search_ms_median']:.1f} ms median, p90 {per['wide_search_ms_p90']:.1f}"
-                )
+            print(
+                f"{'':33s} wide search {per['wide_search_ms_median']:.1f} ms median, p90 {per['wide_search_ms_p90']:.1f}"
+            )
+    if args.card:
+        card = json.loads(args.card.read_text())
+        card["verifier"]["second_pass_min_confidence"] = second_point
+        args.card.write_text(json.dumps(card, indent=2) + "\n")
+        print("wrote second_pass_min_confidence into", args.card)
 
 
 if __name__ == "__main__":

@@ -166,14 +166,20 @@ fn answer(
     let (mut solution, mut verdict) = solve(options);
     let mut pass = Pass::First;
     // A pair whose first answer is not valid gets a wider search; the answer the verifier
-    // rates higher stands (`bench/second_pass.py` measures what this buys, and costs).
-    if verdict.invalid.is_some()
+    // rates higher stands, valid at the card's stricter point for the second search
+    // (`bench/second_pass.py` measures what this buys, and costs).
+    let second_point = verifier.and_then(|v| {
+        let asked = options.min_confidence.unwrap_or(v.min_confidence);
+        v.second_pass_min_confidence.map(|c| c.max(asked))
+    });
+    if let Some(second_point) = second_point
+        && verdict.invalid.is_some()
         && options.second_pass
         && options.estimator == Estimator::Consensus
-        && verifier.is_some()
     {
         let (second, judged) = solve(&SolveOptions {
             search: Search::WIDE,
+            min_confidence: Some(second_point),
             ..*options
         });
         if judged.confidence > verdict.confidence {

@@ -72,6 +72,12 @@ pub struct Verifier {
     /// The operating point: `valid` is `confidence >= min_confidence` (a request may ask for its
     /// own).
     pub min_confidence: f64,
+    /// The operating point of an answer of the second, wider search (`core::answer`), at least
+    /// `min_confidence` or a request's own: its confidence is the higher of two, so it must
+    /// clear a stricter point, chosen on validation (`bench/second_pass.py --card`). Absent:
+    /// no second search.
+    #[serde(default)]
+    pub second_pass_min_confidence: Option<f64>,
     /// Outside what it was trained on, nothing is judged: inliers spread over less than this
     /// many thresholds (the scene is no larger than the threshold, so every motion fits it)...
     pub min_spread_thresholds: f64,
@@ -133,6 +139,13 @@ impl Verifier {
             return Err(format!(
                 "verifier.min_confidence is {}, outside 0..1",
                 self.min_confidence
+            ));
+        }
+        if let Some(c) = self.second_pass_min_confidence
+            && !(self.min_confidence..=1.0).contains(&c)
+        {
+            return Err(format!(
+                "verifier.second_pass_min_confidence is {c}, outside min_confidence..1"
             ));
         }
         Ok(())
@@ -345,6 +358,7 @@ mod tests {
             bias: 2.0,
             right_mean: vec![0.0; F],
             min_confidence: 0.5,
+            second_pass_min_confidence: Some(0.6),
             min_spread_thresholds: 1.0,
             min_flatness: 0.01,
             max_rival_support: 2.0,
@@ -419,6 +433,14 @@ mod tests {
         verifier.weights.pop();
         assert!(verifier.check().is_err());
         let mut verifier = rival_only();
+        verifier.second_pass_min_confidence = Some(0.4);
+        assert!(
+            verifier
+                .check()
+                .unwrap_err()
+                .contains("second_pass_min_confidence")
+        );
+        verifier.second_pass_min_confidence = None;
         verifier.min_confidence = 1.5;
         assert!(verifier.check().is_err());
     }
