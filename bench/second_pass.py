@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import tempfile
@@ -32,6 +33,11 @@ from training.evaluate import LOW_INLIER_RATIO
 from training.verifier import GROSS, TOLERANCE, calibration
 
 MODELS = ROOT / "model"
+ROWS = (
+    Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet"))
+    / "bench"
+    / "second_pass-rows.json"
+)
 # The reasons that say no answer was judged by the regression (a gate's, or the solver's): such an
 # answer is valid at no operating point.
 UNJUDGED = {
@@ -174,7 +180,7 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="pairs per set (smoke runs)")
     ap.add_argument("--gross-target", type=float, default=0.005, help="grossly wrong share, validation")
     ap.add_argument(
-        "--reuse", type=Path, nargs="*", default=[], help="earlier outputs whose answers to reuse"
+        "--reuse", type=Path, nargs="*", default=[], help=f"earlier answers to reuse (as in {ROWS})"
     )
     ap.add_argument("--card", type=Path, help="write the second pass's point into this model card")
     ap.add_argument("--out", type=Path, default=Path("bench/results/second_pass.json"))
@@ -204,9 +210,11 @@ def main() -> None:
     low = [r for n in held_out for r in rows[n] if r["inlier_ratio"] < LOW_INLIER_RATIO]
     if low:
         results["sets"]["low-inlier"] = report(low, c, second_point)
-    results["rows"] = rows
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results))
+    args.out.write_text(json.dumps(results, indent=1))
+    # The answers themselves, for --reuse: too many to keep beside the results.
+    ROWS.parent.mkdir(parents=True, exist_ok=True)
+    ROWS.write_text(json.dumps({"min_confidence": c, "rows": rows}))
     print(
         f"min_confidence {c}, second pass valid at {second_point} (chosen on {len(pooled_val)} validation pairs)"
     )
