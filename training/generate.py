@@ -30,6 +30,7 @@ import numpy as np
 from . import converters, realscans
 from . import datasets as D
 from . import features as F
+from . import lidar as Ld
 from . import synth as S
 
 
@@ -65,6 +66,15 @@ class GenConfig:
     min_points: int = 400  # frames / fragments with fewer voxels are not used
     image_scale: float = 1.0  # < 1 renders a smaller image (tests); intrinsics scale with it
     look_at_objects: float = 0.7  # share of trajectory targets on furniture (vs anywhere)
+    # "room" (indoor rooms, a hand-held depth camera) or "street" (street scenes, a car's 64-beam
+    # LiDAR; the knobs below, with voxel 0.3 and inlier 0.6 in configs/data-outdoor.json)
+    scene: str = "room"
+    street_length: tuple[float, float] = (150.0, 250.0)  # metres of street per shard
+    drive_speed: tuple[float, float] = (5.0, 14.0)  # m/s (18-50 km/h), per sequence
+    scan_spacing: tuple[float, float] = (2.0, 3.0)  # metres driven between scanned frames
+    pair_distance: tuple[float, float] = (10.0, 14.0)  # a pair's second scan: the first this far on
+    odometry_fraction: float = 0.25  # share of pairs that are consecutive 10 Hz frames
+    motion_distortion: float = 0.25  # share of the sweep's motion left in a scan (Lidar)
 
 
 def _frame_points(depth: np.ndarray, cam: S.Camera) -> np.ndarray:
@@ -126,6 +136,11 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
     A generator shared by `generate_shard` and scanpairs.py so both draw the very same
     random stream (the shards stay bit-identical); `keep_clouds` also holds every frame's
     raw points and every fragment's fused cloud, which training never needs."""
+    if cfg.scene == "street":
+        yield from street_pairs(seed, index, cfg, keep_clouds)
+        return
+    if cfg.scene != "room":
+        raise ValueError(f"scene must be 'room' or 'street', got {cfg.scene!r}")
     rng = np.random.default_rng([seed, index])
     scene = S.make_scene(rng, clutter=rng.uniform(*cfg.clutter))
     poses = S.make_trajectory(
@@ -195,6 +210,69 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
             n += 1
             yield ScenePair(pair, 0, gap, F.relative_pose(poses[a], poses[b]),
                             raw.get(a), raw.get(b))  # fmt: skip
+
+
+def street_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False) -> Iterator[ScenePair]:
+    """The accepted pairs of street scene (seed, index): a street, a drive along it, scans every
+    `scan_spacing` metres; pairs of a scan and the first scan at least `pair_distance` metres on
+    (the KITTI protocol's pairs, at least 10 m apart), and `odometry_fraction` of consecutive
+    10 Hz frames. `gap` is the pair's distance in 10 Hz frames."""
+    rng = np.random.default_rng([seed, index])
+    street = Ld.make_street(rng, rng.uniform(*cfg.street_length), clutter=rng.uniform(*cfg.clutter))
+    drive = Ld.make_drive(street, rng, tuple(cfg.drive_speed))
+    lidar = Ld.Lidar(motion_distortion=cfg.motion_distortion)
+    noise = rng.uniform(*cfg.noise)
+    frame_s = 0.1  # 10 Hz
+    times = np.arange(0.0, drive.times[-1] - lidar.sweep_s, frame_s)
+    positions = drive.poses(times)[:, :3, 3]
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    spacing = rng.uniform(*cfg.scan_spacing)
+    n_odo = round(cfg.pairs_per_shard * cfg.odometry_fraction)
+    n_far = cfg.pairs_per_shard - n_odo
+    # enough scans that each gives about two pairs at least pair_distance apart, from a random start
+    n_scans = int(np.ceil(n_far / 2 + cfg.pair_distance[1] / spacing))
+    span = n_scans * spacing
+    start = rng.uniform(0, max(travelled[-1] - span, 0))
+    marks = start + spacing * np.arange(n_scans)
+    chosen = sorted(set(np.searchsorted(travelled, marks[marks <= travelled[-1]]).clip(0, len(times) - 1).tolist()))
+    feats: dict[int, F.CloudFeatures] = {}
+    raw: dict[int, np.ndarray] = {}
+
+    def features_of(f: int) -> F.CloudFeatures:
+        if f not in feats:
+            pts = Ld.scan(street, drive, times[f], lidar, rng, noise)
+            if keep_clouds:
+                raw[f] = pts
+            feats[f] = _features(pts, cfg)
+        return feats[f]
+
+    poses = drive.poses(times)
+    candidates = []
+    for a in chosen:
+        for _ in range(3):
+            want = rng.uniform(*cfg.pair_distance)
+            later = [b for b in chosen if b > a and np.linalg.norm(positions[b] - positions[a]) >= want]
+            if later:
+                candidates.append((a, later[0]))
+    candidates = list(dict.fromkeys(candidates))  # distinct pairs, in order
+    rng.shuffle(candidates)
+    odometry = [(a, a + 1) for a in chosen if a + 1 < len(times)]
+    rng.shuffle(odometry)
+    # both orders of an odometry pair share its two scans: half as many scans for them
+    odometry = [p for a, b in odometry[: -(-n_odo // 2)] for p in ((a, b), (b, a))]
+    distant = [(a, b) if rng.random() < 0.5 else (b, a) for a, b in candidates * 2]
+    n = 0
+    for quota, pool in ((n_odo, odometry), (cfg.pairs_per_shard, distant)):
+        for a, b in pool:
+            if n >= quota:
+                break
+            fa, fb = features_of(a), features_of(b)
+            if min(len(fa), len(fb)) < cfg.min_points:
+                continue
+            pair = _accepted_pair(fa, fb, poses[a], poses[b], cfg.frame_min_overlap, cfg.frame_easy, 0, cfg, rng)
+            if pair is not None:
+                n += 1
+                yield ScenePair(pair, 0, abs(b - a), F.relative_pose(poses[a], poses[b]), raw.get(a), raw.get(b))
 
 
 def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:

@@ -71,6 +71,10 @@ class TrainConfig:
     # and shift still learnt.
     init_from: str = ""
     freeze_batch_norm: bool = False
+    # A run that spans machines: a weights-only snapshot (`--snapshot`: the network, its step and
+    # time, no optimiser state; a few hundred KB) committed to the repository, from which
+    # a run folder without `last.pt` resumes; Adam's moments start afresh, the schedule goes on.
+    resume_from: str = ""
 
 
 def sample_batch(data: dict, cfg: TrainConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
@@ -163,7 +167,10 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
 
     net = DetarNet(ModelConfig(**cfg.model))
     last = out / "last.pt"
-    fine_tune_start = bool(cfg.init_from) and not last.exists()
+    snapshot = Path(cfg.resume_from) if cfg.resume_from and not last.exists() else None
+    if snapshot is not None and not snapshot.exists():
+        snapshot = None  # not written yet: the run's first stage
+    fine_tune_start = bool(cfg.init_from) and not last.exists() and snapshot is None
     if fine_tune_start:
         gap = load_onnx_weights(net, Path(cfg.init_from))
         print(f"initialised from {cfg.init_from} (its outputs reproduced within {gap:.1g})")
@@ -187,6 +194,13 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
             best = (-1.0, -1.0)
         rng.bit_generator.state = ckpt["rng"]
         print(f"resumed from {last} at step {step}")
+    elif snapshot is not None:
+        ckpt = torch.load(snapshot, map_location=device, weights_only=True)
+        net.load_state_dict(ckpt["model"])
+        # its weights compete for best.pt afresh: the best checkpoint stayed on the other machine
+        step, elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
+        rng = np.random.default_rng([cfg.seed, step])
+        print(f"resumed from the snapshot {snapshot} at step {step} (new optimiser state)")
 
     val = datasets.load_sets([cfg.val_set], limit=cfg.val_pairs)
     train_data, shards = datasets.load_sets(cfg.train_sets), shard_count(cfg.train_sets)
@@ -231,7 +245,7 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
         if (count := shard_count(cfg.train_sets)) != shards:  # a running generator has added shards
             train_data, shards = datasets.load_sets(cfg.train_sets), count
 
-    if fine_tune_start:  # the starting model competes for best.pt like any later step
+    if fine_tune_start or snapshot is not None:  # the starting model competes for best.pt like any later step
         validate_and_checkpoint()
     while step < cfg.steps and time.time() - started < cfg.time_limit_min * 60:
         for group in opt.param_groups:
@@ -259,16 +273,34 @@ def train(cfg: TrainConfig, out: Path) -> list[dict]:
     return records
 
 
+def write_snapshot(run: Path, path: Path) -> dict:
+    """The weights-only snapshot of a run folder's `last.pt` that `resume_from` reads."""
+    ckpt = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    small = {k: ckpt[k] for k in ("model", "step", "elapsed_s")}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(small, path)
+    return {"step": small["step"], "elapsed_s": small["elapsed_s"], "bytes": path.stat().st_size}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("config", type=Path)
     ap.add_argument("--out", type=Path, help="run folder (default: $DETARNET_CACHE/runs/<name>)")
     ap.add_argument("--steps", type=int, help="override the config's step count")
+    ap.add_argument(
+        "--snapshot", action="store_true", help="only write the run's weights-only snapshot to `resume_from`"
+    )
     args = ap.parse_args()
     cfg = TrainConfig(**json.loads(args.config.read_text()))
     if args.steps is not None:
         cfg.steps = args.steps
-    train(cfg, args.out or datasets.cache_dir() / "runs" / cfg.name)
+    out = args.out or datasets.cache_dir() / "runs" / cfg.name
+    if args.snapshot:
+        if not cfg.resume_from:
+            ap.error("--snapshot: the config names no resume_from")
+        print(f"wrote {cfg.resume_from}: {write_snapshot(out, Path(cfg.resume_from))}")
+        return
+    train(cfg, out)
 
 
 if __name__ == "__main__":
