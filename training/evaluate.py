@@ -73,7 +73,25 @@ def write_real_sets(min_overlap: float = 0.3) -> list[str]:
         made.append(
             f"{name}: {len(real)} pairs, median inlier ratio {np.median([p.inlier_ratio for p in real]):.3f}"
         )
+    made.append(write_real_lidar_outdoor(src, tgt, t_tgt_src))
     return made
+
+
+def write_real_lidar_outdoor(src: np.ndarray, tgt: np.ndarray, t_tgt_src: np.ndarray, draws: int = 8) -> str:
+    """The shared LiDAR pair at its own scale, for an outdoor model: `real-lidar-outdoor`, the
+    outdoor protocol (30 cm voxels, 0.6 m labels, metres), both directions, `draws` seeded draws
+    of the 2560 source points each, so one pair gives a spread rather than a single 0 or 1."""
+    v = F.OUTDOOR["voxel"]
+    fs, ft = F.compute_features(src, v), F.compute_features(tgt, v)
+    back = np.linalg.inv(t_tgt_src)
+    real = [
+        F.make_pair(a, b, tr[:3, :3], tr[:3, 3], np.random.default_rng(seed), inlier=F.OUTDOOR["inlier"])
+        for seed in range(draws)
+        for a, b, tr in ((fs, ft, t_tgt_src), (ft, fs, back))
+    ]
+    name = "real-lidar-outdoor"
+    datasets.write_shard(datasets.shard_path(datasets.set_dir(name), 0), datasets.stack_pairs(real))
+    return f"{name}: {len(real)} pairs, median inlier ratio {np.median([p.inlier_ratio for p in real]):.3f}"
 
 
 ESTIMATORS = ("consensus", "network")
@@ -300,7 +318,11 @@ def paired_rows(results: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--set", default="val", help="shard set under $DETARNET_CACHE/data")
-    ap.add_argument("--make-real-sets", action="store_true", help="write real-bunny / real-lidar first")
+    ap.add_argument(
+        "--make-real-sets",
+        action="store_true",
+        help="write real-bunny / real-lidar / real-lidar-outdoor first",
+    )
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--onnx", type=Path)
     src.add_argument("--checkpoint", type=Path)
@@ -327,6 +349,14 @@ def main() -> None:
         default="net",
         help="comma-separated sources the consensus ranks by, each scored as its own row: net (the "
         "network's logits), noise (or noise1, noise2, ...: other seeds), labels (LOGIT_SOURCES)",
+    )
+    ap.add_argument(
+        "--recall-te",
+        type=float,
+        action="append",
+        default=[],
+        metavar="M",
+        help="also the recall at (5 deg, M metres), as `recall_te_<M>` (repeatable; outdoor: 0.6)",
     )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, help="metrics JSON")
@@ -355,6 +385,7 @@ def main() -> None:
         kind = data["kind"][idx]
         return {
             **metrics.summarize(re, te),
+            **{f"recall_te_{m:g}": float(metrics.registered(re, te, m).mean()) for m in args.recall_te},
             "seconds_per_pair": seconds,
             "by_kind": {
                 name: metrics.summarize(re[kind == k], te[kind == k])
@@ -409,6 +440,11 @@ def main() -> None:
         print(
             f"{name:28s} {r['pairs']:5d} {r['recall']:7.3f} {r['mre_deg']:7.2f} {r['mte_m']:7.3f} "
             f"{r['median_re_deg']:7.2f} {r['median_te_m']:7.3f} {r['map']:6.1f} {r['seconds_per_pair']:8.4f}"
+        )
+    for m in args.recall_te:
+        print(
+            f"recall at (5 deg, {m:g} m): "
+            + ", ".join(f"{k} {r[f'recall_te_{m:g}']:.3f}" for k, r in results.items())
         )
     for name, r in results.items():
         print(

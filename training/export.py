@@ -191,26 +191,32 @@ def load_onnx_weights(net: DetarNet, path: Path) -> float:
     return float(gap)
 
 
-def consensus_answer(correspondences: np.ndarray, logits: np.ndarray, network: dict | None) -> dict:
-    """The service's default answer (the consensus estimator, with `network`'s rotation and
-    translation as the network's hypothesis) for one pair, with its inliers and its source."""
+def consensus_answer(
+    correspondences: np.ndarray,
+    logits: np.ndarray,
+    network: dict | None,
+    threshold: float = INLIER_THRESHOLD_M,
+) -> dict:
+    """The service's default answer (the consensus estimator at the inlier `threshold`, with
+    `network`'s rotation and translation as the network's hypothesis) for one pair, with its
+    inliers and its source."""
     hypothesis = (
         None if network is None else (np.array(network["rotation"]), np.array(network["translation"]))
     )
-    found = consensus(correspondences, logits, INLIER_THRESHOLD_M, network=hypothesis)
+    found = consensus(correspondences, logits, threshold, network=hypothesis)
     if found is None:
         raise ValueError("the pair has no proper triangle among its best correspondences")
     r, t = found.rotation, found.translation
     return {
         "rotation": r.tolist(),
         "translation": t.tolist(),
-        "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
+        "inliers": inliers(correspondences, r, t, threshold).tolist(),
         "source": found.source,
-        "evidence": evidence(correspondences, logits, INLIER_THRESHOLD_M, found, hypothesis),
+        "evidence": evidence(correspondences, logits, threshold, found, hypothesis),
     }
 
 
-def solve(net, correspondences: np.ndarray, centering: str) -> dict:
+def solve(net, correspondences: np.ndarray, centering: str, threshold: float = INLIER_THRESHOLD_M) -> dict:
     """The reference answers for one pair, computed exactly as serving must compute them.
 
     Top level: the consensus estimator's answer; `network`: the paper's estimator (the
@@ -224,7 +230,7 @@ def solve(net, correspondences: np.ndarray, centering: str) -> dict:
         "network_input": out["network_input"][0].tolist(),
         "network_translation": out["network_translation"][0].tolist(),
         "logits": logits.tolist(),
-        **consensus_answer(correspondences, logits, network),
+        **consensus_answer(correspondences, logits, network, threshold),
         "network": network,
     }
 
@@ -249,9 +255,11 @@ def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
 
 
 def stored_consensus_answer(stored: dict) -> dict:
-    """`consensus_answer` for a golden pair from its stored correspondences, logits and network."""
+    """`consensus_answer` for a golden pair from its stored correspondences, logits and network,
+    at its stored inlier threshold (a twin case has none: the estimator's pins are at 0.1 m)."""
     corr = np.array(stored["correspondences"], np.float32)
-    return consensus_answer(corr, np.array(stored["logits"], np.float32), stored["network"])
+    threshold = stored.get("inlier_threshold_m", INLIER_THRESHOLD_M)
+    return consensus_answer(corr, np.array(stored["logits"], np.float32), stored["network"], threshold)
 
 
 def twin_pairs(onnx_path: Path, sets: dict[str, int] = TWIN_SETS, n: int = TWIN_N) -> dict:
@@ -297,17 +305,26 @@ def twin_pairs(onnx_path: Path, sets: dict[str, int] = TWIN_SETS, n: int = TWIN_
     }
 
 
-def write_golden(net, name: str, centering: str, path: Path, logit_tolerance: float = 1e-4) -> None:
+def write_golden(
+    net,
+    name: str,
+    centering: str,
+    path: Path,
+    logit_tolerance: float = 1e-4,
+    threshold: float = INLIER_THRESHOLD_M,
+) -> None:
     """`net`: an eval-mode DetarNet, or anything called like one (an OnnxNetwork on an export).
-    Transforms must match to 1e-4; logits to `logit_tolerance`."""
-    corr = synthetic_pair(GOLDEN_N, seed=7)[0]
+    Transforms must match to 1e-4; logits to `logit_tolerance`. The constructed pair is scaled
+    with the model's inlier `threshold` (x6 for an outdoor model's 0.6 m), so that it has the
+    same structure in threshold units at any scale, and its answer is as well determined."""
+    corr = synthetic_pair(GOLDEN_N, seed=7)[0] * np.float32(threshold / INLIER_THRESHOLD_M)
     golden = {
         "model": name,
         "n": GOLDEN_N,
         "input_centering": centering,
-        "inlier_threshold_m": INLIER_THRESHOLD_M,
+        "inlier_threshold_m": threshold,
         "correspondences": corr.tolist(),
-        **solve(net, corr, centering),
+        **solve(net, corr, centering, threshold),
         "tolerance": 1e-4,
         "logit_tolerance": logit_tolerance,
     }
@@ -391,6 +408,18 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=Path("model"))
     ap.add_argument("--golden-dir", type=Path, default=Path("tests/golden"))
     ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
+    ap.add_argument(
+        "--inlier-threshold", type=float, help="metres (default: the checkpoint's train_config, else 0.1)"
+    )
+    ap.add_argument("--voxel-size", type=float, default=0.05, help="metres: the scans' voxel of the regime")
+    ap.add_argument("--regime", default="", help="the data the model is for, in words (into the card)")
+    ap.add_argument(
+        "--right",
+        action="append",
+        default=[],
+        metavar="DEG,M",
+        help="a tolerance of a right answer in this regime (repeatable; into the card's regime)",
+    )
     args = ap.parse_args()
 
     if args.twin_pairs:
@@ -405,17 +434,21 @@ def main() -> None:
         net, ckpt = load_checkpoint(args.checkpoint)
         training = {k: ckpt[k] for k in ("train_config", "step", "data") if k in ckpt}
         centering = ckpt["train_config"]["input_centering"]
+        threshold = ckpt["train_config"].get("inlier_threshold", INLIER_THRESHOLD_M)
     else:
         torch.manual_seed(args.random_init)
         net, training = DetarNet(), {"note": f"untrained, random weights from seed {args.random_init}"}
         centering = DEFAULT_CENTERING
+        threshold = INLIER_THRESHOLD_M
+    if args.inlier_threshold is not None:
+        threshold = args.inlier_threshold
     net.eval()
     args.model_dir.mkdir(parents=True, exist_ok=True)
     args.golden_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = args.model_dir / f"{args.name}.onnx"
     export_onnx(net, onnx_path)
     golden_path = args.golden_dir / f"{args.name}.json"
-    write_golden(net, args.name, centering, golden_path)
+    write_golden(net, args.name, centering, golden_path, threshold=threshold)
     write_consensus_golden(args.golden_dir)
 
     card = {
@@ -428,8 +461,8 @@ def main() -> None:
         "inputs": {"correspondences": "float32 [B, N, 6], x then y, metres"},
         "outputs": {"translation": "float32 [B, 3]", "logits": "float32 [B, N]"},
         "input_centering": centering,
-        "inlier_threshold_m": INLIER_THRESHOLD_M,
-        "voxel_size_m": 0.05,
+        "inlier_threshold_m": threshold,
+        "voxel_size_m": args.voxel_size,
         "correspondences_per_pair": 2560,
         "parameters": sum(p.numel() for p in net.parameters()),
         "model_config": net.cfg.to_dict(),
@@ -437,6 +470,12 @@ def main() -> None:
         "validation": json.loads(args.metrics.read_text()) if args.metrics else None,
         "golden": str(golden_path),
     }
+    if args.regime or args.right:
+        right = [
+            dict(zip(("rotation_deg", "translation_m"), map(float, r.split(",")), strict=True))
+            for r in args.right
+        ]
+        card["regime"] = {"data": args.regime, "voxel_size_m": args.voxel_size, "right": right}
     (args.model_dir / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {onnx_path}, {args.model_dir / (args.name + '.json')}, {golden_path}")
 

@@ -234,7 +234,9 @@ def street_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = Fals
     span = n_scans * spacing
     start = rng.uniform(0, max(travelled[-1] - span, 0))
     marks = start + spacing * np.arange(n_scans)
-    chosen = sorted(set(np.searchsorted(travelled, marks[marks <= travelled[-1]]).clip(0, len(times) - 1).tolist()))
+    chosen = sorted(
+        set(np.searchsorted(travelled, marks[marks <= travelled[-1]]).clip(0, len(times) - 1).tolist())
+    )
     feats: dict[int, F.CloudFeatures] = {}
     raw: dict[int, np.ndarray] = {}
 
@@ -269,10 +271,14 @@ def street_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = Fals
             fa, fb = features_of(a), features_of(b)
             if min(len(fa), len(fb)) < cfg.min_points:
                 continue
-            pair = _accepted_pair(fa, fb, poses[a], poses[b], cfg.frame_min_overlap, cfg.frame_easy, 0, cfg, rng)
+            pair = _accepted_pair(
+                fa, fb, poses[a], poses[b], cfg.frame_min_overlap, cfg.frame_easy, 0, cfg, rng
+            )
             if pair is not None:
                 n += 1
-                yield ScenePair(pair, 0, abs(b - a), F.relative_pose(poses[a], poses[b]), raw.get(a), raw.get(b))
+                yield ScenePair(
+                    pair, 0, abs(b - a), F.relative_pose(poses[a], poses[b]), raw.get(a), raw.get(b)
+                )
 
 
 def generate_shard(seed: int, index: int, cfg: GenConfig) -> dict[str, np.ndarray]:

@@ -73,7 +73,9 @@ class Ground:
     def height(self, x, y) -> np.ndarray:
         i = (np.asarray(x) - self.origin[0]) / self.cell
         j = (np.asarray(y) - self.origin[1]) / self.cell
-        return ndimage.map_coordinates(self.heights, [np.atleast_1d(i), np.atleast_1d(j)], order=1, mode="nearest")
+        return ndimage.map_coordinates(
+            self.heights, [np.atleast_1d(i), np.atleast_1d(j)], order=1, mode="nearest"
+        )
 
     def gradient(self, x, y, h: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         gx = (self.height(x + h, y) - self.height(x - h, y)) / (2 * h)
@@ -129,7 +131,9 @@ def _centreline(rng, length: float, step: float) -> tuple[np.ndarray, np.ndarray
         s = np.arange(n) * step
         kappa = kappa + np.where(np.abs(s - s0) < arc / 2, turn / arc, 0.0)
     heading = rng.uniform(-np.pi, np.pi) + np.concatenate([[0.0], np.cumsum(kappa[:-1]) * step])
-    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.column_stack([np.cos(heading), np.sin(heading)])[:-1] * step, 0)])
+    xy = np.concatenate(
+        [[[0.0, 0.0]], np.cumsum(np.column_stack([np.cos(heading), np.sin(heading)])[:-1] * step, 0)]
+    )
     return xy, heading
 
 
@@ -148,7 +152,9 @@ def _ground(rng, centre: np.ndarray, margin: float = 90.0) -> Ground:
 
 def _ground_mesh(mb: MeshBuilder, g: Ground) -> None:
     nx, ny = g.heights.shape
-    gx, gy = np.meshgrid(np.arange(nx) * g.cell + g.origin[0], np.arange(ny) * g.cell + g.origin[1], indexing="ij")
+    gx, gy = np.meshgrid(
+        np.arange(nx) * g.cell + g.origin[0], np.arange(ny) * g.cell + g.origin[1], indexing="ij"
+    )
     v = np.column_stack([gx.ravel(), gy.ravel(), g.heights.ravel()])
     idx = np.arange(nx * ny).reshape(nx, ny)
     a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
@@ -210,7 +216,7 @@ def _building(mb, rng, pl: _Placer, s: float, d: float, side: int, width: float,
     xy, _ = pl.at(s, d)
     depth, height = rng.uniform(8, 15), rng.uniform(4, 22)
     z0 = pl.z(xy) - 0.5  # the block's foot is buried, so a slope never shows a gap under it
-    to, r = _local(xy, yaw, z0)
+    to, _ = _local(xy, yaw, z0)
     recess = rng.uniform(0.2, 0.7)
     # main block, its facade `recess` behind the front (v = 0 is the front line, +v away from the street)
     mb.box(to(0, side * (recess + depth / 2), (height + 0.5) / 2), (width, depth, height + 0.5), yaw)
@@ -292,7 +298,7 @@ def _fence(mb, rng, pl: _Placer, s0: float, s1: float, d: float, side: int) -> N
 
 
 def _clutter(mb, rng, xy, yaw, z0) -> None:
-    to, r = _local(xy, yaw, z0)
+    to, _ = _local(xy, yaw, z0)
     kind = rng.choice(["bin", "bench", "bollard", "box", "hydrant", "sign", "planter"])
     if kind == "bin":
         mb.box(to(0, 0, 0.5), (0.6, 0.7, 1.0), yaw)
@@ -351,7 +357,12 @@ def make_street(rng: np.random.Generator, length: float = 300.0, clutter: float 
                         if rng.random() < 0.6:
                             _tree(mb, rng, xy, pl.z(xy))
                         else:
-                            _blob(mb, rng, [xy[0], xy[1], pl.z(xy) + 0.5], rng.uniform(0.6, 1.5, 3) * [1, 1, 0.6])
+                            _blob(
+                                mb,
+                                rng,
+                                [xy[0], xy[1], pl.z(xy) + 0.5],
+                                rng.uniform(0.6, 1.5, 3) * [1, 1, 0.6],
+                            )
                             mb.end_object(absorb=0.15)
                 s += gap
                 continue
@@ -359,14 +370,20 @@ def make_street(rng: np.random.Generator, length: float = 300.0, clutter: float 
             setback = rng.uniform(0, 5) if rng.random() < 0.6 else 0.0
             xy, yaw = pl.at(s + width / 2, side * (front + setback))
             d_off = side * (front + setback)
-            if pl.clear(xy + side * 7 * np.array([-np.sin(yaw), np.cos(yaw)]), (width, 14), yaw, front + setback - 0.3):
+            if pl.clear(
+                xy + side * 7 * np.array([-np.sin(yaw), np.cos(yaw)]), (width, 14), yaw, front + setback - 0.3
+            ):
                 _building(mb, rng, pl, s + width / 2, d_off, side, width, yaw)
                 if setback > 1.5:  # a front yard: fence, bushes
                     if rng.random() < 0.6:
                         _fence(mb, rng, pl, s, s + width, side * (front + 0.3), side)
                     for _ in range(int(rng.integers(0, 4))):
-                        bxy, _ = pl.at(s + rng.uniform(1, width - 1), side * (front + rng.uniform(0.8, setback - 0.5)))
-                        _blob(mb, rng, [bxy[0], bxy[1], pl.z(bxy) + 0.4], rng.uniform(0.5, 1.2, 3) * [1, 1, 0.7])
+                        bxy, _ = pl.at(
+                            s + rng.uniform(1, width - 1), side * (front + rng.uniform(0.8, setback - 0.5))
+                        )
+                        _blob(
+                            mb, rng, [bxy[0], bxy[1], pl.z(bxy) + 0.4], rng.uniform(0.5, 1.2, 3) * [1, 1, 0.7]
+                        )
                         mb.end_object(absorb=0.15)
             s += width + (rng.uniform(2, 8) if rng.random() < 0.3 else rng.uniform(0, 0.5))
         # parked cars in the parking strip
@@ -376,7 +393,13 @@ def make_street(rng: np.random.Generator, length: float = 300.0, clutter: float 
             if rng.random() < density:
                 xy, yaw = pl.at(s, side * (road_half - 1.1))
                 if pl.clear(xy, (5, 2), yaw, road_half - 2.1):
-                    _car(mb, rng, xy, yaw + (np.pi if rng.random() < 0.5 else 0.0) + rng.normal(0, 0.03), pl.z(xy))
+                    _car(
+                        mb,
+                        rng,
+                        xy,
+                        yaw + (np.pi if rng.random() < 0.5 else 0.0) + rng.normal(0, 0.03),
+                        pl.z(xy),
+                    )
                     pl.take(xy, (4.5, 1.8))
             s += rng.uniform(5.5, 9.0)
         # street furniture on the sidewalk: poles with lamps, trees, clutter
@@ -441,7 +464,14 @@ class Drive:
         left = -gx * np.sin(yaw) + gy * np.cos(yaw)
         pitch, roll = -np.arctan(fwd) + jit[:, 1], np.arctan(left) + jit[:, 2]
         out = np.tile(np.eye(4), (len(t), 1, 1))
-        cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+        cy, sy, cp, sp, cr, sr = (
+            np.cos(yaw),
+            np.sin(yaw),
+            np.cos(pitch),
+            np.sin(pitch),
+            np.cos(roll),
+            np.sin(roll),
+        )
         out[:, 0, :3] = np.column_stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr])
         out[:, 1, :3] = np.column_stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr])
         out[:, 2, :3] = np.column_stack([-sp, cp * sr, cp * cr])
@@ -450,7 +480,9 @@ class Drive:
         return out
 
 
-def make_drive(street: Street, rng: np.random.Generator, speed: tuple[float, float], margin: float = 15.0) -> Drive:
+def make_drive(
+    street: Street, rng: np.random.Generator, speed: tuple[float, float], margin: float = 15.0
+) -> Drive:
     """Drive in the right-hand lane from `margin` metres into the street to `margin` before its
     end, at a speed drawn from `speed` (m/s) that varies by +-30% along the way (slowing near
     stops), with a weaving lane position, occasional lane changes and the car's pitch, roll
@@ -483,18 +515,26 @@ def make_drive(street: Street, rng: np.random.Generator, speed: tuple[float, flo
 # ----------------------------------------------------------------------------- scanning
 
 
-def scan(street: Street, drive: Drive, t: float, lidar: Lidar, rng: np.random.Generator, noise: float = 1.0) -> np.ndarray:
+def scan(
+    street: Street, drive: Drive, t: float, lidar: Lidar, rng: np.random.Generator, noise: float = 1.0
+) -> np.ndarray:
     """One sweep centred at time t: points [N, 3] float32 in the sensor's frame at t.
 
     Each column of rays leaves from the pose at its own time within the sweep (scaled by
     `motion_distortion`), and its returns are reported in the sensor's frame at that time, as a
     spinning sensor's driver reports them; the sweep starts and ends behind the car."""
-    elev = np.deg2rad(lidar.elevations_deg + rng.normal(0, lidar.elevation_jitter_deg, lidar.beams_per_block * 2))
+    elev = np.deg2rad(
+        lidar.elevations_deg + rng.normal(0, lidar.elevation_jitter_deg, lidar.beams_per_block * 2)
+    )
     ncol = lidar.columns
     az = np.pi + 2 * np.pi * (np.arange(ncol) + rng.uniform()) / ncol
     dirs = np.stack(
-        [np.cos(elev)[:, None] * np.cos(az)[None], np.cos(elev)[:, None] * np.sin(az)[None],
-         np.broadcast_to(np.sin(elev)[:, None], (len(elev), ncol))], -1,
+        [
+            np.cos(elev)[:, None] * np.cos(az)[None],
+            np.cos(elev)[:, None] * np.sin(az)[None],
+            np.broadcast_to(np.sin(elev)[:, None], (len(elev), ncol)),
+        ],
+        -1,
     )  # fmt: skip  [B, C, 3], sensor frame
     tau = (np.arange(ncol) / ncol - 0.5) * lidar.sweep_s * lidar.motion_distortion
     poses = drive.poses(t + tau)  # [C, 4, 4]
@@ -523,7 +563,9 @@ def scan(street: Street, drive: Drive, t: float, lidar: Lidar, rng: np.random.Ge
     lo, hi = np.cos(np.deg2rad(lidar.grazing_deg[0])), np.cos(np.deg2rad(lidar.grazing_deg[1]))
     u = rng.random(len(r))
     keep &= u >= np.clip((lo - cos_inc) / (lo - hi), 0, 1) * min(1.0, noise)
-    fade = np.clip((np.where(hit, r, 1e9) - lidar.range_fade[0]) / (lidar.range_fade[1] - lidar.range_fade[0]), 0, 1)
+    fade = np.clip(
+        (np.where(hit, r, 1e9) - lidar.range_fade[0]) / (lidar.range_fade[1] - lidar.range_fade[0]), 0, 1
+    )
     keep &= rng.random(len(r)) >= fade
     keep &= rng.random(len(r)) >= rng.uniform(*lidar.dropout) * noise
     rng_noisy = r + rng.normal(0, lidar.range_sigma * noise, len(r))

@@ -20,9 +20,9 @@ def translation_error(t_gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(t) - np.asarray(t_gt), axis=-1)
 
 
-def registered(re: np.ndarray, te: np.ndarray) -> np.ndarray:
-    """Per pair: within (5 deg, 15 cm); a NaN error is a miss."""
-    return (np.asarray(re) < RECALL_RE_DEG) & (np.asarray(te) < RECALL_TE_M)
+def registered(re: np.ndarray, te: np.ndarray, te_max: float = RECALL_TE_M) -> np.ndarray:
+    """Per pair: within (5 deg, 15 cm), or (5 deg, te_max); a NaN error is a miss."""
+    return (np.asarray(re) < RECALL_RE_DEG) & (np.asarray(te) < te_max)
 
 
 def paired_outcomes(a: np.ndarray, b: np.ndarray) -> dict:

@@ -98,4 +98,7 @@ def test_street_pairs_follow_the_protocol_and_repeat_per_seed():
         assert np.array_equal(p.pair.labels, (res < 0.6).astype(np.uint8))
         assert p.pair.overlap >= cfg.frame_min_overlap
     again = list(G.scene_pairs(3, 0, cfg))
-    assert all(np.array_equal(a.pair.correspondences, b.pair.correspondences) for a, b in zip(pairs, again, strict=True))
+    assert all(
+        np.array_equal(a.pair.correspondences, b.pair.correspondences)
+        for a, b in zip(pairs, again, strict=True)
+    )
