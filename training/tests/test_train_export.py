@@ -13,7 +13,7 @@ import torch
 
 from training import export
 from training.model import DetarNet, ModelConfig, batch_norms
-from training.train import TrainConfig, train
+from training.train import TrainConfig, train, write_snapshot
 
 SMALL = {"channels": 32, "cfd_layers": 2, "sca_blocks": 1}
 
@@ -136,3 +136,36 @@ def test_fine_tuning_starts_from_an_exported_model(synthetic_cache, small_export
     restored = DetarNet(ModelConfig(**SMALL))
     export.load_onnx_weights(restored, path)
     assert (state["embed.weight"] - restored.embed.weight).abs().max() > 0  # it trained
+
+
+def test_a_run_resumes_on_another_machine_from_its_weights_only_snapshot(synthetic_cache, tmp_path):
+    snapshot = tmp_path / "checkpoints" / "last.pt"
+    cfg = TrainConfig(
+        batch_size=8, n_train=128, steps=30, eval_every=30, align_warmup=0, val_pairs=16, model=SMALL,
+        resume_from=str(snapshot),
+    )  # fmt: skip
+    first = synthetic_cache / "runs" / "here"
+    assert [r["step"] for r in train(cfg, first)] == [30]  # no snapshot yet: a fresh start
+    written = write_snapshot(first, snapshot)
+    assert written["step"] == 30 and written["bytes"] < 1_000_000
+    cfg.steps = 60
+    elsewhere = synthetic_cache / "runs" / "elsewhere"  # a run folder without last.pt
+    assert [r["step"] for r in train(cfg, elsewhere)] == [30, 60]  # the snapshot is scored first
+    resumed = torch.load(elsewhere / "best.pt", weights_only=False)
+    assert resumed["step"] in (30, 60)
+    here = torch.load(first / "last.pt", weights_only=False)["model"]
+    start = torch.load(snapshot, weights_only=True)["model"]
+    assert all(torch.equal(here[k], start[k]) for k in here)
+
+
+def test_an_outdoor_golden_pair_is_scaled_with_its_threshold(tmp_path):
+    torch.manual_seed(0)
+    net = DetarNet(ModelConfig(**SMALL)).eval()
+    export.write_golden(net, "m", "per_cloud_mean", tmp_path / "in.json")
+    export.write_golden(net, "m", "per_cloud_mean", tmp_path / "out.json", threshold=0.6)
+    indoor, outdoor = (json.loads((tmp_path / f).read_text()) for f in ("in.json", "out.json"))
+    assert outdoor["inlier_threshold_m"] == 0.6
+    assert np.allclose(
+        np.array(outdoor["correspondences"]), 6 * np.array(indoor["correspondences"]), rtol=1e-6
+    )
+    assert export.stored_consensus_answer(outdoor)["inliers"] == outdoor["inliers"]
