@@ -15,13 +15,13 @@ use crate::core::clouds::{CloudsRequest, CloudsResult};
 use crate::core::model::ModelCard;
 use crate::core::pair::MAX_ABS_COORDINATE;
 use crate::core::scan::formats::{self, Format, FormatError};
-use crate::core::scan::{self, Cloud, Matching, Preprocessing, VOXEL_RANGE};
+use crate::core::scan::{Cloud, Matching, VOXEL_RANGE};
 use crate::core::solver::{
     Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, Solution, SolveOptions,
 };
 use crate::core::{PairRequest, PairResult};
 use crate::error::{Error, Result};
-use crate::service::{Limits, Registered};
+use crate::service::{Limits, Registered, RequestMemory};
 
 /// Generated from `proto/detarnet.proto`.
 pub mod pb {
@@ -31,6 +31,31 @@ pub mod pb {
     pub const FILE_DESCRIPTOR_SET: &[u8] =
         tonic::include_file_descriptor_set!("detarnet_descriptor");
 }
+
+/// The bound of `service::RequestMemory`, counted from the code of each format. A body of B
+/// bytes is read into a vector that doubles as it fills, so it has touched at most 2B when
+/// it is in; a vector that grows by pushes touches at most twice what it ends with. Then:
+///
+/// - `/register` JSON: rows of six f64, 48 bytes, from at least 14 bytes each
+///   (`[0,0,0,0,0,0],`), pushed: 2 x 48/14 B; their f32 copy, 24 bytes a row: 24/14 B;
+///   with the body's 2B, 10.6B. Protobuf (HTTP or gRPC): the body's 2B, its packed floats
+///   pushed, 2B: 4B.
+/// - `/register/clouds` form: the body's 2B, the form reader's buffer of it and each part's
+///   bytes gathered from that buffer, as a vector fills (2B each), then each file's points,
+///   24 bytes each and reserved for the count its bytes can hold, from at least 3 bytes a
+///   point (a binary PLY or PCD of one-byte x, y, z; ASCII needs 6, NPY 12): 8B; 14B in all. JSON: the body's 2B, points of three f64
+///   from at least 8 bytes (`[0,0,0],`), pushed: 6B; 8B. Protobuf: 2B, the floats pushed
+///   (2B), the points (2B): 6B.
+/// - a `binary_compressed` PCD keeps its x, y and z columns, at most 8 bytes each, then the
+///   points: 48 bytes a declared point.
+///
+/// A body refused for its counts is refused before they are kept (`could_exceed`, the file
+/// readers' header checks, `cloud_from_pb`), holding what it had read.
+pub const REQUEST_MEMORY: RequestMemory = RequestMemory {
+    register_per_body_byte: 11,
+    clouds_per_body_byte: 14,
+    compressed_pcd_per_point_bytes: 48,
+};
 
 /// A decoded registration request, whichever format it came in.
 #[derive(Debug)]
@@ -55,6 +80,8 @@ pub struct JsonRegisterRequest {
     pub estimator: Option<String>,
     /// The confidence at which the answer is valid, 0..1; default the model card's.
     pub min_confidence: Option<f64>,
+    /// Search again, wider, where the first answer is not valid; default true.
+    pub second_pass: Option<bool>,
     #[serde(default)]
     pub return_logits: bool,
 }
@@ -104,6 +131,7 @@ fn options(
     refine: bool,
     estimator: Option<&str>,
     min_confidence: Option<f64>,
+    second_pass: Option<bool>,
 ) -> Result<SolveOptions> {
     let inlier_threshold = inlier_threshold.map(Threshold::metres).transpose()?;
     if let Some(c) = min_confidence
@@ -126,16 +154,73 @@ fn options(
         refine,
         estimator,
         min_confidence,
+        second_pass: second_pass.unwrap_or(true),
         ..SolveOptions::default()
     })
 }
 
+/// The number of elements of an array, counted without keeping them.
+struct Count(usize);
+
+impl<'de> Deserialize<'de> for Count {
+    fn deserialize<D: de::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct Counting;
+        impl<'de> Visitor<'de> for Counting {
+            type Value = Count;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("an array")
+            }
+            fn visit_seq<A: de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> std::result::Result<Count, A::Error> {
+                let mut n = 0;
+                while seq.next_element::<de::IgnoredAny>()?.is_some() {
+                    n += 1;
+                }
+                Ok(Count(n))
+            }
+        }
+        d.deserialize_seq(Counting)
+    }
+}
+
+/// The rows of a `/register` JSON body, counted (other fields are skipped unread).
+#[derive(Deserialize)]
+struct JsonRows {
+    correspondences: Option<Count>,
+}
+
+/// The points of a `/register/clouds` JSON body, counted.
+#[derive(Deserialize)]
+struct JsonPoints {
+    source: Option<Count>,
+    target: Option<Count>,
+}
+
+/// Whether a JSON body could hold an array of more than `limit` rows: each row opens with a
+/// `[`, as does the array around them, so a body with at most `limit + 1` of them has too few
+/// (a scan of its bytes, which every body of an accepted size passes). A body that could is counted
+/// first (`Count`, which keeps nothing), so that too many rows are refused before any of them
+/// is kept: parsed whole, each row would hold 8 bytes a number, up to 4 times the bytes it
+/// was sent in.
+fn could_exceed(body: &[u8], limit: usize) -> bool {
+    body.iter().filter(|&&b| b == b'[').count() > limit.saturating_add(1)
+}
+
+fn malformed(e: serde_json::Error) -> Error {
+    Error::Malformed(e.to_string())
+}
+
 /// Parses and validates a JSON body. JSON has no NaN; numbers are range-checked as they are
 /// spelled (`1e39` is beyond the coordinates' range, not an infinite f32), numbers beyond f64
-/// fail to parse.
+/// fail to parse. Too many rows are refused before they are kept (`could_exceed`).
 pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
-    let request: JsonRegisterRequest =
-        serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    if could_exceed(body, limits.max_correspondences) {
+        let counted: JsonRows = serde_json::from_slice(body).map_err(malformed)?;
+        limits.check_pair_rows(counted.correspondences.map_or(0, |c| c.0))?;
+    }
+    let request: JsonRegisterRequest = serde_json::from_slice(body).map_err(malformed)?;
     let pair = PairRequest {
         pair: limits.check_pair_f64(request.correspondences.as_flattened())?,
         options: options(
@@ -143,6 +228,7 @@ pub fn decode_json(body: &[u8], limits: &Limits) -> Result<Decoded> {
             request.refine,
             request.estimator.as_deref(),
             request.min_confidence,
+            request.second_pass,
         )?,
     };
     Ok(Decoded {
@@ -160,6 +246,7 @@ fn pair_from_pb(request: pb::RegisterRequest, limits: &Limits) -> Result<PairReq
             request.refine,
             unset_if_empty(&request.estimator),
             request.min_confidence,
+            request.second_pass,
         )?,
     })
 }
@@ -226,7 +313,8 @@ pub struct CloudsOptions {
     /// The clouds of a JSON body; None in a form and from protobuf, which carry them apart.
     pub source: Option<Vec<[f64; 3]>>,
     pub target: Option<Vec<[f64; 3]>>,
-    /// Metres, within `scan::VOXEL_RANGE`; default `scan::DEFAULT_VOXEL`.
+    /// Metres, within `scan::VOXEL_RANGE`; default the model card's `voxel_size_m`, else
+    /// `scan::DEFAULT_VOXEL` (`core::clouds::register_clouds`).
     pub voxel_size: Option<f64>,
     /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
     pub source_viewpoint: Option<[f64; 3]>,
@@ -245,6 +333,7 @@ pub struct CloudsOptions {
     pub estimator: Option<String>,
     /// As in `POST /register`.
     pub min_confidence: Option<f64>,
+    pub second_pass: Option<bool>,
 }
 
 /// A decoded clouds request, whichever format it came in. Shared with the inference thread,
@@ -255,7 +344,7 @@ pub struct DecodedClouds {
     pub request: Arc<CloudsRequest>,
 }
 
-/// Most parts in a `multipart/form-data` body. The form has two files and ten options, so a
+/// Most parts in a `multipart/form-data` body. The form has two files and twelve options, so a
 /// form of more is no request of this API, and refusing it before its parts are read bounds
 /// the work any form costs.
 pub const MAX_FORM_PARTS: usize = 32;
@@ -272,7 +361,8 @@ pub fn too_many_form_parts(limit: usize) -> Error {
 pub struct FormPart {
     pub name: Option<String>,
     pub file_name: Option<String>,
-    pub data: Vec<u8>,
+    /// As the form reader gave it, not copied out (`REQUEST_MEMORY`).
+    pub data: prost::bytes::Bytes,
 }
 
 /// A viewpoint: the origin when absent, else finite and within the coordinates' range.
@@ -290,8 +380,9 @@ fn viewpoint(what: &str, given: Option<[f64; 3]>) -> Result<[f64; 3]> {
 impl CloudsOptions {
     /// Checks the options and joins them to the two validated clouds.
     fn with_clouds(self, source: Cloud, target: Cloud, limits: &Limits) -> Result<DecodedClouds> {
-        let voxel = self.voxel_size.unwrap_or(scan::DEFAULT_VOXEL);
-        if !VOXEL_RANGE.contains(&voxel) {
+        if let Some(voxel) = self.voxel_size
+            && !VOXEL_RANGE.contains(&voxel)
+        {
             return Err(Error::InvalidInput(format!(
                 "voxel_size must be between {} and {} metres, got {voxel}",
                 VOXEL_RANGE.start(),
@@ -311,7 +402,7 @@ impl CloudsOptions {
             target,
             source_viewpoint: viewpoint("source", self.source_viewpoint)?,
             target_viewpoint: viewpoint("target", self.target_viewpoint)?,
-            preprocessing: Preprocessing::for_voxel(voxel),
+            voxel: self.voxel_size,
             matching,
             max_candidates: limits.max_candidates,
             refine_on_scans: self.refine_on_scans.unwrap_or(true),
@@ -321,6 +412,7 @@ impl CloudsOptions {
                 self.refine,
                 self.estimator.as_deref(),
                 self.min_confidence,
+                self.second_pass,
             )?,
         };
         Ok(DecodedClouds {
@@ -330,10 +422,16 @@ impl CloudsOptions {
     }
 }
 
-/// Parses and validates a `POST /register/clouds` JSON body.
+/// Parses and validates a `POST /register/clouds` JSON body; a cloud of too many points is
+/// refused before its points are kept (`could_exceed`).
 pub fn decode_clouds_json(body: &[u8], limits: &Limits) -> Result<DecodedClouds> {
-    let mut request: CloudsOptions =
-        serde_json::from_slice(body).map_err(|e| Error::Malformed(e.to_string()))?;
+    if could_exceed(body, limits.max_cloud_points) {
+        let counted: JsonPoints = serde_json::from_slice(body).map_err(malformed)?;
+        for (what, count) in [("source", counted.source), ("target", counted.target)] {
+            limits.check_cloud_size(what, count.map_or(0, |c| c.0))?;
+        }
+    }
+    let mut request: CloudsOptions = serde_json::from_slice(body).map_err(malformed)?;
     let cloud = |what: &str, points: Option<Vec<[f64; 3]>>| {
         let points = points.ok_or_else(|| Error::Malformed(format!("missing field `{what}`")))?;
         limits.check_cloud(what, points)
@@ -381,7 +479,7 @@ pub fn decode_clouds_form(parts: Vec<FormPart>, limits: &Limits) -> Result<Decod
         if texts.contains_key(&name) {
             return Err(given_twice());
         }
-        let text = String::from_utf8(part.data)
+        let text = String::from_utf8(part.data.to_vec())
             .map_err(|_| Error::InvalidInput(format!("form part {name:?} is not UTF-8 text")))?;
         texts.insert(name, text);
     }
@@ -454,6 +552,8 @@ fn cloud_from_pb(what: &str, values: Vec<f32>, limits: &Limits) -> Result<Cloud>
             values.len()
         )));
     }
+    // Before the points are made: each takes twice the bytes of its three floats.
+    limits.check_cloud_size(what, values.len() / 3)?;
     let points = values
         .chunks_exact(3)
         .map(|p| [p[0].into(), p[1].into(), p[2].into()])
@@ -496,6 +596,7 @@ pub fn decode_clouds_pb(
         refine: request.refine,
         estimator: unset_if_empty(&request.estimator).map(str::to_owned),
         min_confidence: request.min_confidence,
+        second_pass: request.second_pass,
     };
     options.with_clouds(source, target, limits)
 }
@@ -620,6 +721,8 @@ pub struct JsonRegisterResponse {
     pub explanation: Option<String>,
     /// `network` or `consensus`: the hypothesis the answer came from.
     pub source: &'static str,
+    /// `first` or `second`: the search that gave the answer (`core::Pass`).
+    pub search_pass: &'static str,
     pub model: ModelRef,
     pub timing_ms: TimingMs,
 }
@@ -664,6 +767,7 @@ fn registration_json(
         reason: s.invalid.map(|r| r.as_str()),
         explanation: result.explanation,
         source: s.source.as_str(),
+        search_pass: result.pass.as_str(),
         model: ModelRef::of(model),
         timing_ms: timing,
     }
@@ -701,6 +805,7 @@ fn registration_pb(
         reason: s.invalid.map(|r| r.as_str().to_owned()).unwrap_or_default(),
         explanation: result.explanation.unwrap_or_default(),
         source: s.source.as_str().to_owned(),
+        search_pass: result.pass.as_str().to_owned(),
         model: Some(pb::ModelRef {
             name: model.name.clone(),
             version: model.version.clone(),
@@ -728,6 +833,8 @@ pub struct Scans {
     /// Points of each cloud as read (a file's non-finite points dropped).
     pub source_points: usize,
     pub target_points: usize,
+    /// The voxel size the scans were preprocessed at: the request's, else the card's.
+    pub voxel_size: f64,
     /// Voxels of each scan after the grid.
     pub source_voxels: usize,
     pub target_voxels: usize,
@@ -745,6 +852,7 @@ impl Scans {
         Scans {
             source_points: request.source.len(),
             target_points: request.target.len(),
+            voxel_size: result.voxel_size,
             source_voxels: result.source_voxels,
             target_voxels: result.target_voxels,
             correspondences: result.pair.correspondences,
@@ -823,6 +931,7 @@ pub fn clouds_pb(
             sampled: scans.sampled as u32,
             matching: scans.matching.to_owned(),
             refined_iterations: scans.refined_iterations.map(|n| n as u32),
+            voxel_size: scans.voxel_size,
         }),
         correspondences: result.correspondences.unwrap_or_default(),
     }
@@ -872,5 +981,73 @@ mod tests {
             err.contains("between 0.0001 and 10 metres, got -1"),
             "{err}"
         );
+    }
+
+    fn limits(rows: usize, points: usize) -> Limits {
+        use clap::Parser;
+        let (rows, points) = (rows.to_string(), points.to_string());
+        let argv = ["detarnet", "serve", "--max-correspondences", &rows];
+        let argv = [&argv[..], &["--max-cloud-points", &points]].concat();
+        let crate::cli::Command::Serve(args) = crate::cli::Cli::parse_from(argv).command else {
+            unreachable!("serve parses as serve")
+        };
+        args.limits()
+    }
+
+    #[test]
+    fn rows_beyond_the_limit_are_counted_and_refused_before_they_are_kept() {
+        let limits = limits(4, 3);
+        let rows = |n: usize, numbers: usize| {
+            let row = format!("[{}]", vec!["0.5"; numbers].join(","));
+            vec![row; n].join(",")
+        };
+        let pair = |body: String| decode_json(body.as_bytes(), &limits);
+        assert!(pair(format!(r#"{{"correspondences": [{}]}}"#, rows(4, 6))).is_ok());
+        let too_many = pair(format!(r#"{{"correspondences": [{}]}}"#, rows(5, 6)));
+        assert!(
+            matches!(
+                too_many,
+                Err(Error::TooLarge {
+                    got: 5,
+                    limit: 4,
+                    ..
+                })
+            ),
+            "{too_many:?}"
+        );
+        // Brackets inside a string are no rows: the body is counted, and decoded.
+        let named = format!(
+            r#"{{"model": "[[[[[[[[", "correspondences": [{}]}}"#,
+            rows(4, 6)
+        );
+        assert_eq!(pair(named).unwrap().model.as_deref(), Some("[[[[[[[["));
+        // A body that is no request is refused as the whole parse would refuse it.
+        let err = pair("[[[[[[[[".into()).unwrap_err();
+        assert!(matches!(err, Error::Malformed(_)), "{err:?}");
+
+        let clouds = |source: usize, target: usize| {
+            let body = format!(
+                r#"{{"source": [{}], "target": [{}]}}"#,
+                rows(source, 3),
+                rows(target, 3)
+            );
+            decode_clouds_json(body.as_bytes(), &limits)
+        };
+        assert!(clouds(3, 3).is_ok());
+        for (source, target, side) in [(4, 3, "source"), (3, 4, "target")] {
+            let err = clouds(source, target).unwrap_err();
+            let Error::TooLarge { what, got: 4, .. } = &err else {
+                panic!("{err:?}")
+            };
+            assert!(what.contains(side), "{what}");
+        }
+        let pb = |n: usize| pb::RegisterCloudsRequest {
+            source: vec![0.5; 3 * n],
+            target: vec![0.5; 9],
+            ..Default::default()
+        };
+        assert!(decode_clouds_pb(pb(3), &limits).is_ok());
+        let err = decode_clouds_pb(pb(4), &limits).unwrap_err();
+        assert!(matches!(err, Error::TooLarge { got: 4, .. }), "{err:?}");
     }
 }
