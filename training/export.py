@@ -61,6 +61,18 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=Path("model"))
     ap.add_argument("--golden-dir", type=Path, default=Path("tests/golden"))
     ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
+    ap.add_argument(
+        "--inlier-threshold", type=float, help="metres (default: the checkpoint's train_config, else 0.1)"
+    )
+    ap.add_argument("--voxel-size", type=float, default=0.05, help="metres: the scans' voxel of the regime")
+    ap.add_argument("--regime", default="", help="the data the model is for, in words (into the card)")
+    ap.add_argument(
+        "--right",
+        action="append",
+        default=[],
+        metavar="DEG,M",
+        help="a tolerance of a right answer in this regime (repeatable; into the card's regime)",
+    )
     args = ap.parse_args()
 
     if args.twin_pairs:
@@ -75,17 +87,21 @@ def main() -> None:
         net, ckpt = load_checkpoint(args.checkpoint)
         training = {k: ckpt[k] for k in ("train_config", "step", "data") if k in ckpt}
         centering = ckpt["train_config"]["input_centering"]
+        threshold = ckpt["train_config"].get("inlier_threshold", INLIER_THRESHOLD_M)
     else:
         torch.manual_seed(args.random_init)
         net, training = DetarNet(), {"note": f"untrained, random weights from seed {args.random_init}"}
         centering = DEFAULT_CENTERING
+        threshold = INLIER_THRESHOLD_M
+    if args.inlier_threshold is not None:
+        threshold = args.inlier_threshold
     net.eval()
     args.model_dir.mkdir(parents=True, exist_ok=True)
     args.golden_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = args.model_dir / f"{args.name}.onnx"
     export_onnx(net, onnx_path)
     golden_path = args.golden_dir / f"{args.name}.json"
-    write_golden(net, args.name, centering, golden_path)
+    write_golden(net, args.name, centering, golden_path, threshold=threshold)
     write_consensus_golden(args.golden_dir)
 
     card = {
@@ -98,8 +114,8 @@ def main() -> None:
         "inputs": {"correspondences": "float32 [B, N, 6], x then y, metres"},
         "outputs": {"translation": "float32 [B, 3]", "logits": "float32 [B, N]"},
         "input_centering": centering,
-        "inlier_threshold_m": INLIER_THRESHOLD_M,
-        "voxel_size_m": 0.05,
+        "inlier_threshold_m": threshold,
+        "voxel_size_m": args.voxel_size,
         "correspondences_per_pair": 2560,
         "parameters": sum(p.numel() for p in net.parameters()),
         "model_config": net.cfg.to_dict(),
@@ -107,6 +123,12 @@ def main() -> None:
         "validation": json.loads(args.metrics.read_text()) if args.metrics else None,
         "golden": str(golden_path),
     }
+    if args.regime or args.right:
+        right = [
+            dict(zip(("rotation_deg", "translation_m"), map(float, r.split(",")), strict=True))
+            for r in args.right
+        ]
+        card["regime"] = {"data": args.regime, "voxel_size_m": args.voxel_size, "right": right}
     (args.model_dir / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote {onnx_path}, {args.model_dir / (args.name + '.json')}, {golden_path}")
 

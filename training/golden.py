@@ -31,26 +31,32 @@ TWIN_N = 1280  # above the consensus's 1024 candidates, so that their selection 
 INLIER_THRESHOLD_M = 0.1  # docs/design.md#data-protocol: labels at 0.1 m
 
 
-def consensus_answer(correspondences: np.ndarray, logits: np.ndarray, network: dict | None) -> dict:
-    """The service's default answer (the consensus estimator, with `network`'s rotation and
-    translation as the network's hypothesis) for one pair, with its inliers and its source."""
+def consensus_answer(
+    correspondences: np.ndarray,
+    logits: np.ndarray,
+    network: dict | None,
+    threshold: float = INLIER_THRESHOLD_M,
+) -> dict:
+    """The service's default answer (the consensus estimator at the inlier `threshold`, with
+    `network`'s rotation and translation as the network's hypothesis) for one pair, with its
+    inliers and its source."""
     hypothesis = (
         None if network is None else (np.array(network["rotation"]), np.array(network["translation"]))
     )
-    found = consensus(correspondences, logits, INLIER_THRESHOLD_M, network=hypothesis)
+    found = consensus(correspondences, logits, threshold, network=hypothesis)
     if found is None:
         raise ValueError("the pair has no proper triangle among its best correspondences")
     r, t = found.rotation, found.translation
     return {
         "rotation": r.tolist(),
         "translation": t.tolist(),
-        "inliers": inliers(correspondences, r, t, INLIER_THRESHOLD_M).tolist(),
+        "inliers": inliers(correspondences, r, t, threshold).tolist(),
         "source": found.source,
-        "evidence": evidence(correspondences, logits, INLIER_THRESHOLD_M, found, hypothesis),
+        "evidence": evidence(correspondences, logits, threshold, found, hypothesis),
     }
 
 
-def solve(net, correspondences: np.ndarray, centering: str) -> dict:
+def solve(net, correspondences: np.ndarray, centering: str, threshold: float = INLIER_THRESHOLD_M) -> dict:
     """The reference answers for one pair, computed exactly as serving must compute them.
 
     Top level: the consensus estimator's answer; `network`: the paper's estimator (the
@@ -64,7 +70,7 @@ def solve(net, correspondences: np.ndarray, centering: str) -> dict:
         "network_input": out["network_input"][0].tolist(),
         "network_translation": out["network_translation"][0].tolist(),
         "logits": logits.tolist(),
-        **consensus_answer(correspondences, logits, network),
+        **consensus_answer(correspondences, logits, network, threshold),
         "network": network,
     }
 
@@ -89,9 +95,11 @@ def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
 
 
 def stored_consensus_answer(stored: dict) -> dict:
-    """`consensus_answer` for a golden pair from its stored correspondences, logits and network."""
+    """`consensus_answer` for a golden pair from its stored correspondences, logits and network,
+    at its stored inlier threshold (a twin case has none: the estimator's pins are at 0.1 m)."""
     corr = np.array(stored["correspondences"], np.float32)
-    return consensus_answer(corr, np.array(stored["logits"], np.float32), stored["network"])
+    threshold = stored.get("inlier_threshold_m", INLIER_THRESHOLD_M)
+    return consensus_answer(corr, np.array(stored["logits"], np.float32), stored["network"], threshold)
 
 
 def twin_pairs(onnx_path: Path, sets: dict[str, int] = TWIN_SETS, n: int = TWIN_N) -> dict:
@@ -141,18 +149,23 @@ def write_golden(
     path: Path,
     logit_tolerance: float = 1e-4,
     correspondences: np.ndarray | None = None,
+    threshold: float = INLIER_THRESHOLD_M,
 ) -> None:
     """`net`: an eval-mode DetarNet, or anything called like one (an OnnxNetwork on an export).
-    The pair: `correspondences`, else the constructed indoor pair every export shares.
+    The pair: `correspondences`, else the constructed pair every export shares, scaled with the
+    model's inlier `threshold` (x6 for an outdoor model's 0.6 m), so that it has the same
+    structure in threshold units at any scale and its answer is as well determined.
     Transforms must match to 1e-4; logits to `logit_tolerance`."""
-    corr = synthetic_pair(GOLDEN_N, seed=7)[0] if correspondences is None else correspondences
+    if correspondences is None:
+        correspondences = synthetic_pair(GOLDEN_N, seed=7)[0] * np.float32(threshold / INLIER_THRESHOLD_M)
+    corr = correspondences
     golden = {
         "model": name,
         "n": len(corr),
         "input_centering": centering,
-        "inlier_threshold_m": INLIER_THRESHOLD_M,
+        "inlier_threshold_m": threshold,
         "correspondences": corr.tolist(),
-        **solve(net, corr, centering),
+        **solve(net, corr, centering, threshold),
         "tolerance": 1e-4,
         "logit_tolerance": logit_tolerance,
     }
