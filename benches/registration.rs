@@ -17,7 +17,8 @@ use detarnet::core::pair::Correspondences;
 use detarnet::core::solver::{self, Estimator, SolveOptions};
 use detarnet::core::{PairRequest, register_batch};
 use detarnet::offline;
-use detarnet::service::{Limits, Registered};
+use detarnet::limits::Limits;
+use detarnet::service::Registered;
 use nalgebra::Vector3;
 use prost::Message;
 

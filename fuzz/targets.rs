@@ -11,7 +11,7 @@ use detarnet::api::{self, Decoded, DecodedClouds, FormPart, pb};
 use detarnet::cli::{Cli, Command};
 use detarnet::core::pair::MAX_ABS_COORDINATE;
 use detarnet::error::Result;
-use detarnet::service::Limits;
+use detarnet::limits::Limits;
 use prost::Message;
 
 /// A decoder under test: its name (the corpus folder) and the check it runs on one input.

@@ -12,7 +12,7 @@ use crate::error::StartError;
 
 type Result<T> = std::result::Result<T, StartError>;
 use crate::core::scan::NETWORK_N;
-use crate::service::Limits;
+use crate::limits::Limits;
 
 /// File name of the onnxruntime build this binary is made for (`ort` 2.0.0-rc.15, API 31).
 pub const ONNXRUNTIME_LIBRARY: &str = concat!("libonnxruntime.so.", env!("ONNXRUNTIME_VERSION"));

@@ -36,7 +36,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::transport::server::{Connected, TcpConnectInfo};
 
 use crate::error::Error;
-use crate::service::Limits;
+use crate::limits::Limits;
 
 /// Pause after a failed accept: long enough not to spin while descriptors are exhausted,
 /// short enough to resume within a request's time once they are back.

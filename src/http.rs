@@ -23,7 +23,8 @@ use tracing::Level;
 use crate::api::{self, DecodedClouds, ErrorBody, FormPart, TimingMs};
 use crate::error::{Error, Result};
 use crate::service::metrics::Stage;
-use crate::service::{Admission, BodyMeter, Engine, Limits};
+use crate::limits::Limits;
+use crate::service::{Admission, BodyMeter, Engine};
 
 const PROTOBUF: &str = "application/x-protobuf";
 /// The OpenAPI description of this router, checked against real responses by the tests.

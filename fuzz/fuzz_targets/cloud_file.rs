@@ -7,7 +7,7 @@ mod targets;
 
 use std::sync::LazyLock;
 
-use detarnet::service::Limits;
+use detarnet::limits::Limits;
 
 static LIMITS: LazyLock<Limits> = LazyLock::new(targets::default_limits);
 
