@@ -14,8 +14,8 @@ use tonic::{Request, Response, Status};
 
 use crate::api::{self, Decoded, TimingMs, pb};
 use crate::error::{Error, Result};
-use crate::service::metrics::Stage;
 use crate::limits::Limits;
+use crate::service::metrics::Stage;
 use crate::service::{BodyMeter, Engine};
 
 pub struct GrpcService {

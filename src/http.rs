@@ -22,8 +22,8 @@ use tracing::Level;
 
 use crate::api::{self, DecodedClouds, ErrorBody, FormPart, TimingMs};
 use crate::error::{Error, Result};
-use crate::service::metrics::Stage;
 use crate::limits::Limits;
+use crate::service::metrics::Stage;
 use crate::service::{Admission, BodyMeter, Engine};
 
 const PROTOBUF: &str = "application/x-protobuf";

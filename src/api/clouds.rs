@@ -63,7 +63,12 @@ fn viewpoint(what: &str, given: Option<[f64; 3]>) -> Result<[f64; 3]> {
 
 impl CloudsOptions {
     /// Checks the options and joins them to the two validated clouds.
-    pub(super) fn with_clouds(self, source: Cloud, target: Cloud, limits: &Limits) -> Result<DecodedClouds> {
+    pub(super) fn with_clouds(
+        self,
+        source: Cloud,
+        target: Cloud,
+        limits: &Limits,
+    ) -> Result<DecodedClouds> {
         if let Some(voxel) = self.voxel_size
             && !VOXEL_RANGE.contains(&voxel)
         {

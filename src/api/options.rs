@@ -3,7 +3,9 @@
 
 use serde::Deserialize;
 
-use crate::core::solver::{Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, SolveOptions};
+use crate::core::solver::{
+    Estimator, INLIER_THRESHOLD_BOUNDS, INLIER_THRESHOLD_RANGE, SolveOptions,
+};
 use crate::error::{Error, Result};
 
 /// An inlier threshold as the client sent it: a JSON number (read as the f64 it spells,

@@ -7,7 +7,6 @@ pub mod clouds;
 mod dispatch;
 pub mod error;
 pub mod model;
-mod overlap;
 pub mod pair;
 pub mod scan;
 pub mod solver;
@@ -82,8 +81,8 @@ pub fn register_batch(
     let options = |request: &PairRequest| SolveOptions {
         inlier_threshold: request
             .options
-            .inlier_threshold
-            .or(trained_threshold.filter(|_| request.options.labels_by_residual())),
+            .labels_by_residual()
+            .then(|| request.options.threshold(trained_threshold)),
         threads,
         ..request.options
     };
@@ -256,7 +255,7 @@ fn within(difference: f64, tolerance: f64) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::model::Centering;
+    use crate::core::pair::Centering;
     use crate::core::solver::Estimator;
 
     fn request(estimator: Estimator) -> PairRequest {

@@ -16,10 +16,11 @@ use ort::environment::Environment;
 use ort::session::Session;
 use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::value::TensorRef;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use super::error::{Error, LoadError, Result};
+use super::pair::Centering;
 use crate::core::scan::VOXEL_RANGE;
 use crate::core::solver::INLIER_THRESHOLD_RANGE;
 use crate::core::verdict::Verifier;
@@ -28,19 +29,6 @@ use crate::core::verdict::Verifier;
 const INPUT: &str = "correspondences";
 const OUTPUT_TRANSLATION: &str = "translation";
 const OUTPUT_LOGITS: &str = "logits";
-
-/// How the caller must shift coordinates before the graph (ARCHITECTURE.md, "Network input
-/// preprocessing").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Centering {
-    /// Subtract each cloud's own mean from it.
-    PerCloudMean,
-    /// Subtract `c = (mean x + mean y) / 2` from both clouds.
-    MeanOfBothClouds,
-    /// Feed coordinates as given.
-    None,
-}
 
 /// The fields of a model card the service acts on, plus the card itself.
 #[derive(Debug, Clone)]

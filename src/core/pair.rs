@@ -4,9 +4,22 @@
 //! inference, the solver) may assume finite coordinates and whole rows.
 
 use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
 
 use super::error::{Error, Result};
-use crate::core::model::Centering;
+
+/// How the caller must shift coordinates before the graph (ARCHITECTURE.md, "Network input
+/// preprocessing").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Centering {
+    /// Subtract each cloud's own mean from it.
+    PerCloudMean,
+    /// Subtract `c = (mean x + mean y) / 2` from both clouds.
+    MeanOfBothClouds,
+    /// Feed coordinates as given.
+    None,
+}
 
 /// The largest coordinate magnitude accepted, in metres. float32 resolves 8 mm at 100 km, so
 /// beyond it the input can no longer carry a registration at indoor thresholds; clouds in

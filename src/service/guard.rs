@@ -17,7 +17,10 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
 /// down. The sessions stay usable: onnxruntime reports its failures as errors, not panics, so
 /// a panic can only come from the solver or the scans' preprocessing, which keep no state
 /// between calls.
-pub(super) fn guarded<T, E: Into<Error>>(model: &str, work: impl FnOnce() -> Result<T, E>) -> Result<T> {
+pub(super) fn guarded<T, E: Into<Error>>(
+    model: &str,
+    work: impl FnOnce() -> Result<T, E>,
+) -> Result<T> {
     match catch_unwind(AssertUnwindSafe(work)) {
         Ok(answer) => answer.map_err(Into::into),
         Err(payload) => {

@@ -46,7 +46,6 @@ pub use budget::BodyMeter;
 pub use cpu::cpu_features;
 pub use selfcheck::self_checked;
 
-
 #[derive(Debug, Clone, Copy)]
 pub struct EngineConfig {
     pub limits: Limits,

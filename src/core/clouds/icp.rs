@@ -8,7 +8,7 @@
 
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 
-use super::kdtree::KdTree;
+use crate::core::scan::kdtree::KdTree;
 
 /// A Jacobi-scaled Cholesky pivot below this means a direction of the 6-DoF update is not
 /// constrained by the geometry (a plane, a line, too few weighted pairs). Rounding leaves

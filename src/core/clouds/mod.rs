@@ -1,6 +1,8 @@
 //! Registering two scans: preprocessing (`scan`), the network over the correspondences in
 //! chunks of its own N, the default estimator over all of them, then a refinement and a score
-//! on the scans themselves (`scan::icp`). docs/design.md#scans-in describes the pipeline.
+//! on the scans themselves (`icp`, beside this file: it refines answers, not scans). docs/design.md#scans-in describes the pipeline.
+
+pub mod icp;
 
 use std::time::{Duration, Instant};
 
@@ -9,10 +11,10 @@ use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion};
 use super::error::Result;
 use super::model::Network;
 use super::pair::{Centre, Correspondences};
-use super::scan::icp::{self, Alignment, IcpOptions};
 use super::scan::{self, Abandoned, Cloud, Matches, Matching, NETWORK_N, Preprocessing, Scan};
-use super::solver::{self, DEFAULT_INLIER_THRESHOLD, SolveOptions};
+use super::solver::{self, SolveOptions};
 use super::{PairRequest, PairResult, answer, infer};
+use icp::{Alignment, IcpOptions};
 
 /// Two scans to register, and how.
 #[derive(Debug, Clone)]
@@ -107,13 +109,7 @@ pub fn register_clouds(
     }
     let options = SolveOptions {
         threads,
-        inlier_threshold: Some(
-            request
-                .options
-                .inlier_threshold
-                .or(network.card().inlier_threshold)
-                .unwrap_or(DEFAULT_INLIER_THRESHOLD),
-        ),
+        inlier_threshold: Some(request.options.threshold(network.card().inlier_threshold)),
         ..request.options
     };
     let pair = PairRequest {
@@ -129,7 +125,7 @@ pub fn register_clouds(
         &options,
         verifier.as_deref(),
     );
-    let threshold = f64::from(options.inlier_threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD));
+    let threshold = f64::from(options.threshold(None));
     let mut motion = isometry(&result);
     let mut refined_iterations = None;
     // The verdict was passed on the consensus's answer; ICP refines any answer there is.

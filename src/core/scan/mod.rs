@@ -7,7 +7,6 @@
 
 pub mod formats;
 mod fpfh;
-pub mod icp;
 pub mod kdtree;
 mod neighbourhoods;
 mod normals;

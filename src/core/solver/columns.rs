@@ -1,7 +1,8 @@
 //! The correspondences in a column layout, padded to whole blocks of `LANES`, and the residual
 //! loops over it that the consensus scores every hypothesis with.
 
-use super::*;
+use crate::core::pair::Correspondences;
+use nalgebra::{Matrix3, Vector3};
 
 /// Correspondences per step of the residual loops (8 f64: one AVX-512 or two AVX2 registers).
 pub(super) const LANES: usize = 8;

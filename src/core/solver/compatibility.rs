@@ -1,7 +1,8 @@
 //! Pairwise rigidity compatibility of the consensus candidates, one bit per pair, and the
 //! second-order counts over it.
 
-use super::*;
+use crate::core::dispatch::in_parts;
+use crate::core::pair::Correspondences;
 
 /// Which candidate pairs keep their distance within the threshold under the motion, as one
 /// bit set per candidate, so counting shared compatible candidates is a popcount.

@@ -1,10 +1,18 @@
 //! The consensus estimator (the algorithm is described in the module docs of `solver`):
 //! candidates, seeded hypotheses, MSAC, and the re-ranking by the scans' overlap.
 
+use super::columns::Columns;
+use super::compatibility::Compatibility;
 use super::evidence::{
     RIVAL_DEGREES, RIVAL_THRESHOLDS, Rival, degrees_between, metres_between, source_centroid,
 };
-use super::*;
+use super::fit::fit;
+use super::overlap::Overlap;
+use super::{Invalid, MIN_INLIERS, Motion, Source};
+use crate::core::dispatch::{in_parts, with_fastest_instructions};
+use crate::core::pair::Correspondences;
+use nalgebra::{Matrix3, Vector3};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Consensus: seeds and their neighbours come from this many candidates, half of them the
 /// highest logits and half spread over the rest...

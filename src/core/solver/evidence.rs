@@ -9,7 +9,7 @@
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 
 use super::Motion;
-use crate::core::overlap::Overlap;
+use super::overlap::Overlap;
 use crate::core::pair::Correspondences;
 
 /// A hypothesis is a rival of the answer when it is a grossly different motion (nearer ones are

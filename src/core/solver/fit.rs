@@ -1,7 +1,9 @@
 //! Rigid fits: Kabsch on chosen correspondences, the weighted SVD of the network estimator,
 //! and the reweighted refinement.
 
-use super::*;
+use super::{Invalid, MIN_INLIERS, MIN_WEIGHT_SUM, RANK_TOLERANCE, REFINE_ITERATIONS, residual};
+use crate::core::pair::Correspondences;
+use nalgebra::{Matrix3, Vector3};
 
 /// Least-squares rigid fit (Kabsch, equal weights) to the correspondences `indices`.
 #[inline(always)]

@@ -25,12 +25,9 @@
 //! data cannot determine is reported as `valid = false` with a reason instead of as noise, and
 //! never contains NaN.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
-use crate::core::overlap::Overlap;
 use crate::core::pair::{Centre, Correspondences};
 
 mod columns;
@@ -38,19 +35,18 @@ mod compatibility;
 mod consensus;
 pub mod evidence;
 mod fit;
+mod overlap;
 
-use crate::core::dispatch::*;
-use columns::*;
-use compatibility::*;
-use consensus::*;
-use fit::*;
+use consensus::{CONSENSUS_OVERLAP_RADIUS, consensus};
+use fit::{refine, weighted_rotation};
+use overlap::Overlap;
 
 pub use consensus::{CONSENSUS_CANDIDATES, CONSENSUS_SEEDS, Search};
 pub use evidence::{Evidence, Rival};
 
 /// Consensus and refinement label by residual; without a threshold in the request or the
 /// model card they use the indoor inlier label distance (docs/design.md#data-protocol).
-pub const DEFAULT_INLIER_THRESHOLD: f32 = 0.1;
+const DEFAULT_INLIER_THRESHOLD: f32 = 0.1;
 /// The inlier thresholds accepted from a request or a model card, in metres: from a
 /// millimetre-scale object scan to a coarse outdoor one. Beyond it every row of a room-sized
 /// scene is an inlier of any motion; the solver is safe for any value in it. As the API states
@@ -131,6 +127,14 @@ impl SolveOptions {
     /// Whether inliers are labelled by residual (so a threshold is needed) rather than by logit.
     pub fn labels_by_residual(&self) -> bool {
         self.inlier_threshold.is_some() || self.refine || self.estimator == Estimator::Consensus
+    }
+
+    /// The inlier threshold in metres, the one rule of every caller: the request's, else the
+    /// one the model was trained with (`trained`, its card's), else `DEFAULT_INLIER_THRESHOLD`.
+    pub fn threshold(&self, trained: Option<f32>) -> f32 {
+        self.inlier_threshold
+            .or(trained)
+            .unwrap_or(DEFAULT_INLIER_THRESHOLD)
     }
 }
 
@@ -302,8 +306,7 @@ pub fn solve(
 ) -> Solution {
     debug_assert_eq!(pair.len(), logits.len());
     // Labelling by residual needs a threshold even when the request gave none.
-    let residual_threshold =
-        f64::from(options.inlier_threshold.unwrap_or(DEFAULT_INLIER_THRESHOLD));
+    let residual_threshold = f64::from(options.threshold(None));
     let threshold = options.labels_by_residual().then_some(residual_threshold);
     let overlap = &Overlap::new(pair, CONSENSUS_OVERLAP_RADIUS * residual_threshold);
     let mut network = None;
@@ -441,8 +444,10 @@ fn residual(pair: &Correspondences, r: &Matrix3<f64>, t: &Vector3<f64>, i: usize
 
 #[cfg(test)]
 mod tests {
+    use super::compatibility::{Compatibility, pack_flags};
+    use super::consensus::{Found, candidates_of, consensus_portable};
     use super::*;
-    use crate::core::model::Centering;
+    use crate::core::pair::Centering;
     use nalgebra::{Rotation3, Unit};
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
