@@ -1,4 +1,4 @@
-"""Writes the benchmark's two Kinect-class depth frames: `benches/data/frame-a.png`,
+"""Writes the benchmark's two Kinect-class depth frames: `criterion/data/frame-a.png`,
 `frame-b.png` (16-bit, millimetres, 640x480) ten frames apart in one generated room, and
 `frames.json` (intrinsics, T_b<-a). `cargo bench --bench scans` and bench/fpfh.py read them.
 
@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 
 from training import features, synth
 
-OUT = ROOT / "benches" / "data"
+OUT = ROOT / "criterion" / "data"
 
 
 def main() -> None:

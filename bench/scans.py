@@ -1,6 +1,6 @@
 """Scans in (BENCHMARKS.md, "Scans in"), three measurements:
 
-1. the preprocessing of one Kinect-class depth frame (`benches/data/frame-a.png`), stage by
+1. the preprocessing of one Kinect-class depth frame (`criterion/data/frame-a.png`), stage by
    stage, by the service's code (`detarnet features`, its own stage times) and by Open3D 0.20
    on the same points, on 1 and on 2 threads each (Open3D's OpenMP threads set per process);
 2. one cloud of `--big` points (a generated room tiled to that size) through `detarnet
@@ -32,7 +32,7 @@ from server import BIN, ROOT, Server, server_means_ms, stage_totals
 sys.path.insert(0, str(ROOT / "clients" / "python"))
 from detarnet_client import Client, RegistrationError
 
-FRAMES = ROOT / "benches" / "data"
+FRAMES = ROOT / "criterion" / "data"
 OPEN3D = """
 import json, sys, time
 import numpy as np, open3d as o3d

@@ -1,7 +1,7 @@
 //! Cost of two Kinect-class scans to an answer, stage by stage: reading a depth PNG,
 //! preprocessing one frame (voxel grid, normals, FPFH), the correspondences, and the whole
 //! `register_clouds` with the shipped default model, on 1 and 2 threads.
-//! Input: `benches/data/frame-a.png`, `frame-b.png` (written by bench/frames.py).
+//! Input: `criterion/data/frame-a.png`, `frame-b.png` (written by bench/frames.py).
 //!
 //!     cargo bench --bench scans
 
@@ -16,7 +16,7 @@ use detarnet::core::solver::SolveOptions;
 use detarnet::offline;
 
 fn frame(name: &str) -> (Vec<u8>, Cloud) {
-    let bytes = std::fs::read(format!("benches/data/frame-{name}.png")).expect("bench frame");
+    let bytes = std::fs::read(format!("criterion/data/frame-{name}.png")).expect("bench frame");
     let k = Intrinsics::new(585.0, 585.0, 320.0, 240.0, 1000.0, 0.0).unwrap();
     let points = depth_png_points(&bytes, &k).unwrap();
     (bytes, Cloud::new(name, points).unwrap())

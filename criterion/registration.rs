@@ -16,8 +16,8 @@ use detarnet::core::model::{Network, SessionThreads};
 use detarnet::core::pair::Correspondences;
 use detarnet::core::solver::{self, Estimator, SolveOptions};
 use detarnet::core::{PairRequest, register_batch};
-use detarnet::offline;
 use detarnet::limits::Limits;
+use detarnet::offline;
 use detarnet::service::Registered;
 use nalgebra::Vector3;
 use prost::Message;
@@ -37,10 +37,10 @@ fn pair_of(n: usize) -> Correspondences {
 
 const SCAN_PAIR_N: usize = 2560;
 
-/// `benches/data/val4-pair5.f32`: pair 5 of the generated val4 set (`training/DATA.md`; FPFH
+/// `criterion/data/val4-pair5.f32`: pair 5 of the generated val4 set (`training/DATA.md`; FPFH
 /// correspondences between two simulated Kinect frames, 5% inliers), little-endian f32 [N, 6].
 fn scan_pair() -> Correspondences {
-    let bytes = std::fs::read("benches/data/val4-pair5.f32").expect("scan pair");
+    let bytes = std::fs::read("criterion/data/val4-pair5.f32").expect("scan pair");
     let values: Vec<f32> = bytes
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
