@@ -101,7 +101,15 @@ fn nothing_cites_a_document_outside_the_repository() {
     ];
     let mut checked = 0;
     for dir in [
-        "src", "tests", "training", "bench", "criterion", "docker", "docs", "fuzz", "scripts",
+        "src",
+        "tests",
+        "training",
+        "bench",
+        "criterion",
+        "docker",
+        "docs",
+        "fuzz",
+        "scripts",
         "proto",
     ] {
         for (path, text) in files(dir, &extensions) {
