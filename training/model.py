@@ -5,7 +5,7 @@ a MatMul over a contiguous N axis and every reduction over N (context normalisat
 pooling) reads contiguous memory. The two clouds run through the Siamese layers as one batch,
 source then target stacked on the batch axis ([2B, C, N]), so each shared layer is one operator
 in the exported graph rather than two: 511 nodes instead of 574, ~17% less time at C = 48, where
-the per-operator cost dominates, and level at C = 128 and in int8 (BENCHMARKS.md section 8). The
+the per-operator cost dominates, and level at C = 128 and in int8 (docs/experiments/2026-12-16-latency.md). The
 ONNX graph (export.py) is this module in eval mode, so training and serving share one
 definition; the eval-mode branches below (batch norm as a multiply-add, biases that a
 normalisation cancels left out) are exact algebraic rewrites that shorten the exported graph. In
@@ -125,7 +125,7 @@ def weighted_sum_over_n(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
     w goes from [B, 1, N] to [B, N, 1] by moving its unit axis (the same memory) rather than by a
     transpose: onnxruntime fuses a Transpose into its MatMul as a transposed GEMM, which ran
-    this GEMV about 3x slower (BENCHMARKS.md section 7).
+    this GEMV about 3x slower (docs/experiments/2026-12-16-latency.md).
     """
     return torch.matmul(f, w.unsqueeze(-1).squeeze(1))
 

@@ -6,7 +6,7 @@ Every 1x1 convolution of the export is `W @ x` with the weights as MatMul's firs
 runs an integer GEMM fast (VNNI / AMX, ~4x fp32 on the 128x128 layers here) only for uint8 A
 times int8 B, so the weights become uint8 and the activations int8. onnxruntime's own quantiser
 cannot produce that: dynamic quantisation quantises a MatMul only when its *second* input is
-constant and makes activations uint8 (the slow int8 x uint8 path, BENCHMARKS.md section 4).
+constant and makes activations uint8 (the slow int8 x uint8 path, BENCHMARKS.md, "int8").
 
 The weights are 7-bit: levels -63..63 stored around zero point 64, so every stored byte is at
 most 127. x86 CPUs without VNNI multiply uint8 x int8 with `vpmaddubsw`, which adds two
