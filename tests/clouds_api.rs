@@ -373,26 +373,15 @@ async fn scans_as_files_and_as_json_register_to_the_known_motion() {
 #[tokio::test]
 async fn a_request_without_a_voxel_size_takes_the_model_cards() {
     // The default model with a card that says 0.1 m voxels instead of the shipped 0.05.
-    let dir = std::env::temp_dir().join(format!("detarnet-card-voxel-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
     let name = "detarnet-indoor-small";
-    let shipped = common::repo_path("model");
-    std::fs::copy(
-        shipped.join(format!("{name}.onnx")),
-        dir.join(format!("{name}.onnx")),
-    )
-    .unwrap();
-    let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
-    let mut card: Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(
-        card["voxel_size_m"],
-        json!(0.05),
-        "the shipped card's voxel"
-    );
-    let golden = common::repo_path(card["golden"].as_str().unwrap());
-    card["golden"] = golden.to_str().unwrap().into();
-    card["voxel_size_m"] = json!(0.1);
-    std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
+    let dir = common::model_dir_with("card-voxel", |card| {
+        assert_eq!(
+            card["voxel_size_m"],
+            json!(0.05),
+            "the shipped card's voxel"
+        );
+        card["voxel_size_m"] = json!(0.1);
+    });
     let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
     let url = common::base_url(&server);
     let source = room();

@@ -3,29 +3,8 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
-
-/// A model directory holding copies of the shipped small model, its card edited by `edit`.
-fn model_dir_with(test: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("detarnet-{test}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let name = "detarnet-indoor-small";
-    let shipped = common::repo_path("model");
-    std::fs::copy(
-        shipped.join(format!("{name}.onnx")),
-        dir.join(format!("{name}.onnx")),
-    )
-    .unwrap();
-    let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
-    let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
-    // The golden pair stays where the repository keeps it (an absolute path wins the join).
-    let golden = common::repo_path(card["golden"].as_str().unwrap());
-    card["golden"] = golden.to_str().unwrap().into();
-    edit(&mut card);
-    std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
-    dir
-}
 
 /// `detarnet serve` on ephemeral ports (unless `extra` names `--http`) with `model_dir`.
 fn serve(model_dir: &Path, extra: &[&str]) -> Output {
@@ -64,7 +43,7 @@ fn assert_refused(output: &Output, expected: &str) {
 #[test]
 fn a_card_out_of_range_is_refused() {
     for threshold in [0.0, -0.1, 1e30] {
-        let dir = model_dir_with("threshold", |card| {
+        let dir = common::model_dir_with("threshold", |card| {
             card["inlier_threshold_m"] = threshold.into();
         });
         assert_refused(&serve(&dir, &[]), "inlier_threshold_m");
@@ -72,7 +51,7 @@ fn a_card_out_of_range_is_refused() {
     }
     // The voxel the model was trained at must be one a scan may be preprocessed at.
     for voxel in [0.0, -0.05, 1e9] {
-        let dir = model_dir_with("voxel", |card| card["voxel_size_m"] = voxel.into());
+        let dir = common::model_dir_with("voxel", |card| card["voxel_size_m"] = voxel.into());
         assert_refused(&serve(&dir, &[]), "voxel_size_m");
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -81,7 +60,7 @@ fn a_card_out_of_range_is_refused() {
 #[test]
 fn a_card_that_names_no_graph_hash_or_no_golden_pair_is_refused() {
     for field in ["onnx_sha256", "golden"] {
-        let dir = model_dir_with(&format!("no-{field}"), |card| {
+        let dir = common::model_dir_with(&format!("no-{field}"), |card| {
             card.as_object_mut().unwrap().remove(field);
         });
         assert_refused(&serve(&dir, &[]), field);
@@ -107,7 +86,7 @@ fn every_shipped_card_names_its_graph_hash_and_golden_pair() {
 
 #[test]
 fn a_card_with_an_unknown_centring_is_refused() {
-    let dir = model_dir_with("centring", |card| {
+    let dir = common::model_dir_with("centring", |card| {
         card["input_centering"] = "median".into();
     });
     assert_refused(&serve(&dir, &[]), "cannot load model");
@@ -116,7 +95,7 @@ fn a_card_with_an_unknown_centring_is_refused() {
 
 #[test]
 fn a_corrupt_model_file_is_refused() {
-    let dir = model_dir_with("corrupt", |_| {});
+    let dir = common::model_dir_with("corrupt", |_| {});
     std::fs::write(dir.join("detarnet-indoor-small.onnx"), b"not an onnx graph").unwrap();
     assert_refused(&serve(&dir, &[]), "detarnet-indoor-small");
     std::fs::remove_dir_all(dir).unwrap();
@@ -125,7 +104,7 @@ fn a_corrupt_model_file_is_refused() {
 #[test]
 fn a_graph_that_its_card_does_not_describe_is_refused() {
     // Another model's graph under this card's name: its hash is not the card's.
-    let dir = model_dir_with("swapped", |_| {});
+    let dir = common::model_dir_with("swapped", |_| {});
     std::fs::copy(
         common::repo_path("model/detarnet-adjacent.onnx"),
         dir.join("detarnet-indoor-small.onnx"),
@@ -145,7 +124,7 @@ fn a_missing_model_is_refused() {
         "no <name>.onnx with a <name>.json card",
     );
     std::fs::remove_dir_all(empty).unwrap();
-    let dir = model_dir_with("other-default", |card| card["name"] = "other".into());
+    let dir = common::model_dir_with("other-default", |card| card["name"] = "other".into());
     let output = serve(&dir, &[]);
     assert_refused(
         &output,
@@ -204,7 +183,7 @@ fn a_missing_onnxruntime_library_is_refused() {
 #[test]
 fn a_default_model_that_fails_its_self_check_is_refused() {
     // The card names another model's golden pair: the answers cannot agree.
-    let dir = model_dir_with("self-check", |card| {
+    let dir = common::model_dir_with("self-check", |card| {
         let other = common::repo_path("tests/golden/detarnet-indoor.json");
         card["golden"] = other.to_str().unwrap().into();
     });
@@ -217,7 +196,7 @@ fn a_default_model_that_fails_its_self_check_is_refused() {
 
 #[tokio::test]
 async fn a_variant_that_fails_its_self_check_is_left_out() {
-    let dir = model_dir_with("left-out", |_| {});
+    let dir = common::model_dir_with("left-out", |_| {});
     let name = "detarnet-indoor-small";
     std::fs::copy(dir.join(format!("{name}.onnx")), dir.join("wrong.onnx")).unwrap();
     let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
@@ -238,7 +217,7 @@ async fn a_variant_that_fails_its_self_check_is_left_out() {
 /// left out (its reason in the log), and the server starts with the models that load.
 #[tokio::test]
 async fn a_variant_with_a_bad_card_is_left_out() {
-    let dir = model_dir_with("bad-variants", |_| {});
+    let dir = common::model_dir_with("bad-variants", |_| {});
     let name = "detarnet-indoor-small";
     let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
     let shipped: serde_json::Value = serde_json::from_str(&text).unwrap();

@@ -18,6 +18,27 @@ pub fn repo_path(relative: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(relative)
 }
 
+/// A model directory holding copies of the shipped small model, its card edited by `edit`.
+pub fn model_dir_with(test: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("detarnet-{test}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let name = "detarnet-indoor-small";
+    let shipped = repo_path("model");
+    std::fs::copy(
+        shipped.join(format!("{name}.onnx")),
+        dir.join(format!("{name}.onnx")),
+    )
+    .unwrap();
+    let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
+    let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
+    // The golden pair stays where the repository keeps it (an absolute path wins the join).
+    let golden = repo_path(card["golden"].as_str().unwrap());
+    card["golden"] = golden.to_str().unwrap().into();
+    edit(&mut card);
+    std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
+    dir
+}
+
 /// Starts a server on `127.0.0.1:0` for both transports with `extra` flags (the shipped
 /// `model/` unless they name a `--model-dir`); it is ready once started.
 pub async fn start(extra: &[&str]) -> Running {
