@@ -49,7 +49,13 @@ impl Columns {
         };
         let [x, y, z] = self.source.each_ref().map(|c| block(c));
         let [u, v, w] = self.target.each_ref().map(|c| block(c));
-        std::array::from_fn(|k| squared_distance(r, t, [x[k], y[k], z[k]], [u[k], v[k], w[k]]))
+        // A plain loop, not `array::from_fn`: that is left a call where this is inlined into
+        // the AVX2 copy, and the lanes then leave the vector registers.
+        let mut squared = [0.0; LANES];
+        for (k, s) in squared.iter_mut().enumerate() {
+            *s = squared_distance(r, t, [x[k], y[k], z[k]], [u[k], v[k], w[k]]);
+        }
+        squared
     }
 
     /// MSAC score: the sum of `max(0, 1 - residual^2 / threshold^2)`.

@@ -60,12 +60,14 @@ impl Compatibility {
         a: usize,
         words_of_a: &mut [u64],
     ) {
-        let [ax, ay, az, bx, by, bz] = std::array::from_fn(|k| c[k][a]);
+        // Spelled out, not `array::from_fn`, which is left a call in the AVX2 copy's row loop.
+        let [ax, ay, az, bx, by, bz] = [c[0][a], c[1][a], c[2][a], c[3][a], c[4][a], c[5][a]];
         for (w, word) in words_of_a.iter_mut().enumerate() {
             let block = |k: usize| -> &[f32; 64] {
                 c[k][64 * w..64 * (w + 1)].try_into().expect("64 wide")
             };
-            let [x0, x1, x2, y0, y1, y2] = std::array::from_fn(block);
+            let [x0, x1, x2, y0, y1, y2] =
+                [block(0), block(1), block(2), block(3), block(4), block(5)];
             let mut on = [0u8; 64];
             for (j, flag) in on.iter_mut().enumerate() {
                 let (dx, dy, dz) = (x0[j] - ax, x1[j] - ay, x2[j] - az);
