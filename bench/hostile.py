@@ -333,7 +333,7 @@ def model_dir_with(edit_default=None, variant=None) -> Path:
     tmp = Path(tempfile.mkdtemp())
     name = "detarnet-indoor-small"
     card = json.loads((ROOT / "model" / f"{name}.json").read_text())
-    card["golden"] = str(ROOT / card["golden"])
+    card["golden"] = str(ROOT / "model" / card["golden"])
     for stem, edit in [(name, edit_default), ("variant", variant)]:
         if stem == "variant" and variant is None:
             continue

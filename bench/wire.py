@@ -16,7 +16,7 @@ from pathlib import Path
 
 from server import ROOT
 
-GOLDEN = ROOT / "tests" / "golden" / "detarnet-indoor.json"
+GOLDEN = ROOT / "model" / "golden" / "detarnet-indoor.json"
 PROTO = ROOT / "proto" / "detarnet.proto"
 JSON, PROTOBUF = "application/json", "application/x-protobuf"
 

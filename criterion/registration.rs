@@ -25,7 +25,7 @@ use prost::Message;
 const SIZES: [usize; 3] = [512, 2560, 10_000];
 
 fn rows_of(n: usize) -> Vec<[f32; 6]> {
-    let text = std::fs::read_to_string("tests/golden/detarnet-indoor.json").expect("golden file");
+    let text = std::fs::read_to_string("model/golden/detarnet-indoor.json").expect("golden file");
     let golden: serde_json::Value = serde_json::from_str(&text).unwrap();
     let rows: Vec<[f32; 6]> = serde_json::from_value(golden["correspondences"].clone()).unwrap();
     rows.into_iter().cycle().take(n).collect()

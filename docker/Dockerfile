@@ -10,7 +10,7 @@
 #                      context instead of the build stage. For machines that reach no registry
 #                      (no rust image) or that built the binary already. Context layout:
 #                        bin/detarnet  lib/libonnxruntime.so.<ORT_VERSION>  model/*.onnx  model/*.json
-#                        tests/golden/detarnet-*.json (each card's golden pair, run at start-up)
+#                        model/golden/detarnet-*.json (each card's golden pair, run at start-up)
 #                      docker/test.sh lays out such a folder and builds this target with podman.
 #
 # Base images are build arguments, so a mirror or a locally made base can stand in:
@@ -102,9 +102,9 @@ ARG ORT_VERSION
 COPY --chmod=0755 bin/detarnet /usr/local/bin/detarnet
 COPY --chmod=0644 lib/libonnxruntime.so.${ORT_VERSION} /usr/local/lib/
 COPY --chmod=0644 model/*.onnx model/*.json /opt/detarnet/model/
-# Each card names its golden pair relative to the folder above model/; the service runs it at
-# start-up and does not serve a model that disagrees with it on this CPU.
-COPY --chmod=0644 tests/golden/detarnet-*.json /opt/detarnet/tests/golden/
+# Each card names its golden pair, model/golden/<name>.json; the service runs it at start-up and
+# does not serve a model that disagrees with it on this CPU.
+COPY --chmod=0644 model/golden/detarnet-*.json /opt/detarnet/model/golden/
 
 # ---------------------------------------------------------------------------------------------
 FROM runtime-base AS runtime
@@ -112,4 +112,4 @@ ARG ORT_VERSION
 COPY --from=build /out/detarnet /usr/local/bin/detarnet
 COPY --from=build /opt/ort/libonnxruntime.so.${ORT_VERSION} /usr/local/lib/
 COPY --chmod=0644 model/*.onnx model/*.json /opt/detarnet/model/
-COPY --chmod=0644 tests/golden/detarnet-*.json /opt/detarnet/tests/golden/
+COPY --chmod=0644 model/golden/detarnet-*.json /opt/detarnet/model/golden/

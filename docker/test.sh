@@ -14,7 +14,7 @@
 #    memory limit, ports published on ephemeral 127.0.0.1 ports; waits for /ready.
 # 4. checks: image metadata (user, ports, healthcheck, stop signal, exec-form entrypoint), PID 1
 #    is detarnet as uid 10001, HEALTHCHECK passes, a golden registration over HTTP (JSON) and
-#    gRPC (python grpcio from the project's environment) matches tests/golden to 1e-3, health and
+#    gRPC (python grpcio from the project's environment) matches model/golden to 1e-3, health and
 #    reflection over gRPC, then SIGTERM in the middle of a burst: every in-flight request must
 #    complete and the container must exit 0.
 # 5. prints image size, start-to-ready time, memory, drain time; removes container and image
@@ -30,7 +30,7 @@ cd "$root"
 cache=${DETARNET_CACHE:-$HOME/.cache/detarnet}
 ort_version=$(cat ONNXRUNTIME_VERSION)
 model=${DETARNET_TEST_MODEL:-detarnet-indoor-small}
-golden=tests/golden/$model.json
+golden=model/golden/$model.json
 image=${DETARNET_TEST_IMAGE:-localhost/detarnet:test}
 name=detarnet-test-$$
 keep_image=${KEEP_IMAGE:-0}
@@ -90,11 +90,11 @@ t0=$(date +%s.%N)
 if [ "$target" = runtime-prebuilt ]; then
   say "image build (target runtime-prebuilt, base $base)"
   ctx=$tmp/context
-  mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/model" "$ctx/tests/golden"
+  mkdir -p "$ctx/bin" "$ctx/lib" "$ctx/model/golden"
   cp "$bin" "$ctx/bin/detarnet"
   cp "$lib" "$ctx/lib/libonnxruntime.so.$ort_version"
   cp model/*.onnx model/*.json "$ctx/model/"
-  cp tests/golden/detarnet-*.json "$ctx/tests/golden/"
+  cp model/golden/detarnet-*.json "$ctx/model/golden/"
   # --network none: this build needs nothing from outside (the base has curl). RUST_IMAGE
   # points at the local base too, so that nothing ever asks a registry for the unused stage.
   podman build "${podman_opts[@]}" "${limits[@]}" --format docker --pull=never --network none \

@@ -690,7 +690,7 @@ async fn several_models_are_served_by_name() {
         let mut card: Value = serde_json::from_str(&text).unwrap();
         card["name"] = json!(name);
         card["version"] = json!(format!("{name}-v"));
-        card["golden"] = json!(common::repo_path("tests/golden/detarnet-indoor.json"));
+        card["golden"] = json!(common::repo_path("model/golden/detarnet-indoor.json"));
         std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
     }
     let server = common::start(&[

@@ -184,7 +184,7 @@ fn a_missing_onnxruntime_library_is_refused() {
 fn a_default_model_that_fails_its_self_check_is_refused() {
     // The card names another model's golden pair: the answers cannot agree.
     let dir = common::model_dir_with("self-check", |card| {
-        let other = common::repo_path("tests/golden/detarnet-indoor.json");
+        let other = common::repo_path("model/golden/detarnet-indoor.json");
         card["golden"] = other.to_str().unwrap().into();
     });
     let output = serve(&dir, &[]);
@@ -202,7 +202,7 @@ async fn a_variant_that_fails_its_self_check_is_left_out() {
     let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
     let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
     card["name"] = "wrong".into();
-    let other = common::repo_path("tests/golden/detarnet-indoor.json");
+    let other = common::repo_path("model/golden/detarnet-indoor.json");
     card["golden"] = other.to_str().unwrap().into();
     std::fs::write(dir.join("wrong.json"), card.to_string()).unwrap();
     let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;

@@ -131,3 +131,148 @@ fn nothing_cites_a_document_outside_the_repository() {
     }
     assert!(checked > 50, "only {checked} files read");
 }
+
+/// The module a Rust file under `src/` is (`["core", "solver"]` for `src/core/solver/mod.rs`,
+/// `[]` for the crate root).
+fn module_of(path: &Path) -> Vec<String> {
+    let relative = path.strip_prefix(Path::new(ROOT).join("src")).unwrap();
+    let mut parts: Vec<String> = relative
+        .iter()
+        .map(|p| p.to_string_lossy().into_owned())
+        .collect();
+    let file = parts.pop().unwrap();
+    let stem = file.trim_end_matches(".rs");
+    if !["mod", "lib", "main"].contains(&stem) {
+        parts.push(stem.to_string());
+    }
+    parts
+}
+
+/// Every path a Rust file's code names from `crate::`, `super::` or `self::`, as absolute
+/// segments, with `use` groups (`super::{a, b::c}`) expanded.
+fn paths_named(code: &str, module: &[String]) -> Vec<Vec<String>> {
+    fn tree(chars: &[char], mut i: usize, prefix: &[String], out: &mut Vec<Vec<String>>) -> usize {
+        let mut path = prefix.to_vec();
+        loop {
+            if chars.get(i) == Some(&'{') {
+                i += 1;
+                loop {
+                    while chars.get(i).is_some_and(|c| c.is_whitespace() || *c == ',') {
+                        i += 1;
+                    }
+                    if chars.get(i).is_none_or(|c| *c == '}') {
+                        return i + 1;
+                    }
+                    i = tree(chars, i, &path, out);
+                }
+            }
+            let start = i;
+            while chars
+                .get(i)
+                .is_some_and(|c| c.is_alphanumeric() || *c == '_')
+            {
+                i += 1;
+            }
+            if i == start {
+                out.push(path);
+                return i;
+            }
+            path.push(chars[start..i].iter().collect());
+            if chars.get(i) == Some(&':') && chars.get(i + 1) == Some(&':') {
+                i += 2;
+            } else {
+                out.push(path);
+                return i;
+            }
+        }
+    }
+    let chars: Vec<char> = code.chars().collect();
+    let mut out = Vec::new();
+    let word_start = |i: usize| i == 0 || !(chars[i - 1].is_alphanumeric() || chars[i - 1] == '_');
+    let mut i = 0;
+    while i < chars.len() {
+        let rest: String = chars[i..chars.len().min(i + 7)].iter().collect();
+        if !word_start(i) {
+            i += 1;
+            continue;
+        }
+        let mut base: Vec<String> = module.to_vec();
+        let mut j = i;
+        if rest.starts_with("crate::") {
+            base.clear();
+            j += 7;
+        } else if rest.starts_with("self::") {
+            j += 6;
+        } else if rest.starts_with("super::") {
+            // A `mod.rs` is its directory's module (`module_of`): its `super` is the one above.
+            while chars[j..].starts_with(&['s', 'u', 'p', 'e', 'r', ':', ':']) {
+                base.pop();
+                j += 7;
+            }
+        } else {
+            i += 1;
+            continue;
+        }
+        i = tree(&chars, j, &base, &mut out).max(i + 1);
+    }
+    out
+}
+
+/// Sibling modules of `src/` that name each other, directly or round a longer circle: each
+/// module's subtree counts as one node among its siblings, and a parent may name its children
+/// (and they their parent's items) without making a circle.
+#[test]
+fn no_module_of_src_names_a_sibling_that_names_it_back() {
+    let sources = files("src", &[".rs"]);
+    let modules: std::collections::BTreeSet<Vec<String>> =
+        sources.iter().map(|(path, _)| module_of(path)).collect();
+    // Edges between siblings, keyed by their parent.
+    let mut edges: std::collections::BTreeMap<
+        Vec<String>,
+        std::collections::BTreeSet<(String, String)>,
+    > = Default::default();
+    for (path, text) in &sources {
+        let from = module_of(path);
+        for named in paths_named(&outside_tests(text), &from) {
+            // The module the path ends in: its longest prefix that is a file of src/.
+            let Some(to) = (0..=named.len())
+                .rev()
+                .map(|n| named[..n].to_vec())
+                .find(|m| modules.contains(m))
+            else {
+                continue;
+            };
+            let common = from.iter().zip(&to).take_while(|(a, b)| a == b).count();
+            if common < from.len() && common < to.len() {
+                edges
+                    .entry(from[..common].to_vec())
+                    .or_default()
+                    .insert((from[common].clone(), to[common].clone()));
+            }
+        }
+    }
+    assert!(
+        edges.values().map(|e| e.len()).sum::<usize>() > 20,
+        "the reader found too few names to judge: {edges:?}"
+    );
+    for (parent, siblings) in &edges {
+        // A circle exists where some module reaches itself again by following edges.
+        for (start, _) in siblings {
+            let mut reached = vec![start.clone()];
+            let mut trail: Vec<String> = Vec::new();
+            while let Some(at) = reached.pop() {
+                for (_, next) in siblings.iter().filter(|(a, _)| *a == at) {
+                    assert!(
+                        next != start,
+                        "a circle among the modules of crate::{}: {start} -> .. -> {at} -> {start} (edges {siblings:?})",
+                        parent.join("::")
+                    );
+                    if !trail.contains(next) {
+                        trail.push(next.clone());
+                        reached.push(next.clone());
+                    }
+                }
+            }
+        }
+    }
+}

@@ -22,6 +22,7 @@ import torch
 
 from training.golden import (
     INLIER_THRESHOLD_M,
+    MODEL_GOLDEN_DIR,
     TWIN_GOLDEN,
     TWIN_SETS,
     refresh_consensus_answers,
@@ -59,7 +60,6 @@ def main() -> None:
     ap.add_argument("--name", default="detarnet-indoor")
     ap.add_argument("--version", default="0.1.0")
     ap.add_argument("--model-dir", type=Path, default=Path("model"))
-    ap.add_argument("--golden-dir", type=Path, default=Path("tests/golden"))
     ap.add_argument("--metrics", type=Path, help="validation metrics JSON (from evaluate.py) for the card")
     ap.add_argument(
         "--inlier-threshold", type=float, help="metres (default: the checkpoint's train_config, else 0.1)"
@@ -76,12 +76,11 @@ def main() -> None:
     args = ap.parse_args()
 
     if args.twin_pairs:
-        path = args.golden_dir / TWIN_GOLDEN.name
-        path.write_text(json.dumps(twin_pairs(args.twin_pairs)))
-        print("wrote", path)
+        TWIN_GOLDEN.write_text(json.dumps(twin_pairs(args.twin_pairs)))
+        print("wrote", TWIN_GOLDEN)
         return
     if args.refresh_consensus:
-        print("rewrote", ", ".join(map(str, refresh_consensus_answers(args.golden_dir))))
+        print("rewrote", ", ".join(map(str, refresh_consensus_answers(args.model_dir))))
         return
     if args.checkpoint:
         net, ckpt = load_checkpoint(args.checkpoint)
@@ -96,13 +95,13 @@ def main() -> None:
     if args.inlier_threshold is not None:
         threshold = args.inlier_threshold
     net.eval()
-    args.model_dir.mkdir(parents=True, exist_ok=True)
-    args.golden_dir.mkdir(parents=True, exist_ok=True)
+    golden_name = f"{MODEL_GOLDEN_DIR}/{args.name}.json"
+    golden_path = args.model_dir / golden_name
+    golden_path.parent.mkdir(parents=True, exist_ok=True)
     onnx_path = args.model_dir / f"{args.name}.onnx"
     export_onnx(net, onnx_path)
-    golden_path = args.golden_dir / f"{args.name}.json"
     write_golden(net, args.name, centering, golden_path, threshold=threshold)
-    write_consensus_golden(args.golden_dir)
+    write_consensus_golden()
 
     card = {
         "name": args.name,
@@ -121,7 +120,7 @@ def main() -> None:
         "model_config": net.cfg.to_dict(),
         "training": training,
         "validation": json.loads(args.metrics.read_text()) if args.metrics else None,
-        "golden": str(golden_path),
+        "golden": golden_name,
     }
     if args.regime or args.right:
         right = [

@@ -82,7 +82,7 @@ def write_nan_network(directory: Path = NAN_NETWORK) -> list[Path]:
         "input_centering": "none",
         "inlier_threshold_m": 0.1,
         # Resolved against the folder above the model directory, as a shipped card's is.
-        "golden": f"{NAN_NETWORK.name}/{golden.name}",
+        "golden": golden.name,
     }
     card_path = directory / f"{name}.json"
     card_path.write_text(json.dumps(card, indent=2) + "\n")

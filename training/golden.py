@@ -22,6 +22,9 @@ from training.graph import OnnxNetwork
 from training.model import register
 
 GOLDEN_N = 512
+# A model's golden pair lives beside it, `<model dir>/golden/<name>.json`, named by its card relative
+# to the model directory: serving reads it at start-up. The estimator's own goldens are the tests'.
+MODEL_GOLDEN_DIR = "golden"
 CONSENSUS_GOLDEN = Path("tests/golden/consensus.json")
 TWIN_GOLDEN = Path("tests/golden/twin-pairs.json")
 # The held-out generated sets the twin check draws from (training/README.md says how each is made),
@@ -75,23 +78,22 @@ def solve(net, correspondences: np.ndarray, centering: str, threshold: float = I
     }
 
 
-def refresh_consensus_answers(golden_dir: Path) -> list[Path]:
+def refresh_consensus_answers(model_dir: Path) -> list[Path]:
     """Re-derives every golden file's consensus answer from the logits it stores, for a change
     of the estimator alone: the network's outputs, and so the models, stay as they are."""
-    fixed = (CONSENSUS_GOLDEN.name, TWIN_GOLDEN.name)
-    paths = sorted(p for p in golden_dir.glob("*.json") if p.name not in fixed)
+    paths = sorted((model_dir / MODEL_GOLDEN_DIR).glob("*.json"))
     for path in paths:
         golden = json.loads(path.read_text())
         golden.update(stored_consensus_answer(golden))
         path.write_text(json.dumps(golden))
-    twin = golden_dir / TWIN_GOLDEN.name
+    twin = TWIN_GOLDEN
     if twin.exists():
         golden = json.loads(twin.read_text())
         for case in golden["cases"]:
             case.update(stored_consensus_answer(case))
         twin.write_text(json.dumps(golden))
         paths.append(twin)
-    return [*paths, write_consensus_golden(golden_dir)]
+    return [*paths, write_consensus_golden()]
 
 
 def stored_consensus_answer(stored: dict) -> dict:
@@ -215,7 +217,6 @@ def consensus_case() -> dict:
     }
 
 
-def write_consensus_golden(golden_dir: Path) -> Path:
-    path = golden_dir / CONSENSUS_GOLDEN.name
-    path.write_text(json.dumps(consensus_case()))
-    return path
+def write_consensus_golden() -> Path:
+    CONSENSUS_GOLDEN.write_text(json.dumps(consensus_case()))
+    return CONSENSUS_GOLDEN

@@ -112,8 +112,8 @@ pub struct ModelFile {
 }
 
 /// The answer a model must give on its card's golden pair (`"golden"`, which every card must
-/// name: a path relative to the directory above the model directory, as `model/` and
-/// `tests/golden/` sit in the repository; written by `training/export.py`): the service's
+/// name: a path relative to the model directory, `golden/<model>.json` for the exports, so a
+/// model directory carries all that serving reads; written by `training/export.py`): the service's
 /// default answer and the logits, within the file's tolerances. A quantised variant names its fp32 source's file and states its own,
 /// looser logit tolerance (`quantization.logit_tolerance`).
 #[derive(Debug, Clone, Deserialize)]
@@ -137,8 +137,7 @@ impl SelfCheck {
     fn load(model_dir: &Path, card: &ModelCard) -> Result<Self, LoadError> {
         // `ModelCard::from_json` has required the field.
         let relative = card.raw["golden"].as_str().unwrap_or_default();
-        let base = model_dir.parent().unwrap_or(model_dir);
-        let path = base.join(relative);
+        let path = model_dir.join(relative);
         let fail = |message: String| LoadError::Model {
             path: path.clone(),
             message: format!("the golden pair of model {:?}: {message}", card.name),
@@ -402,7 +401,7 @@ mod tests {
         serde_json::json!({
             "name": name, "version": "1", "input_centering": "none",
             "onnx_sha256": EMPTY_SHA256,
-            "golden": concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/detarnet-indoor-small.json"),
+            "golden": concat!(env!("CARGO_MANIFEST_DIR"), "/model/golden/detarnet-indoor-small.json"),
         })
         .to_string()
     }

@@ -32,7 +32,7 @@ pub fn model_dir_with(test: &str, edit: impl Fn(&mut serde_json::Value)) -> Path
     let text = std::fs::read_to_string(shipped.join(format!("{name}.json"))).unwrap();
     let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
     // The golden pair stays where the repository keeps it (an absolute path wins the join).
-    let golden = repo_path(card["golden"].as_str().unwrap());
+    let golden = shipped.join(card["golden"].as_str().unwrap());
     card["golden"] = golden.to_str().unwrap().into();
     edit(&mut card);
     std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
@@ -172,7 +172,7 @@ pub struct Transform {
     pub translation: [f64; 3],
 }
 
-/// `tests/golden/<model>.json` (training/export.py): top level is the service's default
+/// `model/golden/<model>.json` (training/export.py): top level is the service's default
 /// answer (consensus estimator), `network` the paper's estimator.
 #[derive(Debug, Deserialize)]
 pub struct Golden {
@@ -198,9 +198,9 @@ pub fn golden() -> Golden {
     golden_of("detarnet-indoor-small")
 }
 
-/// `tests/golden/<model>.json`, written by training/export.py.
+/// `model/golden/<model>.json`, written by training/export.py.
 pub fn golden_of(model: &str) -> Golden {
-    let path = repo_path(&format!("tests/golden/{model}.json"));
+    let path = repo_path(&format!("model/golden/{model}.json"));
     let text = std::fs::read_to_string(&path).expect("golden file written by training/");
     serde_json::from_str(&text).expect("golden file format of ARCHITECTURE.md")
 }
@@ -211,7 +211,8 @@ pub fn golden_of(model: &str) -> Golden {
 /// logits within the looser tolerance its card states.
 pub fn golden_of_card(card: &serde_json::Value) -> Golden {
     let golden = |path: &serde_json::Value| {
-        let path = repo_path(path.as_str().expect("card names its golden file"));
+        let relative = path.as_str().expect("card names its golden file");
+        let path = repo_path("model").join(relative);
         let text = std::fs::read_to_string(&path).expect("golden file written by training/");
         serde_json::from_str::<Golden>(&text).expect("golden file format of ARCHITECTURE.md")
     };

@@ -77,7 +77,7 @@ FP32_CARDS = sorted(
 def test_shipped_model_card_and_golden_agree(card_path):
     """Each committed fp32 model reproduces its own golden file under onnxruntime."""
     card = json.loads(card_path.read_text())
-    golden = json.loads(Path(card["golden"]).read_text())
+    golden = json.loads((card_path.parent / card["golden"]).read_text())
     session = ort.InferenceSession("model/" + card["onnx"], providers=["CPUExecutionProvider"])
     t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
     assert np.abs(t[0] - golden["network_translation"]).max() < golden["tolerance"]

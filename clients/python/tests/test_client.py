@@ -16,7 +16,7 @@ sys.path.insert(0, str(ROOT / "clients" / "python"))
 from detarnet_client import Client, CloudsRegistration, RegistrationError
 from server import Server
 
-GOLDEN = json.loads((ROOT / "tests" / "golden" / "detarnet-indoor-small.json").read_text())
+GOLDEN = json.loads((ROOT / "model" / "golden" / "detarnet-indoor-small.json").read_text())
 
 
 @pytest.fixture(scope="module")
