@@ -89,8 +89,8 @@ def context_norm(f: torch.Tensor) -> torch.Tensor:
     """Per sample, per channel: (f - mean_N) / sqrt(var_N + eps), biased variance.
 
     Written as LayerNormalization over the last (N) axis: onnxruntime runs it as one kernel
-    parallel over rows, where its InstanceNormalization (the same maths) is single-threaded
-    and measured slower here even with batch norm folded into it (BENCHMARKS.md).
+    parallel over rows, where its InstanceNormalization (the same maths) is single-threaded,
+    even with batch norm folded into it.
     """
     return F.layer_norm(f, f.shape[-1:], eps=CN_EPS)
 
