@@ -17,6 +17,16 @@ Methods (one pair at a time, as a client sends them; each timed on its own, noth
   kabsch-all      plain Kabsch over all correspondences with equal weights (numpy): the floor
 RANSAC sees only the first --ransac-pairs pairs, and stops early after --ransac-budget-s; every
 method is also scored on the pairs RANSAC finished ("ransac_subset"), the like-for-like comparison.
+
+On raw scans (`--scans SET` of `training.scanpairs generate`, `--lidar-pair` for the real pair of
+`../shared/data/lidar_pair` both ways), each pair in turn:
+  service-http    the release server, POST /register/clouds (multipart NPY through the Python
+                  client), the --model's card giving voxel, threshold and tolerances
+  kiss-matcher    KISS-Matcher (PyPI) on the same float32 points at the card's voxel size,
+                  its whole pipeline (voxel grid, FPFH, matching, GNC) timed in the call
+
+    PYTHONPATH=. ~/.cache/detarnet/venv/bin/python bench/peers.py --scans clouds-outdoor --lidar-pair \
+        --model detarnet-outdoor --out bench/results/peers-outdoor.json
 """
 
 from __future__ import annotations
@@ -41,6 +51,7 @@ from training.graph import OnnxNetwork
 from training.model import DetarNet, ModelConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from matching import card_tolerances, pairs
 from server import ROOT, Server
 
 SERVER_TIMING: dict[str, list[float]] = {}  # the service's own timing_ms per stage, per pair
@@ -98,6 +109,67 @@ def kabsch_all(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
     return np.array(rs), np.array(ts), times
 
 
+def scan_points(path: Path) -> np.ndarray:
+    """A scan file's points as float32 [N, 3]: NPY as written by `pairs`, PCD through Open3D."""
+    if path.suffix == ".npy":
+        return np.load(path).astype(np.float32)
+    import open3d as o3d
+
+    return np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32)
+
+
+def scans_main(args) -> None:
+    """The service's scans-in route against KISS-Matcher on the same raw scans."""
+    import kiss_matcher
+    from detarnet_client import Client
+
+    card = json.loads((ROOT / "model" / f"{args.model}.json").read_text())
+    voxel, right = card["voxel_size_m"], card_tolerances(ROOT / "model", args.model)
+    scans = [
+        (name, scan_points(s), scan_points(t), m)
+        for name, s, t, m in pairs(args.scans, args.lidar_pair, args.pairs)
+    ]
+    rows = []
+    with Server() as server:  # its default threads: all the cores
+        client = Client(f"http://127.0.0.1:{server.http}", timeout=120)
+        client.register_clouds(scans[0][1], scans[0][2], model=args.model)  # warm-up
+        for name, source, target, motion in scans:
+            row = {"pair": name, "points": [len(source), len(target)]}
+            start = time.perf_counter()
+            answer = client.register_clouds(source, target, model=args.model)
+            row["service-http"] = (answer.transformation, time.perf_counter() - start, answer.valid)
+            matcher = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(voxel))
+            start = time.perf_counter()
+            found = matcher.estimate(source.astype(np.float32), target.astype(np.float32))
+            seconds = time.perf_counter() - start
+            kiss = np.eye(4)
+            kiss[:3, :3], kiss[:3, 3] = np.array(found.rotation), np.array(found.translation).ravel()
+            row["kiss-matcher"] = (kiss, seconds, bool(found.valid))
+            for method in ("service-http", "kiss-matcher"):
+                transform, seconds, valid = row[method]
+                re = float(metrics.rotation_error_deg(motion[:3, :3], transform[:3, :3]))
+                te = float(metrics.translation_error(motion[:3, 3], transform[:3, 3]))
+                ok = [bool(re < d and te < m) for d, m in right]
+                row[method] = {"re_deg": re, "te_m": te, "right": ok, "valid": valid, "seconds": seconds}
+            rows.append(row)
+            print(name, *(f"{m}: {'+'.join('ok' if r else '--' for r in row[m]['right'])} "
+                          f"{1e3 * row[m]['seconds']:.0f} ms" for m in ("service-http", "kiss-matcher")), flush=True)  # fmt: skip
+    results = {}
+    for method in ("service-http", "kiss-matcher"):
+        results[method] = {
+            "right": [sum(r[method]["right"][k] for r in rows) for k in range(len(right))],
+            "valid_and_wrong": sum(r[method]["valid"] and not r[method]["right"][0] for r in rows),
+            "ms_per_pair_median": 1e3 * float(np.median([r[method]["seconds"] for r in rows])),
+        }
+        print(method, results[method])
+    out = {"meta": {"scans": args.scans, "lidar_pair": args.lidar_pair, "model": args.model,
+                    "right_within": right, "threads": args.threads, "pairs": len(rows)},
+           "methods": results, "per_pair": rows}  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--set", default="val4")
@@ -111,7 +183,14 @@ def main() -> None:
         "--threshold", type=float, default=0.1, help="RANSAC / FGR / consensus inlier distance (m)"
     )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "peers.json")
+    ap.add_argument("--scans", help="raw scan pairs of this cached set instead of --set's correspondences")
+    ap.add_argument(
+        "--lidar-pair", action="store_true", help="with the scans: the real LiDAR pair, both ways"
+    )
+    ap.add_argument("--model", default="detarnet-outdoor", help="with the scans: the model (card) to ask for")
     args = ap.parse_args()
+    if args.scans or args.lidar_pair:
+        return scans_main(args)
     torch.set_num_threads(args.threads)
 
     data = load_sets([args.set], limit=args.pairs)

@@ -55,7 +55,8 @@ fn benches(c: &mut Criterion) {
             group.bench_function(BenchmarkId::new(name, threads), |bench| {
                 bench.iter(|| {
                     let n = 4 * scan::NETWORK_N;
-                    scan::correspondences(&sa, &sb, matching, n, threads, &never_abandoned)
+                    let budget = scan::MatchBudget::default();
+                    scan::correspondences(&sa, &sb, matching, n, budget, threads, &never_abandoned)
                 })
             });
         }

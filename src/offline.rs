@@ -212,6 +212,7 @@ pub fn correspondences(args: &CorrespondencesArgs) -> Result<()> {
         &target,
         matching(&args.scan),
         args.scan.max_candidates,
+        scan::MatchBudget::default(),
         threads,
         &scan::never_abandoned,
     )

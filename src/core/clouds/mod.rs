@@ -92,6 +92,7 @@ pub fn register_clouds(
         &target,
         request.matching,
         request.max_candidates.max(NETWORK_N),
+        scan::MatchBudget::default(),
         threads,
         abandoned,
     ) else {

@@ -170,12 +170,13 @@ impl Scan {
     }
 
     /// For each of `queries` (indices into this scan), the nearest point of `other` in FPFH
-    /// space (Euclidean in 33-D, ties to the lower index) among the `MATCH_CHECKS` that a
+    /// space (Euclidean in 33-D, ties to the lower index) among the `checks` that a
     /// best-bin-first walk measures: the exact one where the walk ends within them.
     fn matches(
         &self,
         other: &Scan,
         queries: &[usize],
+        checks: usize,
         threads: usize,
         abandoned: Abandoned,
     ) -> Option<Vec<usize>> {
@@ -184,7 +185,7 @@ impl Scan {
                 .map(|q| {
                     other
                         .fpfh_tree
-                        .nearest_within_checks(&self.fpfh()[queries[q]], MATCH_CHECKS)
+                        .nearest_within_checks(&self.fpfh()[queries[q]], checks)
                         .map_or(0, |n| n.index)
                 })
                 .collect()
@@ -202,7 +203,8 @@ pub enum Matching {
     /// The sampled ones first, then every other source point's nearest target and every
     /// target point's nearest source (mutual matches before one-sided ones), up to
     /// `max_candidates`: more inliers for the consensus, scored by the network in chunks of
-    /// its own N.
+    /// its own N. A scan of more voxels than `MatchBudget::queries` is looked up at an even
+    /// stride of them (`MatchBudget`).
     #[default]
     Both,
 }
@@ -244,12 +246,33 @@ impl Matches {
     }
 }
 
+/// How much of two scans `Matching::Both` looks up, which bounds its cost whatever the scans.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MatchBudget {
+    /// Descriptors one lookup measures at most (`KdTree::nearest_within_checks`).
+    pub checks: usize,
+    /// Voxels of a scan looked up on their own account, at an even stride beyond it; the
+    /// target voxels the source's lookups found are looked up back besides, so every forward
+    /// match can be tested for being mutual.
+    pub queries: usize,
+}
+
+impl Default for MatchBudget {
+    fn default() -> Self {
+        MatchBudget {
+            checks: MATCH_CHECKS,
+            queries: MAX_QUERIES,
+        }
+    }
+}
+
 /// The correspondences `matching` picks between two non-empty scans.
 pub fn correspondences(
     source: &Scan,
     target: &Scan,
     matching: Matching,
     max_candidates: usize,
+    budget: MatchBudget,
     threads: usize,
     abandoned: Abandoned,
 ) -> Option<Matches> {
@@ -258,7 +281,7 @@ pub fn correspondences(
     // the training data repeats points of small scans.
     let sampled: Vec<usize> = (0..NETWORK_N).map(|i| i * m / NETWORK_N).collect();
     if matching == Matching::Sampled {
-        let nearest = source.matches(target, &sampled, threads, abandoned)?;
+        let nearest = source.matches(target, &sampled, budget.checks, threads, abandoned)?;
         return Some(Matches {
             pairs: sampled
                 .iter()
@@ -268,14 +291,30 @@ pub fn correspondences(
             sampled: NETWORK_N,
         });
     }
-    let mut forward_queries = queried(m);
+    let mut forward_queries = queried(m, budget.queries);
     forward_queries.extend(&sampled);
     forward_queries.sort_unstable();
     forward_queries.dedup();
-    let forward = nearest_of(source, target, &forward_queries, threads, abandoned)?;
+    let forward = nearest_of(source, target, &forward_queries, budget, threads, abandoned)?;
     let mut pairs: Vec<(u32, u32)> = sampled.iter().map(|&s| (s as u32, forward[s])).collect();
     let n_sampled = pairs.len();
-    let backward = nearest_of(target, source, &queried(target.len()), threads, abandoned)?;
+    let mut backward_queries = queried(target.len(), budget.queries);
+    backward_queries.extend(
+        forward
+            .iter()
+            .filter(|&&t| t != UNQUERIED)
+            .map(|&t| t as usize),
+    );
+    backward_queries.sort_unstable();
+    backward_queries.dedup();
+    let backward = nearest_of(
+        target,
+        source,
+        &backward_queries,
+        budget,
+        threads,
+        abandoned,
+    )?;
     let mut taken = std::collections::HashSet::with_capacity(m + target.len());
     taken.extend(pairs.iter().copied());
     let mut mutual = Vec::new();
@@ -306,21 +345,23 @@ pub fn correspondences(
 /// one of them. BENCHMARKS.md#scans-matching has the recall and cost against exact matching.
 pub const MATCH_CHECKS: usize = 512;
 
-/// Most voxels of one scan that `Matching::Both` looks up, evenly strided over the grid's
-/// order beyond it (the sampled ones are always among them): with `MATCH_CHECKS` it bounds
-/// the matching of the largest scans the service takes, and the consensus weighs at most
-/// `max_candidates` of the matches anyway.
-pub const MAX_QUERIES: usize = 32_768;
+/// Voxels of one scan that `Matching::Both` looks up on their own account, evenly strided over
+/// the grid's order beyond it (the sampled ones are always among them; the target voxels that
+/// the source's lookups found are looked up back besides). Each side then yields about as many
+/// matches as the consensus weighs (`max_candidates`, 10240 by default) at most anyway, and
+/// the matching of a scan costs at most about three times this many lookups, whatever its
+/// size. BENCHMARKS.md#scans-matching has what it keeps against looking every voxel up.
+pub const MAX_QUERIES: usize = 8_192;
 
 /// Marks a voxel `Matching::Both` did not look up (beyond `MAX_QUERIES`).
 const UNQUERIED: u32 = u32::MAX;
 
-/// The voxels of an `n`-voxel scan that `Matching::Both` looks up.
-fn queried(n: usize) -> Vec<usize> {
-    if n <= MAX_QUERIES {
+/// The voxels of an `n`-voxel scan that `Matching::Both` looks up on their own account.
+fn queried(n: usize, most: usize) -> Vec<usize> {
+    if n <= most {
         (0..n).collect()
     } else {
-        (0..MAX_QUERIES).map(|i| i * n / MAX_QUERIES).collect()
+        (0..most).map(|i| i * n / most).collect()
     }
 }
 
@@ -330,10 +371,11 @@ fn nearest_of(
     from: &Scan,
     to: &Scan,
     queries: &[usize],
+    budget: MatchBudget,
     threads: usize,
     abandoned: Abandoned,
 ) -> Option<Vec<u32>> {
-    let found = from.matches(to, queries, threads, abandoned)?;
+    let found = from.matches(to, queries, budget.checks, threads, abandoned)?;
     let mut all = vec![UNQUERIED; from.len()];
     for (&q, t) in queries.iter().zip(found) {
         all[q] = t as u32;
@@ -424,9 +466,26 @@ mod tests {
         assert_eq!(one.points(), three.points());
         assert_eq!(one.normals, three.normals);
         assert_eq!(one.fpfh(), three.fpfh());
-        let a = correspondences(&one, &one, Matching::Both, 10_000, 1, &never_abandoned).unwrap();
-        let b =
-            correspondences(&three, &three, Matching::Both, 10_000, 3, &never_abandoned).unwrap();
+        let a = correspondences(
+            &one,
+            &one,
+            Matching::Both,
+            10_000,
+            MatchBudget::default(),
+            1,
+            &never_abandoned,
+        )
+        .unwrap();
+        let b = correspondences(
+            &three,
+            &three,
+            Matching::Both,
+            10_000,
+            MatchBudget::default(),
+            3,
+            &never_abandoned,
+        )
+        .unwrap();
         assert_eq!(a, b);
         assert_eq!(a.sampled, NETWORK_N);
         // Matching a scan to itself: every point's nearest descriptor is its own (or a twin's).
@@ -435,10 +494,60 @@ mod tests {
             .filter(|(s, t)| one.fpfh()[*s as usize] == one.fpfh()[*t as usize])
             .count();
         assert_eq!(same, a.sampled);
-        let sampled =
-            correspondences(&one, &one, Matching::Sampled, 10_000, 2, &never_abandoned).unwrap();
+        let sampled = correspondences(
+            &one,
+            &one,
+            Matching::Sampled,
+            10_000,
+            MatchBudget::default(),
+            2,
+            &never_abandoned,
+        )
+        .unwrap();
         assert_eq!(sampled.pairs, a.pairs[..NETWORK_N]);
         assert_eq!(sampled.rows(&one, &one).len(), NETWORK_N * 6);
+    }
+
+    #[test]
+    fn a_scan_beyond_the_query_budget_is_looked_up_at_a_stride_and_keeps_the_sampled_first() {
+        // 2 cm voxels: every point of the corner its own voxel, well above the network's N.
+        let cloud = Cloud::new("source", corner()).unwrap();
+        let p = Preprocessing::for_voxel(0.02);
+        let scan = Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 2, &never_abandoned).unwrap();
+        assert!(scan.len() > 3 * NETWORK_N, "{} voxels", scan.len());
+        let unbounded = MatchBudget {
+            queries: usize::MAX,
+            ..MatchBudget::default()
+        };
+        let budget = MatchBudget {
+            queries: scan.len() / 4,
+            ..MatchBudget::default()
+        };
+        let both = |budget, threads| {
+            correspondences(
+                &scan,
+                &scan,
+                Matching::Both,
+                usize::MAX,
+                budget,
+                threads,
+                &never_abandoned,
+            )
+            .unwrap()
+        };
+        let (all, bounded) = (both(unbounded, 1), both(budget, 1));
+        assert_eq!(bounded, both(budget, 3));
+        // The network's input is what it was trained on, whatever the budget.
+        assert_eq!(bounded.pairs[..bounded.sampled], all.pairs[..all.sampled]);
+        // Fewer lookups, each the one the unbounded matching makes: a subset of its matches.
+        assert!(
+            bounded.pairs.len() < all.pairs.len() * 3 / 4,
+            "{} of {}",
+            bounded.pairs.len(),
+            all.pairs.len()
+        );
+        let every: std::collections::HashSet<_> = all.pairs.iter().collect();
+        assert!(bounded.pairs.iter().all(|pair| every.contains(pair)));
     }
 
     #[test]
@@ -454,6 +563,17 @@ mod tests {
         let gone_after_one = || looks.fetch_add(1, Ordering::SeqCst) >= 1;
         assert!(Scan::new(&cloud, [0.5, 0.5, 0.5], &p, 1, &gone_after_one).is_none());
         assert_eq!(looks.load(Ordering::SeqCst), 2);
-        assert!(correspondences(&scan, &scan, Matching::Both, 10_000, 2, &|| true).is_none());
+        assert!(
+            correspondences(
+                &scan,
+                &scan,
+                Matching::Both,
+                10_000,
+                MatchBudget::default(),
+                2,
+                &|| true
+            )
+            .is_none()
+        );
     }
 }

@@ -1,0 +1,152 @@
+"""A/B of two detarnet binaries on held-out scan pairs, offline (`detarnet register --json`):
+per pair, whether each answer is right and where its time went, the two binaries run one
+after the other on each pair (alternating which goes first), so load on the machine falls on
+both alike. For changes to the scans-in path (matching budgets, preprocessing):
+
+    python bench/matching.py /tmp/detarnet-before target/release/detarnet --set clouds-outdoor \\
+        --model-dir model --model detarnet-outdoor --threads 1 --out bench/results/matching.json
+
+`--set` is a set of `training.scanpairs generate` (raw scans with their motion) in the cache;
+`--lidar-pair` adds the real LiDAR pair of `../shared/data/lidar_pair`, both ways. A pair is
+right within each `--right DEG,M` (default: the card's `regime.right`, else 5 degrees, 15 cm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from training import datasets, metrics
+
+LIDAR_PAIR = ROOT.parent / "shared" / "data" / "lidar_pair"
+STAGES = ("preprocessing", "inference", "solve", "total")
+
+
+def pairs(
+    set_name: str | None, lidar_pair: bool, limit: int | None
+) -> list[tuple[str, Path, Path, np.ndarray]]:
+    """(name, source file, target file, 4x4 source-to-target motion) for each pair."""
+    out = []
+    if set_name:
+        tmp = Path(tempfile.mkdtemp(prefix="detarnet-matching-"))
+        for path in sorted(datasets.set_dir(set_name).glob("pair-*.npz"))[:limit]:
+            z = np.load(path)
+            src, tgt = tmp / f"{path.stem}-source.npy", tmp / f"{path.stem}-target.npy"
+            np.save(src, z["source"])
+            np.save(tgt, z["target"])
+            out.append((path.stem, src, tgt, z["transform"]))
+    if lidar_pair:
+        if not LIDAR_PAIR.is_dir():
+            raise SystemExit(f"--lidar-pair: {LIDAR_PAIR} is absent")
+        a, b = LIDAR_PAIR / "251371071.pcd", LIDAR_PAIR / "251370668.pcd"
+        motion = np.loadtxt(LIDAR_PAIR / "relative.txt")
+        out += [("lidar-pair", a, b, motion), ("lidar-pair-reversed", b, a, np.linalg.inv(motion))]
+    return out
+
+
+def register(binary: str, source: Path, target: Path, args: list[str]) -> dict:
+    p = subprocess.run(
+        [binary, "register", str(source), str(target), "--json", *args],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
+    if p.returncode != 0:
+        raise RuntimeError(f"{binary} on {source.name}: {p.stderr.strip()[-400:]}")
+    return json.loads(p.stdout)
+
+
+def scored(answer: dict, motion: np.ndarray, right: list[tuple[float, float]]) -> dict:
+    re = float(metrics.rotation_error_deg(motion[:3, :3], np.array(answer["rotation"])))
+    te = float(metrics.translation_error(motion[:3, 3], np.array(answer["translation"])))
+    return {
+        "re_deg": re,
+        "te_m": te,
+        "right": [bool(re < d and te < m) for d, m in right],
+        "valid": answer["valid"],
+        "num_inliers": answer["num_inliers"],
+        "correspondences": answer["scans"]["correspondences"],
+        "voxels": [answer["scans"]["source_voxels"], answer["scans"]["target_voxels"]],
+        "ms": {s: answer["timing_ms"][s] for s in STAGES},
+    }
+
+
+def card_tolerances(model_dir: Path, model: str | None) -> list[tuple[float, float]]:
+    cards = [model_dir / f"{model}.json"] if model else sorted(model_dir.glob("*.json"))
+    for card in cards:
+        right = json.loads(card.read_text()).get("regime", {}).get("right")
+        if right and model:
+            return [(r["rotation_deg"], r["translation_m"]) for r in right]
+    return [(metrics.RECALL_RE_DEG, metrics.RECALL_TE_M)]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("before")
+    ap.add_argument("after")
+    ap.add_argument("--set")
+    ap.add_argument("--lidar-pair", action="store_true")
+    ap.add_argument("--pairs", type=int, help="the set's first PAIRS pairs")
+    ap.add_argument("--model-dir", type=Path, default=ROOT / "model")
+    ap.add_argument("--model")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--voxel", type=float, help="default: the card's")
+    ap.add_argument("--right", action="append", default=[], metavar="DEG,M")
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    right = [tuple(map(float, r.split(","))) for r in a.right] or card_tolerances(a.model_dir, a.model)
+    args = ["--threads", str(a.threads), "--model-dir", str(a.model_dir)]
+    args += ["--model", a.model] if a.model else []
+    args += ["--voxel", str(a.voxel)] if a.voxel else []
+    binaries = {"before": a.before, "after": a.after}
+    rows = []
+    for i, (name, src, tgt, motion) in enumerate(pairs(a.set, a.lidar_pair, a.pairs)):
+        order = list(binaries) if i % 2 == 0 else list(binaries)[::-1]
+        row = {"pair": name}
+        for which in order:
+            row[which] = scored(register(binaries[which], src, tgt, args), motion, right)
+        rows.append(row)
+        print(
+            name,
+            *(f"{w}: {'+'.join('ok' if r else '--' for r in row[w]['right'])} "
+              f"{row[w]['ms']['preprocessing']:.0f}/{row[w]['ms']['total']:.0f} ms" for w in binaries),
+            flush=True,
+        )  # fmt: skip
+    if not rows:
+        raise SystemExit("no pairs: name --set and/or --lidar-pair")
+    summary = {}
+    for which in binaries:
+        summary[which] = {
+            "right": [sum(r[which]["right"][k] for r in rows) for k in range(len(right))],
+            "valid_and_right": sum(r[which]["valid"] and r[which]["right"][0] for r in rows),
+            "valid_and_wrong": sum(r[which]["valid"] and not r[which]["right"][0] for r in rows),
+            "median_ms": {s: float(np.median([r[which]["ms"][s] for r in rows])) for s in STAGES},
+        }
+    changed = sum(r["before"]["right"] != r["after"]["right"] for r in rows)
+    print(f"{len(rows)} pairs, right within {right}; pairs whose success changes: {changed}")
+    for which, s in summary.items():
+        print(f"{which:6s} right {s['right']} valid&right {s['valid_and_right']} valid&wrong {s['valid_and_wrong']} "
+              f"median ms {', '.join(f'{k} {v:.0f}' for k, v in s['median_ms'].items())}")  # fmt: skip
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        result = {
+            "binaries": binaries,
+            "args": args,
+            "right_within": right,
+            "summary": summary,
+            "pairs": rows,
+        }
+        a.out.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
