@@ -43,9 +43,18 @@ FEATURES = (
     "searched",
     "rmse_share",
 )
-# Right: within the paper's recall tolerance; grossly wrong: beyond twice it.
+# Right: within the paper's recall tolerance, or the first a card's regime states (`right`);
+# grossly wrong: beyond twice it.
 TOLERANCE = {"rotation_deg": metrics.RECALL_RE_DEG, "translation_m": metrics.RECALL_TE_M}
-GROSS = {"rotation_deg": 10.0, "translation_m": 0.30}
+GROSS = {k: 2 * v for k, v in TOLERANCE.items()}
+
+
+def tolerance_of(card: dict) -> dict:
+    """The tolerance a right answer of the card's regime is within (TOLERANCE without one)."""
+    right = card.get("regime", {}).get("right")
+    return dict(right[0]) if right else dict(TOLERANCE)
+
+
 # Outside these the verifier is never asked (`verdict::Verifier::judge`): inliers spread over
 # less than one threshold (every motion fits a scene that small), or flatter than this.
 MIN_SPREAD_THRESHOLDS = 1.0
@@ -135,11 +144,11 @@ def answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
     return result
 
 
-def outcome(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """Per answer: right (within TOLERANCE), grossly wrong (beyond GROSS)."""
+def outcome(rows: list[dict], tolerance: dict = TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Per answer: right (within `tolerance`), grossly wrong (beyond twice it)."""
     re, te = np.array([r["re"] for r in rows]), np.array([r["te"] for r in rows])
-    right = (re < TOLERANCE["rotation_deg"]) & (te < TOLERANCE["translation_m"])
-    gross = (re > GROSS["rotation_deg"]) | (te > GROSS["translation_m"])
+    right = (re < tolerance["rotation_deg"]) & (te < tolerance["translation_m"])
+    gross = (re > 2 * tolerance["rotation_deg"]) | (te > 2 * tolerance["translation_m"])
     return right, gross
 
 
@@ -169,17 +178,17 @@ class Verifier:
         self.weights, self.bias = np.array(section["weights"]), section["bias"]
 
     @classmethod
-    def fit(cls, rows: list[dict]) -> Verifier:
+    def fit(cls, rows: list[dict], tolerance: dict = TOLERANCE) -> Verifier:
         kept = [r for r in rows if not gated(r["evidence"])]
         x = np.stack([features(r["evidence"]) for r in kept])
-        right, _ = outcome(kept)
+        right, _ = outcome(kept, tolerance)
         mean, scale = x.mean(0), x.std(0)
         scale[scale < 1e-9] = 1.0
         z = (x - mean) / scale
         weights, bias = fit_logistic(z, right.astype(float))
         # A gate's answers get the share of them that were right.
         stopped = {name: [] for name in ("scene_smaller_than_threshold", "planar_inliers", "ambiguous")}
-        for r, ok in zip(rows, outcome(rows)[0], strict=True):
+        for r, ok in zip(rows, outcome(rows, tolerance)[0], strict=True):
             if r["evidence"] is not None and gate(r["evidence"]) is not None:
                 stopped[gate(r["evidence"])].append(ok)
         return cls(
@@ -195,7 +204,7 @@ class Verifier:
                 "min_flatness": MIN_FLATNESS,
                 "max_rival_support": MAX_RIVAL_SUPPORT,
                 "gate_confidence": {k: float(np.mean(v)) if v else 0.0 for k, v in stopped.items()},
-                "tolerance": dict(TOLERANCE),
+                "tolerance": dict(tolerance),
             }
         )
 
@@ -245,7 +254,7 @@ def calibration(confidence: np.ndarray, right: np.ndarray, bins: int = BINS) -> 
 
 
 def report(verifier: Verifier, rows: list[dict], min_confidence: float) -> dict:
-    right, gross = outcome(rows)
+    right, gross = outcome(rows, verifier.section["tolerance"])
     confidence = verifier.confidence(rows)
     valid = judged(rows) & (confidence >= min_confidence)
     n_valid = int(valid.sum())
@@ -300,8 +309,9 @@ def main() -> None:
     card = json.loads((args.card or args.onnx.with_suffix(".json")).read_text())
 
     val = [r for s in args.val.split(",") for r in answers(s, args.onnx, card, "net")["rows"]]
-    verifier = Verifier.fit(val)
-    _, val_gross = outcome(val)
+    tolerance = tolerance_of(card)
+    verifier = Verifier.fit(val, tolerance)
+    _, val_gross = outcome(val, tolerance)
     verifier.section["min_confidence"] = operating_point(
         verifier.confidence(val), judged(val), val_gross, args.gross_target
     )

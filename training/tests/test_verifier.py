@@ -97,3 +97,22 @@ def test_a_floor_is_flat_and_a_room_is_not():
         e = evidence(corr, logits, 0.1, found, None)
         assert (e["flatness"] < 1e-6) == flat and e["spread"] > 0.5
         assert V.gated(e) == flat
+
+
+def test_a_regime_card_sets_what_is_right_and_grossly_wrong():
+    """An outdoor card's regime (5 deg, 60 cm) judges its answers; without one, the paper's 15 cm."""
+    card = {
+        "regime": {
+            "right": [
+                {"rotation_deg": 5.0, "translation_m": 0.6},
+                {"rotation_deg": 5.0, "translation_m": 0.15},
+            ]
+        }
+    }
+    rows = [{"re": 1.0, "te": te} for te in (0.1, 0.4, 1.0, 1.3)] + [{"re": 11.0, "te": 0.1}]
+    right, gross = V.outcome(rows, V.tolerance_of(card))
+    assert right.tolist() == [True, True, False, False, False]
+    assert gross.tolist() == [False, False, False, True, True]
+    right, gross = V.outcome(rows, V.tolerance_of({}))
+    assert right.tolist() == [True, False, False, False, False]
+    assert gross.tolist() == [False, True, True, True, True]
