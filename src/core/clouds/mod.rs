@@ -80,11 +80,24 @@ pub fn register_clouds(
         .or(network.card().voxel_size)
         .unwrap_or(scan::DEFAULT_VOXEL);
     let p = &Preprocessing::for_voxel(voxel);
-    let scan = |cloud, viewpoint| Scan::new(cloud, viewpoint, p, threads, abandoned);
-    let Some(source) = scan(&request.source, request.source_viewpoint) else {
-        return Ok(None);
+    // The two scans side by side, each on its share of the threads, so that their serial
+    // stages (the grid, the trees) overlap as well; a scan is the same on any thread count.
+    let shares = [threads - threads / 2, threads / 2];
+    let scans = |part: usize| {
+        let (cloud, viewpoint) = match part {
+            0 => (&request.source, request.source_viewpoint),
+            _ => (&request.target, request.target_viewpoint),
+        };
+        let threads = if threads >= 2 { shares[part] } else { threads };
+        Scan::new(cloud, viewpoint, p, threads, abandoned)
     };
-    let Some(target) = scan(&request.target, request.target_viewpoint) else {
+    let [source, target] = if threads >= 2 {
+        let mut both = super::dispatch::in_threads(2, scans).into_iter();
+        [both.next().flatten(), both.next().flatten()]
+    } else {
+        [scans(0), scans(1)]
+    };
+    let (Some(source), Some(target)) = (source, target) else {
         return Ok(None);
     };
     let Some(matches) = scan::correspondences(
