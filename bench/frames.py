@@ -17,7 +17,7 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from training import features, synth
+from training import depthcam, features, synth
 
 OUT = ROOT / "criterion" / "data"
 
@@ -26,8 +26,8 @@ def main() -> None:
     rng = np.random.default_rng(9300)
     scene = synth.make_scene(rng)
     poses = synth.make_trajectory(scene, rng, 12)
-    cam = synth.Camera()
-    sensor = synth.Sensor(cam, rng)
+    cam = depthcam.Camera()
+    sensor = depthcam.Sensor(cam, rng)
     for name, index in (("a", 0), ("b", 10)):
         depth, _ = sensor.render(scene, poses[index])
         millimetres = np.rint(depth * 1000).astype(np.uint16)

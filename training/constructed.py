@@ -1,5 +1,5 @@
 """Constructed correspondence pairs with known answers: the golden files' pairs (export.py) and
-the tests'. Unlike the generated scans (synth.py) they are built point by point, so each
+the tests'. Unlike the generated scans (generate.py) they are built point by point, so each
 isolates one situation: centring far from the origin, a given inlier ratio, a repeated object
 whose motion is well supported and wrong."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from training.synth import uniform_rotation
+from training.meshes import uniform_rotation
 
 
 def synthetic_pair(n: int, seed: int, inlier_ratio: float = 0.3):

@@ -29,9 +29,11 @@ import numpy as np
 
 from . import converters, realscans
 from . import datasets as D
+from . import depthcam as Dc
 from . import features as F
 from . import lidar as Ld
 from . import synth as S
+from .meshes import axis_angle
 
 
 @dataclass
@@ -77,7 +79,7 @@ class GenConfig:
     motion_distortion: float = 0.25  # share of the sweep's motion left in a scan (Lidar)
 
 
-def _frame_points(depth: np.ndarray, cam: S.Camera) -> np.ndarray:
+def _frame_points(depth: np.ndarray, cam: Dc.Camera) -> np.ndarray:
     return cam.backproject(depth)
 
 
@@ -88,7 +90,7 @@ def _drift(poses: np.ndarray, frames: list[int], rng, cfg: GenConfig) -> list[np
         if k > 0:
             step = np.eye(4)
             ang = np.deg2rad(rng.normal(0, cfg.drift_r))
-            step[:3, :3] = S.axis_angle(rng.normal(size=3), ang)
+            step[:3, :3] = axis_angle(rng.normal(size=3), ang)
             step[:3, 3] = rng.normal(0, cfg.drift_t, 3)
             err = err @ step
         out.append(poses[f] @ err)
@@ -147,9 +149,9 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
         scene, rng, cfg.n_frames, speed=tuple(cfg.speed), look_at_objects=cfg.look_at_objects
     )
     k = cfg.image_scale
-    cam = S.Camera(width=round(640 * k), height=round(480 * k), fx=585.0 * k, fy=585.0 * k,
-                   cx=320.0 * k, cy=240.0 * k)  # fmt: skip
-    sensor = S.Sensor(cam, rng, noise=rng.uniform(*cfg.noise))
+    cam = Dc.Camera(width=round(640 * k), height=round(480 * k), fx=585.0 * k, fy=585.0 * k,
+                    cx=320.0 * k, cy=240.0 * k)  # fmt: skip
+    sensor = Dc.Sensor(cam, rng, noise=rng.uniform(*cfg.noise))
     frames = np.arange(0, cfg.n_frames, cfg.render_every)
     feats: dict[int, F.CloudFeatures] = {}
     fine: dict[int, np.ndarray] = {}
@@ -159,7 +161,7 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
         pts = _frame_points(depth, cam)
         if keep_clouds:
             raw[int(f)] = pts
-        fine[int(f)], _ = S.voxel_average(pts, cfg.fusion_voxel)
+        fine[int(f)], _ = Dc.voxel_average(pts, cfg.fusion_voxel)
         feats[int(f)] = _features(pts, cfg)
     good = [f for f in feats if len(feats[f]) >= cfg.min_points]
 
@@ -173,7 +175,7 @@ def scene_pairs(seed: int, index: int, cfg: GenConfig, keep_clouds: bool = False
     clouds: dict[int, np.ndarray] = {}
     for s0 in starts:
         fs = [int(f) for f in frames if s0 <= f < s0 + win]
-        cl = S.fuse([fine[f] for f in fs], _drift(poses, fs, rng, cfg), cfg.fusion_voxel)
+        cl = Dc.fuse([fine[f] for f in fs], _drift(poses, fs, rng, cfg), cfg.fusion_voxel)
         ff = _features(cl, cfg)
         if len(ff) >= cfg.min_points:
             frags[s0] = ff

@@ -1,11 +1,12 @@
 """Procedural street scenes scanned by a simulated spinning 64-beam LiDAR (HDL-64E geometry).
 
-The outdoor counterpart of synth.py: a street (sloped heightfield ground, road, kerbs and
-sidewalks, building facades with recesses and balconies, parked cars, poles and signs, trees,
-bushes, fences, clutter) built from simple primitives as triangle meshes, ray cast with Open3D's
-Embree `RaycastingScene` from poses along a driving trajectory, with the HDL-64E's beam layout
-and a range-noise / dropout model. Coordinates of a scan are the sensor's own (x forward,
-y left, z up). DATA.md ("Outdoor") says what is modelled and what is not.
+The outdoor counterpart of synth.py (rooms) and depthcam.py (the Kinect): a street (sloped
+heightfield ground, road, kerbs and sidewalks, building facades with recesses and balconies,
+parked cars, poles and signs, trees, bushes, fences, clutter) built from simple primitives as
+triangle meshes (meshes.py), ray cast with Open3D's Embree `RaycastingScene` from poses along a
+driving trajectory, with the HDL-64E's beam layout and a range-noise / dropout model.
+Coordinates of a scan are the sensor's own (x forward, y left, z up). DATA.md ("Outdoor") says
+what is modelled and what is not.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import open3d as o3d
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .synth import MeshBuilder, _rotz
+from .meshes import MeshBuilder, _rotz
 
 # ----------------------------------------------------------------------------- sensor
 
@@ -54,7 +55,7 @@ class Lidar:
 
 def _wiggle(rng: np.random.Generator, n: int, scale: float) -> np.ndarray:
     """Smooth noise of `n` samples varying over about `scale` samples, zero mean, unit std
-    (synth.smooth_noise keeps the mean its few smoothed samples happen to have)."""
+    (meshes.smooth_noise keeps the mean its few smoothed samples happen to have)."""
     w = ndimage.gaussian_filter1d(rng.normal(size=n), scale, mode="reflect")
     return (w - w.mean()) / (w.std() + 1e-12)
 

@@ -23,6 +23,7 @@ import torch
 from training import datasets, metrics
 from training.consensus import consensus_or
 from training.graph import load_onnx_weights
+from training.meshes import random_rotation
 from training.model import (
     DEFAULT_CENTERING,
     DetarNet,
@@ -34,7 +35,6 @@ from training.model import (
     register,
     total_loss,
 )
-from training.synth import random_rotation
 
 
 @dataclass

@@ -13,10 +13,12 @@ import pytest
 
 from training import converters as C
 from training import datasets as D
+from training import depthcam as Dc
 from training import features as F
 from training import generate as G
 from training import realscans as R
 from training import synth as S
+from training.meshes import random_rotation
 
 TINY = G.GenConfig(
     pairs_per_shard=8,
@@ -116,11 +118,11 @@ def test_shard_roundtrip_and_resume(tmp_path, tiny_shard):
 
 def test_voxel_average_and_fuse():
     pts = np.array([[0.001, 0, 0], [0.004, 0, 0], [0.5, 0, 0]], np.float32)
-    mean, cnt = S.voxel_average(pts, 0.01)
+    mean, cnt = Dc.voxel_average(pts, 0.01)
     assert len(mean) == 2 and sorted(cnt.tolist()) == [1, 2]
     pose = np.eye(4)
     pose[:3, 3] = [1, 2, 3]
-    fused = S.fuse([pts, pts[:2] - [1, 2, 3]], [np.eye(4), pose], voxel=0.01, min_count=2)
+    fused = Dc.fuse([pts, pts[:2] - [1, 2, 3]], [np.eye(4), pose], voxel=0.01, min_count=2)
     assert len(fused) == 1  # the far point is seen once: dropped
     assert np.allclose(fused[0], [0.0025, 0, 0], atol=1e-6)
 
@@ -145,7 +147,7 @@ def _room_cloud(seed: int = 0, n: int = 300000, half: float = 1.2) -> np.ndarray
 
 def _rigid(rng, max_angle=0.5, max_t=0.5) -> np.ndarray:
     t = np.eye(4)
-    t[:3, :3] = S.random_rotation(rng, max_angle)
+    t[:3, :3] = random_rotation(rng, max_angle)
     t[:3, 3] = rng.uniform(-max_t, max_t, 3)
     return t
 
@@ -190,8 +192,8 @@ def test_frames_loader_roundtrip(tmp_path):
     rng = np.random.default_rng(3)
     scene = S.make_scene(rng)
     poses = S.make_trajectory(scene, rng, 40)
-    cam = S.Camera(width=160, height=120, fx=146.25, fy=146.25, cx=80, cy=60)
-    sensor = S.Sensor(cam, rng, noise=0.5)
+    cam = Dc.Camera(width=160, height=120, fx=146.25, fy=146.25, cx=80, cy=60)
+    sensor = Dc.Sensor(cam, rng, noise=0.5)
     seq = tmp_path / "frames" / "seq-01"
     seq.mkdir(parents=True)
     np.savetxt(seq.parent / "camera-intrinsics.txt", [[146.25, 0, 80], [0, 146.25, 60], [0, 0, 1]])

@@ -3,6 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from training.meshes import random_rotation
 from training.metrics import (
     paired_outcomes,
     ranking_quality,
@@ -10,7 +11,6 @@ from training.metrics import (
     summarize,
     translation_error,
 )
-from training.synth import random_rotation
 
 
 def test_rotation_error_of_a_known_angle():

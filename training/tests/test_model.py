@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from training.constructed import synthetic_pair
+from training.meshes import random_rotation
 from training.model import CENTERINGS, DetarNet, ModelConfig, losses, register, weighted_rotation
-from training.synth import random_rotation
 
 SMALL = ModelConfig(channels=32, cfd_layers=3, sca_blocks=2)
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from training import depthcam, realscans, synth
 from training import features as F
-from training import realscans, synth
 
 pytestmark = pytest.mark.skipif(
     not F.NATIVE_BINARY.exists(), reason="needs target/release/detarnet (cargo build --release)"
@@ -25,7 +25,7 @@ def generated_frames() -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(9001)
     scene = synth.make_scene(rng)
     poses = synth.make_trajectory(scene, rng, 12)
-    sensor = synth.Sensor(synth.Camera(), rng)
+    sensor = depthcam.Sensor(depthcam.Camera(), rng)
     frames = [sensor.render(scene, poses[i])[0] for i in (0, 10)]
     return tuple(sensor.cam.backproject(d).astype(np.float64) for d in frames)
 

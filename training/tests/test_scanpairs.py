@@ -10,7 +10,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from training import scanpairs as SP
-from training import synth as S
+from training.depthcam import voxel_average
+from training.meshes import axis_angle
 
 TINY = {
     "n_frames": 60,
@@ -26,7 +27,7 @@ TINY = {
 
 def _overlap(src: np.ndarray, tgt: np.ndarray, t: np.ndarray, r: float = 0.1) -> float:
     """Share of (5 cm voxelised) source points within r of the target after t."""
-    s, _ = S.voxel_average(src, 0.05)
+    s, _ = voxel_average(src, 0.05)
     d, _ = cKDTree(tgt).query(s @ t[:3, :3].T + t[:3, 3])
     return float(np.mean(d < r))
 
@@ -68,7 +69,7 @@ def test_transform_maps_source_onto_target(pair_dir):
         kinds.add(int(z["kind"]))
         at_truth = _overlap(z["source"], z["target"], t)
         off = t.copy()
-        off[:3, :3] = S.axis_angle(np.array([0.3, 1.0, 0.2]), np.deg2rad(15)) @ t[:3, :3]
+        off[:3, :3] = axis_angle(np.array([0.3, 1.0, 0.2]), np.deg2rad(15)) @ t[:3, :3]
         off[:3, 3] += 0.3
         assert at_truth > 0.8 * z["overlap"] and at_truth > 0.1, (at_truth, float(z["overlap"]))
         assert at_truth > 2 * _overlap(z["source"], z["target"], off)
