@@ -8,21 +8,22 @@ PACKAGE = Path(__file__).resolve().parents[1]
 
 
 def imported_modules(path: Path) -> set[str]:
-    """The `training.*` modules a file imports anywhere in it."""
+    """The `training.*` modules a file imports anywhere in it, absolutely or relatively."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            # `from training import x` names module x; `from training.x import y` module x.
-            names = (
-                [f"{node.module}.{a.name}" for a in node.names]
-                if node.module == "training"
-                else [node.module]
-            )
+        elif isinstance(node, ast.ImportFrom):
+            # `from . import x` and `from training import x` name module x; `from .x import y`
+            # and `from training.x import y` module x.
+            package = "training" if node.level == 1 else None
+            module = node.module if node.level == 0 else ".".join(filter(None, [package, node.module]))
+            if not module:
+                continue
+            names = [f"{module}.{a.name}" for a in node.names] if module == "training" else [module]
         else:
             continue
-        found.update(n.split(".")[1] for n in names if n.startswith("training.") and n.count(".") >= 1)
+        found.update(n.split(".")[1] for n in names if n.startswith("training."))
     return found
 
 
