@@ -33,6 +33,13 @@ if [ "${SMOKE:-0}" = 1 ]; then
   LOAD_ARGS="--duration 0.5 --concurrency 1 --sizes 512" OUT=$out/models-paired bench/models_paired.sh 1 detarnet-indoor-small
   "$py" bench/scans.py --rounds 1 --big 20000 --points 5000 --duration 0.5 --out "$out/scans.json"
   "$py" bench/second_pass.py --sets bench-smoke --limit 2 --out "$out/second_pass.json"
+  if [ -d ../shared/data/lidar_pair ]; then  # the real LiDAR pair: the scans-in peers and the A/B
+    "$py" bench/peers.py --lidar-pair --model detarnet-outdoor --out "$out/peers-outdoor.json"
+    "$py" bench/matching.py target/release/detarnet target/release/detarnet --lidar-pair \
+      --model detarnet-outdoor --out "$out/matching.json"
+  else
+    echo "skipped the scans-in peers: ../shared/data/lidar_pair is absent"
+  fi
   "$py" bench/plots.py "$out"
   "$py" bench/tables.py "$out" > "$out/tables.md"
   exit 0
@@ -52,6 +59,7 @@ bench/models_paired.sh  # every shipped model as the default, in turn
 "$py" bench/peers.py
 "$py" bench/peers.py --onnx "$small" --ransac-pairs 1 --ransac-budget-s 1 --out bench/results/peers-small.json
 "$py" bench/scans.py
+"$py" bench/peers.py --scans clouds-outdoor-test --lidar-pair --model detarnet-outdoor --out bench/results/peers-outdoor.json
 "$py" bench/second_pass.py --sets hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test \
   --val verify-val-fragments,verify-val-gaps,verify-val-adjacent
 "$py" bench/plots.py

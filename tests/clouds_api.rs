@@ -416,6 +416,69 @@ async fn a_request_without_a_voxel_size_takes_the_model_cards() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Two scan files' bytes and the motion between them.
+type ScanPair = (Vec<u8>, Vec<u8>, Matrix3<f64>, Vector3<f64>);
+
+/// The real LiDAR pair of `../shared/data/lidar_pair` (two Velodyne sweeps as PCD files and
+/// the motion between them), or `None` with a message where the folder is absent.
+fn real_lidar_pair() -> Option<ScanPair> {
+    let dir = common::repo_path("../shared/data/lidar_pair");
+    if !dir.is_dir() {
+        eprintln!("skipped: {} is absent", dir.display());
+        return None;
+    }
+    let motion: Vec<f64> = std::fs::read_to_string(dir.join("relative.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let rotation = Matrix3::from_fn(|i, j| motion[4 * i + j]);
+    let translation = Vector3::from_fn(|i, _| motion[4 * i + 3]);
+    let read = |name: &str| std::fs::read(dir.join(name)).unwrap();
+    Some((
+        read("251371071.pcd"),
+        read("251370668.pcd"),
+        rotation,
+        translation,
+    ))
+}
+
+#[tokio::test]
+async fn the_real_lidar_pair_registers_with_the_outdoor_model_and_its_cards_settings() {
+    let Some((source, target, rotation, translation)) = real_lidar_pair() else {
+        return;
+    };
+    let server = common::start(&[]).await;
+    let url = common::base_url(&server);
+    let parts = [
+        ("source", Some("source.pcd"), source.as_slice()),
+        ("target", Some("target.pcd"), target.as_slice()),
+        ("model", None, b"detarnet-outdoor".as_slice()),
+    ];
+    let response = post_form(&url, &parts).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let answer: Value = response.json().await.unwrap();
+    common::assert_conforms(&openapi(), PATH, "post", StatusCode::OK, &answer);
+    // Nothing but the model named: the card's 30 cm grid.
+    assert_eq!(
+        answer["scans"]["voxel_size"],
+        json!(0.3),
+        "{}",
+        answer["scans"]
+    );
+    assert_eq!(answer["model"]["name"], json!("detarnet-outdoor"));
+    let (r, t) = motion(&answer);
+    let found = Matrix3::from_row_slice(&r);
+    let cos = (((found * rotation.transpose()).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let degrees = cos.acos().to_degrees();
+    let metres = (Vector3::from_column_slice(&t) - translation).norm();
+    // The card's tighter tolerance of a right answer (5 degrees, 15 cm), and a verdict that
+    // says so.
+    assert!(degrees < 5.0 && metres < 0.15, "{degrees} deg, {metres} m");
+    assert_eq!(answer["valid"], json!(true), "{}", answer["reason"]);
+    server.shutdown().await.unwrap();
+}
+
 #[tokio::test]
 async fn grpc_register_clouds_gives_the_http_answer() {
     let server = common::start(&[]).await;

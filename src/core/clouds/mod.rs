@@ -95,7 +95,10 @@ pub fn register_clouds(
         let mut both = super::dispatch::in_threads(2, scans).into_iter();
         [both.next().flatten(), both.next().flatten()]
     } else {
-        [scans(0), scans(1)]
+        // One after the other: an abandoned source leaves the target unread.
+        let source = scans(0);
+        let target = source.as_ref().and_then(|_| scans(1));
+        [source, target]
     };
     let (Some(source), Some(target)) = (source, target) else {
         return Ok(None);
