@@ -121,6 +121,7 @@ def scan_points(path: Path) -> np.ndarray:
 def scans_main(args) -> None:
     """The service's scans-in route against KISS-Matcher on the same raw scans."""
     import kiss_matcher
+    sys.path.insert(0, str(ROOT / "clients" / "python"))
     from detarnet_client import Client
 
     card = json.loads((ROOT / "model" / f"{args.model}.json").read_text())
