@@ -21,7 +21,8 @@ method is also scored on the pairs RANSAC finished ("ransac_subset"), the like-f
 On raw scans (`--scans SET` of `training.scanpairs generate`, `--lidar-pair` for the real pair of
 `../shared/data/lidar_pair` both ways), each pair in turn:
   service-http    the release server, POST /register/clouds (multipart NPY through the Python
-                  client), the --model's card giving voxel, threshold and tolerances
+                  client), the --model's card giving voxel, threshold and tolerances; every pair,
+                  then KISS-Matcher on every pair
   kiss-matcher    KISS-Matcher (PyPI) on the same float32 points at the card's voxel size,
                   its whole pipeline (voxel grid, FPFH, matching, GNC) timed in the call
 
@@ -121,6 +122,7 @@ def scan_points(path: Path) -> np.ndarray:
 def scans_main(args) -> None:
     """The service's scans-in route against KISS-Matcher on the same raw scans."""
     import kiss_matcher
+
     sys.path.insert(0, str(ROOT / "clients" / "python"))
     from detarnet_client import Client
 
@@ -130,31 +132,36 @@ def scans_main(args) -> None:
         (name, scan_points(s), scan_points(t), m)
         for name, s, t, m in pairs(args.scans, args.lidar_pair, args.pairs)
     ]
-    rows = []
+    # Each method over every pair in turn, so that neither runs beside the other's threads
+    # (KISS-Matcher's stay busy a while after a call).
+    found: dict[str, list] = {"service-http": [], "kiss-matcher": []}
     with Server() as server:  # its default threads: all the cores
         client = Client(f"http://127.0.0.1:{server.http}", timeout=120)
         client.register_clouds(scans[0][1], scans[0][2], model=args.model)  # warm-up
-        for name, source, target, motion in scans:
-            row = {"pair": name, "points": [len(source), len(target)]}
+        for _, source, target, _ in scans:
             start = time.perf_counter()
             answer = client.register_clouds(source, target, model=args.model)
-            row["service-http"] = (answer.transformation, time.perf_counter() - start, answer.valid)
-            matcher = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(voxel))
-            start = time.perf_counter()
-            found = matcher.estimate(source.astype(np.float32), target.astype(np.float32))
-            seconds = time.perf_counter() - start
-            kiss = np.eye(4)
-            kiss[:3, :3], kiss[:3, 3] = np.array(found.rotation), np.array(found.translation).ravel()
-            row["kiss-matcher"] = (kiss, seconds, bool(found.valid))
-            for method in ("service-http", "kiss-matcher"):
-                transform, seconds, valid = row[method]
-                re = float(metrics.rotation_error_deg(motion[:3, :3], transform[:3, :3]))
-                te = float(metrics.translation_error(motion[:3, 3], transform[:3, 3]))
-                ok = [bool(re < d and te < m) for d, m in right]
-                row[method] = {"re_deg": re, "te_m": te, "right": ok, "valid": valid, "seconds": seconds}
-            rows.append(row)
-            print(name, *(f"{m}: {'+'.join('ok' if r else '--' for r in row[m]['right'])} "
-                          f"{1e3 * row[m]['seconds']:.0f} ms" for m in ("service-http", "kiss-matcher")), flush=True)  # fmt: skip
+            found["service-http"].append((answer.transformation, time.perf_counter() - start, answer.valid))
+    for _, source, target, _ in scans:
+        matcher = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(voxel))
+        start = time.perf_counter()
+        solution = matcher.estimate(source, target)
+        seconds = time.perf_counter() - start
+        kiss = np.eye(4)
+        kiss[:3, :3], kiss[:3, 3] = np.array(solution.rotation), np.array(solution.translation).ravel()
+        found["kiss-matcher"].append((kiss, seconds, bool(solution.valid)))
+    rows = []
+    for i, (name, source, target, motion) in enumerate(scans):
+        row = {"pair": name, "points": [len(source), len(target)]}
+        for method, answers in found.items():
+            transform, seconds, valid = answers[i]
+            re = float(metrics.rotation_error_deg(motion[:3, :3], transform[:3, :3]))
+            te = float(metrics.translation_error(motion[:3, 3], transform[:3, 3]))
+            ok = [bool(re < d and te < m) for d, m in right]
+            row[method] = {"re_deg": re, "te_m": te, "right": ok, "valid": valid, "seconds": seconds}
+        rows.append(row)
+        print(name, *(f"{m}: {'+'.join('ok' if r else '--' for r in row[m]['right'])} "
+                      f"{1e3 * row[m]['seconds']:.0f} ms" for m in found), flush=True)  # fmt: skip
     results = {}
     for method in ("service-http", "kiss-matcher"):
         results[method] = {
