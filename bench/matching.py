@@ -25,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from training import datasets, metrics
+from training.verifier import calibration
 
 LIDAR_PAIR = ROOT.parent / "shared" / "data" / "lidar_pair"
 STAGES = ("preprocessing", "inference", "solve", "total")
@@ -72,6 +73,7 @@ def scored(answer: dict, motion: np.ndarray, right: list[tuple[float, float]]) -
         "te_m": te,
         "right": [bool(re < d and te < m) for d, m in right],
         "valid": answer["valid"],
+        "confidence": answer["confidence"],
         "num_inliers": answer["num_inliers"],
         "correspondences": answer["scans"]["correspondences"],
         "voxels": [answer["scans"]["source_voxels"], answer["scans"]["target_voxels"]],
@@ -128,12 +130,18 @@ def main() -> int:
             "right": [sum(r[which]["right"][k] for r in rows) for k in range(len(right))],
             "valid_and_right": sum(r[which]["valid"] and r[which]["right"][0] for r in rows),
             "valid_and_wrong": sum(r[which]["valid"] and not r[which]["right"][0] for r in rows),
+            # Against the first tolerance, the one a card's verifier is for.
+            "ece": calibration(
+                np.array([r[which]["confidence"] for r in rows]),
+                np.array([r[which]["right"][0] for r in rows]),
+            )["ece"],
             "median_ms": {s: float(np.median([r[which]["ms"][s] for r in rows])) for s in STAGES},
         }
     changed = sum(r["before"]["right"] != r["after"]["right"] for r in rows)
     print(f"{len(rows)} pairs, right within {right}; pairs whose success changes: {changed}")
     for which, s in summary.items():
         print(f"{which:6s} right {s['right']} valid&right {s['valid_and_right']} valid&wrong {s['valid_and_wrong']} "
+              f"ECE {s['ece']:.3f} "
               f"median ms {', '.join(f'{k} {v:.0f}' for k, v in s['median_ms'].items())}")  # fmt: skip
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
