@@ -5,7 +5,7 @@
 //!
 //!     cargo run --release --example match_recall -- SRC TGT VOXEL THR POSE.txt 128,256,512
 use detarnet::core::scan::kdtree::KdTree;
-use detarnet::core::scan::{Cloud, Preprocessing, Scan, formats, never_abandoned};
+use detarnet::core::scan::{Cloud, FPFH_BINS, Preprocessing, Scan, formats, never_abandoned};
 use std::time::Instant;
 
 fn load(path: &str) -> Cloud {
@@ -42,32 +42,25 @@ fn main() {
         }
         d2 < thr * thr
     };
+    // Every query's match in `tree`: exact for 0 checks, else within `c`.
+    let lookups =
+        |queries: &[[f64; FPFH_BINS]], tree: &KdTree<FPFH_BINS>, c: usize| -> Vec<(usize, f64)> {
+            queries
+                .iter()
+                .map(|q| {
+                    let n = if c == 0 {
+                        tree.nearest(q, f64::INFINITY)
+                    } else {
+                        tree.nearest_within_checks(q, c)
+                    }
+                    .unwrap();
+                    (n.index, n.distance2)
+                })
+                .collect()
+        };
     let run = |c: usize| {
         let t0 = Instant::now();
-        let f: Vec<(usize, f64)> = sq
-            .iter()
-            .map(|q| {
-                let n = if c == 0 {
-                    tt.nearest(q, f64::INFINITY)
-                } else {
-                    tt.nearest_within_checks(q, c)
-                }
-                .unwrap();
-                (n.index, n.distance2)
-            })
-            .collect();
-        let b: Vec<(usize, f64)> = tq
-            .iter()
-            .map(|q| {
-                let n = if c == 0 {
-                    ts.nearest(q, f64::INFINITY)
-                } else {
-                    ts.nearest_within_checks(q, c)
-                }
-                .unwrap();
-                (n.index, n.distance2)
-            })
-            .collect();
+        let (f, b) = (lookups(sq, &tt, c), lookups(tq, &ts, c));
         (f, b, t0.elapsed().as_secs_f64())
     };
     let (ef, eb, et) = run(0);

@@ -80,25 +80,37 @@ pub fn register_clouds(
         .or(network.card().voxel_size)
         .unwrap_or(scan::DEFAULT_VOXEL);
     let p = &Preprocessing::for_voxel(voxel);
-    // The two scans side by side, each on its share of the threads, so that their serial
-    // stages (the grid, the trees) overlap as well; a scan is the same on any thread count.
-    let shares = [threads - threads / 2, threads / 2];
-    let scans = |part: usize| {
-        let (cloud, viewpoint) = match part {
-            0 => (&request.source, request.source_viewpoint),
-            _ => (&request.target, request.target_viewpoint),
-        };
-        let threads = if threads >= 2 { shares[part] } else { threads };
-        Scan::new(cloud, viewpoint, p, threads, abandoned)
+    let source = |threads| {
+        Scan::new(
+            &request.source,
+            request.source_viewpoint,
+            p,
+            threads,
+            abandoned,
+        )
     };
-    let [source, target] = if threads >= 2 {
-        let mut both = super::dispatch::in_threads(2, scans).into_iter();
-        [both.next().flatten(), both.next().flatten()]
+    let target = |threads| {
+        Scan::new(
+            &request.target,
+            request.target_viewpoint,
+            p,
+            threads,
+            abandoned,
+        )
+    };
+    let (source, target) = if threads >= 2 {
+        // Side by side, each on its share of the threads, so that their serial stages (the
+        // grid, the trees) overlap as well; a scan is the same on any thread count.
+        let mut both = super::dispatch::in_threads(2, |part| match part {
+            0 => source(threads - threads / 2),
+            _ => target(threads / 2),
+        });
+        (both.remove(0), both.remove(0))
     } else {
         // One after the other: an abandoned source leaves the target unread.
-        let source = scans(0);
-        let target = source.as_ref().and_then(|_| scans(1));
-        [source, target]
+        let source = source(threads);
+        let target = source.as_ref().and_then(|_| target(threads));
+        (source, target)
     };
     let (Some(source), Some(target)) = (source, target) else {
         return Ok(None);

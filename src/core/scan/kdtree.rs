@@ -220,11 +220,7 @@ impl<const D: usize> KdTree<D> {
             } => {
                 let axis = axis as usize;
                 let diff = s.query[axis] - value;
-                let (near, far) = if diff <= 0.0 {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
+                let (near, far) = sides(diff, left, right);
                 self.search(near, lower2, s);
                 // The far side lies beyond the splitting plane: along this axis it is at least
                 // |diff| away, which replaces the parent's bound there (never smaller, as the
@@ -232,10 +228,7 @@ impl<const D: usize> KdTree<D> {
                 // and ties ranked by index, the far side is visited even at equality.
                 let old = s.offsets[axis];
                 let far2 = lower2 - old + diff * diff;
-                let bound = s.worst.map_or(s.radius2, |w| w.distance2);
-                // The slack absorbs the rounding of the running sum, so that a bound which
-                // rounds a hair high never hides a point at exactly the current worst distance.
-                if far2 * (1.0 - 1e-9) <= bound {
+                if may_hold(far2, s.worst.map_or(s.radius2, |w| w.distance2)) {
                     s.offsets[axis] = diff * diff;
                     self.search(far, far2, s);
                     s.offsets[axis] = old;
@@ -267,8 +260,7 @@ impl<const D: usize> KdTree<D> {
         let mut measured = 0;
         while let Some(Reverse((bound_bits, mut node, link))) = branches.pop() {
             let lower2 = f64::from_bits(bound_bits);
-            // The same slack as `search`: never stop on a bound that rounds a hair high.
-            if measured >= checks || best.is_some_and(|b| lower2 * (1.0 - 1e-9) > b.distance2) {
+            if measured >= checks || best.is_some_and(|b| !may_hold(lower2, b.distance2)) {
                 break;
             }
             loop {
@@ -299,14 +291,10 @@ impl<const D: usize> KdTree<D> {
                         right,
                     } => {
                         let diff = query[axis as usize] - value;
-                        let (near, far) = if diff <= 0.0 {
-                            (left, right)
-                        } else {
-                            (right, left)
-                        };
+                        let (near, far) = sides(diff, left, right);
                         let far2 = lower2 - offset_on(&links, link, axis) + diff * diff;
                         // A branch beyond the best point found so far can hold no nearer one.
-                        if best.is_none_or(|b| far2 * (1.0 - 1e-9) <= b.distance2) {
+                        if best.is_none_or(|b| may_hold(far2, b.distance2)) {
                             links.push(Link {
                                 previous: link,
                                 axis,
@@ -322,6 +310,25 @@ impl<const D: usize> KdTree<D> {
         }
         best
     }
+}
+
+/// The child of a split on the query's side (`diff`: the query's coordinate less the split's
+/// value), then the other; a query on the plane takes the left, where points on it may lie.
+#[inline(always)]
+fn sides(diff: f64, left: u32, right: u32) -> (u32, u32) {
+    if diff <= 0.0 {
+        (left, right)
+    } else {
+        (right, left)
+    }
+}
+
+/// Whether a branch whose points are at least `lower2` away (squared) may hold one within
+/// `bound`. The slack absorbs the rounding of the running sum, so that a bound which rounds a
+/// hair high never hides a point at exactly `bound`, the current worst or best distance.
+#[inline(always)]
+fn may_hold(lower2: f64, bound: f64) -> bool {
+    lower2 * (1.0 - 1e-9) <= bound
 }
 
 /// One plane a branch of `nearest_within_checks` lies beyond: its axis, the query's squared

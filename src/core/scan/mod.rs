@@ -291,27 +291,27 @@ pub fn correspondences(
             sampled: NETWORK_N,
         });
     }
-    let mut forward_queries = queried(m, budget.queries);
-    forward_queries.extend(&sampled);
-    forward_queries.sort_unstable();
-    forward_queries.dedup();
-    let forward = nearest_of(source, target, &forward_queries, budget, threads, abandoned)?;
+    let forward_queries = queried(m, budget.queries, sampled.iter().copied());
+    let forward = nearest_of(
+        source,
+        target,
+        &forward_queries,
+        budget.checks,
+        threads,
+        abandoned,
+    )?;
     let mut pairs: Vec<(u32, u32)> = sampled.iter().map(|&s| (s as u32, forward[s])).collect();
     let n_sampled = pairs.len();
-    let mut backward_queries = queried(target.len(), budget.queries);
-    backward_queries.extend(
-        forward
-            .iter()
-            .filter(|&&t| t != UNQUERIED)
-            .map(|&t| t as usize),
-    );
-    backward_queries.sort_unstable();
-    backward_queries.dedup();
+    let found = forward
+        .iter()
+        .filter(|&&t| t != UNQUERIED)
+        .map(|&t| t as usize);
+    let backward_queries = queried(target.len(), budget.queries, found);
     let backward = nearest_of(
         target,
         source,
         &backward_queries,
-        budget,
+        budget.checks,
         threads,
         abandoned,
     )?;
@@ -356,13 +356,18 @@ pub const MAX_QUERIES: usize = 8_192;
 /// Marks a voxel `Matching::Both` did not look up (beyond `MAX_QUERIES`).
 const UNQUERIED: u32 = u32::MAX;
 
-/// The voxels of an `n`-voxel scan that `Matching::Both` looks up on their own account.
-fn queried(n: usize, most: usize) -> Vec<usize> {
-    if n <= most {
+/// The voxels of an `n`-voxel scan that `Matching::Both` looks up: every one up to `most`, else
+/// an even stride of `most` of them, and `also` besides; sorted, each once.
+fn queried(n: usize, most: usize, also: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut queries: Vec<usize> = if n <= most {
         (0..n).collect()
     } else {
         (0..most).map(|i| i * n / most).collect()
-    }
+    };
+    queries.extend(also);
+    queries.sort_unstable();
+    queries.dedup();
+    queries
 }
 
 /// For every voxel of `from`, its match in `to` where it is among `queries` (sorted), else
@@ -371,11 +376,11 @@ fn nearest_of(
     from: &Scan,
     to: &Scan,
     queries: &[usize],
-    budget: MatchBudget,
+    checks: usize,
     threads: usize,
     abandoned: Abandoned,
 ) -> Option<Vec<u32>> {
-    let found = from.matches(to, queries, budget.checks, threads, abandoned)?;
+    let found = from.matches(to, queries, checks, threads, abandoned)?;
     let mut all = vec![UNQUERIED; from.len()];
     for (&q, t) in queries.iter().zip(found) {
         all[q] = t as u32;
