@@ -24,32 +24,29 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from training import datasets, metrics
+from training import datasets, metrics, realscans
+from training.scanpairs import errors
 from training.verifier import calibration
 
-LIDAR_PAIR = ROOT.parent / "shared" / "data" / "lidar_pair"
 STAGES = ("preprocessing", "inference", "solve", "total")
 
 
-def pairs(
-    set_name: str | None, lidar_pair: bool, limit: int | None
-) -> list[tuple[str, Path, Path, np.ndarray]]:
-    """(name, source file, target file, 4x4 source-to-target motion) for each pair."""
+def scan_pairs(set_name: str | None, lidar_pair: bool, limit: int | None) -> list[tuple]:
+    """(name, source points, target points, 4x4 source-to-target motion) for each pair: the
+    set's first `limit`, then the real LiDAR pair both ways."""
     out = []
     if set_name:
-        tmp = Path(tempfile.mkdtemp(prefix="detarnet-matching-"))
         for path in sorted(datasets.set_dir(set_name).glob("pair-*.npz"))[:limit]:
             z = np.load(path)
-            src, tgt = tmp / f"{path.stem}-source.npy", tmp / f"{path.stem}-target.npy"
-            np.save(src, z["source"])
-            np.save(tgt, z["target"])
-            out.append((path.stem, src, tgt, z["transform"]))
+            out.append((path.stem, z["source"], z["target"], z["transform"]))
     if lidar_pair:
-        if not LIDAR_PAIR.is_dir():
-            raise SystemExit(f"--lidar-pair: {LIDAR_PAIR} is absent")
-        a, b = LIDAR_PAIR / "251371071.pcd", LIDAR_PAIR / "251370668.pcd"
-        motion = np.loadtxt(LIDAR_PAIR / "relative.txt")
-        out += [("lidar-pair", a, b, motion), ("lidar-pair-reversed", b, a, np.linalg.inv(motion))]
+        if not (realscans.shared_data_dir() / "lidar_pair").is_dir():
+            raise SystemExit(f"--lidar-pair: {realscans.shared_data_dir() / 'lidar_pair'} is absent")
+        source, target, motion = realscans.load_lidar_pair()
+        out += [
+            ("lidar-pair", source, target, motion),
+            ("lidar-pair-reversed", target, source, np.linalg.inv(motion)),
+        ]
     return out
 
 
@@ -66,8 +63,7 @@ def register(binary: str, source: Path, target: Path, args: list[str]) -> dict:
 
 
 def scored(answer: dict, motion: np.ndarray, right: list[tuple[float, float]]) -> dict:
-    re = float(metrics.rotation_error_deg(motion[:3, :3], np.array(answer["rotation"])))
-    te = float(metrics.translation_error(motion[:3, 3], np.array(answer["translation"])))
+    re, te = errors(motion, np.array(answer["transform"]))
     return {
         "re_deg": re,
         "te_m": te,
@@ -82,12 +78,13 @@ def scored(answer: dict, motion: np.ndarray, right: list[tuple[float, float]]) -
 
 
 def card_tolerances(model_dir: Path, model: str | None) -> list[tuple[float, float]]:
-    cards = [model_dir / f"{model}.json"] if model else sorted(model_dir.glob("*.json"))
-    for card in cards:
-        right = json.loads(card.read_text()).get("regime", {}).get("right")
-        if right and model:
-            return [(r["rotation_deg"], r["translation_m"]) for r in right]
-    return [(metrics.RECALL_RE_DEG, metrics.RECALL_TE_M)]
+    """The tolerances of a right answer the model's card states (`regime.right`); the paper's
+    without a model named or a regime."""
+    card = json.loads((model_dir / f"{model}.json").read_text()) if model else {}
+    right = card.get("regime", {}).get("right")
+    if not right:
+        return [(metrics.RECALL_RE_DEG, metrics.RECALL_TE_M)]
+    return [(r["rotation_deg"], r["translation_m"]) for r in right]
 
 
 def main() -> int:
@@ -110,7 +107,11 @@ def main() -> int:
     args += ["--voxel", str(a.voxel)] if a.voxel else []
     binaries = {"before": a.before, "after": a.after}
     rows = []
-    for i, (name, src, tgt, motion) in enumerate(pairs(a.set, a.lidar_pair, a.pairs)):
+    files = Path(tempfile.mkdtemp(prefix="detarnet-matching-"))
+    for i, (name, source, target, motion) in enumerate(scan_pairs(a.set, a.lidar_pair, a.pairs)):
+        src, tgt = files / f"{name}-source.npy", files / f"{name}-target.npy"
+        np.save(src, source.astype(np.float32))
+        np.save(tgt, target.astype(np.float32))
         order = list(binaries) if i % 2 == 0 else list(binaries)[::-1]
         row = {"pair": name}
         for which in order:

@@ -50,9 +50,10 @@ from training.datasets import load_sets
 from training.evaluate import open3d_pair, run_network
 from training.graph import OnnxNetwork
 from training.model import DetarNet, ModelConfig
+from training.scanpairs import errors
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from matching import card_tolerances, pairs
+from matching import card_tolerances, scan_pairs
 from server import ROOT, Server
 
 SERVER_TIMING: dict[str, list[float]] = {}  # the service's own timing_ms per stage, per pair
@@ -110,15 +111,6 @@ def kabsch_all(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[float]]:
     return np.array(rs), np.array(ts), times
 
 
-def scan_points(path: Path) -> np.ndarray:
-    """A scan file's points as float32 [N, 3]: NPY as written by `pairs`, PCD through Open3D."""
-    if path.suffix == ".npy":
-        return np.load(path).astype(np.float32)
-    import open3d as o3d
-
-    return np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32)
-
-
 def scans_main(args) -> None:
     """The service's scans-in route against KISS-Matcher on the same raw scans."""
     import kiss_matcher
@@ -129,8 +121,8 @@ def scans_main(args) -> None:
     card = json.loads((ROOT / "model" / f"{args.model}.json").read_text())
     voxel, right = card["voxel_size_m"], card_tolerances(ROOT / "model", args.model)
     scans = [
-        (name, scan_points(s), scan_points(t), m)
-        for name, s, t, m in pairs(args.scans, args.lidar_pair, args.pairs)
+        (name, s.astype(np.float32), t.astype(np.float32), m)
+        for name, s, t, m in scan_pairs(args.scans, args.lidar_pair, args.pairs)
     ]
     # Each method over every pair in turn, so that neither runs beside the other's threads
     # (KISS-Matcher's stay busy a while after a call).
@@ -155,8 +147,7 @@ def scans_main(args) -> None:
         row = {"pair": name, "points": [len(source), len(target)]}
         for method, answers in found.items():
             transform, seconds, valid = answers[i]
-            re = float(metrics.rotation_error_deg(motion[:3, :3], transform[:3, :3]))
-            te = float(metrics.translation_error(motion[:3, 3], transform[:3, 3]))
+            re, te = errors(motion, transform)
             ok = [bool(re < d and te < m) for d, m in right]
             row[method] = {"re_deg": re, "te_m": te, "right": ok, "valid": valid, "seconds": seconds}
         rows.append(row)
