@@ -24,9 +24,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from training import datasets, metrics, realscans
+from training import datasets, realscans
 from training.scanpairs import errors
-from training.verifier import calibration
+from training.verifier import calibration, tolerances_of
 
 STAGES = ("preprocessing", "inference", "solve", "total")
 
@@ -81,10 +81,7 @@ def card_tolerances(model_dir: Path, model: str | None) -> list[tuple[float, flo
     """The tolerances of a right answer the model's card states (`regime.right`); the paper's
     without a model named or a regime."""
     card = json.loads((model_dir / f"{model}.json").read_text()) if model else {}
-    right = card.get("regime", {}).get("right")
-    if not right:
-        return [(metrics.RECALL_RE_DEG, metrics.RECALL_TE_M)]
-    return [(r["rotation_deg"], r["translation_m"]) for r in right]
+    return [(r["rotation_deg"], r["translation_m"]) for r in tolerances_of(card)]
 
 
 def main() -> int:

@@ -49,10 +49,15 @@ TOLERANCE = {"rotation_deg": metrics.RECALL_RE_DEG, "translation_m": metrics.REC
 GROSS = {k: 2 * v for k, v in TOLERANCE.items()}
 
 
+def tolerances_of(card: dict) -> list[dict]:
+    """The tolerances of a right answer the card's regime states, in its order ([TOLERANCE]
+    without one)."""
+    return [dict(r) for r in card.get("regime", {}).get("right") or [TOLERANCE]]
+
+
 def tolerance_of(card: dict) -> dict:
-    """The tolerance a right answer of the card's regime is within (TOLERANCE without one)."""
-    right = card.get("regime", {}).get("right")
-    return dict(right[0]) if right else dict(TOLERANCE)
+    """The tolerance its verifier judges a card's answers by: its regime's first."""
+    return tolerances_of(card)[0]
 
 
 # Outside these the verifier is never asked (`verdict::Verifier::judge`): inliers spread over
