@@ -30,7 +30,7 @@ import numpy as np
 from bench.server import ROOT, Server
 from training import datasets, metrics
 from training.evaluate import LOW_INLIER_RATIO
-from training.verifier import GROSS, TOLERANCE, calibration
+from training.verifier import calibration, outcome
 
 MODELS = ROOT / "model"
 ROWS = (
@@ -68,11 +68,12 @@ def post(port: int, body: dict) -> dict:
 def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray) -> dict:
     re = float(metrics.rotation_error_deg(rotation.astype(np.float64), np.array(answer["rotation"])))
     te = float(metrics.translation_error(translation, np.array(answer["translation"])))
+    (right,), (gross,) = outcome([{"re": re, "te": te}])
     return {
         "confidence": answer["confidence"],
         "judged": answer["reason"] not in UNJUDGED,
-        "right": re < TOLERANCE["rotation_deg"] and te < TOLERANCE["translation_m"],
-        "gross": re > GROSS["rotation_deg"] or te > GROSS["translation_m"],
+        "right": bool(right),
+        "gross": bool(gross),
         "pass": answer["search_pass"],
         "solve_ms": answer["timing_ms"]["solve"],
     }

@@ -46,7 +46,6 @@ FEATURES = (
 # Right: within the paper's recall tolerance, or the first a card's regime states (`right`);
 # grossly wrong: beyond twice it.
 TOLERANCE = {"rotation_deg": metrics.RECALL_RE_DEG, "translation_m": metrics.RECALL_TE_M}
-GROSS = {k: 2 * v for k, v in TOLERANCE.items()}
 
 
 def tolerances_of(card: dict) -> list[dict]:
