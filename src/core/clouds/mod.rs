@@ -80,39 +80,14 @@ pub fn register_clouds(
         .or(network.card().voxel_size)
         .unwrap_or(scan::DEFAULT_VOXEL);
     let p = &Preprocessing::for_voxel(voxel);
-    let source = |threads| {
-        Scan::new(
-            &request.source,
-            request.source_viewpoint,
-            p,
-            threads,
-            abandoned,
-        )
+    // One scan after the other, each on every thread: side by side they would hold both
+    // scans' neighbourhoods at once (half again the peak memory of the largest requests) for
+    // a few percent of the time; and an abandoned source leaves the target unread.
+    let scan = |cloud, viewpoint| Scan::new(cloud, viewpoint, p, threads, abandoned);
+    let Some(source) = scan(&request.source, request.source_viewpoint) else {
+        return Ok(None);
     };
-    let target = |threads| {
-        Scan::new(
-            &request.target,
-            request.target_viewpoint,
-            p,
-            threads,
-            abandoned,
-        )
-    };
-    let (source, target) = if threads >= 2 {
-        // Side by side, each on its share of the threads, so that their serial stages (the
-        // grid, the trees) overlap as well; a scan is the same on any thread count.
-        let mut both = super::dispatch::in_threads(2, |part| match part {
-            0 => source(threads - threads / 2),
-            _ => target(threads / 2),
-        });
-        (both.remove(0), both.remove(0))
-    } else {
-        // One after the other: an abandoned source leaves the target unread.
-        let source = source(threads);
-        let target = source.as_ref().and_then(|_| target(threads));
-        (source, target)
-    };
-    let (Some(source), Some(target)) = (source, target) else {
+    let Some(target) = scan(&request.target, request.target_viewpoint) else {
         return Ok(None);
     };
     let Some(matches) = scan::correspondences(
