@@ -4,6 +4,10 @@ against one built for this CPU (docker/README.md, "`-C target-cpu=native`"):
     RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR=/tmp/native cargo build --release --locked
     python bench/binaries.py target/release/detarnet /tmp/native/release/detarnet --rounds 4
 
+A build whose cards differ (a new verifier feature) is compared with the one before it on that
+commit's model directory: `git archive OLD model | tar -x -C /tmp/old`, then `--a-model-dir
+/tmp/old/model`.
+
 Each round starts each binary in turn (alternating which goes first), sends `--requests` golden-
 pair registrations (JSON, N = 2560) from each of `--clients` keep-alive clients, and stops it.
 Prints throughput, median latency and the server's own mean stage times: the Rust side
@@ -20,12 +24,12 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from server import Server, server_means_ms, stage_totals
+from server import ROOT, Server, server_means_ms, stage_totals
 from wire import JSON, body, http_client
 
 
-def run(binary: Path, requests: int, clients: int, payload: bytes) -> dict:
-    with Server(binary=binary) as server:
+def run(binary: Path, model_dir: Path, requests: int, clients: int, payload: bytes) -> dict:
+    with Server(binary=binary, model_dir=model_dir) as server:
         latencies, lock = [], threading.Lock()
 
         def worker() -> None:
@@ -64,13 +68,19 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=150, help="per client and round")
     ap.add_argument("--clients", type=int, default=2)
     ap.add_argument("--n", type=int, default=2560)
+    ap.add_argument(
+        "--a-model-dir",
+        type=Path,
+        default=ROOT / "model",
+        help="A's model directory, where the cards changed between the builds (`git archive OLD model`)",
+    )
     args = ap.parse_args()
     payload = body(args.n, JSON)
     results = {"A": [], "B": []}
     for round_ in range(args.rounds):
-        order = [("A", args.a), ("B", args.b)]
-        for name, binary in order if round_ % 2 == 0 else order[::-1]:
-            r = run(binary, args.requests, args.clients, payload)
+        order = [("A", args.a, args.a_model_dir), ("B", args.b, ROOT / "model")]
+        for name, binary, model_dir in order if round_ % 2 == 0 else order[::-1]:
+            r = run(binary, model_dir, args.requests, args.clients, payload)
             results[name].append(r)
             print(
                 f"{name} round {round_}: {r['rps']:.1f} req/s, p50 {r['p50_ms']:.2f} ms, "

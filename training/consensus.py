@@ -39,6 +39,10 @@ RANK_TOLERANCE = 1e-6
 # thresholds further (nearer ones are the answer's own basin, fitted less well).
 RIVAL_DEGREES = 10.0
 RIVAL_THRESHOLDS = 3.0
+# The inliers' surface directions (`observability`): each of at most this many inliers, evenly
+# strided, takes the plane of its this many nearest source points (itself included).
+OBSERVED_INLIERS = 256
+SURFACE_NEIGHBOURS = 10
 
 
 class Rival(NamedTuple):
@@ -271,6 +275,47 @@ def consensus(
     return Found(r, t, source, True, _rival(x, y, hypotheses, r, t, threshold))
 
 
+def _surface_normals(covariance: np.ndarray) -> np.ndarray:
+    """A neighbourhood's adjugate covariance over its trace: n n^T for points on one plane of
+    normal n, the two directions across a line shared between them, I / 3 for a blob. A
+    polynomial in the covariance, unlike its eigenvectors, so the twins agree to rounding."""
+    (a, b, c), (_, d, e), (_, _, f) = covariance
+    adjugate = np.array(
+        [
+            [d * f - e * e, c * e - b * f, b * e - c * d],
+            [c * e - b * f, a * f - c * c, b * c - a * e],
+            [b * e - c * d, b * c - a * e, a * d - b * b],
+        ]
+    )
+    trace = adjugate[0, 0] + adjugate[1, 1] + adjugate[2, 2]
+    return adjugate / trace if trace > 0 else np.zeros((3, 3))
+
+
+def observability(x: np.ndarray, inside: np.ndarray) -> float:
+    """How well the inliers' surfaces pin a translation down: the smallest over the largest
+    eigenvalue of the mean of their normals' n n^T (`_surface_normals` of each sampled inlier's
+    `SURFACE_NEIGHBOURS` nearest source points, ties by index). 0 where every normal lies in
+    one plane (a floor and one wall: a slide along both is not observed), 1 for normals in every
+    direction alike; 0 below 3 inliers. The twin of `evidence::observability`."""
+    n = len(inside)
+    if n < 3:
+        return 0.0
+    sampled = (
+        inside if n <= OBSERVED_INLIERS else inside[(np.arange(OBSERVED_INLIERS) * n) // OBSERVED_INLIERS]
+    )
+    k = min(SURFACE_NEIGHBOURS, len(x))
+    total = np.zeros((3, 3))
+    for i in sampled:
+        d = x - x[i]
+        distance2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+        near = x[np.lexsort((np.arange(len(x)), distance2))[:k]]
+        centred = near - near.mean(0)
+        total += _surface_normals(centred.T @ centred / k)
+    values = np.linalg.eigvalsh(total / len(sampled))
+    largest = values.max()
+    return float(max(values.min(), 0.0) / largest) if largest > 0 else 0.0
+
+
 def evidence(
     correspondences: np.ndarray,
     logits: np.ndarray,
@@ -304,6 +349,7 @@ def evidence(
         "overlap": 0.5 * (overlap.forward(r, t) + overlap.backward(r, t)),
         "flatness": flatness,
         "spread": spread,
+        "observability": observability(x, inside),
         "network_degrees": 180.0 if network is None else degrees_between(np.asarray(network[0]), r),
         "logit_gap": logit_gap,
         "rmse_share": 1.0 if rmse is None else rmse / threshold,

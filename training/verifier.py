@@ -15,7 +15,8 @@ which, on the validation sets, at most `--gross-target` of the valid answers are
 The held-out sets then report calibration (ECE, a reliability diagram each) and the valid
 answers' precision and recall, for the network's logits and, beside them, noise logits and the
 true labels as logits, ranked by the same consensus and judged by the same verifier. Answers
-are cached per set and logits source under $DETARNET_CACHE/verifier/.
+are cached per set and logits source under $DETARNET_CACHE/verifier/. `--without FEATURE`
+fits and reports the same verifier without one feature: what that evidence adds.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ FEATURES = (
     "overlap",
     "log_flatness",
     "log_spread",
+    "log_observability",
     "log_network_degrees",
     "logit_gap",
     "searched",
@@ -81,6 +83,7 @@ def features(e: dict) -> np.ndarray:
             e["overlap"],
             np.log(e["flatness"] + 0.01),
             np.log(e["spread"] / e["threshold"] + 0.01),
+            np.log(e["observability"] + 0.01),
             np.log1p(e["network_degrees"]),
             float(np.clip(e["logit_gap"], -20.0, 20.0)),
             float(e["searched"]),
@@ -178,13 +181,17 @@ class Verifier:
 
     def __init__(self, section: dict):
         self.section = section
+        self.columns = [FEATURES.index(name) for name in section["features"]]
         self.mean, self.scale = np.array(section["mean"]), np.array(section["scale"])
         self.weights, self.bias = np.array(section["weights"]), section["bias"]
 
     @classmethod
-    def fit(cls, rows: list[dict], tolerance: dict = TOLERANCE) -> Verifier:
+    def fit(cls, rows: list[dict], tolerance: dict = TOLERANCE, names: tuple = FEATURES) -> Verifier:
+        """Fitted on `rows` over the features `names` (all of them but for an ablation: the
+        service reads a card's only with every feature it computes)."""
+        columns = [FEATURES.index(name) for name in names]
         kept = [r for r in rows if not gated(r["evidence"])]
-        x = np.stack([features(r["evidence"]) for r in kept])
+        x = np.stack([features(r["evidence"])[columns] for r in kept])
         right, _ = outcome(kept, tolerance)
         mean, scale = x.mean(0), x.std(0)
         scale[scale < 1e-9] = 1.0
@@ -197,7 +204,7 @@ class Verifier:
                 stopped[gate(r["evidence"])].append(ok)
         return cls(
             {
-                "features": list(FEATURES),
+                "features": list(names),
                 "mean": mean.tolist(),
                 "scale": scale.tolist(),
                 "weights": weights.tolist(),
@@ -222,7 +229,7 @@ class Verifier:
             if gate(e) is not None:
                 out[i] = self.section["gate_confidence"][gate(e)]
                 continue
-            z = (features(e) - self.mean) / self.scale
+            z = (features(e)[self.columns] - self.mean) / self.scale
             out[i] = 1 / (1 + np.exp(-(self.bias + z @ self.weights)))
         return out
 
@@ -309,12 +316,17 @@ def main() -> None:
         "--gross-target", type=float, default=0.005, help="grossly wrong share of valid, validation"
     )
     ap.add_argument("--out", type=Path, default=Path("training/results/verifier"))
+    ap.add_argument(
+        "--without", choices=FEATURES, help="an ablation: fit and report without this feature (no --card)"
+    )
     args = ap.parse_args()
+    if args.without and args.card:
+        ap.error("--without is an ablation: the service reads a verifier only with every feature")
     card = json.loads((args.card or args.onnx.with_suffix(".json")).read_text())
 
     val = [r for s in args.val.split(",") for r in answers(s, args.onnx, card, "net")["rows"]]
     tolerance = tolerance_of(card)
-    verifier = Verifier.fit(val, tolerance)
+    verifier = Verifier.fit(val, tolerance, tuple(f for f in FEATURES if f != args.without))
     _, val_gross = outcome(val, tolerance)
     verifier.section["min_confidence"] = operating_point(
         verifier.confidence(val), judged(val), val_gross, args.gross_target

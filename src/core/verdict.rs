@@ -13,13 +13,14 @@ use serde::Deserialize;
 use super::solver::{Evidence, Invalid, Solution};
 
 /// The verifier's inputs, in the order of the card's `features` (which must name them so).
-pub const FEATURES: [&str; 10] = [
+pub const FEATURES: [&str; 11] = [
     "log_inliers",
     "inlier_ratio",
     "rival_support",
     "overlap",
     "log_flatness",
     "log_spread",
+    "log_observability",
     "log_network_degrees",
     "logit_gap",
     "searched",
@@ -36,6 +37,7 @@ pub fn features(e: &Evidence) -> [f64; F] {
         e.overlap,
         (e.flatness + 0.01).ln(),
         (e.spread / e.threshold + 0.01).ln(),
+        (e.observability + 0.01).ln(),
         (1.0 + e.network_degrees).ln(),
         e.logit_gap.clamp(-20.0, 20.0),
         f64::from(u8::from(e.searched)),
@@ -198,6 +200,7 @@ impl Verifier {
             Some("overlap") => Invalid::LowOverlap,
             Some("log_flatness") => Invalid::PlanarInliers,
             Some("log_spread") => Invalid::SceneSmallerThanThreshold,
+            Some("log_observability") => Invalid::UnconstrainedSlide,
             Some("log_network_degrees") => Invalid::NetworkDisagrees,
             Some("logit_gap") => Invalid::NetworkDistrustsInliers,
             Some("rmse_share") => Invalid::LooseFit,
@@ -300,6 +303,10 @@ pub fn explain(reason: Invalid, e: &Evidence) -> String {
             "inliers lie on one plane (its thickness is {:.1}% of its width): a slide along it is not observable",
             percent(e.flatness)
         ),
+        Invalid::UnconstrainedSlide => format!(
+            "the inliers' surfaces face too few directions (observability {:.1}%): a slide along them is not observable",
+            percent(e.observability)
+        ),
         Invalid::SceneSmallerThanThreshold => format!(
             "scene smaller than the inlier threshold: the inliers spread {:.3} m against a threshold of {:.3} m",
             e.spread, e.threshold
@@ -339,6 +346,7 @@ mod tests {
             overlap: 0.6,
             flatness: 0.2,
             spread: 1.0,
+            observability: 0.3,
             network_degrees: 2.0,
             logit_gap: 3.0,
             rmse_share: 0.4,
@@ -422,6 +430,27 @@ mod tests {
         let verdict = verifier.judge(&tie, Some(0.0));
         assert_eq!(verdict.invalid, Some(Invalid::Ambiguous));
         assert_eq!(verdict.confidence, 0.25);
+    }
+
+    #[test]
+    fn surfaces_that_face_too_few_directions_are_named_as_the_reason() {
+        let slide = FEATURES
+            .iter()
+            .position(|&f| f == "log_observability")
+            .unwrap();
+        let mut verifier = rival_only();
+        verifier.weights[slide] = 2.0;
+        verifier.right_mean[slide] = (0.3f64 + 0.01).ln();
+        let mut e = evidence();
+        e.observability = 0.001;
+        let verdict = verifier.judge(&e, Some(0.9));
+        assert_eq!(verdict.invalid, Some(Invalid::UnconstrainedSlide));
+        assert!(
+            verdict
+                .explanation
+                .unwrap()
+                .contains("(observability 0.1%): a slide along them is not observable")
+        );
     }
 
     #[test]

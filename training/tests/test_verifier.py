@@ -99,6 +99,53 @@ def test_a_floor_is_flat_and_a_room_is_not():
         assert V.gated(e) == flat
 
 
+def test_a_floor_and_a_wall_leave_a_slide_unobserved_and_a_corner_does_not():
+    """The Rust test's scene (`evidence::tests`): a 5 cm grid on a floor and a wall, then a second
+    wall closing the corner."""
+    from training.consensus import observability
+
+    k = np.arange(400)
+    along, across = (k % 20) * 0.05, (k // 20) * 0.05
+    floor = np.stack([0.05 + across, along, 0 * k], 1)
+    wall = np.stack([0 * k, along, 0.05 + across], 1)
+    second = np.stack([0.05 + across, 0 * k, 0.05 + along], 1)
+    two = np.stack([floor, wall], 1).reshape(-1, 3)
+    assert observability(two, np.arange(len(two))) < 0.01
+    three = np.vstack([two, second])
+    assert observability(three, np.arange(len(three))) > 0.5
+    assert observability(three, np.arange(2)) == 0.0
+
+
+def test_an_ablation_fits_and_judges_without_the_feature_it_drops():
+    rng = np.random.default_rng(5)
+    rows = []
+    for i in range(400):
+        good = i % 2 == 0
+        e = {
+            "inliers": int(rng.integers(200, 400) if good else rng.integers(20, 60)),
+            "correspondences": 2560,
+            "threshold": 0.1,
+            "rival": {"support": float(rng.uniform(0.1, 0.5) if good else rng.uniform(0.5, 0.85))},
+            "overlap": float(rng.uniform(0.1, 0.4)),
+            "flatness": float(rng.uniform(0.1, 0.5)),
+            "spread": float(rng.uniform(1, 3)),
+            "observability": float(rng.uniform(0.2, 0.6) if good else rng.uniform(0.0, 0.1)),
+            "network_degrees": float(rng.uniform(0, 5)),
+            "logit_gap": float(rng.normal(4, 1)),
+            "searched": True,
+            "rmse_share": float(rng.uniform(0.3, 0.7)),
+        }
+        rows.append({"evidence": e, "re": 1.0 if good else 30.0, "te": 0.05 if good else 2.0})
+    names = tuple(f for f in V.FEATURES if f != "log_observability")
+    ablated = V.Verifier.fit(rows, names=names)
+    assert ablated.section["features"] == list(names) and len(ablated.weights) == len(names)
+    full = V.Verifier.fit(rows)
+    right, _ = V.outcome(rows)
+    for verifier in (ablated, full):
+        confidence = verifier.confidence(rows)
+        assert confidence[right].mean() > 0.9 and confidence[~right].mean() < 0.1
+
+
 def test_a_regime_card_sets_what_is_right_and_grossly_wrong():
     """An outdoor card's regime (5 deg, 60 cm) judges its answers; without one, the paper's 15 cm."""
     card = {

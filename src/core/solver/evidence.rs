@@ -3,20 +3,26 @@
 //!
 //! Each measure reads only what the solver already has (the pair, the logits, the hypotheses
 //! the consensus scored, the network's own estimate), so it costs a few passes over the
-//! correspondences. `training/consensus.py::evidence` is its twin; the golden twin pairs pin
-//! both (`consensus_matches_its_python_twin_*`). docs/design.md#verdict says why each is there.
+//! correspondences and one k-d tree of their source points (`observability`).
+//! `training/consensus.py::evidence` is its twin; the golden twin pairs pin both
+//! (`consensus_matches_its_python_twin_*`). docs/design.md#verdict says why each is there.
 
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 
 use super::Motion;
 use super::overlap::Overlap;
 use crate::core::pair::Correspondences;
+use crate::core::scan::kdtree::KdTree;
 
 /// A hypothesis is a rival of the answer when it is a grossly different motion (nearer ones are
 /// the answer's own basin, fitted less well): it turns the scene over this many degrees more...
 pub const RIVAL_DEGREES: f64 = 10.0;
 /// ...or moves the correspondences' source centroid this many inlier thresholds further.
 pub const RIVAL_THRESHOLDS: f64 = 3.0;
+/// The inliers' surface directions (`observability`): each of at most this many inliers, evenly
+/// strided, takes the plane of its this many nearest source points (itself included).
+const OBSERVED_INLIERS: usize = 256;
+const SURFACE_NEIGHBOURS: usize = 10;
 
 /// The evidence of one answer (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -36,6 +42,10 @@ pub struct Evidence {
     /// their covariance (0 on one plane), and of the largest (their spread, metres).
     pub flatness: f64,
     pub spread: f64,
+    /// How well the inliers' surfaces pin a translation down, in [0, 1] (`observability`): 0
+    /// where every surface normal lies in one plane (a floor and one wall: a slide along both
+    /// moves no surface off another), 1 for normals in every direction alike.
+    pub observability: f64,
     /// The angle between the network's own estimate and the answer, in degrees; 180 where the
     /// network gave none.
     pub network_degrees: f64,
@@ -107,6 +117,7 @@ pub fn measure(pair: &Correspondences, m: &Measured) -> Evidence {
         overlap: 0.5 * (m.overlap.forward(r, t) + m.overlap.backward(r, t)),
         flatness,
         spread,
+        observability: observability(pair, m.inliers),
         network_degrees: m.network.map_or(180.0, |(nr, _)| degrees_between(nr, r)),
         logit_gap,
         rmse_share: m.rmse.map_or(1.0, |e| e / m.threshold),
@@ -140,6 +151,77 @@ fn shape(pair: &Correspondences, inliers: &[u32]) -> (f64, f64) {
         return (0.0, 0.0);
     }
     ((smallest / largest).sqrt(), largest.sqrt())
+}
+
+/// The smallest over the largest eigenvalue of the mean of the inliers' normals' `n n^T`, each
+/// normal from the `SURFACE_NEIGHBOURS` nearest source points of a sampled inlier (ties by
+/// index; `surface_normals`); 0 below 3 inliers. A wrong answer that slides along a floor and a
+/// wall finds its inliers on those two surfaces only, where the true motion's lie on the
+/// scene's structure, whose normals face every way.
+fn observability(pair: &Correspondences, inliers: &[u32]) -> f64 {
+    let n = inliers.len();
+    if n < 3 {
+        return 0.0;
+    }
+    let tree = KdTree::from_vec((0..pair.len()).map(|i| pair.source(i).into()).collect());
+    let points = tree.points();
+    let samples = n.min(OBSERVED_INLIERS);
+    let mut near = Vec::with_capacity(SURFACE_NEIGHBOURS);
+    let mut total = Matrix3::zeros();
+    for k in 0..samples {
+        let i = inliers[k * n / samples] as usize;
+        tree.hybrid(&points[i], f64::INFINITY, SURFACE_NEIGHBOURS, &mut near);
+        let count = near.len() as f64;
+        let at = |j: usize| Vector3::from(points[near[j].index]);
+        let mean = (0..near.len()).map(at).sum::<Vector3<f64>>() / count;
+        let covariance = (0..near.len())
+            .map(|j| {
+                let d = at(j) - mean;
+                d * d.transpose()
+            })
+            .sum::<Matrix3<f64>>()
+            / count;
+        total += surface_normals(&covariance);
+    }
+    let values = SymmetricEigen::new(total / samples as f64).eigenvalues;
+    let largest = values.max();
+    if largest > 0.0 {
+        values.min().max(0.0) / largest
+    } else {
+        0.0
+    }
+}
+
+/// A neighbourhood's adjugate covariance over its trace: `n n^T` for points on one plane of
+/// normal `n`, the two directions across a line shared between them, `I / 3` for a blob; zero
+/// where the trace is (coincident or collinear points). A polynomial in the covariance, unlike
+/// its eigenvectors, which are ill-conditioned on a line: so the twin agrees to rounding.
+fn surface_normals(c: &Matrix3<f64>) -> Matrix3<f64> {
+    let (a, b, cc, d, e, f) = (
+        c[(0, 0)],
+        c[(0, 1)],
+        c[(0, 2)],
+        c[(1, 1)],
+        c[(1, 2)],
+        c[(2, 2)],
+    );
+    let adjugate = Matrix3::new(
+        d * f - e * e,
+        cc * e - b * f,
+        b * e - cc * d,
+        cc * e - b * f,
+        a * f - cc * cc,
+        b * cc - a * e,
+        b * e - cc * d,
+        b * cc - a * e,
+        a * d - b * b,
+    );
+    let trace = adjugate.trace();
+    if trace > 0.0 {
+        adjugate / trace
+    } else {
+        Matrix3::zeros()
+    }
 }
 
 /// The source points' centroid, where two motions are compared (`metres_between`).
@@ -179,6 +261,30 @@ mod tests {
         let (flat, _) = shape(&pair_of(&cube, 0.0), &inliers);
         assert!((flat - 1.0).abs() < 1e-9, "{flat}");
         assert_eq!(shape(&pair_of(&cube, 0.0), &inliers[..2]), (0.0, 0.0));
+    }
+
+    #[test]
+    fn a_floor_and_a_wall_leave_a_slide_along_both_unobserved_and_a_corner_does_not() {
+        // A 5 cm grid on the floor (z = 0) and on a wall (x = 0), 1 m wide along y.
+        let along = |k: usize| (k % 20) as f32 * 0.05;
+        let across = |k: usize| (k / 20) as f32 * 0.05;
+        let mut points: Vec<[f32; 3]> = (0..400)
+            .flat_map(|k| {
+                [
+                    [0.05 + across(k), along(k), 0.0],
+                    [0.0, along(k), 0.05 + across(k)],
+                ]
+            })
+            .collect();
+        let all: Vec<u32> = (0..points.len() as u32).collect();
+        let slide = observability(&pair_of(&points, 0.0), &all);
+        assert!(slide < 0.01, "{slide}");
+        // A second wall (y = 0) closes the corner: normals along all three axes.
+        points.extend((0..400).map(|k| [0.05 + across(k), 0.0, 0.05 + along(k)]));
+        let all: Vec<u32> = (0..points.len() as u32).collect();
+        let corner = observability(&pair_of(&points, 0.0), &all);
+        assert!(corner > 0.5, "{corner}");
+        assert_eq!(observability(&pair_of(&points, 0.0), &all[..2]), 0.0);
     }
 
     #[test]

@@ -161,6 +161,8 @@ pub enum Invalid {
     Ambiguous,
     LowOverlap,
     PlanarInliers,
+    /// The inliers' surfaces leave a direction of translation unconstrained.
+    UnconstrainedSlide,
     SceneSmallerThanThreshold,
     NetworkDisagrees,
     NetworkDistrustsInliers,
@@ -184,6 +186,7 @@ impl Invalid {
             Invalid::Ambiguous => "ambiguous",
             Invalid::LowOverlap => "low_overlap",
             Invalid::PlanarInliers => "planar_inliers",
+            Invalid::UnconstrainedSlide => "unconstrained_slide",
             Invalid::SceneSmallerThanThreshold => "scene_smaller_than_threshold",
             Invalid::NetworkDisagrees => "network_disagrees",
             Invalid::NetworkDistrustsInliers => "network_distrusts_inliers",
@@ -194,7 +197,7 @@ impl Invalid {
     }
 
     /// Every reason, in the order of their codes' listing (`/openapi.json`, `/metrics`).
-    pub const ALL: [Invalid; 17] = [
+    pub const ALL: [Invalid; 18] = [
         Invalid::TooFewCorrespondences,
         Invalid::ZeroWeight,
         Invalid::DegenerateGeometry,
@@ -206,6 +209,7 @@ impl Invalid {
         Invalid::Ambiguous,
         Invalid::LowOverlap,
         Invalid::PlanarInliers,
+        Invalid::UnconstrainedSlide,
         Invalid::SceneSmallerThanThreshold,
         Invalid::NetworkDisagrees,
         Invalid::NetworkDistrustsInliers,
@@ -950,6 +954,7 @@ mod tests {
             ("overlap", measured.overlap),
             ("flatness", measured.flatness),
             ("spread", measured.spread),
+            ("observability", measured.observability),
             ("network_degrees", measured.network_degrees),
             ("logit_gap", measured.logit_gap),
             ("rmse_share", measured.rmse_share),
