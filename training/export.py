@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from training.fixtures import write_nan_network
 from training.golden import (
     INLIER_THRESHOLD_M,
     MODEL_GOLDEN_DIR,
@@ -80,7 +81,9 @@ def main() -> None:
         print("wrote", TWIN_GOLDEN)
         return
     if args.refresh_consensus:
-        print("rewrote", ", ".join(map(str, refresh_consensus_answers(args.model_dir))))
+        # The NaN network's fixture holds a golden answer too: it is rewritten whole.
+        rewritten = [*refresh_consensus_answers(args.model_dir), *write_nan_network()]
+        print("rewrote", ", ".join(map(str, rewritten)))
         return
     if args.checkpoint:
         net, ckpt = load_checkpoint(args.checkpoint)
