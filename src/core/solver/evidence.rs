@@ -130,20 +130,7 @@ fn shape(pair: &Correspondences, inliers: &[u32]) -> (f64, f64) {
     if inliers.len() < 3 {
         return (0.0, 0.0);
     }
-    let count = inliers.len() as f64;
-    let mean = inliers
-        .iter()
-        .map(|&i| pair.source(i as usize))
-        .sum::<Vector3<f64>>()
-        / count;
-    let covariance = inliers
-        .iter()
-        .map(|&i| {
-            let d = pair.source(i as usize) - mean;
-            d * d.transpose()
-        })
-        .sum::<Matrix3<f64>>()
-        / count;
+    let covariance = covariance(inliers.iter().map(|&i| pair.source(i as usize)));
     let values = SymmetricEigen::new(covariance).eigenvalues;
     let largest = values.max().max(0.0);
     let smallest = values.min().max(0.0);
@@ -151,6 +138,19 @@ fn shape(pair: &Correspondences, inliers: &[u32]) -> (f64, f64) {
         return (0.0, 0.0);
     }
     ((smallest / largest).sqrt(), largest.sqrt())
+}
+
+/// The covariance of at least one point, about their mean, summed in their order.
+fn covariance(points: impl Iterator<Item = Vector3<f64>> + Clone) -> Matrix3<f64> {
+    let count = points.clone().count() as f64;
+    let mean = points.clone().sum::<Vector3<f64>>() / count;
+    points
+        .map(|p| {
+            let d = p - mean;
+            d * d.transpose()
+        })
+        .sum::<Matrix3<f64>>()
+        / count
 }
 
 /// The smallest over the largest eigenvalue of the mean of the inliers' normals' `n n^T`, each
@@ -171,17 +171,8 @@ fn observability(pair: &Correspondences, inliers: &[u32]) -> f64 {
     for k in 0..samples {
         let i = inliers[k * n / samples] as usize;
         tree.hybrid(&points[i], f64::INFINITY, SURFACE_NEIGHBOURS, &mut near);
-        let count = near.len() as f64;
-        let at = |j: usize| Vector3::from(points[near[j].index]);
-        let mean = (0..near.len()).map(at).sum::<Vector3<f64>>() / count;
-        let covariance = (0..near.len())
-            .map(|j| {
-                let d = at(j) - mean;
-                d * d.transpose()
-            })
-            .sum::<Matrix3<f64>>()
-            / count;
-        total += surface_normals(&covariance);
+        let neighbourhood = near.iter().map(|n| Vector3::from(points[n.index]));
+        total += surface_normals(&covariance(neighbourhood));
     }
     let values = SymmetricEigen::new(total / samples as f64).eigenvalues;
     let largest = values.max();
