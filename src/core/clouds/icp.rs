@@ -2,12 +2,14 @@
 //! point-to-plane ICP with a Tukey kernel, Open3D's `evaluate_registration` terms and its
 //! pose-graph information matrix.
 //!
-//! Every sum runs sequentially in source-index order over plain `f64` arithmetic (no threads,
-//! no fused multiply-add), and the k-d tree breaks distance ties by index, so the answer is the
-//! same bit for bit on every CPU.
+//! The nearest-neighbour searches split over threads, each source point's search on its own;
+//! every sum then runs sequentially in source-index order over plain `f64` arithmetic (no
+//! fused multiply-add), and the k-d tree breaks distance ties by index, so the answer is the
+//! same bit for bit on every CPU and thread count.
 
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 
+use crate::core::dispatch;
 use crate::core::scan::kdtree::KdTree;
 
 /// A Jacobi-scaled Cholesky pivot below this means a direction of the 6-DoF update is not
@@ -102,6 +104,7 @@ pub fn refine_point_to_plane(
     target_normals: &[[f64; 3]],
     init: &Isometry3<f64>,
     options: &IcpOptions,
+    threads: usize,
 ) -> Refined {
     assert_eq!(
         target_normals.len(),
@@ -110,7 +113,8 @@ pub fn refine_point_to_plane(
     );
     let mut pairs = Vec::with_capacity(source.len());
     let mut transform = *init;
-    let mut alignment = correspond(source, target, &transform, options.max_distance, |p, t| {
+    let gate = options.max_distance;
+    let mut alignment = correspond(source, target, &transform, gate, threads, |p, t| {
         pairs.push((p, t))
     });
     let mut iterations = 0;
@@ -128,7 +132,7 @@ pub fn refine_point_to_plane(
         iterations += 1;
         pairs.clear();
         let previous = alignment;
-        alignment = correspond(source, target, &transform, options.max_distance, |p, t| {
+        alignment = correspond(source, target, &transform, gate, threads, |p, t| {
             pairs.push((p, t))
         });
         if (alignment.fitness - previous.fitness).abs() < options.relative_fitness
@@ -152,8 +156,9 @@ pub fn evaluate(
     target: &KdTree,
     transform: &Isometry3<f64>,
     max_distance: f64,
+    threads: usize,
 ) -> Alignment {
-    correspond(source, target, transform, max_distance, |_, _| {})
+    correspond(source, target, transform, max_distance, threads, |_, _| {})
 }
 
 /// [`evaluate`] and, from the same pairs, the 6×6 information matrix of the aligned pair, as
@@ -168,10 +173,11 @@ pub fn evaluate_with_information(
     target: &KdTree,
     transform: &Isometry3<f64>,
     max_distance: f64,
+    threads: usize,
 ) -> (Alignment, Matrix6<f64>) {
     let points = target.points();
     let mut gtg = Matrix6::zeros();
-    let alignment = correspond(source, target, transform, max_distance, |_, t| {
+    let alignment = correspond(source, target, transform, max_distance, threads, |_, t| {
         let [x, y, z] = points[t];
         for g in [
             [0.0, z, -y, 1.0, 0.0, 0.0],
@@ -190,25 +196,37 @@ pub fn evaluate_with_information(
 
 /// Pairs every source point moved by `transform` with its nearest target point strictly
 /// within `max_distance` (Open3D's one-neighbour hybrid search), handing `pair` the moved
-/// point and the target index in source order, and scores the pairs.
+/// point and the target index in source order, and scores the pairs. The searches split over
+/// `threads` contiguous runs of the source; the pairs are handed on and summed after them, in
+/// source order.
 fn correspond(
     source: &[[f64; 3]],
     target: &KdTree,
     transform: &Isometry3<f64>,
     max_distance: f64,
+    threads: usize,
     mut pair: impl FnMut(Vector3<f64>, usize),
 ) -> Alignment {
     let mut error2 = 0.0;
     let mut count = 0;
     // A non-positive gate pairs nothing, as Open3D; its square would not.
     if max_distance > 0.0 {
-        for p in source {
-            let p = (transform * Point3::from(*p)).coords;
-            if let Some(n) = target.nearest(&[p.x, p.y, p.z], max_distance) {
-                error2 += n.distance2;
-                count += 1;
-                pair(p, n.index);
-            }
+        let n = source.len();
+        let parts = threads.clamp(1, n.max(1));
+        let runs = dispatch::in_threads(parts, |part| {
+            source[part * n / parts..(part + 1) * n / parts]
+                .iter()
+                .map(|p| {
+                    let p = (transform * Point3::from(*p)).coords;
+                    let nearest = target.nearest(&[p.x, p.y, p.z], max_distance);
+                    nearest.map(|n| (p, n))
+                })
+                .collect::<Vec<_>>()
+        });
+        for (p, n) in runs.into_iter().flatten().flatten() {
+            error2 += n.distance2;
+            count += 1;
+            pair(p, n.index);
         }
     }
     if count == 0 {
@@ -364,19 +382,39 @@ mod tests {
         let source = source_of(&scene(3000, &mut rng).0, &mut rng);
         let tree = KdTree::new(&target);
         let options = IcpOptions::for_voxel(0.05);
-        let refined =
-            refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &options);
+        let refined = refine_point_to_plane(
+            &source,
+            &tree,
+            &normals,
+            &Isometry3::identity(),
+            &options,
+            1,
+        );
         let (degrees, metres) = errors(&refined.transform);
         assert!(refined.converged, "{refined:?}");
         assert!(degrees < 0.2 && metres < 0.005, "{degrees}° {metres} m");
         assert!(refined.alignment.fitness > 0.95, "{refined:?}");
         assert_eq!(
             refined.alignment,
-            evaluate(&source, &tree, &refined.transform, options.max_distance)
+            evaluate(&source, &tree, &refined.transform, options.max_distance, 1)
         );
-        let again =
-            refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &options);
-        assert_eq!(again.transform, refined.transform);
+        // The same bits again, and on any number of threads.
+        for threads in [1, 3] {
+            let again = refine_point_to_plane(
+                &source,
+                &tree,
+                &normals,
+                &Isometry3::identity(),
+                &options,
+                threads,
+            );
+            assert_eq!(again.transform, refined.transform);
+            assert_eq!(again.alignment, refined.alignment);
+            assert_eq!(
+                evaluate_with_information(&source, &tree, &again.transform, 0.1, threads),
+                evaluate_with_information(&source, &tree, &refined.transform, 0.1, 1)
+            );
+        }
     }
 
     #[test]
@@ -385,7 +423,7 @@ mod tests {
         let target = scene(3000, &mut rng).0;
         let source = source_of(&target, &mut rng);
         let tree = KdTree::new(&target);
-        let right = evaluate(&source, &tree, &truth(), 0.1);
+        let right = evaluate(&source, &tree, &truth(), 0.1, 1);
         assert_eq!(right.fitness, 1.0);
         assert_eq!(right.correspondences, source.len());
         // Each point is within √3 · 2 mm of its own original.
@@ -394,7 +432,7 @@ mod tests {
             "{right:?}"
         );
         let wrong = Translation3::new(0.25, -0.25, 0.25) * truth();
-        let wrong = evaluate(&source, &tree, &wrong, 0.1);
+        let wrong = evaluate(&source, &tree, &wrong, 0.1, 1);
         assert!(wrong.fitness < 0.2, "{wrong:?}");
     }
 
@@ -430,9 +468,9 @@ mod tests {
             }
         }
         assert!(pairs >= 3 && pairs < source.len(), "{pairs}");
-        let (alignment, info) = evaluate_with_information(&source, &tree, &truth(), d);
+        let (alignment, info) = evaluate_with_information(&source, &tree, &truth(), d, 1);
         assert!((info - brute).abs().max() < 1e-12, "{info}{brute}");
-        assert_eq!(alignment, evaluate(&source, &tree, &truth(), d));
+        assert_eq!(alignment, evaluate(&source, &tree, &truth(), d, 1));
         for a in 3..6 {
             assert_eq!(info[(a, a)], pairs as f64);
         }
@@ -440,7 +478,7 @@ mod tests {
         let target = scene(3000, &mut rng).0;
         let source = source_of(&target, &mut rng);
         let tree = KdTree::new(&target);
-        let (alignment, info) = evaluate_with_information(&source, &tree, &truth(), 0.1);
+        let (alignment, info) = evaluate_with_information(&source, &tree, &truth(), 0.1, 1);
         assert_eq!(info, info.transpose());
         let eigen = info.symmetric_eigenvalues();
         assert!(eigen.min() > -1e-9 * eigen.max(), "{eigen}");
@@ -462,15 +500,15 @@ mod tests {
             (&[[0.0, 0.0, 0.01]][..], &one, &up[..]),
             (&[[5.0, 5.0, 5.0]][..], &one, &up[..]),
         ] {
-            let r = refine_point_to_plane(source, tree, normals, &init, &options);
+            let r = refine_point_to_plane(source, tree, normals, &init, &options, 1);
             assert!(unmoved(&r) && is_finite(&r), "{r:?}");
-            let (_, info) = evaluate_with_information(source, tree, &init, options.max_distance);
+            let (_, info) = evaluate_with_information(source, tree, &init, options.max_distance, 1);
             assert_eq!(info[(3, 3)], r.alignment.correspondences as f64);
         }
-        let far = refine_point_to_plane(&[[5.0; 3]], &one, &up, &init, &options);
+        let far = refine_point_to_plane(&[[5.0; 3]], &one, &up, &init, &options, 1);
         assert_eq!(far.alignment, NONE);
         for gate in [0.0, -1.0] {
-            assert_eq!(evaluate(&[[0.0; 3]], &one, &init, gate), NONE);
+            assert_eq!(evaluate(&[[0.0; 3]], &one, &init, gate, 1), NONE);
         }
 
         // A tilted plane (rotation about its normal and sliding along it are unobservable)
@@ -490,7 +528,7 @@ mod tests {
                 .iter()
                 .map(|p| (Vector3::from(*p) + n * 0.02).into())
                 .collect();
-            let r = refine_point_to_plane(&source, &tree, &normals, &init, &options);
+            let r = refine_point_to_plane(&source, &tree, &normals, &init, &options, 1);
             assert!(unmoved(&r) && is_finite(&r), "{r:?}");
             // Normals that noise has tilted make the system regular, if barely: any
             // answer, but a finite one.
@@ -502,7 +540,7 @@ mod tests {
                         .into()
                 })
                 .collect();
-            let r = refine_point_to_plane(&source, &tree, &noisy, &init, &options);
+            let r = refine_point_to_plane(&source, &tree, &noisy, &init, &options, 1);
             assert!(is_finite(&r), "{r:?}");
         }
 
@@ -516,7 +554,7 @@ mod tests {
                 kernel_scale,
                 ..options
             };
-            let r = refine_point_to_plane(&source, &tree, &normals, &init, &options);
+            let r = refine_point_to_plane(&source, &tree, &normals, &init, &options, 1);
             assert!(
                 is_finite(&r) && (kernel_scale > 0.0 || unmoved(&r)),
                 "{r:?}"
@@ -537,8 +575,14 @@ mod tests {
         }
         let tree = KdTree::new(&target);
         let options = IcpOptions::for_voxel(0.05);
-        let refined =
-            refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &options);
+        let refined = refine_point_to_plane(
+            &source,
+            &tree,
+            &normals,
+            &Isometry3::identity(),
+            &options,
+            1,
+        );
         let (degrees, metres) = errors(&refined.transform);
         assert!(degrees < 0.2 && metres < 0.005, "{degrees}° {metres} m");
         // The outliers are counted out of the fitness, not the rotation or the translation.
@@ -552,7 +596,8 @@ mod tests {
             kernel_scale: f64::INFINITY,
             ..options
         };
-        let plain = refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &plain);
+        let plain =
+            refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &plain, 1);
         assert!(degrees < errors(&plain.transform).0, "{plain:?}");
     }
 }

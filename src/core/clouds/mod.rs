@@ -139,7 +139,7 @@ pub fn register_clouds(
         // within one voxel: at the looser inlier threshold a sharper alignment can count a
         // few fewer pairs than a blurred one.
         let close = |motion: &Isometry3<f64>| {
-            icp::evaluate(source.points(), target.tree(), motion, p.voxel).fitness
+            icp::evaluate(source.points(), target.tree(), motion, p.voxel, threads).fitness
         };
         let refined = icp::refine_point_to_plane(
             source.points(),
@@ -147,6 +147,7 @@ pub fn register_clouds(
             &target.normals,
             &motion,
             &IcpOptions::for_voxel(p.voxel),
+            threads,
         );
         if close(&refined.transform) >= close(&motion) {
             motion = refined.transform;
@@ -155,7 +156,7 @@ pub fn register_clouds(
         }
     }
     let (alignment, information) =
-        icp::evaluate_with_information(source.points(), target.tree(), &motion, threshold);
+        icp::evaluate_with_information(source.points(), target.tree(), &motion, threshold, threads);
     result.solve_time = started.elapsed() - preprocessing_time - inference_time;
     Ok(Some(CloudsResult {
         correspondences: request.return_correspondences.then(|| {

@@ -145,11 +145,65 @@ impl<const D: usize> KdTree<D> {
             .unwrap_or(0)
     }
 
-    /// The nearest point strictly within `radius` of `query`, if any.
+    /// The nearest point strictly within `radius` of `query`, if any: `hybrid`'s first with
+    /// `max_nn` 1, by a walk that keeps only the best point so far (no list to trim and sort,
+    /// which is most of the cost of a one-neighbour search: ICP makes one per scan point and
+    /// iteration).
     pub fn nearest(&self, query: &[f64; D], radius: f64) -> Option<Neighbour> {
-        let mut out = Vec::with_capacity(1);
-        self.hybrid(query, radius, 1, &mut out);
-        out.first().copied()
+        if self.points.is_empty() {
+            return None;
+        }
+        let mut walk = Nearest {
+            query,
+            radius2: radius * radius,
+            best: None,
+            offsets: [0.0; D],
+        };
+        self.nearest_in(0, 0.0, &mut walk);
+        walk.best
+    }
+
+    /// `search` for one neighbour: the same bounds, the best point so far the only state.
+    fn nearest_in(&self, node: u32, lower2: f64, w: &mut Nearest<'_, D>) {
+        match self.nodes[node as usize] {
+            Node::Leaf { start, end } => {
+                for &i in &self.order[start as usize..end as usize] {
+                    let limit = w.best.map_or(w.radius2, |b| b.distance2);
+                    let Some(distance2) =
+                        self.distance2_within(&self.points[i as usize], w.query, limit)
+                    else {
+                        continue;
+                    };
+                    let candidate = Neighbour {
+                        index: i as usize,
+                        distance2,
+                    };
+                    if distance2 < w.radius2
+                        && w.best.is_none_or(|b| candidate.rank(&b) == Ordering::Less)
+                    {
+                        w.best = Some(candidate);
+                    }
+                }
+            }
+            Node::Split {
+                axis,
+                value,
+                left,
+                right,
+            } => {
+                let axis = axis as usize;
+                let diff = w.query[axis] - value;
+                let (near, far) = sides(diff, left, right);
+                self.nearest_in(near, lower2, w);
+                let old = w.offsets[axis];
+                let far2 = lower2 - old + diff * diff;
+                if may_hold(far2, w.best.map_or(w.radius2, |b| b.distance2)) {
+                    w.offsets[axis] = diff * diff;
+                    self.nearest_in(far, far2, w);
+                    w.offsets[axis] = old;
+                }
+            }
+        }
     }
 
     /// The at most `max_nn` nearest points strictly within `radius` of `query`, nearest first
@@ -353,6 +407,14 @@ fn offset_on(links: &[Link], mut link: u32, axis: u8) -> f64 {
     0.0
 }
 
+/// A one-neighbour query's state while it walks the tree (`KdTree::nearest`).
+struct Nearest<'a, const D: usize> {
+    query: &'a [f64; D],
+    radius2: f64,
+    best: Option<Neighbour>,
+    offsets: [f64; D],
+}
+
 /// One query's state while it walks the tree. `found` is unsorted; once it has held `max_nn`
 /// points it is trimmed to the best `max_nn` whenever it doubles, and `worst`, the last of
 /// those, bounds both what is kept and which branches are visited. A selection every
@@ -478,6 +540,10 @@ mod tests {
             for (radius, k) in [(0.25, 30), (0.5, 100), (f64::INFINITY, 1), (0.05, 5)] {
                 tree.hybrid(&q, radius, k, &mut out);
                 assert_eq!(out, brute(&points, &q, radius, k));
+            }
+            for radius in [0.05, 0.1, 0.25, f64::INFINITY] {
+                let nearest = tree.nearest(&q, radius);
+                assert_eq!(nearest, brute(&points, &q, radius, 1).first().copied());
             }
         }
         // A query on a point finds it first, at distance zero.
