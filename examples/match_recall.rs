@@ -4,7 +4,7 @@
 //! inliers (within THR metres under the pose) among the forward and the mutual matches.
 //!
 //!     cargo run --release --example match_recall -- SRC TGT VOXEL THR POSE.txt 128,256,512
-use detarnet::core::scan::kdtree::KdTree;
+use detarnet::core::scan::kdtree::{KdTree, Walk};
 use detarnet::core::scan::{Cloud, FPFH_BINS, Preprocessing, Scan, formats, never_abandoned};
 use std::time::Instant;
 
@@ -45,13 +45,14 @@ fn main() {
     // Every query's match in `tree`: exact for 0 checks, else within `c`.
     let lookups =
         |queries: &[[f64; FPFH_BINS]], tree: &KdTree<FPFH_BINS>, c: usize| -> Vec<(usize, f64)> {
+            let mut walk = Walk::default();
             queries
                 .iter()
                 .map(|q| {
                     let n = if c == 0 {
                         tree.nearest(q, f64::INFINITY)
                     } else {
-                        tree.nearest_within_checks(q, c)
+                        tree.nearest_within_checks(q, c, &mut walk)
                     }
                     .unwrap();
                     (n.index, n.distance2)

@@ -67,7 +67,7 @@ MIN_SPREAD_THRESHOLDS = 1.0
 MIN_FLATNESS = 0.005
 # ...or with a rival motion (consensus.Rival) at least this well supported: two distinct motions
 # explain the data about equally.
-MAX_RIVAL_SUPPORT = 0.9
+MAX_RIVAL_SUPPORT = 0.95
 RIDGE = 1e-2
 BINS = 10
 

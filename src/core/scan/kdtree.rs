@@ -300,15 +300,19 @@ impl<const D: usize> KdTree<D> {
     /// last leaf is finished). Its cost is bounded whatever the points, where an exact search
     /// in many dimensions, or among near-identical points, visits most of the tree. Branches
     /// are ranked by `(bound, node)`, so the walk and its answer are the same on every run.
-    pub fn nearest_within_checks(&self, query: &[f64; D], checks: usize) -> Option<Neighbour> {
+    /// `walk` holds the walk's state, kept between lookups so that they allocate nothing.
+    pub fn nearest_within_checks(
+        &self,
+        query: &[f64; D],
+        checks: usize,
+        walk: &mut Walk,
+    ) -> Option<Neighbour> {
         if self.points.is_empty() {
             return None;
         }
-        // A branch's bound is the incremental distance of `search`: per axis the query's
-        // distance to the last plane crossed on it, summed. Each crossing is a link to the
-        // crossing before it (`Link`), so a branch carries one index, not a copy of the sums.
-        let mut links: Vec<Link> = Vec::new();
-        let mut branches = BinaryHeap::new();
+        let Walk { links, branches } = walk;
+        links.clear();
+        branches.clear();
         branches.push(Reverse((0u64, 0u32, NO_LINK)));
         let mut best: Option<Neighbour> = None;
         let mut measured = 0;
@@ -346,7 +350,7 @@ impl<const D: usize> KdTree<D> {
                     } => {
                         let diff = query[axis as usize] - value;
                         let (near, far) = sides(diff, left, right);
-                        let far2 = lower2 - offset_on(&links, link, axis) + diff * diff;
+                        let far2 = lower2 - offset_on(links, link, axis) + diff * diff;
                         // A branch beyond the best point found so far can hold no nearer one.
                         if best.is_none_or(|b| may_hold(far2, b.distance2)) {
                             links.push(Link {
@@ -383,6 +387,17 @@ fn sides(diff: f64, left: u32, right: u32) -> (u32, u32) {
 #[inline(always)]
 fn may_hold(lower2: f64, bound: f64) -> bool {
     lower2 * (1.0 - 1e-9) <= bound
+}
+
+/// The state of a best-bin-first walk (`KdTree::nearest_within_checks`), reused from one lookup
+/// to the next. A branch's bound is the incremental distance of `search`: per axis the query's
+/// distance to the last plane crossed on it, summed. Each crossing is a link to the crossing
+/// before it (`Link`), so a branch carries one index, not a copy of the sums.
+#[derive(Default)]
+pub struct Walk {
+    links: Vec<Link>,
+    /// Unvisited branches by `(bound bits, node)`, nearest first, with their last crossing.
+    branches: BinaryHeap<Reverse<(u64, u32, u32)>>,
 }
 
 /// One plane a branch of `nearest_within_checks` lies beyond: its axis, the query's squared
@@ -589,12 +604,17 @@ mod tests {
         let tree = KdTree::new(&points);
         let queries: Vec<[f64; 33]> = (0..200).map(|_| descriptor()).collect();
         let mut found = 0;
+        // One walk's state for every lookup, as the matching keeps it.
+        let mut walk = Walk::default();
         for q in &queries {
             let exact = brute(&points, q, f64::INFINITY, 1)[0];
             // A budget beyond every point: the exact answer, ties by index.
-            assert_eq!(tree.nearest_within_checks(q, points.len()), Some(exact));
+            assert_eq!(
+                tree.nearest_within_checks(q, points.len(), &mut walk),
+                Some(exact)
+            );
             // A small one: a real point at its real distance, never nearer than the exact one.
-            let near = tree.nearest_within_checks(q, 64).unwrap();
+            let near = tree.nearest_within_checks(q, 64, &mut walk).unwrap();
             assert_eq!(near.distance2, distance2(&points[near.index], q));
             assert!(near.rank(&exact) != Ordering::Less);
             found += usize::from(near == exact);
@@ -605,17 +625,19 @@ mod tests {
         );
         // Among identical points every one ties: the walk stops at its budget with the first.
         let same = KdTree::new(&vec![[1.0; 33]; 5000]);
-        let first = same.nearest_within_checks(&[1.0; 33], 64).unwrap();
+        let first = same
+            .nearest_within_checks(&[1.0; 33], 64, &mut walk)
+            .unwrap();
         assert_eq!(first.distance2, 0.0);
         assert_eq!(
-            same.nearest_within_checks(&[1.0; 33], usize::MAX)
+            same.nearest_within_checks(&[1.0; 33], usize::MAX, &mut walk)
                 .unwrap()
                 .index,
             0
         );
         assert!(
             KdTree::<33>::new(&[])
-                .nearest_within_checks(&[0.0; 33], 8)
+                .nearest_within_checks(&[0.0; 33], 8, &mut walk)
                 .is_none()
         );
     }

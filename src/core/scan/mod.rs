@@ -181,11 +181,12 @@ impl Scan {
         abandoned: Abandoned,
     ) -> Option<Vec<usize>> {
         in_runs(queries.len(), threads, abandoned, |range| {
+            let mut walk = kdtree::Walk::default();
             range
                 .map(|q| {
                     other
                         .fpfh_tree
-                        .nearest_within_checks(&self.fpfh()[queries[q]], checks)
+                        .nearest_within_checks(&self.fpfh()[queries[q]], checks, &mut walk)
                         .map_or(0, |n| n.index)
                 })
                 .collect()
