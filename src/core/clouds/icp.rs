@@ -32,6 +32,11 @@ pub struct IcpOptions {
     /// absolute differences (fitness is already a ratio, the RMSE is in metres).
     pub relative_fitness: f64,
     pub relative_rmse: f64,
+    /// The iterations pair an even stride of at most this many source points (all of them in
+    /// a smaller scan), and `Refined::alignment` scores those: six degrees of freedom are
+    /// pinned down by thousands of pairs as well as by a hundred thousand, at a fraction of
+    /// the searches.
+    pub max_points: usize,
 }
 
 impl IcpOptions {
@@ -55,9 +60,13 @@ impl IcpOptions {
             kernel_scale: max_distance / 2.0,
             relative_fitness: 1e-6,
             relative_rmse: 1e-6,
+            max_points: MAX_POINTS,
         }
     }
 }
+
+/// `IcpOptions::max_points` by default: `scan::MAX_QUERIES`, the matching's own bound on a scan.
+pub const MAX_POINTS: usize = crate::core::scan::MAX_QUERIES;
 
 /// How well a transform aligns source to target on the scans: Open3D's `RegistrationResult`
 /// terms.
@@ -73,7 +82,8 @@ pub struct Alignment {
 #[derive(Debug, Clone)]
 pub struct Refined {
     pub transform: Isometry3<f64>,
-    /// The alignment of `transform`, at `max_distance`.
+    /// The alignment of `transform`, at `max_distance`, over the source points the iterations
+    /// paired (`IcpOptions::max_points`).
     pub alignment: Alignment,
     /// Updates applied.
     pub iterations: usize,
@@ -85,7 +95,8 @@ pub struct Refined {
 /// Point-to-plane ICP (target normals, one per target point) with a Tukey kernel, refining
 /// `init`, which maps source into target coordinates.
 ///
-/// Each iteration pairs every moved source point `p` with its nearest target point `q`
+/// Each iteration pairs every moved source point `p` (of an even stride of at most
+/// `max_points` of them) with its nearest target point `q`
 /// within the gate, weighs the residual `r = (p - q)·n_q` by `w = (1 - (r/k)²)²` (0 for
 /// `|r| >= k`) and takes the Gauss-Newton step `ξ = [ω, t]` of the linearised residual
 /// `r + (p × n)·ω + n·t` (Open3D's `TransformationEstimationPointToPlane` with a
@@ -111,6 +122,16 @@ pub fn refine_point_to_plane(
         target.len(),
         "one normal per target point"
     );
+    let strided: Vec<[f64; 3]>;
+    let source = if source.len() > options.max_points {
+        let n = source.len();
+        strided = (0..options.max_points)
+            .map(|i| source[i * n / options.max_points])
+            .collect();
+        &strided[..]
+    } else {
+        source
+    };
     let mut pairs = Vec::with_capacity(source.len());
     let mut transform = *init;
     let gate = options.max_distance;
@@ -397,6 +418,20 @@ mod tests {
         assert_eq!(
             refined.alignment,
             evaluate(&source, &tree, &refined.transform, options.max_distance, 1)
+        );
+        // A stride of a third of the points finds the same motion, scored over the stride.
+        let few = IcpOptions {
+            max_points: 1000,
+            ..options
+        };
+        let strided =
+            refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &few, 1);
+        let (degrees, metres) = errors(&strided.transform);
+        assert!(degrees < 0.2 && metres < 0.005, "{degrees}° {metres} m");
+        let stride: Vec<[f64; 3]> = (0..1000).map(|i| source[i * 3000 / 1000]).collect();
+        assert_eq!(
+            strided.alignment,
+            evaluate(&stride, &tree, &strided.transform, options.max_distance, 1)
         );
         // The same bits again, and on any number of threads.
         for threads in [1, 3] {
