@@ -9,21 +9,32 @@ both alike. For changes to the scans-in path (matching budgets, preprocessing):
 `--set` is a set of `training.scanpairs generate` (raw scans with their motion) in the cache;
 `--lidar-pair` adds the real LiDAR pair of `../shared/data/lidar_pair`, both ways. A pair is
 right within each `--right DEG,M` (default: the card's `regime.right`, else 5 degrees, 15 cm).
+
+`--http ROUNDS` measures over HTTP instead: a release server of each binary, every pair sent
+`/register/clouds` (multipart NPY, the Python client) ROUNDS times, alternating which server
+gets it first; prints the p50 of the wall time and the servers' median stage times.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "clients" / "python"))
+sys.path.insert(0, str(ROOT / "bench"))
+from detarnet_client import Client
+from server import Server
+
 from training import datasets, realscans
 from training.scanpairs import errors
 from training.verifier import calibration, tolerances_of
@@ -84,6 +95,39 @@ def card_tolerances(model_dir: Path, model: str | None) -> list[tuple[float, flo
     return [(r["rotation_deg"], r["translation_m"]) for r in tolerances_of(card)]
 
 
+def over_http(binaries: dict, pairs: list[tuple], rounds: int, a: argparse.Namespace) -> dict:
+    """Each pair to each binary's server `rounds` times, alternating which goes first: the
+    p50 wall time and the median stage times per binary."""
+    wall: dict[str, list[float]] = {w: [] for w in binaries}
+    stages: dict[str, dict[str, list[float]]] = {w: {} for w in binaries}
+    with contextlib.ExitStack() as stack:
+        clients = {}
+        for which, binary in binaries.items():
+            server = stack.enter_context(Server(model_dir=a.model_dir, binary=Path(binary)))
+            clients[which] = Client(f"http://127.0.0.1:{server.http}", timeout=600)
+        for r in range(rounds):
+            for i, (_, source, target, _) in enumerate(pairs):
+                order = list(binaries) if (r + i) % 2 == 0 else list(binaries)[::-1]
+                for which in order:
+                    started = time.perf_counter()
+                    answer = clients[which].register_clouds(
+                        source.astype(np.float32),
+                        target.astype(np.float32),
+                        voxel_size=a.voxel,
+                        model=a.model,
+                    )
+                    wall[which].append(1e3 * (time.perf_counter() - started))
+                    for stage, ms in answer.timing_ms.items():
+                        stages[which].setdefault(stage, []).append(ms)
+    return {
+        w: {
+            "p50_ms": float(np.median(wall[w])),
+            "median_stage_ms": {k: float(np.median(v)) for k, v in stages[w].items()},
+        }
+        for w in binaries
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("before")
@@ -96,6 +140,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--voxel", type=float, help="default: the card's")
     ap.add_argument("--right", action="append", default=[], metavar="DEG,M")
+    ap.add_argument("--http", type=int, metavar="ROUNDS", help="over HTTP, ROUNDS times a pair")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     right = [tuple(map(float, r.split(","))) for r in a.right] or card_tolerances(a.model_dir, a.model)
@@ -103,6 +148,19 @@ def main() -> int:
     args += ["--model", a.model] if a.model else []
     args += ["--voxel", str(a.voxel)] if a.voxel else []
     binaries = {"before": a.before, "after": a.after}
+    if a.http:
+        pairs = scan_pairs(a.set, a.lidar_pair, a.pairs)
+        result = over_http(binaries, pairs, a.http, a)
+        for which, r in result.items():
+            stages = ", ".join(f"{k} {v:.0f}" for k, v in r["median_stage_ms"].items())
+            print(f"{which:6s} p50 {r['p50_ms']:.0f} ms; median ms {stages}")
+        print(f"after/before p50 {result['after']['p50_ms'] / result['before']['p50_ms']:.3f}")
+        if a.out:
+            a.out.parent.mkdir(parents=True, exist_ok=True)
+            a.out.write_text(
+                json.dumps({"binaries": binaries, "http_rounds": a.http, **result}, indent=1) + "\n"
+            )
+        return 0
     rows = []
     files = Path(tempfile.mkdtemp(prefix="detarnet-matching-"))
     for i, (name, source, target, motion) in enumerate(scan_pairs(a.set, a.lidar_pair, a.pairs)):
