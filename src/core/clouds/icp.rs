@@ -403,14 +403,17 @@ mod tests {
         let source = source_of(&scene(3000, &mut rng).0, &mut rng);
         let tree = KdTree::new(&target);
         let options = IcpOptions::for_voxel(0.05);
-        let refined = refine_point_to_plane(
-            &source,
-            &tree,
-            &normals,
-            &Isometry3::identity(),
-            &options,
-            1,
-        );
+        let refine = |options: &IcpOptions, threads| {
+            refine_point_to_plane(
+                &source,
+                &tree,
+                &normals,
+                &Isometry3::identity(),
+                options,
+                threads,
+            )
+        };
+        let refined = refine(&options, 1);
         let (degrees, metres) = errors(&refined.transform);
         assert!(refined.converged, "{refined:?}");
         assert!(degrees < 0.2 && metres < 0.005, "{degrees}° {metres} m");
@@ -424,8 +427,7 @@ mod tests {
             max_points: 1000,
             ..options
         };
-        let strided =
-            refine_point_to_plane(&source, &tree, &normals, &Isometry3::identity(), &few, 1);
+        let strided = refine(&few, 1);
         let (degrees, metres) = errors(&strided.transform);
         assert!(degrees < 0.2 && metres < 0.005, "{degrees}° {metres} m");
         let stride: Vec<[f64; 3]> = (0..1000).map(|i| source[i * 3000 / 1000]).collect();
@@ -435,14 +437,7 @@ mod tests {
         );
         // The same bits again, and on any number of threads.
         for threads in [1, 3] {
-            let again = refine_point_to_plane(
-                &source,
-                &tree,
-                &normals,
-                &Isometry3::identity(),
-                &options,
-                threads,
-            );
+            let again = refine(&options, threads);
             assert_eq!(again.transform, refined.transform);
             assert_eq!(again.alignment, refined.alignment);
             assert_eq!(

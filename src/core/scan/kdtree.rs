@@ -163,56 +163,12 @@ impl<const D: usize> KdTree<D> {
         if self.points.is_empty() {
             return None;
         }
-        let mut walk = Nearest {
-            query,
+        let mut nearest = Nearest {
             radius2: radius * radius,
             best: None,
-            offsets: [0.0; D],
         };
-        self.nearest_in(0, 0.0, &mut walk);
-        walk.best
-    }
-
-    /// `search` for one neighbour: the same bounds, the best point so far the only state.
-    fn nearest_in(&self, node: u32, lower2: f64, w: &mut Nearest<'_, D>) {
-        match self.nodes[node as usize] {
-            Node::Leaf { start, end } => {
-                for j in start as usize..end as usize {
-                    let (i, point) = (self.order[j], &self.by_leaf[j]);
-                    let limit = w.best.map_or(w.radius2, |b| b.distance2);
-                    let Some(distance2) = self.distance2_within(point, w.query, limit) else {
-                        continue;
-                    };
-                    let candidate = Neighbour {
-                        index: i as usize,
-                        distance2,
-                    };
-                    if distance2 < w.radius2
-                        && w.best.is_none_or(|b| candidate.rank(&b) == Ordering::Less)
-                    {
-                        w.best = Some(candidate);
-                    }
-                }
-            }
-            Node::Split {
-                axis,
-                value,
-                left,
-                right,
-            } => {
-                let axis = axis as usize;
-                let diff = w.query[axis] - value;
-                let (near, far) = sides(diff, left, right);
-                self.nearest_in(near, lower2, w);
-                let old = w.offsets[axis];
-                let far2 = lower2 - old + diff * diff;
-                if may_hold(far2, w.best.map_or(w.radius2, |b| b.distance2)) {
-                    w.offsets[axis] = diff * diff;
-                    self.nearest_in(far, far2, w);
-                    w.offsets[axis] = old;
-                }
-            }
-        }
+        self.search(0, 0.0, query, &mut [0.0; D], &mut nearest);
+        nearest.best
     }
 
     /// The at most `max_nn` nearest points strictly within `radius` of `query`, nearest first
@@ -223,16 +179,13 @@ impl<const D: usize> KdTree<D> {
         if self.points.is_empty() || max_nn == 0 {
             return;
         }
-        let mut offsets = [0.0; D];
         let mut search = Search {
-            query,
             radius2: radius * radius,
             max_nn,
             found: out,
             worst: None,
-            offsets: &mut offsets,
         };
-        self.search(0, 0.0, &mut search);
+        self.search(0, 0.0, query, &mut [0.0; D], &mut search);
         search.trim();
         // `rank`'s order in two steps: distance bits alone, then the rare runs of equal
         // distances by index.
@@ -244,33 +197,30 @@ impl<const D: usize> KdTree<D> {
         }
     }
 
-    /// Visits `node`, whose region is at least `lower2` (squared) from the query: the sum of
+    /// Visits `node`, whose region is at least `lower2` (squared) from `query`: the sum of
     /// `offsets`, a lower bound per axis (Arya and Mount's incremental distance, which is what
-    /// keeps a 33-D search from visiting most of the tree).
-    fn search(&self, node: u32, lower2: f64, s: &mut Search<'_, D>) {
+    /// keeps a 33-D search from visiting most of the tree), offering `keep` every point strictly
+    /// within its radius and bound.
+    fn search(
+        &self,
+        node: u32,
+        lower2: f64,
+        query: &[f64; D],
+        offsets: &mut [f64; D],
+        keep: &mut impl Keep,
+    ) {
         match self.nodes[node as usize] {
             Node::Leaf { start, end } => {
-                let limit = s.worst.map_or(s.radius2, |w| w.distance2);
                 for j in start as usize..end as usize {
                     let (i, point) = (self.order[j], &self.by_leaf[j]);
-                    let Some(distance2) = self.distance2_within(point, s.query, limit) else {
+                    let Some(distance2) = self.distance2_within(point, query, keep.bound()) else {
                         continue;
                     };
-                    if distance2 >= s.radius2 {
-                        continue;
-                    }
-                    let candidate = Neighbour {
-                        index: i as usize,
-                        distance2,
-                    };
-                    if s.worst
-                        .is_some_and(|w| candidate.rank(&w) != Ordering::Less)
-                    {
-                        continue;
-                    }
-                    s.found.push(candidate);
-                    if s.found.len() >= s.max_nn.saturating_mul(2) {
-                        s.trim();
+                    if distance2 < keep.radius2() {
+                        keep.offer(Neighbour {
+                            index: i as usize,
+                            distance2,
+                        });
                     }
                 }
             }
@@ -281,19 +231,19 @@ impl<const D: usize> KdTree<D> {
                 right,
             } => {
                 let axis = axis as usize;
-                let diff = s.query[axis] - value;
+                let diff = query[axis] - value;
                 let (near, far) = sides(diff, left, right);
-                self.search(near, lower2, s);
+                self.search(near, lower2, query, offsets, keep);
                 // The far side lies beyond the splitting plane: along this axis it is at least
                 // |diff| away, which replaces the parent's bound there (never smaller, as the
                 // query is on the near side). With ties allowed on both sides of the plane,
                 // and ties ranked by index, the far side is visited even at equality.
-                let old = s.offsets[axis];
+                let old = offsets[axis];
                 let far2 = lower2 - old + diff * diff;
-                if may_hold(far2, s.worst.map_or(s.radius2, |w| w.distance2)) {
-                    s.offsets[axis] = diff * diff;
-                    self.search(far, far2, s);
-                    s.offsets[axis] = old;
+                if may_hold(far2, keep.bound()) {
+                    offsets[axis] = diff * diff;
+                    self.search(far, far2, query, offsets, keep);
+                    offsets[axis] = old;
                 }
             }
         }
@@ -429,29 +379,76 @@ fn offset_on(links: &[Link], mut link: u32, axis: u8) -> f64 {
     0.0
 }
 
-/// A one-neighbour query's state while it walks the tree (`KdTree::nearest`).
-struct Nearest<'a, const D: usize> {
-    query: &'a [f64; D],
-    radius2: f64,
-    best: Option<Neighbour>,
-    offsets: [f64; D],
+/// What a search (`KdTree::search`) keeps of the points it is offered.
+trait Keep {
+    /// Points are offered only strictly within this (squared).
+    fn radius2(&self) -> f64;
+    /// Nor beyond this (squared): the radius, or what is kept already bounds it.
+    fn bound(&self) -> f64;
+    fn offer(&mut self, candidate: Neighbour);
 }
 
-/// One query's state while it walks the tree. `found` is unsorted; once it has held `max_nn`
-/// points it is trimmed to the best `max_nn` whenever it doubles, and `worst`, the last of
-/// those, bounds both what is kept and which branches are visited. A selection every
-/// `max_nn` insertions is cheaper than a heap's sifting on every one, and surface scans rarely
-/// have `max_nn` points within the radius at all.
-struct Search<'a, const D: usize> {
-    query: &'a [f64; D],
+/// `KdTree::nearest`'s: the best point so far.
+struct Nearest {
+    radius2: f64,
+    best: Option<Neighbour>,
+}
+
+impl Keep for Nearest {
+    fn radius2(&self) -> f64 {
+        self.radius2
+    }
+
+    fn bound(&self) -> f64 {
+        self.best.map_or(self.radius2, |b| b.distance2)
+    }
+
+    fn offer(&mut self, candidate: Neighbour) {
+        if self
+            .best
+            .is_none_or(|b| candidate.rank(&b) == Ordering::Less)
+        {
+            self.best = Some(candidate);
+        }
+    }
+}
+
+/// `KdTree::hybrid`'s: `found` is unsorted; once it has held `max_nn` points it is trimmed to
+/// the best `max_nn` whenever it doubles, and `worst`, the last of those, bounds both what is
+/// kept and which branches are visited. A selection every `max_nn` insertions is cheaper than a
+/// heap's sifting on every one, and surface scans rarely have `max_nn` points within the radius
+/// at all.
+struct Search<'a> {
     radius2: f64,
     max_nn: usize,
     found: &'a mut Vec<Neighbour>,
     worst: Option<Neighbour>,
-    offsets: &'a mut [f64; D],
 }
 
-impl<const D: usize> Search<'_, D> {
+impl Keep for Search<'_> {
+    fn radius2(&self) -> f64 {
+        self.radius2
+    }
+
+    fn bound(&self) -> f64 {
+        self.worst.map_or(self.radius2, |w| w.distance2)
+    }
+
+    fn offer(&mut self, candidate: Neighbour) {
+        if self
+            .worst
+            .is_some_and(|w| candidate.rank(&w) != Ordering::Less)
+        {
+            return;
+        }
+        self.found.push(candidate);
+        if self.found.len() >= self.max_nn.saturating_mul(2) {
+            self.trim();
+        }
+    }
+}
+
+impl Search<'_> {
     /// Keeps the best `max_nn` of `found` (in no particular order) and notes the worst of them.
     fn trim(&mut self) {
         if self.found.len() <= self.max_nn {
