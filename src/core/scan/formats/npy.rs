@@ -163,11 +163,11 @@ pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, For
     let (text, data) = rest.split_at_checked(len).ok_or_else(short)?;
     let h = header(text)?;
 
-    let (ty, big_endian) = match h.descr {
-        "<f4" => (Scalar::F32, false),
-        ">f4" => (Scalar::F32, true),
-        "<f8" => (Scalar::F64, false),
-        ">f8" => (Scalar::F64, true),
+    let dtype = match h.descr {
+        "<f4" => Dtype::F32Le,
+        ">f4" => Dtype::F32Be,
+        "<f8" => Dtype::F64Le,
+        ">f8" => Dtype::F64Be,
         other => {
             let detail = format!("dtype {} is not float32 or float64", clip(other));
             return Err(FormatError::unsupported(NPY, detail));
@@ -185,7 +185,10 @@ pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, For
         }
     };
     FormatError::check_count(NPY, n, max_points)?;
-    let size = ty.size();
+    let size = match dtype {
+        Dtype::F32Le | Dtype::F32Be => Scalar::F32.size(),
+        Dtype::F64Le | Dtype::F64Be => Scalar::F64.size(),
+    };
     let need = u128::from(n) * 3 * size as u128;
     let cut = || {
         let detail = format!(
@@ -199,25 +202,49 @@ pub(super) fn read(bytes: &[u8], max_points: usize) -> Result<Vec<[f64; 3]>, For
         .ok()
         .filter(|_| need <= data.len() as u128)
         .ok_or_else(cut)?;
+    let data = &data[..n * 3 * size];
+    let fortran = h.fortran_order;
+    Ok(match dtype {
+        Dtype::F32Le => points(data, n, fortran, |b| f32::from_le_bytes(b).into()),
+        Dtype::F32Be => points(data, n, fortran, |b| f32::from_be_bytes(b).into()),
+        Dtype::F64Le => points(data, n, fortran, f64::from_le_bytes),
+        Dtype::F64Be => points(data, n, fortran, f64::from_be_bytes),
+    })
+}
+
+/// The dtypes an NPY scan may hold.
+enum Dtype {
+    F32Le,
+    F32Be,
+    F64Le,
+    F64Be,
+}
+
+/// The finite rows of an [n, 3] array of `S`-byte values, `data` exactly its bytes, C order
+/// (rows one after the other) or Fortran's (columns), each value by `value`: one decoder for
+/// the whole array rather than a choice of type and byte order for each value.
+fn points<const S: usize>(
+    data: &[u8],
+    n: usize,
+    fortran: bool,
+    value: impl Fn([u8; S]) -> f64,
+) -> Vec<[f64; 3]> {
+    let at = |k: usize| {
+        let bytes = data[k * S..(k + 1) * S].try_into().expect("S bytes");
+        value(bytes)
+    };
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
-        let mut p = [0.0; 3];
-        for (c, v) in p.iter_mut().enumerate() {
-            let k = if h.fortran_order {
-                c * n + i
-            } else {
-                3 * i + c
-            };
-            *v = data
-                .get(k * size..)
-                .and_then(|b| ty.decode(b, big_endian))
-                .ok_or_else(cut)?;
-        }
+        let p = if fortran {
+            [at(i), at(n + i), at(2 * n + i)]
+        } else {
+            [at(3 * i), at(3 * i + 1), at(3 * i + 2)]
+        };
         if is_finite(&p) {
             out.push(p);
         }
     }
-    Ok(out)
+    out
 }
 
 /// Writes a version 1.0 NPY: magic, header padded with spaces to a 64-byte boundary as NumPy
