@@ -205,7 +205,8 @@ pub enum Matching {
     /// target point's nearest source (mutual matches before one-sided ones), up to
     /// `max_candidates`: more inliers for the consensus, scored by the network in chunks of
     /// its own N. A scan of more voxels than `MatchBudget::queries` is looked up at an even
-    /// stride of them (`MatchBudget`).
+    /// stride of them (`MatchBudget`), and the target's own lookups, whose matches come last,
+    /// only as far as the candidates have room for them.
     #[default]
     Both,
 }
@@ -252,9 +253,10 @@ impl Matches {
 pub struct MatchBudget {
     /// Descriptors one lookup measures at most (`KdTree::nearest_within_checks`).
     pub checks: usize,
-    /// Voxels of a scan looked up on their own account, at an even stride beyond it; the
-    /// target voxels the source's lookups found are looked up back besides, so every forward
-    /// match can be tested for being mutual.
+    /// Voxels of a scan looked up on their own account, at an even stride beyond it (the
+    /// target's in order, and only as many as `max_candidates` leaves room for); the target
+    /// voxels the source's lookups found are looked up back besides, so every forward match
+    /// can be tested for being mutual.
     pub queries: usize,
 }
 
@@ -293,46 +295,63 @@ pub fn correspondences(
         });
     }
     let forward_queries = queried(m, budget.queries, sampled.iter().copied());
-    let forward = nearest_of(
-        source,
-        target,
-        &forward_queries,
-        budget.checks,
-        threads,
-        abandoned,
-    )?;
+    let mut forward = vec![UNQUERIED; m];
+    let lookups = |from: &Scan, to: &Scan, queries: &[usize], into: &mut [u32]| {
+        look_up(from, to, queries, budget.checks, threads, abandoned, into)
+    };
+    lookups(source, target, &forward_queries, &mut forward)?;
     let mut pairs: Vec<(u32, u32)> = sampled.iter().map(|&s| (s as u32, forward[s])).collect();
     let n_sampled = pairs.len();
-    let found = forward
+    // Every target voxel a forward lookup found is looked up back, so that each forward match
+    // can be tested for being mutual.
+    let mut found: Vec<usize> = forward
         .iter()
         .filter(|&&t| t != UNQUERIED)
-        .map(|&t| t as usize);
-    let backward_queries = queried(target.len(), budget.queries, found);
-    let backward = nearest_of(
-        target,
-        source,
-        &backward_queries,
-        budget.checks,
-        threads,
-        abandoned,
-    )?;
+        .map(|&t| t as usize)
+        .collect();
+    found.sort_unstable();
+    found.dedup();
+    let mut backward = vec![UNQUERIED; target.len()];
+    lookups(target, source, &found, &mut backward)?;
     let mut taken = std::collections::HashSet::with_capacity(m + target.len());
     taken.extend(pairs.iter().copied());
     let mut mutual = Vec::new();
     let mut one_sided = Vec::new();
-    let forward_pairs = forward.iter().enumerate().map(|(s, &t)| (s as u32, t));
-    let backward_pairs = backward.iter().enumerate().map(|(t, &s)| (s, t as u32));
-    for pair @ (s, t) in forward_pairs.chain(backward_pairs) {
-        if s == UNQUERIED || t == UNQUERIED || !taken.insert(pair) {
+    for (s, &t) in forward.iter().enumerate() {
+        let pair = (s as u32, t);
+        if t == UNQUERIED || !taken.insert(pair) {
             continue;
         }
-        if forward[s as usize] == t && backward[t as usize] == s {
+        if backward[t as usize] == s as u32 {
             mutual.push(pair);
         } else {
             one_sided.push(pair);
         }
     }
+    // The target's own lookups (every voxel, or a stride of `budget.queries`), in target
+    // order, give one-sided matches after every forward one (a mutual match is a forward one
+    // already): only as many are looked up as the candidates still have room for.
     let room = max_candidates.saturating_sub(pairs.len());
+    let mut wanted = room.saturating_sub(mutual.len() + one_sided.len());
+    let own = queried(target.len(), budget.queries, found.iter().copied());
+    for block in own.chunks(BLOCK) {
+        if wanted == 0 {
+            break;
+        }
+        let unknown: Vec<usize> = block
+            .iter()
+            .copied()
+            .filter(|&t| backward[t] == UNQUERIED)
+            .collect();
+        lookups(target, source, &unknown, &mut backward)?;
+        for &t in block {
+            let pair = (backward[t], t as u32);
+            if wanted > 0 && taken.insert(pair) {
+                one_sided.push(pair);
+                wanted -= 1;
+            }
+        }
+    }
     pairs.extend(mutual.into_iter().chain(one_sided).take(room));
     Some(Matches {
         pairs,
@@ -348,10 +367,11 @@ pub const MATCH_CHECKS: usize = 512;
 
 /// Voxels of one scan that `Matching::Both` looks up on their own account, evenly strided over
 /// the grid's order beyond it (the sampled ones are always among them; the target voxels that
-/// the source's lookups found are looked up back besides). Each side then yields about as many
-/// matches as the consensus weighs (`max_candidates`, 10240 by default) at most anyway, and
-/// the matching of a scan costs at most about three times this many lookups, whatever its
-/// size. BENCHMARKS.md#scans-matching has what it keeps against looking every voxel up.
+/// the source's lookups found are looked up back besides; the target's own ones, whose
+/// one-sided matches come after every forward match, only as far as `max_candidates` leaves
+/// room). Each side then yields about as many matches as the consensus weighs (10240 by
+/// default) at most anyway, and the matching of a scan costs at most about three times this
+/// many lookups, whatever its size, and on large scans little more than twice. BENCHMARKS.md#scans-matching has what it keeps against looking every voxel up.
 pub const MAX_QUERIES: usize = 8_192;
 
 /// Marks a voxel `Matching::Both` did not look up (beyond `MAX_QUERIES`).
@@ -371,22 +391,22 @@ fn queried(n: usize, most: usize, also: impl Iterator<Item = usize>) -> Vec<usiz
     queries
 }
 
-/// For every voxel of `from`, its match in `to` where it is among `queries` (sorted), else
-/// `UNQUERIED`.
-fn nearest_of(
+/// The match in `to` of each voxel of `from` among `queries`, into `into` (one entry a voxel of
+/// `from`; the others are left as they are).
+fn look_up(
     from: &Scan,
     to: &Scan,
     queries: &[usize],
     checks: usize,
     threads: usize,
     abandoned: Abandoned,
-) -> Option<Vec<u32>> {
+    into: &mut [u32],
+) -> Option<()> {
     let found = from.matches(to, queries, checks, threads, abandoned)?;
-    let mut all = vec![UNQUERIED; from.len()];
     for (&q, t) in queries.iter().zip(found) {
-        all[q] = t as u32;
+        into[q] = t as u32;
     }
-    Some(all)
+    Some(())
 }
 
 /// Says whether the caller of a long computation has gone (`core::clouds::register_clouds`);
@@ -554,6 +574,34 @@ mod tests {
         );
         let every: std::collections::HashSet<_> = all.pairs.iter().collect();
         assert!(bounded.pairs.iter().all(|pair| every.contains(pair)));
+        // Fewer candidates are the first of the same ones, however few of the target's own
+        // lookups they leave room for: against another scan of the corner (moved by a third of
+        // a voxel, gridded apart), whose lookups give one-sided matches both ways.
+        let moved: Vec<[f64; 3]> = corner()
+            .iter()
+            .map(|p| [p[0] + 0.007, p[1] - 0.004, p[2] + 0.003])
+            .collect();
+        let other = Cloud::new("target", moved).unwrap();
+        let other = Scan::new(&other, [0.5, 0.5, 0.5], &p, 2, &never_abandoned).unwrap();
+        let against = |k, budget| {
+            correspondences(
+                &scan,
+                &other,
+                Matching::Both,
+                k,
+                budget,
+                2,
+                &never_abandoned,
+            )
+            .unwrap()
+            .pairs
+        };
+        for budget in [unbounded, budget] {
+            let most = against(usize::MAX, budget);
+            for k in [NETWORK_N, most.len() / 2, most.len() - 7] {
+                assert_eq!(against(k, budget), most[..k], "{k} of {}", most.len());
+            }
+        }
     }
 
     #[test]
