@@ -10,7 +10,7 @@
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 
 use crate::core::dispatch;
-use crate::core::scan::kdtree::KdTree;
+use crate::core::scan::{self, kdtree::KdTree};
 
 /// A Jacobi-scaled Cholesky pivot below this means a direction of the 6-DoF update is not
 /// constrained by the geometry (a plane, a line, too few weighted pairs). Rounding leaves
@@ -66,7 +66,7 @@ impl IcpOptions {
 }
 
 /// `IcpOptions::max_points` by default: `scan::MAX_QUERIES`, the matching's own bound on a scan.
-pub const MAX_POINTS: usize = crate::core::scan::MAX_QUERIES;
+pub const MAX_POINTS: usize = scan::MAX_QUERIES;
 
 /// How well a transform aligns source to target on the scans: Open3D's `RegistrationResult`
 /// terms.
@@ -122,16 +122,10 @@ pub fn refine_point_to_plane(
         target.len(),
         "one normal per target point"
     );
-    let strided: Vec<[f64; 3]>;
-    let source = if source.len() > options.max_points {
-        let n = source.len();
-        strided = (0..options.max_points)
-            .map(|i| source[i * n / options.max_points])
-            .collect();
-        &strided[..]
-    } else {
-        source
-    };
+    let source: Vec<[f64; 3]> = scan::stride(source.len(), options.max_points)
+        .map(|i| source[i])
+        .collect();
+    let source = &source[..];
     let mut pairs = Vec::with_capacity(source.len());
     let mut transform = *init;
     let gate = options.max_distance;

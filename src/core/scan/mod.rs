@@ -377,14 +377,17 @@ pub const MAX_QUERIES: usize = 8_192;
 /// Marks a voxel `Matching::Both` did not look up (beyond `MAX_QUERIES`).
 const UNQUERIED: u32 = u32::MAX;
 
+/// An even stride of at most `most` of `0..n`, in order: every index where `n <= most`, else
+/// `i * n / most` for each `i < most`.
+pub(crate) fn stride(n: usize, most: usize) -> impl Iterator<Item = usize> {
+    let k = n.min(most);
+    (0..k).map(move |i| i * n / k)
+}
+
 /// The voxels of an `n`-voxel scan that `Matching::Both` looks up: every one up to `most`, else
 /// an even stride of `most` of them, and `also` besides; sorted, each once.
 fn queried(n: usize, most: usize, also: impl Iterator<Item = usize>) -> Vec<usize> {
-    let mut queries: Vec<usize> = if n <= most {
-        (0..n).collect()
-    } else {
-        (0..most).map(|i| i * n / most).collect()
-    };
+    let mut queries: Vec<usize> = stride(n, most).collect();
     queries.extend(also);
     queries.sort_unstable();
     queries.dedup();

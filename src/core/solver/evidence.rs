@@ -12,7 +12,7 @@ use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use super::Motion;
 use super::overlap::Overlap;
 use crate::core::pair::Correspondences;
-use crate::core::scan::kdtree::KdTree;
+use crate::core::scan::{self, kdtree::KdTree};
 
 /// A hypothesis is a rival of the answer when it is a grossly different motion (nearer ones are
 /// the answer's own basin, fitted less well): it turns the scene over this many degrees more...
@@ -168,8 +168,8 @@ fn observability(pair: &Correspondences, inliers: &[u32]) -> f64 {
     let samples = n.min(OBSERVED_INLIERS);
     let mut near = Vec::with_capacity(SURFACE_NEIGHBOURS);
     let mut total = Matrix3::zeros();
-    for k in 0..samples {
-        let i = inliers[k * n / samples] as usize;
+    for k in scan::stride(n, OBSERVED_INLIERS) {
+        let i = inliers[k] as usize;
         tree.hybrid(&points[i], f64::INFINITY, SURFACE_NEIGHBOURS, &mut near);
         let neighbourhood = near.iter().map(|n| Vector3::from(points[n.index]));
         total += surface_normals(&covariance(neighbourhood));
