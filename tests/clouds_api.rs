@@ -416,6 +416,46 @@ async fn a_request_without_a_voxel_size_takes_the_model_cards() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+#[tokio::test]
+async fn scans_are_judged_by_the_cards_scans_verifier() {
+    // The default model whose scans verifier asks for certainty; its pair verifier is the
+    // shipped one.
+    let dir = common::model_dir_with("scans-verifier", |card| {
+        let mut strict = card["verifier"].clone();
+        strict["min_confidence"] = json!(1.0);
+        strict["second_pass_min_confidence"] = json!(1.0);
+        card["scans_verifier"] = strict;
+    });
+    let server = common::start(&["--model-dir", dir.to_str().unwrap()]).await;
+    let url = common::base_url(&server);
+    let source = room();
+    let body = json!({
+        "source": source,
+        "target": moved(&source),
+        "source_viewpoint": VIEWPOINT,
+        "target_viewpoint": target_viewpoint(),
+    });
+    let response = post(&url, JSON, body.to_string()).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let scans: Value = response.json().await.unwrap();
+    assert_eq!(scans["valid"], json!(false), "{scans}");
+    assert!(scans["reason"].is_string(), "{scans}");
+    assert!(scans["confidence"].as_f64().unwrap() < 1.0, "{scans}");
+    // Correspondences are judged by the card's `verifier`: the golden pair stays valid.
+    let answer: Value = reqwest::Client::new()
+        .post(format!("{url}/register"))
+        .json(&json!({ "correspondences": common::golden().correspondences }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(answer["valid"], json!(true), "{answer}");
+    server.shutdown().await.unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Two scan files' bytes and the motion between them.
 type ScanPair = (Vec<u8>, Vec<u8>, Matrix3<f64>, Vector3<f64>);
 

@@ -58,6 +58,17 @@ fn a_card_out_of_range_is_refused() {
 }
 
 #[test]
+fn a_card_whose_scans_verifier_this_build_cannot_read_is_refused() {
+    let dir = common::model_dir_with("scans-verifier-features", |card| {
+        let mut scans = card["verifier"].clone();
+        scans["features"][0] = "log_something_else".into();
+        card["scans_verifier"] = scans;
+    });
+    assert_refused(&serve(&dir, &[]), "scans_verifier.features");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
 fn a_card_that_names_no_graph_hash_or_no_golden_pair_is_refused() {
     for field in ["onnx_sha256", "golden"] {
         let dir = common::model_dir_with(&format!("no-{field}"), |card| {

@@ -29,9 +29,13 @@ import numpy as np
 from . import datasets as D
 from . import generate as G
 from . import metrics as M
+from .features import N_CORR
 
 BINARY = Path(os.environ.get("DETARNET_BIN", Path(__file__).resolve().parents[1] / "target/release/detarnet"))
 
+# The service's default cap on a scan pair's correspondences (`--max-candidates`: 4 x the
+# network's N).
+MAX_CANDIDATES = 4 * N_CORR
 # name -> extra arguments of `detarnet register`, from what /register sees to the full path
 SETTINGS = {
     "correspondences-only": ["--matching", "sampled", "--no-icp"],
@@ -96,6 +100,23 @@ def register(src: str, tgt: str, args: list[str], retries: int = 30) -> tuple[np
             return t, dt, p.stderr.strip()[-300:]
         time.sleep(10)
     raise FileNotFoundError(BINARY)
+
+
+def correspondences(source: np.ndarray, target: np.ndarray, voxel: float) -> np.ndarray:
+    """The rows [K, 6] `/register/clouds` weighs for two scans by default (`detarnet
+    correspondences`: both-way FPFH matching, the network's sampled N first, at most
+    `MAX_CANDIDATES`), each scan seen from its own frame's origin."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src, tgt, out = f"{tmp}/source.npy", f"{tmp}/target.npy", f"{tmp}/rows.npy"
+        np.save(src, source.astype(np.float32))
+        np.save(tgt, target.astype(np.float32))
+        args = ["--voxel", str(voxel), "--max-candidates", str(MAX_CANDIDATES), "-o", out]
+        p = subprocess.run(
+            [str(BINARY), "correspondences", src, tgt, *args], check=False, capture_output=True, text=True
+        )
+        if p.returncode != 0:
+            raise RuntimeError(f"detarnet correspondences: {p.stderr.strip()[-300:]}")
+        return np.load(out)
 
 
 def errors(t_gt: np.ndarray, t: np.ndarray) -> tuple[float, float]:

@@ -27,10 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from training import datasets, metrics
+import torch
+
+from training import datasets, metrics, scanpairs
 from training.consensus import consensus, evidence
 from training.evaluate import LOW_INLIER_RATIO, network_outputs, replaced_logits
+from training.features import N_CORR
 from training.graph import OnnxNetwork
+from training.model import centre, inlier_weights, weighted_rotation
 
 FEATURES = (
     "log_inliers",
@@ -69,6 +73,10 @@ MIN_FLATNESS = 0.005
 # explain the data about equally.
 MAX_RIVAL_SUPPORT = 0.95
 RIDGE = 1e-2
+# The card's section each route reads: `/register`'s answers over the network's sampled
+# correspondences, and `/register/clouds`'s over every match of two scans, whose evidence
+# differs (four times the correspondences, the matching's own outliers).
+SECTION = {False: "verifier", True: "scans_verifier"}
 BINS = 10
 
 
@@ -117,37 +125,80 @@ def answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
     data = datasets.load_sets([set_name])
     net = OnnxNetwork(onnx, threads=1)
     outputs = network_outputs(net, data["correspondences"], card["input_centering"])
-    threshold = card["inlier_threshold_m"]
     rows = []
     for i, (pair, out) in enumerate(zip(data["correspondences"], outputs, strict=True)):
         logits = replaced_logits(logits_from, i, out["logits"], data["labels"][i])
         network = (out["rotation"].astype(np.float64), out["translation"].astype(np.float64))
-        found = consensus(pair, logits, threshold, network=network)
-        if found is None:
-            rows.append(
-                {
-                    "evidence": None,
-                    "re": 180.0,
-                    "te": 1e9,
-                    "kind": int(data["kind"][i]),
-                    "inlier_ratio": float(data["labels"][i].mean()),
-                }
-            )
-            continue
-        re = float(metrics.rotation_error_deg(data["rotation"][i].astype(np.float64), found.rotation))
-        te = float(metrics.translation_error(data["translation"][i], found.translation))
-        rows.append(
-            {
-                "evidence": evidence(pair, logits, threshold, found, network),
-                "re": re,
-                "te": te,
-                "kind": int(data["kind"][i]),
-                "inlier_ratio": float(data["labels"][i].mean()),
-            }
-        )
-    result = {"set": set_name, "model": onnx.stem, "logits": logits_from, "rows": rows}
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps(result))
+        truth = (data["rotation"][i].astype(np.float64), data["translation"][i].astype(np.float64))
+        row = answered(pair, logits, card["inlier_threshold_m"], network, truth)
+        rows.append({**row, "kind": int(data["kind"][i]), "inlier_ratio": float(data["labels"][i].mean())})
+    return cached(cache, {"set": set_name, "model": onnx.stem, "logits": logits_from, "rows": rows})
+
+
+def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
+    """Every raw scan pair of `set_name` (`training.scanpairs generate`) answered as
+    `/register/clouds` answers it before its refinement on the scans: the binary's
+    correspondences (`scanpairs.correspondences`), the network over them in chunks of its N
+    (`scan_network`), the consensus twin over all of them. Cached, the correspondences too."""
+    cache = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{onnx.stem}-{logits_from}.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    net = OnnxNetwork(onnx, threads=2)
+    voxel, threshold = card["voxel_size_m"], card["inlier_threshold_m"]
+    kept = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{voxel}"
+    kept.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i, path in enumerate(sorted(datasets.set_dir(set_name).glob("pair-*.npz"))):
+        z = np.load(path)
+        saved = kept / f"{path.stem}.npy"
+        if not saved.exists():
+            np.save(saved, scanpairs.correspondences(z["source"], z["target"], voxel))
+        pair = np.load(saved).astype(np.float32)
+        motion = z["transform"].astype(np.float64)
+        r_true, t_true = motion[:3, :3], motion[:3, 3]
+        labels = (np.linalg.norm(pair[:, :3] @ r_true.T + t_true - pair[:, 3:], axis=1) < threshold).astype(np.float32)
+        logits, network = scan_network(net, pair, card["input_centering"])
+        logits = replaced_logits(logits_from, i, logits, labels)
+        row = answered(pair, logits, threshold, network, (r_true, t_true))
+        rows.append({**row, "kind": int(z["kind"]), "inlier_ratio": float(labels.mean())})
+    return cached(cache, {"set": set_name, "model": onnx.stem, "logits": logits_from, "route": "scans", "rows": rows})
+
+
+def scan_network(net: OnnxNetwork, pair: np.ndarray, centering: str) -> tuple[np.ndarray, tuple]:
+    """The network on a scan pair's K correspondences as `core::clouds::score` runs it: chunks
+    of its N as one batch (the last filled up with its own rows again), each centred on its
+    own; the logits of every row, and the network's estimate as `solver::network_estimate`
+    makes it, every row weighted, about the first chunk's centres and translation (that chunk
+    is the sampled input)."""
+    k, n = len(pair), N_CORR
+    chunks = [c + np.arange(n) % min(n, k - c) for c in range(0, k, n)]
+    with torch.no_grad():
+        centred, cx, cy = centre(torch.from_numpy(np.stack([pair[c] for c in chunks])), centering)
+        t_net, out = net(centred)
+        logits = torch.cat([out[b, : min(n, k - c)] for b, c in enumerate(range(0, k, n))])
+        x = torch.from_numpy(pair[:, :3]) - cx[0]
+        y = torch.from_numpy(pair[:, 3:]) - cy[0] - t_net[0]
+        r = weighted_rotation(x[None], y[None], inlier_weights(logits)[None])[0]
+        t = t_net[0] + cy[0] - r @ cx[0]
+    return logits.numpy(), (r.numpy().astype(np.float64), t.numpy().astype(np.float64))
+
+
+def answered(pair: np.ndarray, logits: np.ndarray, threshold: float, network: tuple, truth: tuple) -> dict:
+    """The consensus's answer to one pair: its evidence and its errors against the true motion
+    (`truth`, R and t); no evidence, and the largest errors, where it found none."""
+    found = consensus(pair, logits, threshold, network=network)
+    if found is None:
+        return {"evidence": None, "re": 180.0, "te": 1e9}
+    return {
+        "evidence": evidence(pair, logits, threshold, found, network),
+        "re": float(metrics.rotation_error_deg(truth[0], found.rotation)),
+        "te": float(metrics.translation_error(truth[1], found.translation)),
+    }
+
+
+def cached(path: Path, result: dict) -> dict:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result))
     return result
 
 
@@ -317,6 +368,11 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, default=Path("training/results/verifier"))
     ap.add_argument(
+        "--scans",
+        action="store_true",
+        help="the sets are raw scan pairs (training.scanpairs); fit the card's scans_verifier",
+    )
+    ap.add_argument(
         "--without", choices=FEATURES, help="an ablation: fit and report without this feature (no --card)"
     )
     args = ap.parse_args()
@@ -324,7 +380,8 @@ def main() -> None:
         ap.error("--without is an ablation: the service reads a verifier only with every feature")
     card = json.loads((args.card or args.onnx.with_suffix(".json")).read_text())
 
-    val = [r for s in args.val.split(",") for r in answers(s, args.onnx, card, "net")["rows"]]
+    answered_as = scan_answers if args.scans else answers
+    val = [r for s in args.val.split(",") for r in answered_as(s, args.onnx, card, "net")["rows"]]
     tolerance = tolerance_of(card)
     verifier = Verifier.fit(val, tolerance, tuple(f for f in FEATURES if f != args.without))
     _, val_gross = outcome(val, tolerance)
@@ -350,7 +407,7 @@ def main() -> None:
     for name in filter(None, args.test.split(",")):
         per = {}
         for source, sets in by_logits.items():
-            rows = answers(name, args.onnx, card, source)["rows"]
+            rows = answered_as(name, args.onnx, card, source)["rows"]
             sets[name] = rows
             per[source] = report(verifier, rows, min_confidence)
         results["sets"][name] = per
@@ -373,7 +430,7 @@ def main() -> None:
             )
     print("min_confidence", min_confidence, "validation", results["validation"])
     if args.card:
-        card["verifier"] = verifier.section
+        card[SECTION[args.scans]] = verifier.section
         args.card.write_text(json.dumps(card, indent=2) + "\n")
         print("wrote the verifier into", args.card)
 

@@ -41,6 +41,9 @@ pub struct ModelCard {
     pub inlier_threshold: Option<f32>,
     /// How far to trust an answer (`core::verdict`); a card without one answers `unverified`.
     pub verifier: Option<Arc<Verifier>>,
+    /// How far to trust an answer over two scans' correspondences (`core::clouds`), fitted on
+    /// the scans route's own evidence; `verifier` where the card has none.
+    pub scans_verifier: Option<Arc<Verifier>>,
     /// The voxel the model's training scans were preprocessed at, in metres: the scans' grid
     /// when a clouds request sets none.
     pub voxel_size: Option<f64>,
@@ -56,6 +59,7 @@ struct CardFields {
     opset: Option<u64>,
     inlier_threshold_m: Option<f32>,
     verifier: Option<Verifier>,
+    scans_verifier: Option<Verifier>,
     /// Required: a card must say which graph it describes (`check_graph_hash`).
     onnx_sha256: String,
     /// Required: the pair whose answer the model must give before it is served (`SelfCheck`).
@@ -74,8 +78,15 @@ impl ModelCard {
                 "inlier_threshold_m is {t}, outside {INLIER_THRESHOLD_RANGE:?} m"
             )));
         }
-        if let Some(verifier) = &fields.verifier {
-            verifier.check().map_err(serde::de::Error::custom)?;
+        for (section, verifier) in [
+            ("verifier", &fields.verifier),
+            ("scans_verifier", &fields.scans_verifier),
+        ] {
+            if let Some(verifier) = verifier {
+                verifier
+                    .check()
+                    .map_err(|e| serde::de::Error::custom(format!("{section}.{e}")))?;
+            }
         }
         if let Some(v) = fields.voxel_size_m
             && !VOXEL_RANGE.contains(&v)
@@ -97,6 +108,7 @@ impl ModelCard {
             opset: fields.opset,
             inlier_threshold: fields.inlier_threshold_m,
             verifier: fields.verifier.map(Arc::new),
+            scans_verifier: fields.scans_verifier.map(Arc::new),
             voxel_size: fields.voxel_size_m,
             raw,
         })

@@ -99,7 +99,7 @@ impl Verifier {
     pub fn check(&self) -> Result<(), String> {
         if self.features != FEATURES {
             return Err(format!(
-                "verifier.features are {:?}, but this service computes {FEATURES:?}",
+                "features are {:?}, but this service computes {FEATURES:?}",
                 self.features
             ));
         }
@@ -110,11 +110,11 @@ impl Verifier {
             ("right_mean", &self.right_mean),
         ] {
             if values.len() != F || !values.iter().all(|v| v.is_finite()) {
-                return Err(format!("verifier.{name} must be {F} finite numbers"));
+                return Err(format!("{name} must be {F} finite numbers"));
             }
         }
         if !self.scale.iter().all(|&s| s > 0.0) {
-            return Err("verifier.scale must be positive".into());
+            return Err("scale must be positive".into());
         }
         let gates = [
             self.min_spread_thresholds,
@@ -125,7 +125,7 @@ impl Verifier {
         ];
         if !self.bias.is_finite() || !gates.iter().all(|v| v.is_finite() && *v >= 0.0) {
             return Err(
-                "verifier: bias, gates and tolerance must be finite, gates not negative".into(),
+                "bias, gates and tolerance must be finite, gates not negative".into(),
             );
         }
         let g = &self.gate_confidence;
@@ -135,11 +135,11 @@ impl Verifier {
             g.ambiguous,
         ];
         if !shares.iter().all(|c| (0.0..=1.0).contains(c)) {
-            return Err("verifier.gate_confidence must lie in 0..1".into());
+            return Err("gate_confidence must lie in 0..1".into());
         }
         if !(0.0..=1.0).contains(&self.min_confidence) {
             return Err(format!(
-                "verifier.min_confidence is {}, outside 0..1",
+                "min_confidence is {}, outside 0..1",
                 self.min_confidence
             ));
         }
@@ -147,7 +147,7 @@ impl Verifier {
             && !(self.min_confidence..=1.0).contains(&c)
         {
             return Err(format!(
-                "verifier.second_pass_min_confidence is {c}, outside min_confidence..1"
+                "second_pass_min_confidence is {c}, outside min_confidence..1"
             ));
         }
         Ok(())

@@ -120,7 +120,8 @@ pub fn register_clouds(
         pair: Correspondences::new(rows)?,
         options,
     };
-    let verifier = network.card().verifier.clone();
+    let card = network.card();
+    let verifier = card.scans_verifier.as_ref().or(card.verifier.as_ref()).cloned();
     let mut result = answer(
         &pair,
         &centre,
