@@ -7,6 +7,11 @@ operating point follows: the first where it is valid there, else the wide one wh
     python bench/second_pass.py --sets hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test \\
         --val verify-val-fragments,verify-val-gaps,verify-val-adjacent --out bench/results/second_pass.json
 
+`--scans`: the sets are raw scan pairs (`training.scanpairs generate`) sent to
+`/register/clouds` (multipart NPY, the Python client), judged by the card's `scans_verifier`,
+whose second-pass point `--card` then writes; right and wrong are those of the answers the
+service gives, refined on the scans.
+
 Per set, at the default model card's operating point, first pass alone and both: right answers,
 valid ones, valid and right, valid and grossly wrong, valid recall (valid and right over right),
 ECE; how many answers the second pass gave; and the wide search's time (solve time with it forced
@@ -21,11 +26,15 @@ import json
 import os
 import shutil
 import statistics
+import sys
 import tempfile
 import urllib.request
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "clients" / "python"))
+from detarnet_client import Client
 
 from bench.server import ROOT, Server
 from training import datasets, metrics
@@ -33,11 +42,13 @@ from training.evaluate import LOW_INLIER_RATIO
 from training.verifier import calibration, outcome
 
 MODELS = ROOT / "model"
-ROWS = (
-    Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet"))
+# The answers themselves, per route, for --reuse.
+ROWS = {
+    section: Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet"))
     / "bench"
-    / "second_pass-rows.json"
-)
+    / f"second_pass-{route}rows.json"
+    for section, route in (("verifier", ""), ("scans_verifier", "scans-"))
+}
 # The reasons that say no answer was judged by the regression (a gate's, or the solver's): such an
 # answer is valid at no operating point.
 UNJUDGED = {
@@ -65,6 +76,22 @@ def post(port: int, body: dict) -> dict:
         return json.load(r)
 
 
+def scans_post(port: int, body: dict) -> dict:
+    """`post` for a scan pair: `body` holds `source` and `target` arrays and the options."""
+    options = {k: v for k, v in body.items() if k not in ("source", "target")}
+    answer = Client(f"http://127.0.0.1:{port}", timeout=600).register_clouds(
+        body["source"], body["target"], **options
+    )
+    return {
+        "rotation": answer.rotation,
+        "translation": answer.translation,
+        "confidence": answer.confidence,
+        "reason": answer.reason,
+        "search_pass": answer.search_pass,
+        "timing_ms": answer.timing_ms,
+    }
+
+
 def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray) -> dict:
     re = float(metrics.rotation_error_deg(rotation.astype(np.float64), np.array(answer["rotation"])))
     te = float(metrics.translation_error(translation, np.array(answer["translation"])))
@@ -79,19 +106,33 @@ def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray) -> dict:
     }
 
 
-def answered(port: int, name: str, limit: int | None) -> list[dict]:
+def requests(name: str, limit: int | None, scans: bool):
+    """(request body, true rotation, true translation, true inlier ratio) for each pair of
+    `name`: its correspondences, or with `scans` its two scans."""
+    if scans:
+        for path in sorted(datasets.set_dir(name).glob("pair-*.npz"))[:limit]:
+            z = np.load(path)
+            motion = z["transform"]
+            body = {"source": z["source"].astype(np.float32), "target": z["target"].astype(np.float32)}
+            yield body, motion[:3, :3], motion[:3, 3], float(z["inlier_ratio"])
+        return
     data = datasets.load_sets([name])
-    rows = []
     for i, pair in enumerate(data["correspondences"][:limit]):
-        rows_json = pair.astype(np.float64).tolist()
-        truth = (data["rotation"][i], data["translation"][i])
-        first = post(port, {"correspondences": rows_json, "second_pass": False})
-        forced = post(port, {"correspondences": rows_json, "min_confidence": 1.0})
+        body = {"correspondences": pair.astype(np.float64).tolist()}
+        yield body, data["rotation"][i], data["translation"][i], float(data["labels"][i].mean())
+
+
+def answered(port: int, name: str, limit: int | None, scans: bool) -> list[dict]:
+    ask = scans_post if scans else post
+    rows = []
+    for body, rotation, translation, inlier_ratio in requests(name, limit, scans):
+        first = ask(port, {**body, "second_pass": False})
+        forced = ask(port, {**body, "min_confidence": 1.0})
         rows.append(
             {
-                "first": scored(first, *truth),
-                "forced": scored(forced, *truth),
-                "inlier_ratio": float(data["labels"][i].mean()),
+                "first": scored(first, rotation, translation),
+                "forced": scored(forced, rotation, translation),
+                "inlier_ratio": inlier_ratio,
             }
         )
     return rows
@@ -142,7 +183,7 @@ def summary(final: list[dict], second: np.ndarray) -> dict:
     }
 
 
-def served(names: list[str], limit: int | None) -> tuple[dict[str, list[dict]], float]:
+def served(names: list[str], limit: int | None, section: str) -> tuple[dict[str, list[dict]], float]:
     """Every pair of `names` answered by the release server (`answered`), and the default card's
     operating point. The server runs on a copy of model/ whose cards have a second-pass point
     (their own operating point where they have none): a card without one has no second search."""
@@ -153,15 +194,16 @@ def served(names: list[str], limit: int | None) -> tuple[dict[str, list[dict]], 
         (Path(root) / "tests").symlink_to(ROOT / "tests")
         for card_path in models.glob("*.json"):
             card = json.loads(card_path.read_text())
-            if "verifier" in card:
-                card["verifier"].setdefault("second_pass_min_confidence", card["verifier"]["min_confidence"])
+            if section in card:
+                card[section].setdefault("second_pass_min_confidence", card[section]["min_confidence"])
                 card_path.write_text(json.dumps(card))
         with Server(model_dir=models) as server:
             with urllib.request.urlopen(f"http://127.0.0.1:{server.http}/info") as r:
                 info = json.load(r)
             default = next(m for m in info["models"] if m["name"] == info["default_model"])
-            c = default["card"]["verifier"]["min_confidence"]
-            return {name: answered(server.http, name, limit) for name in names}, c
+            c = default["card"][section]["min_confidence"]
+            scans = section == "scans_verifier"
+            return {name: answered(server.http, name, limit, scans) for name in names}, c
 
 
 def report(rows: list[dict], c: float, second_point: float) -> dict:
@@ -181,12 +223,18 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="pairs per set (smoke runs)")
     ap.add_argument("--gross-target", type=float, default=0.005, help="grossly wrong share, validation")
     ap.add_argument(
-        "--reuse", type=Path, nargs="*", default=[], help=f"earlier answers to reuse (as in {ROWS})"
+        "--reuse",
+        type=Path,
+        nargs="*",
+        default=[],
+        help=f"earlier answers to reuse (as in {ROWS['verifier']})",
     )
+    ap.add_argument("--scans", action="store_true", help="the sets are raw scan pairs: /register/clouds")
     ap.add_argument("--card", type=Path, help="write the second pass's point into this model card")
     ap.add_argument("--out", type=Path, default=Path("bench/results/second_pass.json"))
     args = ap.parse_args()
     val, held_out = list(filter(None, args.val.split(","))), list(filter(None, args.sets.split(",")))
+    section = "scans_verifier" if args.scans else "verifier"
     rows: dict[str, list[dict]] = {}
     c = None
     for earlier in args.reuse:
@@ -195,7 +243,7 @@ def main() -> None:
         rows.update({k: v for k, v in old["rows"].items() if k in val + held_out})
     missing = [n for n in val + held_out if n not in rows]
     if missing:
-        answers, c = served(missing, args.limit)
+        answers, c = served(missing, args.limit, section)
         rows.update(answers)
     pooled_val = [r for n in val for r in rows[n]]
     second_point = second_operating_point(pooled_val, c, args.gross_target) if pooled_val else c
@@ -214,8 +262,8 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
     # The answers themselves, for --reuse: too many to keep beside the results.
-    ROWS.parent.mkdir(parents=True, exist_ok=True)
-    ROWS.write_text(json.dumps({"min_confidence": c, "rows": rows}))
+    ROWS[section].parent.mkdir(parents=True, exist_ok=True)
+    ROWS[section].write_text(json.dumps({"min_confidence": c, "rows": rows}))
     print(
         f"min_confidence {c}, second pass valid at {second_point} (chosen on {len(pooled_val)} validation pairs)"
     )
@@ -233,7 +281,7 @@ def main() -> None:
             )
     if args.card:
         card = json.loads(args.card.read_text())
-        card["verifier"]["second_pass_min_confidence"] = second_point
+        card[section]["second_pass_min_confidence"] = second_point
         args.card.write_text(json.dumps(card, indent=2) + "\n")
         print("wrote second_pass_min_confidence into", args.card)
 

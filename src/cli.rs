@@ -95,6 +95,9 @@ pub struct RegisterArgs {
     /// Skip the point-to-plane refinement on the scans.
     #[arg(long)]
     pub no_icp: bool,
+    /// Answer from the first search alone, valid or not (the requests' `second_pass: false`).
+    #[arg(long)]
+    pub no_second_pass: bool,
     /// Print the whole answer as JSON instead of the 4x4.
     #[arg(long)]
     pub json: bool,

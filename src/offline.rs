@@ -116,7 +116,10 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
         max_candidates: args.scan.max_candidates,
         refine_on_scans: !args.no_icp,
         return_correspondences: false,
-        options: SolveOptions::default(),
+        options: SolveOptions {
+            second_pass: !args.no_second_pass,
+            ..SolveOptions::default()
+        },
     };
     let started = Instant::now();
     let result = register_clouds(&mut network, &request, &scan::never_abandoned)?

@@ -119,6 +119,22 @@ def correspondences(source: np.ndarray, target: np.ndarray, voxel: float) -> np.
         return np.load(out)
 
 
+def served(source: np.ndarray, target: np.ndarray, voxel: float, model: str) -> dict:
+    """The answer `/register/clouds` gives two scans from its first search (`detarnet register
+    --json --no-second-pass`), refined on the scans."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src, tgt = f"{tmp}/source.npy", f"{tmp}/target.npy"
+        np.save(src, source.astype(np.float32))
+        np.save(tgt, target.astype(np.float32))
+        args = ["--voxel", str(voxel), "--model", model, "--json", "--no-second-pass"]
+        p = subprocess.run(
+            [str(BINARY), "register", src, tgt, *args], check=False, capture_output=True, text=True
+        )
+        if p.returncode != 0:
+            raise RuntimeError(f"detarnet register: {p.stderr.strip()[-300:]}")
+        return json.loads(p.stdout)
+
+
 def errors(t_gt: np.ndarray, t: np.ndarray) -> tuple[float, float]:
     if not np.all(np.isfinite(t)):
         return float("nan"), float("nan")

@@ -26,7 +26,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 from training import datasets, metrics, scanpairs
@@ -137,9 +136,11 @@ def answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
 
 def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dict:
     """Every raw scan pair of `set_name` (`training.scanpairs generate`) answered as
-    `/register/clouds` answers it before its refinement on the scans: the binary's
-    correspondences (`scanpairs.correspondences`), the network over them in chunks of its N
-    (`scan_network`), the consensus twin over all of them. Cached, the correspondences too."""
+    `/register/clouds` answers it: the binary's correspondences (`scanpairs.correspondences`),
+    the network over them in chunks of its N (`scan_network`), the consensus twin over all of
+    them and its evidence; with the network's logits, right or wrong is that of the binary's own
+    answer (`scanpairs.served`), the same consensus answer refined on the scans. Cached, the
+    correspondences too."""
     cache = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{onnx.stem}-{logits_from}.json"
     if cache.exists():
         return json.loads(cache.read_text())
@@ -156,12 +157,22 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
         pair = np.load(saved).astype(np.float32)
         motion = z["transform"].astype(np.float64)
         r_true, t_true = motion[:3, :3], motion[:3, 3]
-        labels = (np.linalg.norm(pair[:, :3] @ r_true.T + t_true - pair[:, 3:], axis=1) < threshold).astype(np.float32)
+        labels = (np.linalg.norm(pair[:, :3] @ r_true.T + t_true - pair[:, 3:], axis=1) < threshold).astype(
+            np.float32
+        )
         logits, network = scan_network(net, pair, card["input_centering"])
         logits = replaced_logits(logits_from, i, logits, labels)
         row = answered(pair, logits, threshold, network, (r_true, t_true))
+        if logits_from == "net" and row["evidence"] is not None:
+            # What the route answers is this answer refined on the scans: right or wrong is
+            # that one's (the refinement has no twin, so other logits keep the consensus's).
+            refined = np.array(scanpairs.served(z["source"], z["target"], voxel, onnx.stem)["transform"])
+            row["re_consensus"], row["te_consensus"] = row["re"], row["te"]
+            row["re"], row["te"] = scanpairs.errors(motion, refined)
         rows.append({**row, "kind": int(z["kind"]), "inlier_ratio": float(labels.mean())})
-    return cached(cache, {"set": set_name, "model": onnx.stem, "logits": logits_from, "route": "scans", "rows": rows})
+    return cached(
+        cache, {"set": set_name, "model": onnx.stem, "logits": logits_from, "route": "scans", "rows": rows}
+    )
 
 
 def scan_network(net: OnnxNetwork, pair: np.ndarray, centering: str) -> tuple[np.ndarray, tuple]:

@@ -124,9 +124,7 @@ impl Verifier {
             self.tolerance.translation_m,
         ];
         if !self.bias.is_finite() || !gates.iter().all(|v| v.is_finite() && *v >= 0.0) {
-            return Err(
-                "bias, gates and tolerance must be finite, gates not negative".into(),
-            );
+            return Err("bias, gates and tolerance must be finite, gates not negative".into());
         }
         let g = &self.gate_confidence;
         let shares = [

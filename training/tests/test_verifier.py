@@ -163,3 +163,37 @@ def test_a_regime_card_sets_what_is_right_and_grossly_wrong():
     right, gross = V.outcome(rows, V.tolerance_of({}))
     assert right.tolist() == [True, False, False, False, False]
     assert gross.tolist() == [False, True, True, True, True]
+
+
+def test_a_scan_pairs_correspondences_are_scored_in_chunks_as_the_scans_route_scores_them():
+    # More rows than the network's N: a full chunk, then a short one filled up with its own
+    # rows again. The stand-in network's logit of a row is its centred source x, so each row's
+    # logit shows which chunk's centre it was scored against; its translation is the exact one
+    # in its chunk's centred frame, so the estimate is the true motion.
+    import torch
+
+    from training.features import N_CORR
+    from training.metrics import rotation_error_deg
+    from training.model import centre
+
+    rng = np.random.default_rng(3)
+    rotation = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    rotation *= np.linalg.det(rotation)
+    translation = np.array([0.4, -1.0, 2.0])
+    x = rng.uniform(-2, 2, size=(N_CORR + 7, 3))
+    pair = np.hstack([x, x @ rotation.T + translation]).astype(np.float32)
+
+    def network(centred: torch.Tensor):
+        r = torch.from_numpy(rotation.astype(np.float32))
+        t = (centred[..., 3:] - centred[..., :3] @ r.T).mean(1)
+        return t, centred[..., 0].clone()
+
+    logits, (r, t) = V.scan_network(network, pair, "per_cloud_mean")
+    assert logits.shape == (N_CORR + 7,)
+    first = centre(torch.from_numpy(pair[None, :N_CORR]), "per_cloud_mean")[0][0, :, 0].numpy()
+    np.testing.assert_allclose(logits[:N_CORR], first, atol=1e-5)
+    tail = pair[N_CORR:][np.arange(N_CORR) % 7]
+    second = centre(torch.from_numpy(tail[None]), "per_cloud_mean")[0][0, :7, 0].numpy()
+    np.testing.assert_allclose(logits[N_CORR:], second, atol=1e-5)
+    assert rotation_error_deg(rotation, r) < 0.05  # float32 throughout
+    np.testing.assert_allclose(t, translation, atol=1e-3)

@@ -121,7 +121,11 @@ pub fn register_clouds(
         options,
     };
     let card = network.card();
-    let verifier = card.scans_verifier.as_ref().or(card.verifier.as_ref()).cloned();
+    let verifier = card
+        .scans_verifier
+        .as_ref()
+        .or(card.verifier.as_ref())
+        .cloned();
     let mut result = answer(
         &pair,
         &centre,
