@@ -442,15 +442,8 @@ async fn scans_are_judged_by_the_cards_scans_verifier() {
     assert!(scans["reason"].is_string(), "{scans}");
     assert!(scans["confidence"].as_f64().unwrap() < 1.0, "{scans}");
     // Correspondences are judged by the card's `verifier`: the golden pair stays valid.
-    let answer: Value = reqwest::Client::new()
-        .post(format!("{url}/register"))
-        .json(&json!({ "correspondences": common::golden().correspondences }))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let pair = json!({ "correspondences": common::golden().correspondences });
+    let answer = common::post_json(format!("{url}/register"), &pair).await;
     assert_eq!(answer["valid"], json!(true), "{answer}");
     server.shutdown().await.unwrap();
     std::fs::remove_dir_all(&dir).unwrap();

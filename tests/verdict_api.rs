@@ -9,14 +9,7 @@ use reqwest::StatusCode;
 use serde_json::{Value, json};
 
 async fn register(url: &str, body: Value) -> Value {
-    let response = reqwest::Client::new()
-        .post(format!("{url}/register"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), StatusCode::OK);
-    response.json().await.unwrap()
+    common::post_json(format!("{url}/register"), &body).await
 }
 
 /// The default model's verifier, as `/info` serves its card.

@@ -403,7 +403,7 @@ def main() -> None:
         "val_sets": args.val.split(","),
         "answers": len(val),
         "gross_target": args.gross_target,
-        "command": "python -m training.verifier (training/README.md#verifier)",
+        "command": f"python -m training.verifier{' --scans' if args.scans else ''} (training/README.md#verifier)",
     }
     min_confidence = verifier.section["min_confidence"]
     results = {

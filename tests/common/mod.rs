@@ -151,6 +151,18 @@ pub async fn get_json(url: impl reqwest::IntoUrl) -> Value {
     reqwest::get(url).await.unwrap().json().await.unwrap()
 }
 
+/// POSTs `body` as JSON to `url`; the answer must be a 200, read as JSON.
+pub async fn post_json(url: impl reqwest::IntoUrl, body: &Value) -> Value {
+    let response = reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), reqwest::StatusCode::OK);
+    response.json().await.unwrap()
+}
+
 /// The Prometheus text of the server at `url`.
 pub async fn metrics(url: &str) -> String {
     reqwest::get(format!("{url}/metrics"))

@@ -20,14 +20,15 @@ def test_features_are_named_and_ordered_as_the_service_computes_them():
     assert tuple(re.findall(r'"(\w+)"', listed)) == V.FEATURES
 
 
-def test_the_shipped_default_card_carries_a_verifier_this_code_reads():
+def test_the_shipped_default_card_carries_verifiers_this_code_reads():
     card = json.loads((ROOT / "model/detarnet-indoor-small.json").read_text())
-    section = card["verifier"]
-    assert tuple(section["features"]) == V.FEATURES
-    assert 0.0 < section["min_confidence"] < 1.0
-    for key in ("mean", "scale", "weights", "right_mean"):
-        assert len(section[key]) == len(V.FEATURES)
-    assert section["tolerance"] == V.TOLERANCE
+    for name in V.SECTION.values():
+        section = card[name]
+        assert tuple(section["features"]) == V.FEATURES
+        assert 0.0 < section["min_confidence"] <= section.get("second_pass_min_confidence", 1.0) <= 1.0
+        for key in ("mean", "scale", "weights", "right_mean"):
+            assert len(section[key]) == len(V.FEATURES)
+        assert section["tolerance"] == V.TOLERANCE
 
 
 def test_logistic_regression_recovers_the_weights_it_was_drawn_from():
