@@ -119,14 +119,15 @@ def correspondences(source: np.ndarray, target: np.ndarray, voxel: float) -> np.
         return np.load(out)
 
 
-def served(source: np.ndarray, target: np.ndarray, voxel: float, model: str) -> dict:
+def served(source: np.ndarray, target: np.ndarray, voxel: float, onnx: Path) -> dict:
     """The answer `/register/clouds` gives two scans from its first search (`detarnet register
-    --json --no-second-pass`), refined on the scans."""
+    --json --no-second-pass`) with the model of `onnx` and its card, refined on the scans."""
     with tempfile.TemporaryDirectory() as tmp:
         src, tgt = f"{tmp}/source.npy", f"{tmp}/target.npy"
         np.save(src, source.astype(np.float32))
         np.save(tgt, target.astype(np.float32))
-        args = ["--voxel", str(voxel), "--model", model, "--json", "--no-second-pass"]
+        args = ["--voxel", str(voxel), "--model-dir", str(onnx.parent), "--model", onnx.stem]
+        args += ["--json", "--no-second-pass"]
         p = subprocess.run(
             [str(BINARY), "register", src, tgt, *args], check=False, capture_output=True, text=True
         )

@@ -17,6 +17,10 @@ answers' precision and recall, for the network's logits and, beside them, noise 
 true labels as logits, ranked by the same consensus and judged by the same verifier. Answers
 are cached per set and logits source under $DETARNET_CACHE/verifier/. `--without FEATURE`
 fits and reports the same verifier without one feature: what that evidence adds.
+
+`--scans` does the same for `/register/clouds` (the card's `scans_verifier`): the sets are raw
+scan pairs (`training.scanpairs generate`), each answered as that route answers it
+(`scan_answers`).
 """
 
 from __future__ import annotations
@@ -166,7 +170,7 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
         if logits_from == "net" and row["evidence"] is not None:
             # What the route answers is this answer refined on the scans: right or wrong is
             # that one's (the refinement has no twin, so other logits keep the consensus's).
-            refined = np.array(scanpairs.served(z["source"], z["target"], voxel, onnx.stem)["transform"])
+            refined = np.array(scanpairs.served(z["source"], z["target"], voxel, onnx)["transform"])
             row["re_consensus"], row["te_consensus"] = row["re"], row["te"]
             row["re"], row["te"] = scanpairs.errors(motion, refined)
         rows.append({**row, "kind": int(z["kind"]), "inlier_ratio": float(labels.mean())})

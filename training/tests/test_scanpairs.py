@@ -88,3 +88,19 @@ def test_binary_registers_a_pair(pair_dir, tmp_path):
     assert np.all(np.isfinite(t)) and dt > 0
     assert np.allclose(t[3], [0, 0, 0, 1])
     assert np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-4)
+
+
+@pytest.mark.skipif(not SP.BINARY.exists(), reason="target/release/detarnet not built")
+def test_the_scans_routes_correspondences_and_first_answer_come_from_the_binary(pair_dir):
+    from pathlib import Path
+
+    z = np.load(max(pair_dir.glob("pair-*.npz")))
+    rows = SP.correspondences(z["source"], z["target"], 0.05)
+    # The network's sampled N first, then the other matches, within the service's cap.
+    assert rows.dtype == np.float32 and rows.shape[1] == 6
+    assert SP.N_CORR <= len(rows) <= SP.MAX_CANDIDATES
+    onnx = Path(SP.__file__).resolve().parents[1] / "model" / "detarnet-indoor-small.onnx"
+    answer = SP.served(z["source"], z["target"], 0.05, onnx)
+    assert answer["search_pass"] == "first"
+    assert answer["scans"]["correspondences"] == len(rows)
+    assert np.asarray(answer["transform"]).shape == (4, 4)
