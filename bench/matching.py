@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,7 +35,7 @@ from detarnet_client import Client
 from server import Server
 
 from training import datasets, realscans
-from training.scanpairs import errors
+from training.scanpairs import errors, run
 from training.verifier import calibration, tolerances_of
 
 STAGES = ("preprocessing", "inference", "solve", "total")
@@ -62,15 +61,7 @@ def scan_pairs(set_name: str | None, lidar_pair: bool, limit: int | None) -> lis
 
 
 def register(binary: str, source: Path, target: Path, args: list[str]) -> dict:
-    p = subprocess.run(
-        [binary, "register", str(source), str(target), "--json", *args],
-        check=False,
-        capture_output=True,
-        text=True,
-    )
-    if p.returncode != 0:
-        raise RuntimeError(f"{binary} on {source.name}: {p.stderr.strip()[-400:]}")
-    return json.loads(p.stdout)
+    return json.loads(run("register", str(source), str(target), "--json", *args, binary=binary))
 
 
 def scored(answer: dict, motion: np.ndarray, right: list[tuple[float, float]]) -> dict:

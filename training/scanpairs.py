@@ -15,6 +15,7 @@ very generator the shards use, so a set is the same distribution as training dat
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -102,38 +103,53 @@ def register(src: str, tgt: str, args: list[str], retries: int = 30) -> tuple[np
     raise FileNotFoundError(BINARY)
 
 
+@contextlib.contextmanager
+def scan_files(source: np.ndarray, target: np.ndarray):
+    """Two scans as float32 NPY files in a temporary folder: (the folder, source's path, target's)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src, tgt = f"{tmp}/source.npy", f"{tmp}/target.npy"
+        np.save(src, source.astype(np.float32))
+        np.save(tgt, target.astype(np.float32))
+        yield tmp, src, tgt
+
+
+def run(*args: str, binary: Path | str = BINARY) -> str:
+    """The standard output of `detarnet ARGS`; a RuntimeError with the end of its standard
+    error where it fails."""
+    p = subprocess.run([str(binary), *args], check=False, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise RuntimeError(f"{binary} {' '.join(args[:3])}: {p.stderr.strip()[-400:]}")
+    return p.stdout
+
+
 def correspondences(source: np.ndarray, target: np.ndarray, voxel: float) -> np.ndarray:
     """The rows [K, 6] `/register/clouds` weighs for two scans by default (`detarnet
     correspondences`: both-way FPFH matching, the network's sampled N first, at most
     `MAX_CANDIDATES`), each scan seen from its own frame's origin."""
-    with tempfile.TemporaryDirectory() as tmp:
-        src, tgt, out = f"{tmp}/source.npy", f"{tmp}/target.npy", f"{tmp}/rows.npy"
-        np.save(src, source.astype(np.float32))
-        np.save(tgt, target.astype(np.float32))
-        args = ["--voxel", str(voxel), "--max-candidates", str(MAX_CANDIDATES), "-o", out]
-        p = subprocess.run(
-            [str(BINARY), "correspondences", src, tgt, *args], check=False, capture_output=True, text=True
+    with scan_files(source, target) as (tmp, src, tgt):
+        out = f"{tmp}/rows.npy"
+        run(
+            "correspondences",
+            src,
+            tgt,
+            "--voxel",
+            str(voxel),
+            "--max-candidates",
+            str(MAX_CANDIDATES),
+            "-o",
+            out,
         )
-        if p.returncode != 0:
-            raise RuntimeError(f"detarnet correspondences: {p.stderr.strip()[-300:]}")
         return np.load(out)
 
 
 def served(source: np.ndarray, target: np.ndarray, voxel: float, onnx: Path) -> dict:
     """The answer `/register/clouds` gives two scans from its first search (`detarnet register
     --json --no-second-pass`) with the model of `onnx` and its card, refined on the scans."""
-    with tempfile.TemporaryDirectory() as tmp:
-        src, tgt = f"{tmp}/source.npy", f"{tmp}/target.npy"
-        np.save(src, source.astype(np.float32))
-        np.save(tgt, target.astype(np.float32))
-        args = ["--voxel", str(voxel), "--model-dir", str(onnx.parent), "--model", onnx.stem]
-        args += ["--json", "--no-second-pass"]
-        p = subprocess.run(
-            [str(BINARY), "register", src, tgt, *args], check=False, capture_output=True, text=True
+    with scan_files(source, target) as (_, src, tgt):
+        model = ["--model-dir", str(onnx.parent), "--model", onnx.stem]
+        return json.loads(
+            run("register", src, tgt, "--voxel", str(voxel), *model, "--json", "--no-second-pass")
         )
-        if p.returncode != 0:
-            raise RuntimeError(f"detarnet register: {p.stderr.strip()[-300:]}")
-        return json.loads(p.stdout)
 
 
 def errors(t_gt: np.ndarray, t: np.ndarray) -> tuple[float, float]:
@@ -179,19 +195,16 @@ def _print(summary: dict) -> None:
 def evaluate(directory: Path, limit: int | None, out: Path | None, voxel: float) -> dict:
     paths = sorted(directory.glob("pair-*.npz"))[:limit]
     per_pair = []
-    with tempfile.TemporaryDirectory() as tmp:
-        src, tgt = f"{tmp}/source.npy", f"{tmp}/target.npy"
-        for i, path in enumerate(paths):
-            z = np.load(path)
-            np.save(src, z["source"])
-            np.save(tgt, z["target"])
-            r = {"pair": path.name, "kind": int(z["kind"]), "gap": int(z["gap"]),
-                 "overlap": float(z["overlap"]), "inlier_ratio": float(z["inlier_ratio"]),
-                 "source_points": len(z["source"]), "target_points": len(z["target"])}  # fmt: skip
+    for i, path in enumerate(paths):
+        z = np.load(path)
+        r = {"pair": path.name, "kind": int(z["kind"]), "gap": int(z["gap"]),
+             "overlap": float(z["overlap"]), "inlier_ratio": float(z["inlier_ratio"]),
+             "source_points": len(z["source"]), "target_points": len(z["target"])}  # fmt: skip
+        with scan_files(z["source"], z["target"]) as (_, src, tgt):
             r.update(run_settings(src, tgt, z["transform"], ["--voxel", str(voxel)]))
-            per_pair.append(r)
-            oks = " ".join(f"{n}={'ok' if r[n]['ok'] else '--'}" for n in SETTINGS)
-            print(f"[{i + 1}/{len(paths)}] {path.name} ir={r['inlier_ratio']:.3f} {oks}", flush=True)
+        per_pair.append(r)
+        oks = " ".join(f"{n}={'ok' if r[n]['ok'] else '--'}" for n in SETTINGS)
+        print(f"[{i + 1}/{len(paths)}] {path.name} ir={r['inlier_ratio']:.3f} {oks}", flush=True)
     ir = np.array([p["inlier_ratio"] for p in per_pair])
     res = {
         "set": directory.name,
