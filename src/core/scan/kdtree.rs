@@ -259,6 +259,7 @@ impl<const D: usize> KdTree<D> {
     /// in many dimensions, or among near-identical points, visits most of the tree. Branches
     /// are ranked by `(bound, node)`, so the walk and its answer are the same on every run.
     /// `walk` holds the walk's state, kept between lookups so that they allocate nothing.
+    #[inline(always)]
     pub fn nearest_within_checks(
         &self,
         query: &[f64; D],
@@ -462,21 +463,26 @@ impl Search<'_> {
 }
 
 impl<const D: usize> KdTree<D> {
-    /// Squared Euclidean distance, summed in dimension order (the same rounding everywhere), or
-    /// `None` where it exceeds `limit`. In more than [`BOUNDED_FROM`] dimensions a lower bound
-    /// comes first: the partial sum over the widest dimensions, looked at every 4, rejects most
-    /// points of a leaf after a few of them. The bound sums in another order than the distance,
-    /// so it rejects only when it passes `limit` by far more than the two sums' rounding can
-    /// differ (33 terms: about 1e-14 relative); what it keeps is summed again in order.
+    /// Squared Euclidean distance ([`distance2`]: the same rounding everywhere), or `None`
+    /// where it exceeds `limit`. In more than [`BOUNDED_FROM`] dimensions a lower bound comes
+    /// first: the partial sum over the widest dimensions, looked at every 4, rejects most points
+    /// of a leaf after a few of them. The bound sums in another order than the distance (four
+    /// running sums, so that each term does not wait on the last), so it rejects only when it
+    /// passes `limit` by far more than the two sums' rounding can differ (33 terms: about 1e-14
+    /// relative); what it keeps is summed again, in the distance's order.
     #[inline(always)]
     fn distance2_within(&self, a: &[f64; D], b: &[f64; D], limit: f64) -> Option<f64> {
         if D > BOUNDED_FROM {
             let reject = limit * (1.0 + 1e-9);
-            let mut partial = 0.0;
-            for (j, &k) in self.widest_first.iter().enumerate() {
-                let d = a[k] - b[k];
-                partial += d * d;
-                if j % 4 == 3 && partial > reject {
+            let mut partial = [0.0; LANES];
+            for (block, dims) in self.widest_first.chunks(LANES).enumerate() {
+                for (lane, &k) in dims.iter().enumerate() {
+                    let d = a[k] - b[k];
+                    partial[lane] += d * d;
+                }
+                if block < D / LANES
+                    && (partial[0] + partial[1]) + (partial[2] + partial[3]) > reject
+                {
                     return None;
                 }
             }
@@ -489,11 +495,36 @@ impl<const D: usize> KdTree<D> {
 /// Dimensions from which a distance is bounded before it is computed (3-D never is).
 const BOUNDED_FROM: usize = 8;
 
-/// Squared Euclidean distance, summed in dimension order.
+/// Running sums of a many-dimensional distance.
+const LANES: usize = 4;
+
+/// Squared Euclidean distance. Up to [`BOUNDED_FROM`] dimensions summed in dimension order;
+/// beyond, in [`LANES`] running sums (dimension `k` into sum `k % LANES`), added pairwise, then
+/// the dimensions past the last full group in order: independent sums that vectorise, in one
+/// order fixed by the code, so every CPU gives the same bits.
 #[inline(always)]
 fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
-    let mut sum = 0.0;
-    for k in 0..D {
+    if D <= BOUNDED_FROM {
+        let mut sum = 0.0;
+        for k in 0..D {
+            let d = a[k] - b[k];
+            sum += d * d;
+        }
+        return sum;
+    }
+    let mut lanes = [0.0; LANES];
+    let full = D / LANES * LANES;
+    for (x, y) in a[..full]
+        .chunks_exact(LANES)
+        .zip(b[..full].chunks_exact(LANES))
+    {
+        for lane in 0..LANES {
+            let d = x[lane] - y[lane];
+            lanes[lane] += d * d;
+        }
+    }
+    let mut sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+    for k in full..D {
         let d = a[k] - b[k];
         sum += d * d;
     }

@@ -182,14 +182,19 @@ impl Scan {
     ) -> Option<Vec<usize>> {
         in_runs(queries.len(), threads, abandoned, |range| {
             let mut walk = kdtree::Walk::default();
-            range
-                .map(|q| {
-                    other
-                        .fpfh_tree
-                        .nearest_within_checks(&self.fpfh()[queries[q]], checks, &mut walk)
-                        .map_or(0, |n| n.index)
-                })
-                .collect()
+            super::dispatch::with_fastest_instructions(
+                #[inline(always)]
+                || {
+                    range
+                        .map(|q| {
+                            other
+                                .fpfh_tree
+                                .nearest_within_checks(&self.fpfh()[queries[q]], checks, &mut walk)
+                                .map_or(0, |n| n.index)
+                        })
+                        .collect()
+                },
+            )
         })
     }
 }
@@ -535,6 +540,50 @@ mod tests {
         .unwrap();
         assert_eq!(sampled.pairs, a.pairs[..NETWORK_N]);
         assert_eq!(sampled.rows(&one, &one).len(), NETWORK_N * 6);
+    }
+
+    #[test]
+    fn fpfh_matches_are_the_same_on_every_cpu() {
+        // The lookups run in the AVX2 copy where this CPU has it; here, the same walk compiled
+        // for the baseline target, on two different scans so that the walks have work to do.
+        let p = Preprocessing::for_voxel(0.03);
+        let source = Scan::new(
+            &Cloud::new("source", corner()).unwrap(),
+            [0.5; 3],
+            &p,
+            2,
+            &never_abandoned,
+        )
+        .unwrap();
+        let shifted: Vec<[f64; 3]> = corner()
+            .iter()
+            .map(|q| [q[1] + 0.011, q[2], q[0] - 0.007])
+            .collect();
+        let target = Scan::new(
+            &Cloud::new("target", shifted).unwrap(),
+            [0.5; 3],
+            &p,
+            2,
+            &never_abandoned,
+        )
+        .unwrap();
+        let queries: Vec<usize> = (0..source.len()).collect();
+        for checks in [32, MATCH_CHECKS, usize::MAX] {
+            let dispatched = source
+                .matches(&target, &queries, checks, 2, &never_abandoned)
+                .unwrap();
+            let mut walk = kdtree::Walk::default();
+            let baseline: Vec<usize> = queries
+                .iter()
+                .map(|&q| {
+                    target
+                        .fpfh_tree
+                        .nearest_within_checks(&source.fpfh()[q], checks, &mut walk)
+                        .map_or(0, |n| n.index)
+                })
+                .collect();
+            assert_eq!(dispatched, baseline, "{checks} checks");
+        }
     }
 
     #[test]
