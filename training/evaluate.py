@@ -281,24 +281,43 @@ def robustness_plot(results: dict, inlier_ratio: np.ndarray, path: Path) -> None
     fig.savefig(path, dpi=110)
 
 
-def paired_rows(results: dict) -> dict:
+def paired_rows(outcomes: dict[str, np.ndarray]) -> dict:
     """The consensus with the network's logits against each replacement (noise seeds, labels),
-    and the first noise seed against the others: the pairs that move with no classifier at all
-    are the noise a lead over noise has to exceed."""
-
-    def ok(name):
-        return metrics.registered(results[name]["re"], results[name]["te"])
-
+    and the first noise seed against the others, from each method's per-pair successes: the
+    pairs that move with no classifier at all are the noise a lead over noise has to exceed."""
     net = "detarnet-consensus"
-    rows = [k for k in results if k.startswith(f"{net}, ") and k.endswith(" logits")]
+    rows = [k for k in outcomes if k.startswith(f"{net}, ") and k.endswith(" logits")]
     noise = [k for k in rows if k.startswith(f"{net}, noise")]
     out = {
-        f"net vs {k[len(net) + 2 : -len(' logits')]}": metrics.paired_outcomes(ok(net), ok(k)) for k in rows
+        f"net vs {k[len(net) + 2 : -len(' logits')]}": metrics.paired_outcomes(outcomes[net], outcomes[k])
+        for k in rows
     }
     for k in noise[1:]:
         first, other = (n[len(net) + 2 : -len(" logits")] for n in (noise[0], k))
-        out[f"{first} vs {other}"] = metrics.paired_outcomes(ok(noise[0]), ok(k))
+        out[f"{first} vs {other}"] = metrics.paired_outcomes(outcomes[noise[0]], outcomes[k])
     return out
+
+
+def pooled(paths: list[Path]) -> dict:
+    """Earlier runs' `--out` files (disjoint held-out sets) as one: per method the recall over all
+    their pairs, and the paired rows over them; only methods every file has."""
+    runs = [json.loads(p.read_text())["outcomes"] for p in paths]
+    names = [k for k in runs[0] if all(k in r for r in runs)]
+    outcomes = {k: np.array([c == "1" for r in runs for c in r[k]]) for k in names}
+    return {
+        "sets": [json.loads(p.read_text())["set"] for p in paths],
+        "recall": {k: float(v.mean()) for k, v in outcomes.items()},
+        "pairs": len(next(iter(outcomes.values()))),
+        "paired": paired_rows(outcomes),
+    }
+
+
+def print_paired(paired: dict) -> None:
+    for name, p in paired.items():
+        print(
+            f"{name}: {p['only_first']} pairs only the first registers, {p['only_second']} only the "
+            f"second (sign test p = {p['sign_test_p']:.3f})"
+        )
 
 
 def main() -> None:
@@ -309,7 +328,12 @@ def main() -> None:
         action="store_true",
         help="write real-bunny / real-lidar / real-lidar-outdoor first",
     )
-    src = ap.add_mutually_exclusive_group(required=True)
+    ap.add_argument(
+        "--pool",
+        help="comma-separated --out files of earlier runs on disjoint sets: their recall and paired "
+        "rows over all their pairs, nothing run",
+    )
+    src = ap.add_mutually_exclusive_group()
     src.add_argument("--onnx", type=Path)
     src.add_argument("--checkpoint", type=Path)
     ap.add_argument("--pairs", type=int, default=512)
@@ -348,6 +372,15 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="metrics JSON")
     ap.add_argument("--plot", type=Path, help="robustness PNG")
     args = ap.parse_args()
+    if args.pool:
+        pool = pooled([Path(p) for p in args.pool.split(",")])
+        print(f"{pool['pairs']} pairs of {', '.join(pool['sets'])}")
+        for name, recall in pool["recall"].items():
+            print(f"{name:28s} recall {recall:.3f}")
+        print_paired(pool["paired"])
+        return
+    if not (args.onnx or args.checkpoint):
+        ap.error("one of --onnx, --checkpoint (or --pool) is required")
     torch.set_num_threads(args.threads)
 
     if args.make_real_sets:
@@ -413,7 +446,7 @@ def main() -> None:
         for method in args.baselines.split(","):
             results[method] = score(*run_open3d(method, corr[subset], args.threshold, args.set), subset)
 
-    paired = paired_rows(results)
+    paired = paired_rows({k: metrics.registered(r["re"], r["te"]) for k, r in results.items()})
     logits, low = np.stack([out["logits"] for out in outputs]), inlier_ratio < LOW_INLIER_RATIO
     ranking = {"all pairs": metrics.ranking_quality(logits, data["labels"])}
     if low.any():
@@ -440,11 +473,7 @@ def main() -> None:
         )
     for part, q in ranking.items():
         print(f"the network's ranking, {part}: " + ", ".join(f"{k} {v:.3f}" for k, v in q.items()))
-    for name, p in paired.items():
-        print(
-            f"{name}: {p['only_first']} pairs only the first registers, {p['only_second']} only the "
-            f"second (sign test p = {p['sign_test_p']:.3f})"
-        )
+    print_paired(paired)
     full_set = [f"detarnet-{e}" for e in ESTIMATORS] + [
         k
         for k in results

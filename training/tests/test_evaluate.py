@@ -56,17 +56,14 @@ def test_logit_sources_replace_the_networks_ranking():
 
 
 def test_paired_rows_compare_the_network_with_each_replacement_and_noise_with_noise():
-    def row(ok):  # a pair registers at RE 1 deg, misses at 10
-        return {"re": [1.0 if o else 10.0 for o in ok], "te": [0.01] * len(ok)}
-
-    results = {
-        "detarnet-consensus": row([1, 1, 1, 0]),
-        "detarnet-network": row([0, 0, 0, 0]),
-        "detarnet-consensus, noise logits": row([1, 0, 0, 0]),
-        "detarnet-consensus, noise1 logits": row([1, 1, 0, 0]),
-        "detarnet-consensus, labels logits": row([1, 1, 1, 1]),
+    outcomes = {
+        "detarnet-consensus": [1, 1, 1, 0],
+        "detarnet-network": [0, 0, 0, 0],
+        "detarnet-consensus, noise logits": [1, 0, 0, 0],
+        "detarnet-consensus, noise1 logits": [1, 1, 0, 0],
+        "detarnet-consensus, labels logits": [1, 1, 1, 1],
     }
-    paired = evaluate.paired_rows(results)
+    paired = evaluate.paired_rows({k: np.array(v, dtype=bool) for k, v in outcomes.items()})
     assert set(paired) == {"net vs noise", "net vs noise1", "net vs labels", "noise vs noise1"}
     assert (paired["net vs noise"]["only_first"], paired["net vs noise"]["only_second"]) == (2, 0)
     assert (paired["net vs labels"]["only_first"], paired["net vs labels"]["only_second"]) == (0, 1)
@@ -92,3 +89,22 @@ def test_evaluation_reports_outcomes_pairings_and_the_ranking(synthetic_cache, t
     only_net = sum(a == "1" and b == "0" for a, b in zip(net, noise, strict=True))
     assert report["paired"]["net vs noise"]["only_first"] == only_net
     assert 0.0 <= report["ranking"]["all pairs"]["precision_at_64"] <= 1.0
+
+
+def test_pooled_runs_count_every_pair_of_every_run_once(tmp_path):
+    def run(name, net, noise):
+        out = tmp_path / f"{name}.json"
+        outcomes = {"detarnet-consensus": net, "detarnet-consensus, noise logits": noise}
+        out.write_text(json.dumps({"set": name, "outcomes": outcomes}))
+        return out
+
+    pool = evaluate.pooled([run("a", "1101", "1010"), run("b", "11", "01")])
+    assert pool["sets"] == ["a", "b"] and pool["pairs"] == 6
+    assert pool["recall"] == {
+        "detarnet-consensus": pytest.approx(5 / 6),
+        "detarnet-consensus, noise logits": 0.5,
+    }
+    assert (pool["paired"]["net vs noise"]["only_first"], pool["paired"]["net vs noise"]["only_second"]) == (
+        3,
+        1,
+    )
