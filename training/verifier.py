@@ -12,9 +12,11 @@ turned into features (`features`, the twin of `verdict::features`). A logistic r
 the validation sets' features predicts whether the answer is right (within the card's
 tolerance of the true motion); the operating point `min_confidence` is the lowest confidence at
 which, on the validation sets, at most `--gross-target` of the valid answers are grossly wrong.
-The held-out sets then report calibration (ECE, a reliability diagram each) and the valid
-answers' precision and recall, for the network's logits and, beside them, noise logits and the
-true labels as logits, ranked by the same consensus and judged by the same verifier. Answers
+The held-out sets then report calibration (ECE, a reliability diagram each; beside it the ECE a
+perfectly calibrated verifier would show on as many answers by chance, `calibrated_ece`) and the
+valid answers' precision and recall, each set, their low-inlier pairs and all of them pooled, for
+the network's logits and, beside them, noise logits and the true labels as logits, ranked by the
+same consensus and judged by the same verifier. Answers
 are cached per set and logits source under $DETARNET_CACHE/verifier/. `--without FEATURE`
 fits and reports the same verifier without one feature: what that evidence adds.
 
@@ -330,6 +332,16 @@ def calibration(confidence: np.ndarray, right: np.ndarray, bins: int = BINS) -> 
     return {"ece": float(ece), "bins": points}
 
 
+def calibrated_ece(confidence: np.ndarray, draws: int = 1000, seed: int = 0) -> dict:
+    """The ECE a perfectly calibrated verifier would show on these answers by chance alone: each
+    answer drawn right with the probability its confidence states, `draws` times. On a few dozen
+    answers that is several hundredths; an ECE above the 95th percentile is miscalibration, below
+    it sampling cannot tell."""
+    rng = np.random.default_rng(seed)
+    eces = [calibration(confidence, rng.random(len(confidence)) < confidence)["ece"] for _ in range(draws)]
+    return {"median": float(np.median(eces)), "p95": float(np.quantile(eces, 0.95))}
+
+
 def report(verifier: Verifier, rows: list[dict], min_confidence: float) -> dict:
     right, gross = outcome(rows, verifier.section["tolerance"])
     confidence = verifier.confidence(rows)
@@ -343,6 +355,7 @@ def report(verifier: Verifier, rows: list[dict], min_confidence: float) -> dict:
         "valid_gross_share": float(gross[valid].mean()) if n_valid else None,
         "valid_recall": float(valid[right].mean()) if right.any() else None,
         **calibration(confidence, right),
+        "ece_if_calibrated": calibrated_ece(confidence),
     }
 
 
@@ -435,6 +448,9 @@ def main() -> None:
             results["sets"]["low-inlier"],
             args.out / "reliability-low-inlier.png",
         )
+    if len(by_logits["net"]) > 1:
+        every = {s: [r for rows in sets.values() for r in rows] for s, sets in by_logits.items()}
+        results["sets"]["pooled"] = {s: report(verifier, r, min_confidence) for s, r in every.items()}
     (args.out / f"{args.onnx.stem}.json").write_text(json.dumps(results, indent=1))
     for name, per in results["sets"].items():
         for source, r in per.items():
@@ -442,6 +458,8 @@ def main() -> None:
                 f"{name:22s} {source:5s} answers {r['answers']:4d} right {r['right']:4d} valid {r['valid']:4d}"
                 f" right/valid {r['valid_right_share'] or 0:.3f} gross/valid {r['valid_gross_share'] or 0:.3f}"
                 f" recall {r['valid_recall'] or 0:.3f} ECE {r['ece']:.3f}"
+                f" (calibrated by chance: {r['ece_if_calibrated']['median']:.3f}, p95"
+                f" {r['ece_if_calibrated']['p95']:.3f})"
             )
     print("min_confidence", min_confidence, "validation", results["validation"])
     if args.card:

@@ -48,6 +48,16 @@ def test_calibration_error_is_small_for_calibrated_and_large_for_overconfident_s
     assert V.calibration(np.sqrt(p), right)["ece"] > 0.1
 
 
+def test_the_ece_of_chance_shrinks_with_the_answers_and_flags_a_miscalibrated_set():
+    rng = np.random.default_rng(2)
+    few, many = rng.random(30), rng.random(3000)
+    assert V.calibrated_ece(few)["median"] > 3 * V.calibrated_ece(many)["median"]
+    assert V.calibrated_ece(few)["p95"] > V.calibrated_ece(few)["median"]
+    # 300 answers said 0.9 of which half are right: far beyond what chance gives a calibrated set.
+    said = np.full(300, 0.9)
+    assert V.calibration(said, np.arange(300) % 2 == 0)["ece"] > 4 * V.calibrated_ece(said)["p95"]
+
+
 def test_the_operating_point_is_the_lowest_confidence_that_meets_the_target():
     confidence = np.array([0.1, 0.2, 0.3, 0.6, 0.9, 0.95])
     gross = np.array([True, True, True, False, False, False])
