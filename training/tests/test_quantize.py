@@ -94,6 +94,10 @@ def test_shipped_int8_variant_follows_its_fp32_source_on_the_golden_pair(card_pa
     source_card = json.loads((card_path.parent / source["onnx"]).with_suffix(".json").read_text())
     assert source["onnx_sha256"] == source_card["onnx_sha256"]
     assert card["golden"] == source_card["golden"]
+    # Its answers are judged as its source's are: held to that source's answers, it carries that
+    # source's verifiers rather than fits of its own.
+    for section in ("verifier", "scans_verifier"):
+        assert card.get(section) == source_card.get(section), section
     golden = json.loads((card_path.parent / card["golden"]).read_text())
     session = ort.InferenceSession(str(card_path.parent / card["onnx"]), providers=["CPUExecutionProvider"])
     t, logits = session.run(None, {"correspondences": np.array([golden["network_input"]], np.float32)})
