@@ -31,14 +31,32 @@ pub fn downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
     // the keys' sorted order. foldhash, not SipHash: hashing was most of the grid's time, and
     // its per-process random seed still keeps a crafted cloud from choosing which cells
     // collide.
+    // A scan arrives in its sensor's order (a depth frame row by row, a LiDAR ring by ring),
+    // so consecutive points mostly share a voxel: each run of them is summed in a local copy of
+    // its voxel's sum, looked up once as the run starts and stored back as it ends, which
+    // adds the same values in the same order as a lookup per point.
     let mut voxels: HashMap<u128, ([f64; 3], usize), foldhash::fast::RandomState> =
         HashMap::default();
+    let mut run: Option<(u128, [f64; 3], usize)> = None;
     for p in points {
-        let (sum, count) = voxels.entry(cell(p)).or_insert(([0.0; 3], 0));
+        let key = cell(p);
+        let (_, sum, count) = match &mut run {
+            Some(current) if current.0 == key => current,
+            _ => {
+                if let Some((key, sum, count)) = run {
+                    voxels.insert(key, (sum, count));
+                }
+                let (sum, count) = voxels.get(&key).copied().unwrap_or(([0.0; 3], 0));
+                run.insert((key, sum, count))
+            }
+        };
         for k in 0..3 {
             sum[k] += p[k];
         }
         *count += 1;
+    }
+    if let Some((key, sum, count)) = run {
+        voxels.insert(key, (sum, count));
     }
     let mut voxels: Vec<_> = voxels.into_iter().collect();
     voxels.sort_unstable_by_key(|(key, _)| *key);
@@ -66,5 +84,40 @@ mod tests {
         assert!((out[0][0] - 0.02).abs() < 1e-12 && (out[0][1] - 0.01).abs() < 1e-12);
         assert!((out[1][0] - 0.10).abs() < 1e-12);
         assert!(downsample(&[], 0.1).is_empty());
+    }
+
+    #[test]
+    fn runs_of_points_in_one_voxel_sum_as_a_lookup_per_point_does() {
+        use rand::{Rng, SeedableRng, rngs::StdRng};
+        // A sweep that leaves voxels and comes back to them, as the rows of a depth frame do.
+        let mut rng = StdRng::seed_from_u64(5);
+        let points: Vec<[f64; 3]> = (0..20_000)
+            .map(|i| {
+                let (row, col) = ((i / 200) as f64, (i % 200) as f64);
+                [
+                    col * 0.003,
+                    row * 0.004,
+                    1.0 + rng.random_range(-0.02..0.02),
+                ]
+            })
+            .collect();
+        let voxel = 0.05;
+        let min = (0..3).map(|k| points.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min));
+        let origin: Vec<f64> = min.map(|m| m - voxel * 0.5).collect();
+        let mut sums: std::collections::BTreeMap<[u32; 3], ([f64; 3], usize)> = Default::default();
+        for p in &points {
+            let key = std::array::from_fn(|a| ((p[a] - origin[a]) / voxel) as u32);
+            let (sum, count) = sums.entry(key).or_insert(([0.0; 3], 0));
+            for k in 0..3 {
+                sum[k] += p[k];
+            }
+            *count += 1;
+        }
+        let expected: Vec<[f64; 3]> = sums
+            .into_values()
+            .map(|(sum, count)| sum.map(|s| s / count as f64))
+            .collect();
+        assert!(expected.len() > 100);
+        assert_eq!(downsample(&points, voxel), expected);
     }
 }
