@@ -31,12 +31,12 @@ pub fn downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
     // the keys' sorted order. foldhash, not SipHash: hashing was most of the grid's time, and
     // its per-process random seed still keeps a crafted cloud from choosing which cells
     // collide.
+    let mut voxels: HashMap<u128, ([f64; 3], usize), foldhash::fast::RandomState> =
+        HashMap::default();
     // A scan arrives in its sensor's order (a depth frame row by row, a LiDAR ring by ring),
     // so consecutive points mostly share a voxel: each run of them is summed in a local copy of
     // its voxel's sum, looked up once as the run starts and stored back as it ends, which
     // adds the same values in the same order as a lookup per point.
-    let mut voxels: HashMap<u128, ([f64; 3], usize), foldhash::fast::RandomState> =
-        HashMap::default();
     let mut run: Option<(u128, [f64; 3], usize)> = None;
     for p in points {
         let key = cell(p);
