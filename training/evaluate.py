@@ -301,11 +301,12 @@ def paired_rows(outcomes: dict[str, np.ndarray]) -> dict:
 def pooled(paths: list[Path]) -> dict:
     """Earlier runs' `--out` files (disjoint held-out sets) as one: per method the recall over all
     their pairs, and the paired rows over them; only methods every file has."""
-    runs = [json.loads(p.read_text())["outcomes"] for p in paths]
+    files = [json.loads(p.read_text()) for p in paths]
+    runs = [f["outcomes"] for f in files]
     names = [k for k in runs[0] if all(k in r for r in runs)]
     outcomes = {k: np.array([c == "1" for r in runs for c in r[k]]) for k in names}
     return {
-        "sets": [json.loads(p.read_text())["set"] for p in paths],
+        "sets": [f["set"] for f in files],
         "recall": {k: float(v.mean()) for k, v in outcomes.items()},
         "pairs": len(next(iter(outcomes.values()))),
         "paired": paired_rows(outcomes),
