@@ -480,9 +480,7 @@ impl<const D: usize> KdTree<D> {
                     let d = a[k] - b[k];
                     partial[lane] += d * d;
                 }
-                if block < D / LANES
-                    && (partial[0] + partial[1]) + (partial[2] + partial[3]) > reject
-                {
+                if block < D / LANES && total(&partial) > reject {
                     return None;
                 }
             }
@@ -523,12 +521,18 @@ fn distance2<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
             lanes[lane] += d * d;
         }
     }
-    let mut sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+    let mut sum = total(&lanes);
     for k in full..D {
         let d = a[k] - b[k];
         sum += d * d;
     }
     sum
+}
+
+/// The running sums added pairwise, in the one order both the bound and the distance use.
+#[inline(always)]
+fn total(lanes: &[f64; LANES]) -> f64 {
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3])
 }
 
 fn widest_first<const D: usize>(points: &[[f64; D]]) -> [usize; D] {
