@@ -50,7 +50,8 @@ pub struct ScanArgs {
     /// card's `voxel_size_m`, the others (and a card without one) 0.05.
     #[arg(long)]
     pub voxel: Option<f64>,
-    /// Where the source sensor was, `x,y,z` in the source file's frame (normals face it).
+    /// Where the source sensor was, `x,y,z` in the source file's frame (normals face it, and the
+    /// verdict reads the space it saw through).
     #[arg(long, default_value = "0,0,0", value_parser = parse_xyz)]
     pub source_viewpoint: [f64; 3],
     /// Where the target sensor was, in the target file's frame.

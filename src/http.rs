@@ -404,3 +404,19 @@ async fn metrics(State(engine): State<Arc<Engine>>) -> impl IntoResponse {
 async fn openapi() -> impl IntoResponse {
     ([(header::CONTENT_TYPE, "application/json")], OPENAPI)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::OPENAPI;
+    use crate::core::solver::Invalid;
+
+    #[test]
+    fn the_schema_lists_every_reason_an_answer_can_give() {
+        let schema: serde_json::Value = serde_json::from_str(OPENAPI).unwrap();
+        let listed =
+            &schema["components"]["schemas"]["Registration"]["properties"]["reason"]["enum"];
+        let mut every = vec![serde_json::Value::Null];
+        every.extend(Invalid::ALL.iter().map(|r| r.as_str().into()));
+        assert_eq!(listed, &serde_json::Value::Array(every));
+    }
+}

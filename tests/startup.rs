@@ -69,6 +69,28 @@ fn a_card_whose_scans_verifier_this_build_cannot_read_is_refused() {
 }
 
 #[test]
+fn a_card_whose_pair_verifier_reads_the_free_space_of_scans_is_refused() {
+    // `/register` has correspondences alone: no sensor, so no free space to read.
+    let dir = common::model_dir_with("pair-verifier-free-space", |card| {
+        let pair = &mut card["verifier"];
+        pair["features"]
+            .as_array_mut()
+            .unwrap()
+            .push("log_free_space".into());
+        for (field, value) in [
+            ("mean", 0.0),
+            ("scale", 1.0),
+            ("weights", 0.0),
+            ("right_mean", 0.0),
+        ] {
+            pair[field].as_array_mut().unwrap().push(value.into());
+        }
+    });
+    assert_refused(&serve(&dir, &[]), "only scans_verifier can read");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
 fn a_card_that_names_no_graph_hash_or_no_golden_pair_is_refused() {
     for field in ["onnx_sha256", "golden"] {
         let dir = common::model_dir_with(&format!("no-{field}"), |card| {

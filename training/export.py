@@ -6,7 +6,7 @@ thresholds) and how well it did on validation; the golden file pins the whole se
 card; the graph itself is `graph.py`'s, the golden files `golden.py`'s.
 
     python -m training.export --checkpoint ~/.cache/detarnet/runs/indoor/best.pt --metrics eval.json
-    python -m training.export --refresh-consensus     # the estimator changed, the models did not
+    python -m training.export --refresh-consensus     # the estimator (or its evidence) changed, the models did not
     python -m training.export --twin-pairs model/detarnet-indoor-small.onnx
 """
 
@@ -29,6 +29,7 @@ from training.golden import (
     refresh_consensus_answers,
     twin_pairs,
     write_consensus_golden,
+    write_free_space_golden,
     write_golden,
 )
 from training.graph import OPSET, export_onnx
@@ -56,7 +57,7 @@ def main() -> None:
     src.add_argument(
         "--refresh-consensus",
         action="store_true",
-        help="only re-derive the golden files' consensus answers from their logits (estimator changes)",
+        help="only re-derive the golden files' consensus answers from their logits and the free-space twin's (estimator or evidence changes)",
     )
     ap.add_argument("--name", default="detarnet-indoor")
     ap.add_argument("--version", default="0.1.0")
@@ -82,7 +83,11 @@ def main() -> None:
         return
     if args.refresh_consensus:
         # The NaN network's fixture holds a golden answer too: it is rewritten whole.
-        rewritten = [*refresh_consensus_answers(args.model_dir), *write_nan_network()]
+        rewritten = [
+            *refresh_consensus_answers(args.model_dir),
+            *write_nan_network(),
+            write_free_space_golden(),
+        ]
         print("rewrote", ", ".join(map(str, rewritten)))
         return
     if args.checkpoint:
@@ -105,6 +110,7 @@ def main() -> None:
     export_onnx(net, onnx_path)
     write_golden(net, args.name, centering, golden_path, threshold=threshold)
     write_consensus_golden()
+    write_free_space_golden()
 
     card = {
         "name": args.name,

@@ -18,6 +18,7 @@ import torch
 from training.consensus import consensus, evidence, inliers
 from training.constructed import synthetic_pair, twin_box_pair
 from training.datasets import load_sets
+from training.free_space import Scene
 from training.graph import OnnxNetwork
 from training.model import register
 
@@ -27,6 +28,7 @@ GOLDEN_N = 512
 MODEL_GOLDEN_DIR = "golden"
 CONSENSUS_GOLDEN = Path("tests/golden/consensus.json")
 TWIN_GOLDEN = Path("tests/golden/twin-pairs.json")
+FREE_SPACE_GOLDEN = Path("tests/golden/free-space.json")
 # The held-out generated sets the twin check draws from (training/README.md says how each is made),
 # how many pairs of each, and how many correspondences of each pair.
 TWIN_SETS = {"hard-fragments": 10, "hard-gap50": 10, "paper-test": 10}
@@ -220,3 +222,61 @@ def consensus_case() -> dict:
 def write_consensus_golden() -> Path:
     CONSENSUS_GOLDEN.write_text(json.dumps(consensus_case()))
     return CONSENSUS_GOLDEN
+
+
+def _grid(x, y, z) -> np.ndarray:
+    return np.stack(np.meshgrid(x, y, z), -1).reshape(-1, 3)
+
+
+def _yaw(degrees: float) -> np.ndarray:
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def corner_room(step: float = 0.1) -> np.ndarray:
+    """The surfaces of a room's corner on a `step` grid, seen from the origin: a floor 1 m below,
+    a wall 4 m ahead, one 1.5 m to the left, and a box on the floor."""
+    a, b, up = np.arange(1.0, 4.0, step), np.arange(-1.5, 1.5, step), np.arange(-1.0, 1.0, step)
+    box = _grid([2.2], np.arange(-0.8, -0.2, step), np.arange(-1.0, -0.5, step))
+    return np.concatenate([_grid(a, b, [-1.0]), _grid([4.0], b, up), _grid(a, [1.5], up), box])
+
+
+def free_space_case() -> dict:
+    """The free space (`training/free_space.py`, `core::clouds::free_space`) of two views of
+    `corner_room` under the true motion and three wrong ones (a slide along the far wall, the
+    scene turned 30 degrees about the vertical, the scene half a metre nearer), for the Rust
+    twin to answer the same on the same voxels. The second sensor sits where the first was, in
+    its own frame: a viewpoint other than the origin."""
+    r, t = _yaw(10.0), np.array([0.3, -0.2, 0.05])
+    room = corner_room()
+    source = room[room[:, 1] < 1.0]  # the first view misses the far left; the second, the box's right
+    target = (room @ r.T + t)[room[:, 1] > -0.7]
+    motions = {
+        "true": (r, t),
+        "slide": (r, t + r @ [0.0, 0.5, 0.0]),
+        "turned": (r @ _yaw(30.0), t),
+        "nearer": (r, t - r @ [0.5, 0.0, 0.0]),
+    }
+    viewpoints = ([0.0, 0.0, 0.0], t.tolist())
+    scene = Scene(source, target, *viewpoints)
+    return {
+        "source": source.tolist(),
+        "target": target.tolist(),
+        "source_viewpoint": viewpoints[0],
+        "target_viewpoint": viewpoints[1],
+        "margin": INLIER_THRESHOLD_M,
+        "cases": [
+            {
+                "motion": name,
+                "rotation": rr.tolist(),
+                "translation": tt.tolist(),
+                "free_space": scene.contradicted(rr, tt, INLIER_THRESHOLD_M),
+            }
+            for name, (rr, tt) in motions.items()
+        ],
+    }
+
+
+def write_free_space_golden() -> Path:
+    FREE_SPACE_GOLDEN.write_text(json.dumps(free_space_case()))
+    return FREE_SPACE_GOLDEN

@@ -142,6 +142,15 @@ def correspondences(source: np.ndarray, target: np.ndarray, voxel: float) -> np.
         return np.load(out)
 
 
+def voxels(cloud: np.ndarray, voxel: float) -> np.ndarray:
+    """A scan's voxel centroids [M, 3] as `/register/clouds` makes them (`detarnet features`),
+    in the order of its voxels."""
+    with tempfile.TemporaryDirectory() as tmp:
+        np.save(f"{tmp}/cloud.npy", cloud.astype(np.float32))
+        run("features", f"{tmp}/cloud.npy", "--voxel", str(voxel), "--output", f"{tmp}/features.npy")
+        return np.load(f"{tmp}/features.npy")[:, :3].astype(np.float64)
+
+
 def served(source: np.ndarray, target: np.ndarray, voxel: float, onnx: Path) -> dict:
     """The answer `/register/clouds` gives two scans from its first search (`detarnet register
     --json --no-second-pass`) with the model of `onnx` and its card, refined on the scans."""

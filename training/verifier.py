@@ -11,7 +11,9 @@ consensus twin, `training/consensus.py`), and the answer's evidence (`consensus.
 turned into features (`features`, the twin of `verdict::features`). A logistic regression on
 the validation sets' features predicts whether the answer is right (within the card's
 tolerance of the true motion); the operating point `min_confidence` is the lowest confidence at
-which, on the validation sets, at most `--gross-target` of the valid answers are grossly wrong.
+which, on the validation sets, at most `--gross-target` of the valid answers are grossly wrong;
+each validation set judged by the verifier fitted on the others (`leave_one_set_out`) shows
+whether that target holds on a set the fit did not see.
 The held-out sets then report calibration (ECE, a reliability diagram each; beside it the ECE a
 perfectly calibrated verifier would show on as many answers by chance, `calibrated_ece`) and the
 valid answers' precision and recall, each set, their low-inlier pairs and all of them pooled, for
@@ -22,7 +24,8 @@ fits and reports the same verifier without one feature: what that evidence adds.
 
 `--scans` does the same for `/register/clouds` (the card's `scans_verifier`): the sets are raw
 scan pairs (`training.scanpairs generate`), each answered as that route answers it
-(`scan_answers`).
+(`scan_answers`), and the evidence has one more measure, the free space of the two scans under
+the answer (`training/free_space.py`; SCAN_FEATURES).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from training import datasets, metrics, scanpairs
 from training.consensus import consensus, evidence
 from training.evaluate import LOW_INLIER_RATIO, network_outputs, replaced_logits
 from training.features import N_CORR
+from training.free_space import Scene
 from training.graph import OnnxNetwork
 from training.model import centre, inlier_weights, weighted_rotation
 
@@ -54,6 +58,9 @@ FEATURES = (
     "searched",
     "rmse_share",
 )
+# The scans route's verifier reads one more: how much of one scan the answer puts in space the
+# other's sensor saw through (`free_space`), which two scans show and correspondences cannot.
+SCAN_FEATURES = (*FEATURES, "log_free_space")
 # Right: within the paper's recall tolerance, or the first a card's regime states (`right`);
 # grossly wrong: beyond twice it.
 TOLERANCE = {"rotation_deg": metrics.RECALL_RE_DEG, "translation_m": metrics.RECALL_TE_M}
@@ -86,8 +93,10 @@ BINS = 10
 
 
 def features(e: dict) -> np.ndarray:
-    """The verifier's inputs from one answer's evidence, in FEATURES order."""
+    """The verifier's inputs from one answer's evidence, in SCAN_FEATURES order (FEATURES where
+    the evidence has no free space: an answer over correspondences alone)."""
     rival = 0.0 if e["rival"] is None else min(e["rival"]["support"], 2.0)
+    scans = [np.log(e["free_space"] + 0.01)] if "free_space" in e else []
     return np.array(
         [
             np.log1p(e["inliers"]),
@@ -101,6 +110,7 @@ def features(e: dict) -> np.ndarray:
             float(np.clip(e["logit_gap"], -20.0, 20.0)),
             float(e["searched"]),
             e["rmse_share"],
+            *scans,
         ]
     )
 
@@ -149,7 +159,10 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
     correspondences too."""
     cache = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{onnx.stem}-{logits_from}.json"
     if cache.exists():
-        return json.loads(cache.read_text())
+        found = json.loads(cache.read_text())
+        # Answers cached before the free space was evidence are answered again.
+        if all(r["evidence"] is None or "free_space" in r["evidence"] for r in found["rows"]):
+            return found
     net = OnnxNetwork(onnx, threads=2)
     voxel, threshold = card["voxel_size_m"], card["inlier_threshold_m"]
     kept = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{voxel}"
@@ -157,10 +170,14 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
     rows = []
     for i, path in enumerate(sorted(datasets.set_dir(set_name).glob("pair-*.npz"))):
         z = np.load(path)
-        saved = kept / f"{path.stem}.npy"
+        saved, grids = kept / f"{path.stem}.npy", kept / f"{path.stem}-voxels.npz"
         if not saved.exists():
             np.save(saved, scanpairs.correspondences(z["source"], z["target"], voxel))
+        if not grids.exists():
+            np.savez(grids, **{k: scanpairs.voxels(z[k], voxel) for k in ("source", "target")})
         pair = np.load(saved).astype(np.float32)
+        g = np.load(grids)
+        scene = Scene(g["source"], g["target"])
         motion = z["transform"].astype(np.float64)
         r_true, t_true = motion[:3, :3], motion[:3, 3]
         labels = (np.linalg.norm(pair[:, :3] @ r_true.T + t_true - pair[:, 3:], axis=1) < threshold).astype(
@@ -168,7 +185,7 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
         )
         logits, network = scan_network(net, pair, card["input_centering"])
         logits = replaced_logits(logits_from, i, logits, labels)
-        row = answered(pair, logits, threshold, network, (r_true, t_true))
+        row = answered(pair, logits, threshold, network, (r_true, t_true), scene)
         if logits_from == "net" and row["evidence"] is not None:
             # What the route answers is this answer refined on the scans: right or wrong is
             # that one's (the refinement has no twin, so other logits keep the consensus's).
@@ -200,14 +217,25 @@ def scan_network(net: OnnxNetwork, pair: np.ndarray, centering: str) -> tuple[np
     return logits.numpy(), (r.numpy().astype(np.float64), t.numpy().astype(np.float64))
 
 
-def answered(pair: np.ndarray, logits: np.ndarray, threshold: float, network: tuple, truth: tuple) -> dict:
-    """The consensus's answer to one pair: its evidence and its errors against the true motion
-    (`truth`, R and t); no evidence, and the largest errors, where it found none."""
+def answered(
+    pair: np.ndarray,
+    logits: np.ndarray,
+    threshold: float,
+    network: tuple,
+    truth: tuple,
+    scene: Scene | None = None,
+) -> dict:
+    """The consensus's answer to one pair: its evidence (with the free space of two scans'
+    `scene`, as `/register/clouds` adds it) and its errors against the true motion (`truth`, R
+    and t); no evidence, and the largest errors, where it found none."""
     found = consensus(pair, logits, threshold, network=network)
     if found is None:
         return {"evidence": None, "re": 180.0, "te": 1e9}
+    e = evidence(pair, logits, threshold, found, network)
+    if scene is not None:
+        e["free_space"] = scene.contradicted(found.rotation, found.translation, threshold)
     return {
-        "evidence": evidence(pair, logits, threshold, found, network),
+        "evidence": e,
         "re": float(metrics.rotation_error_deg(truth[0], found.rotation)),
         "te": float(metrics.translation_error(truth[1], found.translation)),
     }
@@ -249,15 +277,16 @@ class Verifier:
 
     def __init__(self, section: dict):
         self.section = section
-        self.columns = [FEATURES.index(name) for name in section["features"]]
+        self.columns = [SCAN_FEATURES.index(name) for name in section["features"]]
         self.mean, self.scale = np.array(section["mean"]), np.array(section["scale"])
         self.weights, self.bias = np.array(section["weights"]), section["bias"]
 
     @classmethod
     def fit(cls, rows: list[dict], tolerance: dict = TOLERANCE, names: tuple = FEATURES) -> Verifier:
-        """Fitted on `rows` over the features `names` (all of them but for an ablation: the
-        service reads a card's only with every feature it computes)."""
-        columns = [FEATURES.index(name) for name in names]
+        """Fitted on `rows` over the features `names` (all of a route's, FEATURES or
+        SCAN_FEATURES, but for an ablation: the service reads a card's section only with every
+        feature its route computes)."""
+        columns = [SCAN_FEATURES.index(name) for name in names]
         kept = [r for r in rows if not gated(r["evidence"])]
         x = np.stack([features(r["evidence"])[columns] for r in kept])
         right, _ = outcome(kept, tolerance)
@@ -359,6 +388,35 @@ def report(verifier: Verifier, rows: list[dict], min_confidence: float) -> dict:
     }
 
 
+def leave_one_set_out(
+    sets: dict[str, list[dict]], tolerance: dict, names: tuple, target: float
+) -> dict | None:
+    """How the operating point rule holds on a set it did not see: each validation set judged by
+    the verifier fitted, and its point chosen, on the others alone; the valid answers and the
+    grossly wrong among them pooled over the sets so judged, and the valid recall. A pooled
+    share above the bound says the target is too loose for the shift between sets. `None` for
+    fewer than two sets."""
+    if len(sets) < 2:
+        return None
+    valid = gross_valid = right_valid = right_all = 0
+    for held, rows in sets.items():
+        rest = [r for name, others in sets.items() if name != held for r in others]
+        verifier = Verifier.fit(rest, tolerance, names)
+        point = operating_point(verifier.confidence(rest), judged(rest), outcome(rest, tolerance)[1], target)
+        right, gross = outcome(rows, tolerance)
+        chosen = judged(rows) & (verifier.confidence(rows) >= point)
+        valid += int(chosen.sum())
+        gross_valid += int(gross[chosen].sum())
+        right_valid += int((chosen & right).sum())
+        right_all += int(right.sum())
+    return {
+        "valid": valid,
+        "grossly_wrong": gross_valid,
+        "valid_gross_share": gross_valid / valid if valid else None,
+        "valid_recall": right_valid / right_all if right_all else None,
+    }
+
+
 def reliability_diagram(name: str, reports: dict[str, dict], path: Path) -> None:
     import matplotlib
 
@@ -392,6 +450,13 @@ def main() -> None:
     ap.add_argument("--test", default="", help="comma-separated held-out sets (report); none: fit only")
     ap.add_argument("--card", type=Path, help="write the verifier into this model card")
     ap.add_argument(
+        "--also-card",
+        type=Path,
+        action="append",
+        default=[],
+        help="write it into this card too: a variant held to this model's answers (its int8 copy)",
+    )
+    ap.add_argument(
         "--gross-target", type=float, default=0.005, help="grossly wrong share of valid, validation"
     )
     ap.add_argument("--out", type=Path, default=Path("training/results/verifier"))
@@ -401,17 +466,21 @@ def main() -> None:
         help="the sets are raw scan pairs (training.scanpairs); fit the card's scans_verifier",
     )
     ap.add_argument(
-        "--without", choices=FEATURES, help="an ablation: fit and report without this feature (no --card)"
+        "--without",
+        choices=SCAN_FEATURES,
+        help="an ablation: fit and report without this feature (no --card)",
     )
     args = ap.parse_args()
-    if args.without and args.card:
+    if args.without and (args.card or args.also_card):
         ap.error("--without is an ablation: the service reads a verifier only with every feature")
     card = json.loads((args.card or args.onnx.with_suffix(".json")).read_text())
 
     answered_as = scan_answers if args.scans else answers
-    val = [r for s in args.val.split(",") for r in answered_as(s, args.onnx, card, "net")["rows"]]
+    val_sets = {s: answered_as(s, args.onnx, card, "net")["rows"] for s in args.val.split(",")}
+    val = [r for rows in val_sets.values() for r in rows]
     tolerance = tolerance_of(card)
-    verifier = Verifier.fit(val, tolerance, tuple(f for f in FEATURES if f != args.without))
+    names = tuple(f for f in (SCAN_FEATURES if args.scans else FEATURES) if f != args.without)
+    verifier = Verifier.fit(val, tolerance, names)
     _, val_gross = outcome(val, tolerance)
     verifier.section["min_confidence"] = operating_point(
         verifier.confidence(val), judged(val), val_gross, args.gross_target
@@ -426,6 +495,7 @@ def main() -> None:
     results = {
         "verifier": verifier.section,
         "validation": report(verifier, val, min_confidence),
+        "leave_one_set_out": leave_one_set_out(val_sets, tolerance, names, args.gross_target),
         "sets": {},
     }
     args.out.mkdir(parents=True, exist_ok=True)
@@ -462,10 +532,16 @@ def main() -> None:
                 f" {r['ece_if_calibrated']['p95']:.3f})"
             )
     print("min_confidence", min_confidence, "validation", results["validation"])
+    print("each validation set judged by a verifier fitted on the others:", results["leave_one_set_out"])
     if args.card:
         card[SECTION[args.scans]] = verifier.section
         args.card.write_text(json.dumps(card, indent=2) + "\n")
         print("wrote the verifier into", args.card)
+    for path in args.also_card:
+        variant = json.loads(path.read_text())
+        variant[SECTION[args.scans]] = verifier.section
+        path.write_text(json.dumps(variant, indent=2) + "\n")
+        print("wrote the verifier into", path)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,8 @@ pub struct CloudsOptions {
     /// Metres, within `scan::VOXEL_RANGE`; default the model card's `voxel_size_m`, else
     /// `scan::DEFAULT_VOXEL` (`core::clouds::register_clouds`).
     pub voxel_size: Option<f64>,
-    /// Where each sensor was, in its cloud's frame (normals face it); default the origin.
+    /// Where each sensor was, in its cloud's frame (normals face it, and the verdict reads the
+    /// space it saw through); default the origin.
     pub source_viewpoint: Option<[f64; 3]>,
     pub target_viewpoint: Option<[f64; 3]>,
     /// `both` (default) or `sampled`.

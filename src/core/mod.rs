@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 
+use clouds::free_space::Scene;
 use error::Result;
 use model::{Network, SelfCheck};
 use pair::{Centre, Correspondences};
@@ -101,6 +102,7 @@ pub fn register_batch(
                 &output.logits[b * n..(b + 1) * n],
                 &options(request),
                 verifier.as_deref(),
+                None,
             )
         })
         .collect();
@@ -127,7 +129,8 @@ fn infer(
 }
 
 /// Solves one pair from the network's output for it and judges the answer with the card's
-/// `verifier`. An output holding NaN or infinity (a fault of the graph on this input) answers
+/// `verifier`, the free space of the two scans' `scene` in its evidence where the pair came from
+/// scans. An output holding NaN or infinity (a fault of the graph on this input) answers
 /// `network_non_finite` with no logits, so that no NaN reaches the wire.
 fn answer(
     request: &PairRequest,
@@ -136,6 +139,7 @@ fn answer(
     logits: &[f32],
     options: &SolveOptions,
     verifier: Option<&Verifier>,
+    scene: Option<&Scene>,
 ) -> PairResult {
     let started = Instant::now();
     let correspondences = request.pair.len();
@@ -158,7 +162,15 @@ fn answer(
         translation[2].into(),
     );
     let solve = |options: &SolveOptions| {
-        let solution = solver::solve(&request.pair, centre, &t, logits, options);
+        let mut solution = solver::solve(&request.pair, centre, &t, logits, options);
+        if let (Some(scene), Some(evidence)) = (scene, solution.evidence.as_mut()) {
+            let (r, t, margin) = (
+                &solution.rotation,
+                &solution.translation,
+                evidence.threshold,
+            );
+            evidence.free_space = Some(scene.contradicted(r, t, margin));
+        }
         let verdict = Verdict::of(&solution, verifier, options.min_confidence);
         (solution, verdict)
     };
@@ -295,6 +307,7 @@ mod tests {
                     &translation,
                     logits,
                     &request.options,
+                    None,
                     None,
                 );
                 let s = &result.solution;

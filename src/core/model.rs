@@ -88,6 +88,16 @@ impl ModelCard {
                     .map_err(|e| serde::de::Error::custom(format!("{section}.{e}")))?;
             }
         }
+        // `/register` answers over correspondences alone: there is no free space to read.
+        if fields
+            .verifier
+            .as_ref()
+            .is_some_and(Verifier::reads_free_space)
+        {
+            return Err(serde::de::Error::custom(
+                "verifier.features name log_free_space, which only scans_verifier can read",
+            ));
+        }
         if let Some(v) = fields.voxel_size_m
             && !VOXEL_RANGE.contains(&v)
         {

@@ -12,8 +12,10 @@ use serde::Deserialize;
 
 use super::solver::{Evidence, Invalid, Solution};
 
-/// The verifier's inputs, in the order of the card's `features` (which must name them so).
-pub const FEATURES: [&str; 11] = [
+/// The verifier's inputs, in the order of the card's `features` (which must name them so): every
+/// one of them for the scans route's section (`scans_verifier`), all but the last for a section
+/// that judges correspondences alone (`verifier`: they carry no sensor, so no free space).
+pub const FEATURES: [&str; 12] = [
     "log_inliers",
     "inlier_ratio",
     "rival_support",
@@ -25,10 +27,15 @@ pub const FEATURES: [&str; 11] = [
     "logit_gap",
     "searched",
     "rmse_share",
+    "log_free_space",
 ];
 const F: usize = FEATURES.len();
+/// The features of a section that reads no free space.
+const PAIR_F: usize = F - 1;
 
-/// The features of one answer's evidence (`training/verifier.py::features` is the twin).
+/// The features of one answer's evidence (`training/verifier.py::features` is the twin); the
+/// last is NaN where the evidence has no free space (a section that reads it never sees one:
+/// `Verifier::judge` stops it first).
 pub fn features(e: &Evidence) -> [f64; F] {
     [
         (1.0 + e.inliers as f64).ln(),
@@ -42,6 +49,7 @@ pub fn features(e: &Evidence) -> [f64; F] {
         e.logit_gap.clamp(-20.0, 20.0),
         f64::from(u8::from(e.searched)),
         e.rmse_share,
+        e.free_space.map_or(f64::NAN, |share| (share + 0.01).ln()),
     ]
 }
 
@@ -95,22 +103,29 @@ pub struct Verifier {
 }
 
 impl Verifier {
-    /// Checks the section against the features this build computes.
+    /// Whether it reads the free space of two scans (only the scans route measures it).
+    pub fn reads_free_space(&self) -> bool {
+        self.features.len() == F
+    }
+
+    /// Checks the section against the features this build computes: all of them, or all but
+    /// the free space.
     pub fn check(&self) -> Result<(), String> {
-        if self.features != FEATURES {
+        if self.features != FEATURES && self.features != FEATURES[..PAIR_F] {
             return Err(format!(
-                "features are {:?}, but this service computes {FEATURES:?}",
+                "features are {:?}, but this service computes {FEATURES:?} (or all but the last)",
                 self.features
             ));
         }
+        let n = self.features.len();
         for (name, values) in [
             ("mean", &self.mean),
             ("scale", &self.scale),
             ("weights", &self.weights),
             ("right_mean", &self.right_mean),
         ] {
-            if values.len() != F || !values.iter().all(|v| v.is_finite()) {
-                return Err(format!("{name} must be {F} finite numbers"));
+            if values.len() != n || !values.iter().all(|v| v.is_finite()) {
+                return Err(format!("{name} must be {n} finite numbers"));
             }
         }
         if !self.scale.iter().all(|&s| s > 0.0) {
@@ -167,11 +182,16 @@ impl Verifier {
         {
             return Verdict::stopped(Invalid::Ambiguous, gates.ambiguous, evidence);
         }
+        if self.reads_free_space() && evidence.free_space.is_none() {
+            // Never on the service's routes: a card's pair section reads no free space.
+            return Verdict::stopped(Invalid::Unverified, 0.0, evidence);
+        }
+        let n = self.features.len();
         let x = features(evidence);
-        let z: Vec<f64> = (0..F)
+        let z: Vec<f64> = (0..n)
             .map(|i| (x[i] - self.mean[i]) / self.scale[i])
             .collect();
-        let logit = self.bias + (0..F).map(|i| self.weights[i] * z[i]).sum::<f64>();
+        let logit = self.bias + (0..n).map(|i| self.weights[i] * z[i]).sum::<f64>();
         let confidence = 1.0 / (1.0 + (-logit).exp());
         // A logit beyond f64's exp range is 0 or 1 above; NaN cannot arise from finite inputs,
         // but an answer must never carry one.
@@ -187,7 +207,7 @@ impl Verifier {
                 explanation: None,
             };
         }
-        let against = (0..F)
+        let against = (0..n)
             .map(|i| (i, self.weights[i] * (z[i] - self.right_mean[i])))
             .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))
             .filter(|(_, c)| *c < 0.0)
@@ -202,6 +222,7 @@ impl Verifier {
             Some("log_network_degrees") => Invalid::NetworkDisagrees,
             Some("logit_gap") => Invalid::NetworkDistrustsInliers,
             Some("rmse_share") => Invalid::LooseFit,
+            Some("log_free_space") => Invalid::ContradictsFreeSpace,
             _ => Invalid::LowConfidence,
         };
         Verdict {
@@ -321,6 +342,11 @@ pub fn explain(reason: Invalid, e: &Evidence) -> String {
             "loose fit: the inliers' RMS residual is {:.0}% of the inlier threshold",
             percent(e.rmse_share)
         ),
+        Invalid::ContradictsFreeSpace => format!(
+            "the answer puts {:.0}% of one scan in space the other scan's sensor saw through",
+            percent(e.free_space.unwrap_or(0.0))
+        ),
+        Invalid::Unverified => explain_unanswered(reason),
         _ => "low confidence: no single piece of evidence is decisive, together they fall short"
             .to_owned(),
     }
@@ -349,20 +375,21 @@ mod tests {
             logit_gap: 3.0,
             rmse_share: 0.4,
             searched: true,
+            free_space: None,
         }
     }
 
-    /// A verifier that reads only the rival's support, against it.
+    /// A pair section (no free space) that reads only the rival's support, against it.
     fn rival_only() -> Verifier {
-        let mut weights = vec![0.0; F];
+        let mut weights = vec![0.0; PAIR_F];
         weights[2] = -4.0;
         Verifier {
-            features: FEATURES.iter().map(|s| s.to_string()).collect(),
-            mean: vec![0.0; F],
-            scale: vec![1.0; F],
+            features: FEATURES[..PAIR_F].iter().map(|s| s.to_string()).collect(),
+            mean: vec![0.0; PAIR_F],
+            scale: vec![1.0; PAIR_F],
             weights,
             bias: 2.0,
-            right_mean: vec![0.0; F],
+            right_mean: vec![0.0; PAIR_F],
             min_confidence: 0.5,
             second_pass_min_confidence: Some(0.6),
             min_spread_thresholds: 1.0,
@@ -451,12 +478,53 @@ mod tests {
         );
     }
 
+    /// `rival_only` as the scans route's section: it reads the free space too, against it.
+    fn with_free_space() -> Verifier {
+        let mut v = rival_only();
+        v.features = FEATURES.iter().map(|s| s.to_string()).collect();
+        for values in [&mut v.mean, &mut v.scale, &mut v.right_mean] {
+            values.push(if values[0] == 1.0 { 1.0 } else { 0.0 });
+        }
+        v.right_mean[PAIR_F] = (0.0f64 + 0.01).ln();
+        v.weights.push(-1.0);
+        v
+    }
+
+    #[test]
+    fn a_scans_section_reads_the_free_space_and_names_it_against_an_answer() {
+        let verifier = with_free_space();
+        verifier.check().unwrap();
+        assert!(verifier.reads_free_space() && !rival_only().reads_free_space());
+        let mut e = evidence();
+        e.free_space = Some(0.0);
+        let clear = verifier.judge(&e, None);
+        assert_eq!(clear.invalid, None);
+        // ln(0.01) less the mean 0, against a weight of -1: the same logit as without it, plus 4.6.
+        let logit = 0.8 - (0.01f64).ln();
+        assert!((clear.confidence - 1.0 / (1.0 + (-logit).exp())).abs() < 1e-12);
+        e.free_space = Some(0.4);
+        let verdict = verifier.judge(&e, Some(0.9));
+        assert_eq!(verdict.invalid, Some(Invalid::ContradictsFreeSpace));
+        assert_eq!(
+            verdict.explanation.as_deref(),
+            Some("the answer puts 40% of one scan in space the other scan's sensor saw through")
+        );
+        // Evidence without a sensor is not judged by a section that reads one.
+        let verdict = verifier.judge(&evidence(), Some(0.0));
+        assert_eq!(verdict.invalid, Some(Invalid::Unverified));
+        assert_eq!(verdict.confidence, 0.0);
+    }
+
     #[test]
     fn a_card_whose_features_differ_from_this_builds_is_refused() {
         let mut verifier = rival_only();
         verifier.features.swap(0, 1);
         assert!(verifier.check().unwrap_err().contains("features"));
         let mut verifier = rival_only();
+        verifier.weights.pop();
+        assert!(verifier.check().is_err());
+        // Twelve names, eleven weights: the free space named but not weighed.
+        let mut verifier = with_free_space();
         verifier.weights.pop();
         assert!(verifier.check().is_err());
         let mut verifier = rival_only();

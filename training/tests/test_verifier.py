@@ -17,17 +17,31 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_features_are_named_and_ordered_as_the_service_computes_them():
     rust = (ROOT / "src/core/verdict.rs").read_text()
     listed = re.search(r"pub const FEATURES: \[&str; \d+\] = \[(.*?)\];", rust, re.DOTALL).group(1)
-    assert tuple(re.findall(r'"(\w+)"', listed)) == V.FEATURES
+    # The scans route's section reads them all; a pair section all but the free space.
+    assert tuple(re.findall(r'"(\w+)"', listed)) == V.SCAN_FEATURES
+    assert V.SCAN_FEATURES[:-1] == V.FEATURES and V.SCAN_FEATURES[-1] == "log_free_space"
+
+
+def test_an_answer_from_scans_has_its_free_space_as_a_twelfth_feature():
+    e = {
+        "inliers": 300, "correspondences": 2560, "threshold": 0.1, "rival": None, "overlap": 0.5,
+        "flatness": 0.2, "spread": 2.0, "observability": 0.3, "network_degrees": 1.0,
+        "logit_gap": 4.0, "searched": True, "rmse_share": 0.5,
+    }  # fmt: skip
+    assert len(V.features(e)) == len(V.FEATURES)
+    x = V.features({**e, "free_space": 0.25})
+    assert len(x) == len(V.SCAN_FEATURES) and np.isclose(x[-1], np.log(0.26))
+    assert np.array_equal(x[:-1], V.features(e))
 
 
 def test_the_shipped_default_card_carries_verifiers_this_code_reads():
     card = json.loads((ROOT / "model/detarnet-indoor-small.json").read_text())
-    for name in V.SECTION.values():
+    for name, names in (("verifier", V.FEATURES), ("scans_verifier", V.SCAN_FEATURES)):
         section = card[name]
-        assert tuple(section["features"]) == V.FEATURES
+        assert tuple(section["features"]) == names
         assert 0.0 < section["min_confidence"] <= section.get("second_pass_min_confidence", 1.0) <= 1.0
         for key in ("mean", "scale", "weights", "right_mean"):
-            assert len(section[key]) == len(V.FEATURES)
+            assert len(section[key]) == len(names)
         assert section["tolerance"] == V.TOLERANCE
 
 

@@ -1,7 +1,10 @@
 //! Registering two scans: preprocessing (`scan`), the network over the correspondences in
 //! chunks of its own N, the default estimator over all of them, then a refinement and a score
-//! on the scans themselves (`icp`, beside this file: it refines answers, not scans). docs/design.md#scans-in describes the pipeline.
+//! on the scans themselves (`icp`, beside this file: it refines answers, not scans), with the
+//! scans' free space in the verdict's evidence (`free_space`, beside it too: it reads answers).
+//! docs/design.md#scans-in describes the pipeline.
 
+pub mod free_space;
 pub mod icp;
 
 use std::time::{Duration, Instant};
@@ -14,6 +17,7 @@ use super::pair::{Centre, Correspondences};
 use super::scan::{self, Abandoned, Cloud, Matches, Matching, NETWORK_N, Preprocessing, Scan};
 use super::solver::{self, SolveOptions};
 use super::{PairRequest, PairResult, answer, infer};
+use free_space::Scene;
 use icp::{Alignment, IcpOptions};
 
 /// Two scans to register, and how.
@@ -21,8 +25,8 @@ use icp::{Alignment, IcpOptions};
 pub struct CloudsRequest {
     pub source: Cloud,
     pub target: Cloud,
-    /// Where each sensor was, in its cloud's frame (normals face it): the origin for a depth
-    /// frame in camera coordinates.
+    /// Where each sensor was, in its cloud's frame (normals face it, and the verdict reads the
+    /// space it saw through: `free_space`): the origin for a depth frame in camera coordinates.
     pub source_viewpoint: [f64; 3],
     pub target_viewpoint: [f64; 3],
     /// The grid, in metres (normals 2 voxels, FPFH 5); `None`: the model card's
@@ -126,6 +130,14 @@ pub fn register_clouds(
         .as_ref()
         .or(card.verifier.as_ref())
         .cloned();
+    // The scans' free space is evidence only for a section that reads it.
+    let scene = verifier
+        .as_deref()
+        .filter(|v| v.reads_free_space())
+        .map(|_| {
+            let (s, t) = (request.source_viewpoint, request.target_viewpoint);
+            Scene::new(source.points(), target.points(), s, t)
+        });
     let mut result = answer(
         &pair,
         &centre,
@@ -133,6 +145,7 @@ pub fn register_clouds(
         &logits,
         &options,
         verifier.as_deref(),
+        scene.as_ref(),
     );
     let threshold = f64::from(options.threshold(None));
     let mut motion = isometry(&result);

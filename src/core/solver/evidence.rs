@@ -56,6 +56,10 @@ pub struct Evidence {
     /// Whether the consensus searched (false where the network's estimate verified first, or the
     /// paper's estimator answered).
     pub searched: bool,
+    /// The share of one scan that the answer puts in space the other scan's sensor saw through
+    /// (`core::clouds::free_space`), in [0, 1]; `None` over correspondences alone, which carry
+    /// no sensor.
+    pub free_space: Option<f64>,
 }
 
 /// The best-supported hypothesis that is a distinct motion from the answer.
@@ -122,6 +126,7 @@ pub fn measure(pair: &Correspondences, m: &Measured) -> Evidence {
         logit_gap,
         rmse_share: m.rmse.map_or(1.0, |e| e / m.threshold),
         searched: m.searched,
+        free_space: None,
     }
 }
 

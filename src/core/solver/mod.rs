@@ -167,6 +167,8 @@ pub enum Invalid {
     NetworkDisagrees,
     NetworkDistrustsInliers,
     LooseFit,
+    /// The answer puts part of one scan in space the other scan's sensor saw through.
+    ContradictsFreeSpace,
     LowConfidence,
     /// The model's card has no verifier: nothing says how far to trust the answer.
     Unverified,
@@ -191,13 +193,14 @@ impl Invalid {
             Invalid::NetworkDisagrees => "network_disagrees",
             Invalid::NetworkDistrustsInliers => "network_distrusts_inliers",
             Invalid::LooseFit => "loose_fit",
+            Invalid::ContradictsFreeSpace => "contradicts_free_space",
             Invalid::LowConfidence => "low_confidence",
             Invalid::Unverified => "unverified",
         }
     }
 
     /// Every reason, in the order of their codes' listing (`/openapi.json`, `/metrics`).
-    pub const ALL: [Invalid; 18] = [
+    pub const ALL: [Invalid; 19] = [
         Invalid::TooFewCorrespondences,
         Invalid::ZeroWeight,
         Invalid::DegenerateGeometry,
@@ -214,6 +217,7 @@ impl Invalid {
         Invalid::NetworkDisagrees,
         Invalid::NetworkDistrustsInliers,
         Invalid::LooseFit,
+        Invalid::ContradictsFreeSpace,
         Invalid::LowConfidence,
         Invalid::Unverified,
     ];

@@ -1,0 +1,269 @@
+//! Free space: how much of one scan an answer puts where the other scan's sensor saw through.
+//! Evidence that two scans give and correspondences cannot (`training/free_space.py` is the
+//! twin).
+//!
+//! A sensor that measured a surface at range r in some direction saw empty space up to r. Under
+//! the true motion the other scan's surfaces lie on or behind what it saw, never in that empty
+//! space, however little the scans overlap; a wrong motion that the correspondences support
+//! (a slide along a floor and a wall, a room turned onto its twin) moves some surface in front
+//! of what the sensor saw. Each scan's voxels, seen from its viewpoint, fill a range image of
+//! `BIN_DEG` bins of azimuth and elevation holding the nearest range there. A voxel of the other
+//! scan, moved by the answer, contradicts it where its own bin holds a voxel (the sensor looked
+//! there) and it lies more than the margin (the inlier threshold) nearer the sensor than every
+//! voxel of that bin and its eight neighbours (so that the edge of a surface, where a bin's
+//! nearest range jumps, never counts). The measure is the larger of the two shares: the source
+//! moved into the target's image, the target moved back into the source's.
+
+use nalgebra::{Matrix3, Vector3};
+
+/// Bins of this many degrees of azimuth and of elevation: finer than a voxel at the ranges of
+/// the regimes (5 cm at 3 m is about 1 degree, 30 cm at 30 m about 0.6).
+pub const BIN_DEG: f64 = 0.5;
+/// 360 / BIN_DEG: azimuth wraps round.
+const AZIMUTH_BINS: i64 = 720;
+
+/// The nearest range of a scan's voxels in each bin, seen from its viewpoint.
+#[derive(Debug, Clone)]
+struct RangeImage {
+    viewpoint: Vector3<f64>,
+    /// `(bin, nearest range)`, ascending by bin.
+    nearest: Vec<(i64, f64)>,
+}
+
+/// A direction's bins and the range; `None` at the viewpoint itself (or a point not finite).
+fn bin(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(i64, i64, f64)> {
+    let d = point - viewpoint;
+    let r = d.norm();
+    if !r.is_finite() || r <= 0.0 {
+        return None;
+    }
+    let step = BIN_DEG.to_radians();
+    let azimuth = ((d.y.atan2(d.x) / step).floor() as i64).rem_euclid(AZIMUTH_BINS);
+    let elevation = ((d.z / r).clamp(-1.0, 1.0).asin() / step).floor() as i64;
+    Some((azimuth, elevation, r))
+}
+
+fn key(azimuth: i64, elevation: i64) -> i64 {
+    elevation * AZIMUTH_BINS + azimuth.rem_euclid(AZIMUTH_BINS)
+}
+
+impl RangeImage {
+    fn new(points: &[[f64; 3]], viewpoint: [f64; 3]) -> Self {
+        let viewpoint = Vector3::from(viewpoint);
+        let mut binned: Vec<(i64, f64)> = points
+            .iter()
+            .filter_map(|p| bin(&Vector3::from(*p), &viewpoint))
+            .map(|(a, e, r)| (key(a, e), r))
+            .collect();
+        binned.sort_by(|x, y| x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)));
+        binned.dedup_by_key(|(k, _)| *k);
+        RangeImage {
+            viewpoint,
+            nearest: binned,
+        }
+    }
+
+    fn nearest(&self, key: i64) -> Option<f64> {
+        self.nearest
+            .binary_search_by_key(&key, |(k, _)| *k)
+            .ok()
+            .map(|i| self.nearest[i].1)
+    }
+
+    /// The share of `points` (in this image's frame) whose own bin holds a voxel that lie more
+    /// than `margin` nearer than every voxel of that bin and its neighbours; 0 where none does.
+    fn contradicted(&self, points: impl Iterator<Item = Vector3<f64>>, margin: f64) -> f64 {
+        let (mut seen, mut contradicting) = (0usize, 0usize);
+        for p in points {
+            let Some((a, e, r)) = bin(&p, &self.viewpoint) else {
+                continue;
+            };
+            if self.nearest(key(a, e)).is_none() {
+                continue;
+            }
+            seen += 1;
+            let nearest = (-1..=1)
+                .flat_map(|da| (-1..=1).map(move |de| key(a + da, e + de)))
+                .filter_map(|k| self.nearest(k))
+                .fold(f64::INFINITY, f64::min);
+            contradicting += usize::from(r < nearest - margin);
+        }
+        if seen == 0 {
+            0.0
+        } else {
+            contradicting as f64 / seen as f64
+        }
+    }
+}
+
+/// Two scans' voxels and range images: what an answer for them is checked against.
+#[derive(Debug, Clone)]
+pub struct Scene<'a> {
+    source: &'a [[f64; 3]],
+    target: &'a [[f64; 3]],
+    source_image: RangeImage,
+    target_image: RangeImage,
+}
+
+impl<'a> Scene<'a> {
+    /// `source` and `target` are each scan's voxels, in its own frame; each viewpoint is where
+    /// its sensor was, in that frame.
+    pub fn new(
+        source: &'a [[f64; 3]],
+        target: &'a [[f64; 3]],
+        source_viewpoint: [f64; 3],
+        target_viewpoint: [f64; 3],
+    ) -> Self {
+        Scene {
+            source,
+            target,
+            source_image: RangeImage::new(source, source_viewpoint),
+            target_image: RangeImage::new(target, target_viewpoint),
+        }
+    }
+
+    /// The larger of the two shares under `y = R x + t` (see the module docs), in [0, 1].
+    pub fn contradicted(&self, r: &Matrix3<f64>, t: &Vector3<f64>, margin: f64) -> f64 {
+        let forward = self.target_image.contradicted(
+            self.source.iter().map(|x| r * Vector3::from(*x) + t),
+            margin,
+        );
+        let inverse = r.transpose();
+        let backward = self.source_image.contradicted(
+            self.target
+                .iter()
+                .map(|y| inverse * (Vector3::from(*y) - t)),
+            margin,
+        );
+        forward.max(backward)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A wall 3 m in front of a sensor at the origin (facing +x), 5 cm voxels.
+    fn wall(x: f64) -> Vec<[f64; 3]> {
+        let mut points = Vec::new();
+        for i in -20..=20 {
+            for j in -20..=20 {
+                points.push([x, 0.05 * f64::from(i), 0.05 * f64::from(j)]);
+            }
+        }
+        points
+    }
+
+    fn moved(by: [f64; 3]) -> (Matrix3<f64>, Vector3<f64>) {
+        (Matrix3::identity(), Vector3::from(by))
+    }
+
+    #[test]
+    fn the_true_motion_contradicts_nothing_and_a_surface_moved_into_seen_space_does() {
+        let (source, target) = (wall(3.0), wall(3.0));
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let (r, t) = moved([0.0; 3]);
+        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+        // Half a metre towards the target's sensor: every source voxel floats in space it saw
+        // through (the outermost ring's bins are the edge's, looked at only by neighbours).
+        let (r, t) = moved([-0.5, 0.0, 0.0]);
+        assert!(scene.contradicted(&r, &t, 0.1) > 0.9);
+        // Within the margin: no contradiction.
+        let (r, t) = moved([-0.08, 0.0, 0.0]);
+        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+    }
+
+    #[test]
+    fn behind_a_surface_or_outside_the_view_is_no_contradiction() {
+        let (source, target) = (wall(3.0), wall(3.0));
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        // Half a metre behind the target's wall, where its sensor could not see; but then the
+        // target's wall lies in front of the source's, as the source's sensor saw it, and the
+        // larger share counts.
+        let (r, t) = moved([0.5, 0.0, 0.0]);
+        assert!(scene.contradicted(&r, &t, 0.1) > 0.9);
+        // Sideways out of view (10 m along y): no voxel lands in a bin either sensor looked at.
+        let (r, t) = moved([0.0, 10.0, 0.0]);
+        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+    }
+
+    #[test]
+    fn a_slide_along_the_seen_surface_contradicts_nothing_and_the_viewpoint_counts() {
+        let (source, target) = (wall(3.0), wall(3.0));
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let (r, t) = moved([0.0, 0.3, 0.0]);
+        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+        // The same scans seen from 2.5 m behind their frames' origins: the wall 5.5 m away.
+        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0]);
+        let (r, t) = moved([-0.5, 0.0, 0.0]);
+        assert!(far.contradicted(&r, &t, 0.1) > 0.9);
+        assert_eq!(far.contradicted(&r, &t, 1.0), 0.0);
+    }
+
+    #[test]
+    fn free_space_matches_its_python_twin() {
+        // Written by training/export.py (golden.free_space_case); pytest checks the Python side.
+        let path = format!(
+            "{}/tests/golden/free-space.json",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let golden: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let numbers = |v: &serde_json::Value| -> Vec<f64> {
+            let flat = v.as_array().unwrap().iter();
+            flat.flat_map(|x| match x.as_array() {
+                Some(row) => row.iter().map(|y| y.as_f64().unwrap()).collect(),
+                None => vec![x.as_f64().unwrap()],
+            })
+            .collect()
+        };
+        let points = |v: &serde_json::Value| -> Vec<[f64; 3]> {
+            numbers(v).chunks(3).map(|p| [p[0], p[1], p[2]]).collect()
+        };
+        let viewpoint = |v: &serde_json::Value| -> [f64; 3] { points(v)[0] };
+        let (source, target) = (points(&golden["source"]), points(&golden["target"]));
+        let scene = Scene::new(
+            &source,
+            &target,
+            viewpoint(&golden["source_viewpoint"]),
+            viewpoint(&golden["target_viewpoint"]),
+        );
+        let margin = golden["margin"].as_f64().unwrap();
+        let cases = golden["cases"].as_array().unwrap();
+        assert_eq!(cases.len(), 4);
+        for case in cases {
+            let r = Matrix3::from_row_slice(&numbers(&case["rotation"]));
+            let t = Vector3::from_column_slice(&numbers(&case["translation"]));
+            let share = scene.contradicted(&r, &t, margin);
+            // A voxel on a bin's edge may fall either side of it in another libm's last bit.
+            let voxel = 1.0 / source.len().min(target.len()) as f64;
+            let twin = case["free_space"].as_f64().unwrap();
+            assert!(
+                (share - twin).abs() <= voxel,
+                "{}: {share} against {twin}",
+                case["motion"]
+            );
+        }
+        // Under the true motion nothing contradicts; turned, a third of a scan does.
+        assert_eq!(cases[0]["free_space"], serde_json::json!(0.0));
+        assert!(cases[2]["free_space"].as_f64().unwrap() > 0.3);
+    }
+
+    fn at(azimuth_deg: f64, range: f64) -> Vector3<f64> {
+        let (a, e) = (azimuth_deg.to_radians(), 0.25f64.to_radians());
+        range * Vector3::new(e.cos() * a.cos(), e.cos() * a.sin(), e.sin())
+    }
+
+    #[test]
+    fn azimuth_wraps_round_where_its_bins_start() {
+        // The target saw a surface at 2 m just right of +x (the last azimuth bin) and one at
+        // 4 m just left of it (the first bin): a point at 3 m in the first bin is behind the
+        // nearer surface of a neighbouring bin, one at 1.5 m in front of both.
+        let target = [at(-0.25, 2.0).into(), at(0.25, 4.0).into()];
+        let image = RangeImage::new(&target, [0.0; 3]);
+        assert_eq!(image.contradicted([at(0.25, 3.0)].into_iter(), 0.1), 0.0);
+        assert_eq!(image.contradicted([at(0.25, 1.5)].into_iter(), 0.1), 1.0);
+        // A direction it did not look in is not counted at all.
+        assert_eq!(image.contradicted([at(90.0, 1.0)].into_iter(), 0.1), 0.0);
+    }
+}

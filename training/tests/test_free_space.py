@@ -1,0 +1,51 @@
+"""The free space of two scans under an answer (training/free_space.py), the twin of
+`core::clouds::free_space`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from training.free_space import RangeImage, Scene
+from training.golden import FREE_SPACE_GOLDEN, corner_room, free_space_case
+
+
+def wall(x: float) -> np.ndarray:
+    """A 2 m square wall at `x` ahead of a sensor at the origin, 5 cm voxels."""
+    g = np.arange(-20, 21) * 0.05
+    return np.stack(np.meshgrid([x], g, g), -1).reshape(-1, 3)
+
+
+def test_only_a_surface_moved_into_space_the_sensor_saw_through_contradicts_it():
+    scene = Scene(wall(3.0), wall(3.0))
+    identity = np.eye(3)
+    assert scene.contradicted(identity, np.zeros(3), 0.1) == 0.0
+    assert scene.contradicted(identity, np.array([-0.5, 0.0, 0.0]), 0.1) > 0.9  # nearer
+    assert scene.contradicted(identity, np.array([-0.08, 0.0, 0.0]), 0.1) == 0.0  # within the margin
+    assert scene.contradicted(identity, np.array([0.0, 0.3, 0.0]), 0.1) == 0.0  # along the wall
+    assert scene.contradicted(identity, np.array([0.0, 10.0, 0.0]), 0.1) == 0.0  # out of view
+    # Behind the target's wall; but then the target's lies in front of the source's.
+    assert scene.contradicted(identity, np.array([0.5, 0.0, 0.0]), 0.1) > 0.9
+
+
+def test_azimuth_wraps_round_and_a_neighbouring_bins_nearer_surface_counts():
+    def at(azimuth_deg, r):
+        a, e = np.radians(azimuth_deg), np.radians(0.25)
+        return r * np.array([[np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]])
+
+    image = RangeImage(np.concatenate([at(-0.25, 2.0), at(0.25, 4.0)]), np.zeros(3))
+    assert image.contradicted(at(0.25, 3.0), 0.1) == 0.0
+    assert image.contradicted(at(0.25, 1.5), 0.1) == 1.0
+    assert image.contradicted(at(90.0, 1.0), 0.1) == 0.0
+
+
+def test_the_committed_free_space_golden_file_is_what_this_twin_answers():
+    # The Rust side is core::clouds::free_space::tests::free_space_matches_its_python_twin.
+    committed = json.loads(FREE_SPACE_GOLDEN.read_text())
+    fresh = free_space_case()
+    assert np.allclose(committed["source"], fresh["source"]) and len(committed["source"]) < len(corner_room())
+    for old, new in zip(committed["cases"], fresh["cases"], strict=True):
+        assert old["motion"] == new["motion"] and old["free_space"] == new["free_space"]
+    shares = {c["motion"]: c["free_space"] for c in fresh["cases"]}
+    assert shares["true"] == 0.0 and min(shares["turned"], shares["nearer"]) > 0.05
