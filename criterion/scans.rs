@@ -1,5 +1,6 @@
 //! Cost of two Kinect-class scans to an answer, stage by stage: reading a depth PNG,
-//! preprocessing one frame (voxel grid, normals, FPFH), the correspondences, and the whole
+//! preprocessing one frame (voxel grid, normals, FPFH), the correspondences, the free space of
+//! an answer (the scans verifier's evidence, both range images built anew), and the whole
 //! `register_clouds` with the shipped default model, on 1 and 2 threads.
 //! Input: `criterion/data/frame-a.png`, `frame-b.png` (written by bench/frames.py).
 //!
@@ -8,12 +9,14 @@
 use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use detarnet::core::clouds::free_space::Scene;
 use detarnet::core::clouds::{CloudsRequest, register_clouds};
 use detarnet::core::model::{Network, SessionThreads};
 use detarnet::core::scan::formats::{Intrinsics, depth_png_points};
 use detarnet::core::scan::{self, Cloud, Matching, Preprocessing, Scan, never_abandoned};
 use detarnet::core::solver::SolveOptions;
 use detarnet::offline;
+use nalgebra::{Matrix3, Vector3};
 
 fn frame(name: &str) -> (Vec<u8>, Cloud) {
     let bytes = std::fs::read(format!("criterion/data/frame-{name}.png")).expect("bench frame");
@@ -50,6 +53,13 @@ fn benches(c: &mut Criterion) {
             Scan::new(&a, [0.0; 3], &p, threads, &never_abandoned).unwrap(),
             Scan::new(&b, [0.0; 3], &p, threads, &never_abandoned).unwrap(),
         );
+        group.bench_function(BenchmarkId::new("free-space", threads), |bench| {
+            bench.iter(|| {
+                let (points, v) = ((sa.points(), sb.points()), [0.0; 3]);
+                let scene = Scene::new(points.0, points.1, v, v, threads);
+                scene.contradicted(&Matrix3::identity(), &Vector3::zeros(), 0.1, threads)
+            })
+        });
         for matching in [Matching::Sampled, Matching::Both] {
             let name = format!("correspondences-{}", matching.as_str());
             group.bench_function(BenchmarkId::new(name, threads), |bench| {

@@ -169,7 +169,7 @@ fn answer(
                 &solution.translation,
                 evidence.threshold,
             );
-            evidence.free_space = Some(scene.contradicted(r, t, margin));
+            evidence.free_space = Some(scene.contradicted(r, t, margin, options.threads));
         }
         let verdict = Verdict::of(&solution, verifier, options.min_confidence);
         (solution, verdict)

@@ -16,18 +16,26 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use crate::core::dispatch::in_threads;
+
 /// Bins of this many degrees of azimuth and of elevation: finer than a voxel at the ranges of
 /// the regimes (5 cm at 3 m is about 1 degree, 30 cm at 30 m about 0.6).
 pub const BIN_DEG: f64 = 0.5;
 /// 360 / BIN_DEG: azimuth wraps round.
 const AZIMUTH_BINS: i64 = 720;
 
-/// The nearest range of a scan's voxels in each bin, seen from its viewpoint.
+/// The nearest range of a scan's voxels in each bin, seen from its viewpoint: a dense image of
+/// every azimuth over the rows of elevation its voxels reach, and one row more each side, so
+/// that the neighbours of a bin that holds a voxel are inside it. At most 363 x 720 bins
+/// whatever the scan, and a lookup is one index instead of a search.
 #[derive(Debug, Clone)]
 struct RangeImage {
     viewpoint: Vector3<f64>,
-    /// `(bin, nearest range)`, ascending by bin.
-    nearest: Vec<(i64, f64)>,
+    /// The elevation bin of row 0.
+    lowest: i64,
+    rows: i64,
+    /// Row-major, `AZIMUTH_BINS` a row; infinity where no voxel lies.
+    nearest: Vec<f64>,
 }
 
 /// A direction's bins and the range; `None` at the viewpoint itself (or a point not finite).
@@ -43,31 +51,42 @@ fn bin(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(i64, i64, f64)
     Some((azimuth, elevation, r))
 }
 
-fn key(azimuth: i64, elevation: i64) -> i64 {
-    elevation * AZIMUTH_BINS + azimuth.rem_euclid(AZIMUTH_BINS)
-}
-
 impl RangeImage {
     fn new(points: &[[f64; 3]], viewpoint: [f64; 3]) -> Self {
         let viewpoint = Vector3::from(viewpoint);
-        let mut binned: Vec<(i64, f64)> = points
+        let binned: Vec<(i64, i64, f64)> = points
             .iter()
             .filter_map(|p| bin(&Vector3::from(*p), &viewpoint))
-            .map(|(a, e, r)| (key(a, e), r))
             .collect();
-        binned.sort_by(|x, y| x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)));
-        binned.dedup_by_key(|(k, _)| *k);
-        RangeImage {
+        let (low, high) = binned
+            .iter()
+            .fold((i64::MAX, i64::MIN), |(l, h), &(_, e, _)| {
+                (l.min(e), h.max(e))
+            });
+        let (lowest, rows) = if binned.is_empty() {
+            (0, 0)
+        } else {
+            (low - 1, high - low + 3)
+        };
+        let mut image = RangeImage {
             viewpoint,
-            nearest: binned,
+            lowest,
+            rows,
+            nearest: vec![f64::INFINITY; (rows * AZIMUTH_BINS) as usize],
+        };
+        for (a, e, r) in binned {
+            let i = image.index(a, e).expect("inside its own rows");
+            image.nearest[i] = image.nearest[i].min(r);
         }
+        image
     }
 
-    fn nearest(&self, key: i64) -> Option<f64> {
-        self.nearest
-            .binary_search_by_key(&key, |(k, _)| *k)
-            .ok()
-            .map(|i| self.nearest[i].1)
+    /// The bin's place in `nearest`, azimuth wrapped round; `None` outside the rows.
+    fn index(&self, azimuth: i64, elevation: i64) -> Option<usize> {
+        let row = elevation - self.lowest;
+        (0..self.rows)
+            .contains(&row)
+            .then(|| (row * AZIMUTH_BINS + azimuth.rem_euclid(AZIMUTH_BINS)) as usize)
     }
 
     /// The share of `points` (in this image's frame) whose own bin holds a voxel that lie more
@@ -78,13 +97,16 @@ impl RangeImage {
             let Some((a, e, r)) = bin(&p, &self.viewpoint) else {
                 continue;
             };
-            if self.nearest(key(a, e)).is_none() {
-                continue;
+            match self.index(a, e) {
+                Some(i) if self.nearest[i].is_finite() => {}
+                _ => continue,
             }
             seen += 1;
+            // A bin that holds a voxel is never in the first or last row: its neighbours are
+            // inside the image.
             let nearest = (-1..=1)
-                .flat_map(|da| (-1..=1).map(move |de| key(a + da, e + de)))
-                .filter_map(|k| self.nearest(k))
+                .flat_map(|da| (-1..=1).map(move |de| (a + da, e + de)))
+                .map(|(na, ne)| self.nearest[self.index(na, ne).expect("a neighbour's row")])
                 .fold(f64::INFINITY, f64::min);
             contradicting += usize::from(r < nearest - margin);
         }
@@ -107,35 +129,61 @@ pub struct Scene<'a> {
 
 impl<'a> Scene<'a> {
     /// `source` and `target` are each scan's voxels, in its own frame; each viewpoint is where
-    /// its sensor was, in that frame.
+    /// its sensor was, in that frame. The two images are built side by side on two of
+    /// `threads`.
     pub fn new(
         source: &'a [[f64; 3]],
         target: &'a [[f64; 3]],
         source_viewpoint: [f64; 3],
         target_viewpoint: [f64; 3],
+        threads: usize,
     ) -> Self {
+        let [source_image, target_image] = both(threads, |i| match i {
+            0 => RangeImage::new(source, source_viewpoint),
+            _ => RangeImage::new(target, target_viewpoint),
+        });
         Scene {
             source,
             target,
-            source_image: RangeImage::new(source, source_viewpoint),
-            target_image: RangeImage::new(target, target_viewpoint),
+            source_image,
+            target_image,
         }
     }
 
-    /// The larger of the two shares under `y = R x + t` (see the module docs), in [0, 1].
-    pub fn contradicted(&self, r: &Matrix3<f64>, t: &Vector3<f64>, margin: f64) -> f64 {
-        let forward = self.target_image.contradicted(
-            self.source.iter().map(|x| r * Vector3::from(*x) + t),
-            margin,
-        );
+    /// The larger of the two shares under `y = R x + t` (see the module docs), in [0, 1]; the
+    /// two ways side by side on two of `threads`.
+    pub fn contradicted(
+        &self,
+        r: &Matrix3<f64>,
+        t: &Vector3<f64>,
+        margin: f64,
+        threads: usize,
+    ) -> f64 {
         let inverse = r.transpose();
-        let backward = self.source_image.contradicted(
-            self.target
-                .iter()
-                .map(|y| inverse * (Vector3::from(*y) - t)),
-            margin,
-        );
+        let [forward, backward] = both(threads, |i| match i {
+            0 => self.target_image.contradicted(
+                self.source.iter().map(|x| r * Vector3::from(*x) + t),
+                margin,
+            ),
+            _ => self.source_image.contradicted(
+                self.target
+                    .iter()
+                    .map(|y| inverse * (Vector3::from(*y) - t)),
+                margin,
+            ),
+        });
         forward.max(backward)
+    }
+}
+
+/// `work(0)` and `work(1)`, side by side where there are two threads.
+fn both<T: Send>(threads: usize, work: impl Fn(usize) -> T + Sync) -> [T; 2] {
+    if threads >= 2 {
+        let mut done = in_threads(2, work).into_iter();
+        let first = done.next().expect("two parts");
+        [first, done.next().expect("two parts")]
+    } else {
+        [work(0), work(1)]
     }
 }
 
@@ -161,43 +209,43 @@ mod tests {
     #[test]
     fn the_true_motion_contradicts_nothing_and_a_surface_moved_into_seen_space_does() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
         let (r, t) = moved([0.0; 3]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
         // Half a metre towards the target's sensor: every source voxel floats in space it saw
         // through (the outermost ring's bins are the edge's, looked at only by neighbours).
         let (r, t) = moved([-0.5, 0.0, 0.0]);
-        assert!(scene.contradicted(&r, &t, 0.1) > 0.9);
+        assert!(scene.contradicted(&r, &t, 0.1, 1) > 0.9);
         // Within the margin: no contradiction.
         let (r, t) = moved([-0.08, 0.0, 0.0]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
     }
 
     #[test]
     fn behind_a_surface_or_outside_the_view_is_no_contradiction() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
         // Half a metre behind the target's wall, where its sensor could not see; but then the
         // target's wall lies in front of the source's, as the source's sensor saw it, and the
         // larger share counts.
         let (r, t) = moved([0.5, 0.0, 0.0]);
-        assert!(scene.contradicted(&r, &t, 0.1) > 0.9);
+        assert!(scene.contradicted(&r, &t, 0.1, 1) > 0.9);
         // Sideways out of view (10 m along y): no voxel lands in a bin either sensor looked at.
         let (r, t) = moved([0.0, 10.0, 0.0]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
     }
 
     #[test]
     fn a_slide_along_the_seen_surface_contradicts_nothing_and_the_viewpoint_counts() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
         let (r, t) = moved([0.0, 0.3, 0.0]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1), 0.0);
+        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
         // The same scans seen from 2.5 m behind their frames' origins: the wall 5.5 m away.
-        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0]);
+        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0], 2);
         let (r, t) = moved([-0.5, 0.0, 0.0]);
-        assert!(far.contradicted(&r, &t, 0.1) > 0.9);
-        assert_eq!(far.contradicted(&r, &t, 1.0), 0.0);
+        assert!(far.contradicted(&r, &t, 0.1, 2) > 0.9);
+        assert_eq!(far.contradicted(&r, &t, 1.0, 2), 0.0);
     }
 
     #[test]
@@ -227,6 +275,7 @@ mod tests {
             &target,
             viewpoint(&golden["source_viewpoint"]),
             viewpoint(&golden["target_viewpoint"]),
+            2,
         );
         let margin = golden["margin"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
@@ -234,7 +283,7 @@ mod tests {
         for case in cases {
             let r = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let t = Vector3::from_column_slice(&numbers(&case["translation"]));
-            let share = scene.contradicted(&r, &t, margin);
+            let share = scene.contradicted(&r, &t, margin, 2);
             // A voxel on a bin's edge may fall either side of it in another libm's last bit.
             let voxel = 1.0 / source.len().min(target.len()) as f64;
             let twin = case["free_space"].as_f64().unwrap();
