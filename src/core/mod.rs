@@ -6,6 +6,8 @@
 pub mod clouds;
 mod dispatch;
 pub mod error;
+#[cfg(test)]
+mod golden;
 pub mod model;
 pub mod pair;
 pub mod scan;

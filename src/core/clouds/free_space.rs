@@ -202,69 +202,51 @@ mod tests {
         points
     }
 
-    fn moved(by: [f64; 3]) -> (Matrix3<f64>, Vector3<f64>) {
-        (Matrix3::identity(), Vector3::from(by))
+    /// The scene's share under a translation `by` alone, on `threads`.
+    fn share(scene: &Scene, by: [f64; 3], margin: f64, threads: usize) -> f64 {
+        scene.contradicted(&Matrix3::identity(), &Vector3::from(by), margin, threads)
     }
 
     #[test]
     fn the_true_motion_contradicts_nothing_and_a_surface_moved_into_seen_space_does() {
         let (source, target) = (wall(3.0), wall(3.0));
         let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
-        let (r, t) = moved([0.0; 3]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
+        assert_eq!(share(&scene, [0.0; 3], 0.1, 1), 0.0);
         // Half a metre towards the target's sensor: every source voxel floats in space it saw
         // through (the outermost ring's bins are the edge's, looked at only by neighbours).
-        let (r, t) = moved([-0.5, 0.0, 0.0]);
-        assert!(scene.contradicted(&r, &t, 0.1, 1) > 0.9);
+        assert!(share(&scene, [-0.5, 0.0, 0.0], 0.1, 1) > 0.9);
         // Within the margin: no contradiction.
-        let (r, t) = moved([-0.08, 0.0, 0.0]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
+        assert_eq!(share(&scene, [-0.08, 0.0, 0.0], 0.1, 2), 0.0);
     }
 
     #[test]
     fn behind_a_surface_or_outside_the_view_is_no_contradiction() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 1);
         // Half a metre behind the target's wall, where its sensor could not see; but then the
         // target's wall lies in front of the source's, as the source's sensor saw it, and the
         // larger share counts.
-        let (r, t) = moved([0.5, 0.0, 0.0]);
-        assert!(scene.contradicted(&r, &t, 0.1, 1) > 0.9);
+        assert!(share(&scene, [0.5, 0.0, 0.0], 0.1, 2) > 0.9);
         // Sideways out of view (10 m along y): no voxel lands in a bin either sensor looked at.
-        let (r, t) = moved([0.0, 10.0, 0.0]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
+        assert_eq!(share(&scene, [0.0, 10.0, 0.0], 0.1, 1), 0.0);
     }
 
     #[test]
     fn a_slide_along_the_seen_surface_contradicts_nothing_and_the_viewpoint_counts() {
         let (source, target) = (wall(3.0), wall(3.0));
         let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
-        let (r, t) = moved([0.0, 0.3, 0.0]);
-        assert_eq!(scene.contradicted(&r, &t, 0.1, 1), 0.0);
+        assert_eq!(share(&scene, [0.0, 0.3, 0.0], 0.1, 2), 0.0);
         // The same scans seen from 2.5 m behind their frames' origins: the wall 5.5 m away.
         let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0], 2);
-        let (r, t) = moved([-0.5, 0.0, 0.0]);
-        assert!(far.contradicted(&r, &t, 0.1, 2) > 0.9);
-        assert_eq!(far.contradicted(&r, &t, 1.0, 2), 0.0);
+        assert!(share(&far, [-0.5, 0.0, 0.0], 0.1, 2) > 0.9);
+        assert_eq!(share(&far, [-0.5, 0.0, 0.0], 1.0, 1), 0.0);
     }
 
     #[test]
     fn free_space_matches_its_python_twin() {
         // Written by training/export.py (golden.free_space_case); pytest checks the Python side.
-        let path = format!(
-            "{}/tests/golden/free-space.json",
-            env!("CARGO_MANIFEST_DIR")
-        );
-        let golden: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        let numbers = |v: &serde_json::Value| -> Vec<f64> {
-            let flat = v.as_array().unwrap().iter();
-            flat.flat_map(|x| match x.as_array() {
-                Some(row) => row.iter().map(|y| y.as_f64().unwrap()).collect(),
-                None => vec![x.as_f64().unwrap()],
-            })
-            .collect()
-        };
+        let golden = crate::core::golden::read("free-space.json");
+        let numbers = crate::core::golden::numbers;
         let points = |v: &serde_json::Value| -> Vec<[f64; 3]> {
             numbers(v).chunks(3).map(|p| [p[0], p[1], p[2]]).collect()
         };

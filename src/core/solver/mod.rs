@@ -860,17 +860,8 @@ mod tests {
     /// asserts the file's answer: the source, R and t within its tolerance, the very inliers,
     /// and, where the file states the truth, an answer near it. Returns the number of cases.
     fn assert_same_as_python_twin(name: &str) -> usize {
-        let path = format!("{}/tests/golden/{name}", env!("CARGO_MANIFEST_DIR"));
-        let golden: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        let numbers = |value: &serde_json::Value| -> Vec<f64> {
-            let flat = value.as_array().unwrap().iter();
-            flat.flat_map(|v| match v.as_array() {
-                Some(row) => row.iter().map(|x| x.as_f64().unwrap()).collect(),
-                None => vec![v.as_f64().unwrap()],
-            })
-            .collect()
-        };
+        let golden = crate::core::golden::read(name);
+        let numbers = crate::core::golden::numbers;
         let threshold = golden["inlier_threshold_m"].as_f64().unwrap() as f32;
         let tolerance = golden["tolerance"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
