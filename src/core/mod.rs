@@ -171,7 +171,7 @@ fn answer(
                 &solution.translation,
                 evidence.threshold,
             );
-            evidence.free_space = Some(scene.contradicted(r, t, margin, options.threads));
+            evidence.free_space = Some(scene.contradicted(r, t, margin));
         }
         let verdict = Verdict::of(&solution, verifier, options.min_confidence);
         (solution, verdict)

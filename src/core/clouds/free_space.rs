@@ -16,8 +16,6 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::core::dispatch::in_threads;
-
 /// Bins of this many degrees of azimuth and of elevation: finer than a voxel at the ranges of
 /// the regimes (5 cm at 3 m is about 1 degree, 30 cm at 30 m about 0.6).
 pub const BIN_DEG: f64 = 0.5;
@@ -46,9 +44,16 @@ fn bin(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(i64, i64, f64)
         return None;
     }
     let step = BIN_DEG.to_radians();
-    let azimuth = ((d.y.atan2(d.x) / step).floor() as i64).rem_euclid(AZIMUTH_BINS);
-    let elevation = ((d.z / r).clamp(-1.0, 1.0).asin() / step).floor() as i64;
+    let azimuth = floor(d.y.atan2(d.x) / step).rem_euclid(AZIMUTH_BINS);
+    let elevation = floor((d.z / r).clamp(-1.0, 1.0).asin() / step);
     Some((azimuth, elevation, r))
+}
+
+/// `x.floor()` for the few hundred bins either side of 0: the same number, without the library
+/// call that the baseline x86-64 target makes of it.
+fn floor(x: f64) -> i64 {
+    let truncated = x as i64;
+    truncated - i64::from((truncated as f64) > x)
 }
 
 impl RangeImage {
@@ -81,32 +86,37 @@ impl RangeImage {
         image
     }
 
-    /// The bin's place in `nearest`, azimuth wrapped round; `None` outside the rows.
+    /// The bin's place in `nearest` (its azimuth in 0..AZIMUTH_BINS); `None` outside the rows.
     fn index(&self, azimuth: i64, elevation: i64) -> Option<usize> {
         let row = elevation - self.lowest;
         (0..self.rows)
             .contains(&row)
-            .then(|| (row * AZIMUTH_BINS + azimuth.rem_euclid(AZIMUTH_BINS)) as usize)
+            .then(|| (row * AZIMUTH_BINS + azimuth) as usize)
     }
 
     /// The share of `points` (in this image's frame) whose own bin holds a voxel that lie more
     /// than `margin` nearer than every voxel of that bin and its neighbours; 0 where none does.
     fn contradicted(&self, points: impl Iterator<Item = Vector3<f64>>, margin: f64) -> f64 {
         let (mut seen, mut contradicting) = (0usize, 0usize);
+        let width = AZIMUTH_BINS as usize;
         for p in points {
             let Some((a, e, r)) = bin(&p, &self.viewpoint) else {
                 continue;
             };
-            match self.index(a, e) {
-                Some(i) if self.nearest[i].is_finite() => {}
-                _ => continue,
-            }
+            let Some(own) = self.index(a, e).filter(|&i| self.nearest[i].is_finite()) else {
+                continue;
+            };
             seen += 1;
             // A bin that holds a voxel is never in the first or last row: its neighbours are
-            // inside the image.
-            let nearest = (-1..=1)
-                .flat_map(|da| (-1..=1).map(move |de| (a + da, e + de)))
-                .map(|(na, ne)| self.nearest[self.index(na, ne).expect("a neighbour's row")])
+            // inside the image, the azimuth's wrapped round.
+            let column = own % width;
+            let left = if column == 0 { width - 1 } else { column - 1 };
+            let right = if column == width - 1 { 0 } else { column + 1 };
+            let row = own - column;
+            let nearest = [row - width, row, row + width]
+                .into_iter()
+                .flat_map(|start| [start + left, start + column, start + right])
+                .map(|i| self.nearest[i])
                 .fold(f64::INFINITY, f64::min);
             contradicting += usize::from(r < nearest - margin);
         }
@@ -129,61 +139,35 @@ pub struct Scene<'a> {
 
 impl<'a> Scene<'a> {
     /// `source` and `target` are each scan's voxels, in its own frame; each viewpoint is where
-    /// its sensor was, in that frame. The two images are built side by side on two of
-    /// `threads`.
+    /// its sensor was, in that frame.
     pub fn new(
         source: &'a [[f64; 3]],
         target: &'a [[f64; 3]],
         source_viewpoint: [f64; 3],
         target_viewpoint: [f64; 3],
-        threads: usize,
     ) -> Self {
-        let [source_image, target_image] = both(threads, |i| match i {
-            0 => RangeImage::new(source, source_viewpoint),
-            _ => RangeImage::new(target, target_viewpoint),
-        });
         Scene {
             source,
             target,
-            source_image,
-            target_image,
+            source_image: RangeImage::new(source, source_viewpoint),
+            target_image: RangeImage::new(target, target_viewpoint),
         }
     }
 
-    /// The larger of the two shares under `y = R x + t` (see the module docs), in [0, 1]; the
-    /// two ways side by side on two of `threads`.
-    pub fn contradicted(
-        &self,
-        r: &Matrix3<f64>,
-        t: &Vector3<f64>,
-        margin: f64,
-        threads: usize,
-    ) -> f64 {
+    /// The larger of the two shares under `y = R x + t` (see the module docs), in [0, 1].
+    pub fn contradicted(&self, r: &Matrix3<f64>, t: &Vector3<f64>, margin: f64) -> f64 {
+        let forward = self.target_image.contradicted(
+            self.source.iter().map(|x| r * Vector3::from(*x) + t),
+            margin,
+        );
         let inverse = r.transpose();
-        let [forward, backward] = both(threads, |i| match i {
-            0 => self.target_image.contradicted(
-                self.source.iter().map(|x| r * Vector3::from(*x) + t),
-                margin,
-            ),
-            _ => self.source_image.contradicted(
-                self.target
-                    .iter()
-                    .map(|y| inverse * (Vector3::from(*y) - t)),
-                margin,
-            ),
-        });
+        let backward = self.source_image.contradicted(
+            self.target
+                .iter()
+                .map(|y| inverse * (Vector3::from(*y) - t)),
+            margin,
+        );
         forward.max(backward)
-    }
-}
-
-/// `work(0)` and `work(1)`, side by side where there are two threads.
-fn both<T: Send>(threads: usize, work: impl Fn(usize) -> T + Sync) -> [T; 2] {
-    if threads >= 2 {
-        let mut done = in_threads(2, work).into_iter();
-        let first = done.next().expect("two parts");
-        [first, done.next().expect("two parts")]
-    } else {
-        [work(0), work(1)]
     }
 }
 
@@ -202,44 +186,53 @@ mod tests {
         points
     }
 
-    /// The scene's share under a translation `by` alone, on `threads`.
-    fn share(scene: &Scene, by: [f64; 3], margin: f64, threads: usize) -> f64 {
-        scene.contradicted(&Matrix3::identity(), &Vector3::from(by), margin, threads)
+    /// The scene's share under a translation `by` alone.
+    fn share(scene: &Scene, by: [f64; 3], margin: f64) -> f64 {
+        scene.contradicted(&Matrix3::identity(), &Vector3::from(by), margin)
     }
 
     #[test]
     fn the_true_motion_contradicts_nothing_and_a_surface_moved_into_seen_space_does() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
-        assert_eq!(share(&scene, [0.0; 3], 0.1, 1), 0.0);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        assert_eq!(share(&scene, [0.0; 3], 0.1), 0.0);
         // Half a metre towards the target's sensor: every source voxel floats in space it saw
         // through (the outermost ring's bins are the edge's, looked at only by neighbours).
-        assert!(share(&scene, [-0.5, 0.0, 0.0], 0.1, 1) > 0.9);
+        assert!(share(&scene, [-0.5, 0.0, 0.0], 0.1) > 0.9);
         // Within the margin: no contradiction.
-        assert_eq!(share(&scene, [-0.08, 0.0, 0.0], 0.1, 2), 0.0);
+        assert_eq!(share(&scene, [-0.08, 0.0, 0.0], 0.1), 0.0);
     }
 
     #[test]
     fn behind_a_surface_or_outside_the_view_is_no_contradiction() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 1);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
         // Half a metre behind the target's wall, where its sensor could not see; but then the
         // target's wall lies in front of the source's, as the source's sensor saw it, and the
         // larger share counts.
-        assert!(share(&scene, [0.5, 0.0, 0.0], 0.1, 2) > 0.9);
+        assert!(share(&scene, [0.5, 0.0, 0.0], 0.1) > 0.9);
         // Sideways out of view (10 m along y): no voxel lands in a bin either sensor looked at.
-        assert_eq!(share(&scene, [0.0, 10.0, 0.0], 0.1, 1), 0.0);
+        assert_eq!(share(&scene, [0.0, 10.0, 0.0], 0.1), 0.0);
     }
 
     #[test]
     fn a_slide_along_the_seen_surface_contradicts_nothing_and_the_viewpoint_counts() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 2);
-        assert_eq!(share(&scene, [0.0, 0.3, 0.0], 0.1, 2), 0.0);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        assert_eq!(share(&scene, [0.0, 0.3, 0.0], 0.1), 0.0);
         // The same scans seen from 2.5 m behind their frames' origins: the wall 5.5 m away.
-        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0], 2);
-        assert!(share(&far, [-0.5, 0.0, 0.0], 0.1, 2) > 0.9);
-        assert_eq!(share(&far, [-0.5, 0.0, 0.0], 1.0, 1), 0.0);
+        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0]);
+        assert!(share(&far, [-0.5, 0.0, 0.0], 0.1) > 0.9);
+        assert_eq!(share(&far, [-0.5, 0.0, 0.0], 1.0), 0.0);
+    }
+
+    #[test]
+    fn the_bins_floor_is_the_librarys() {
+        for x in [
+            -361.0, -2.5, -1.0, -0.999_999, -1e-300, -0.0, 0.0, 1e-300, 0.5, 1.0, 359.999,
+        ] {
+            assert_eq!(floor(x), x.floor() as i64, "{x}");
+        }
     }
 
     #[test]
@@ -257,7 +250,6 @@ mod tests {
             &target,
             viewpoint(&golden["source_viewpoint"]),
             viewpoint(&golden["target_viewpoint"]),
-            2,
         );
         let margin = golden["margin"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
@@ -265,7 +257,7 @@ mod tests {
         for case in cases {
             let r = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let t = Vector3::from_column_slice(&numbers(&case["translation"]));
-            let share = scene.contradicted(&r, &t, margin, 2);
+            let share = scene.contradicted(&r, &t, margin);
             // A voxel on a bin's edge may fall either side of it in another libm's last bit.
             let voxel = 1.0 / source.len().min(target.len()) as f64;
             let twin = case["free_space"].as_f64().unwrap();
