@@ -73,7 +73,8 @@ fn core_knows_no_transport_no_async_and_no_service() {
 fn core_reads_files_only_to_load_models_and_keeps_no_threads() {
     for (path, text) in files("src/core", &[".rs"]) {
         let code = outside_tests(&text);
-        if !path.ends_with("model.rs") {
+        // model.rs loads the models; golden.rs is the unit tests' reader of tests/golden/.
+        if !path.ends_with("model.rs") && !path.ends_with("golden.rs") {
             assert!(
                 !code.contains("std::fs"),
                 "{} does file I/O",

@@ -6,8 +6,6 @@
 pub mod clouds;
 mod dispatch;
 pub mod error;
-#[cfg(test)]
-mod golden;
 pub mod model;
 pub mod pair;
 pub mod scan;
@@ -271,6 +269,10 @@ fn within(difference: f64, tolerance: f64) -> bool {
         .partial_cmp(&tolerance)
         .is_some_and(|o| o.is_le())
 }
+
+/// The unit tests' reader of `tests/golden/`.
+#[cfg(test)]
+mod golden;
 
 #[cfg(test)]
 mod tests {
