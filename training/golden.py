@@ -20,6 +20,7 @@ from training.constructed import synthetic_pair, twin_box_pair
 from training.datasets import load_sets
 from training.free_space import Scene
 from training.graph import OnnxNetwork
+from training.meshes import _rotz
 from training.model import register
 
 GOLDEN_N = 512
@@ -228,11 +229,6 @@ def _grid(x, y, z) -> np.ndarray:
     return np.stack(np.meshgrid(x, y, z), -1).reshape(-1, 3)
 
 
-def _yaw(degrees: float) -> np.ndarray:
-    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def corner_room(step: float = 0.1) -> np.ndarray:
     """The surfaces of a room's corner on a `step` grid, seen from the origin: a floor 1 m below,
     a wall 4 m ahead, one 1.5 m to the left, and a box on the floor."""
@@ -247,14 +243,14 @@ def free_space_case() -> dict:
     scene turned 30 degrees about the vertical, the scene half a metre nearer), for the Rust
     twin to answer the same on the same voxels. The second sensor sits where the first was, in
     its own frame: a viewpoint other than the origin."""
-    r, t = _yaw(10.0), np.array([0.3, -0.2, 0.05])
+    r, t = _rotz(np.radians(10.0)), np.array([0.3, -0.2, 0.05])
     room = corner_room()
     source = room[room[:, 1] < 1.0]  # the first view misses the far left; the second, the box's right
     target = (room @ r.T + t)[room[:, 1] > -0.7]
     motions = {
         "true": (r, t),
         "slide": (r, t + r @ [0.0, 0.5, 0.0]),
-        "turned": (r @ _yaw(30.0), t),
+        "turned": (r @ _rotz(np.radians(30.0)), t),
         "nearer": (r, t - r @ [0.5, 0.0, 0.0]),
     }
     viewpoints = ([0.0, 0.0, 0.0], t.tolist())

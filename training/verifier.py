@@ -316,6 +316,15 @@ class Verifier:
             }
         )
 
+    @classmethod
+    def fitted(cls, rows: list[dict], tolerance: dict, names: tuple, target: float) -> Verifier:
+        """`fit` on `rows`, its `min_confidence` the operating point on them at `target`."""
+        verifier = cls.fit(rows, tolerance, names)
+        verifier.section["min_confidence"] = operating_point(
+            verifier.confidence(rows), judged(rows), outcome(rows, tolerance)[1], target
+        )
+        return verifier
+
     def confidence(self, rows: list[dict]) -> np.ndarray:
         """Per answer, as the service gives it: 0 without one, a gate's share, else the regression."""
         out = np.zeros(len(rows))
@@ -401,10 +410,9 @@ def leave_one_set_out(
     valid = gross_valid = right_valid = right_all = 0
     for held, rows in sets.items():
         rest = [r for name, others in sets.items() if name != held for r in others]
-        verifier = Verifier.fit(rest, tolerance, names)
-        point = operating_point(verifier.confidence(rest), judged(rest), outcome(rest, tolerance)[1], target)
+        verifier = Verifier.fitted(rest, tolerance, names, target)
         right, gross = outcome(rows, tolerance)
-        chosen = judged(rows) & (verifier.confidence(rows) >= point)
+        chosen = judged(rows) & (verifier.confidence(rows) >= verifier.section["min_confidence"])
         valid += int(chosen.sum())
         gross_valid += int(gross[chosen].sum())
         right_valid += int((chosen & right).sum())
@@ -480,11 +488,7 @@ def main() -> None:
     val = [r for rows in val_sets.values() for r in rows]
     tolerance = tolerance_of(card)
     names = tuple(f for f in (SCAN_FEATURES if args.scans else FEATURES) if f != args.without)
-    verifier = Verifier.fit(val, tolerance, names)
-    _, val_gross = outcome(val, tolerance)
-    verifier.section["min_confidence"] = operating_point(
-        verifier.confidence(val), judged(val), val_gross, args.gross_target
-    )
+    verifier = Verifier.fitted(val, tolerance, names, args.gross_target)
     verifier.section["trained_on"] = {
         "val_sets": args.val.split(","),
         "answers": len(val),
@@ -533,14 +537,10 @@ def main() -> None:
             )
     print("min_confidence", min_confidence, "validation", results["validation"])
     print("each validation set judged by a verifier fitted on the others:", results["leave_one_set_out"])
-    if args.card:
-        card[SECTION[args.scans]] = verifier.section
-        args.card.write_text(json.dumps(card, indent=2) + "\n")
-        print("wrote the verifier into", args.card)
-    for path in args.also_card:
-        variant = json.loads(path.read_text())
-        variant[SECTION[args.scans]] = verifier.section
-        path.write_text(json.dumps(variant, indent=2) + "\n")
+    for path in filter(None, [args.card, *args.also_card]):
+        written = json.loads(path.read_text())
+        written[SECTION[args.scans]] = verifier.section
+        path.write_text(json.dumps(written, indent=2) + "\n")
         print("wrote the verifier into", path)
 
 
