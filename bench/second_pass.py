@@ -10,9 +10,10 @@ operating point follows: the first where it is valid there, else the wide one wh
 `--scans`: the sets are raw scan pairs (`training.scanpairs generate`) sent to
 `/register/clouds` (multipart NPY, the Python client), judged by the card's `scans_verifier`,
 whose second-pass point `--card` then writes; right and wrong are those of the answers the
-service gives, refined on the scans.
+service gives, refined on the scans. `--model` asks for another model than the default; right
+and grossly wrong are by the asked card's tolerance (`training.verifier.tolerance_of`).
 
-Per set, at the default model card's operating point, first pass alone and both: right answers,
+Per set, at the model card's operating point, first pass alone and both: right answers,
 valid ones, valid and right, valid and grossly wrong, valid recall (valid and right over right),
 ECE; how many answers the second pass gave; and the wide search's time (solve time with it forced
 minus without, per pair). The validation sets show that the card's operating point, chosen on
@@ -39,16 +40,18 @@ from detarnet_client import Client
 from bench.server import ROOT, Server
 from training import datasets, metrics
 from training.evaluate import LOW_INLIER_RATIO
-from training.verifier import calibration, outcome
+from training.verifier import calibration, outcome, tolerance_of
 
 MODELS = ROOT / "model"
-# The answers themselves, per route, for --reuse.
-ROWS = {
-    section: Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet"))
-    / "bench"
-    / f"second_pass-{route}rows.json"
-    for section, route in (("verifier", ""), ("scans_verifier", "scans-"))
-}
+# The answers themselves, per route and model, for --reuse.
+ROWS = Path(os.environ.get("DETARNET_CACHE", Path.home() / ".cache" / "detarnet")) / "bench"
+
+
+def rows_path(section: str, model: str | None) -> Path:
+    route = "scans-" if section == "scans_verifier" else ""
+    return ROWS / f"second_pass-{route}{f'{model}-' if model else ''}rows.json"
+
+
 # The reasons that say no answer was judged by the regression (a gate's, or the solver's): such an
 # answer is valid at no operating point.
 UNJUDGED = {
@@ -92,10 +95,10 @@ def scans_post(port: int, body: dict) -> dict:
     }
 
 
-def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray) -> dict:
+def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray, tolerance: dict) -> dict:
     re = float(metrics.rotation_error_deg(rotation.astype(np.float64), np.array(answer["rotation"])))
     te = float(metrics.translation_error(translation, np.array(answer["translation"])))
-    (right,), (gross,) = outcome([{"re": re, "te": te}])
+    (right,), (gross,) = outcome([{"re": re, "te": te}], tolerance)
     return {
         "confidence": answer["confidence"],
         "judged": answer["reason"] not in UNJUDGED,
@@ -122,16 +125,19 @@ def requests(name: str, limit: int | None, scans: bool):
         yield body, data["rotation"][i], data["translation"][i], float(data["labels"][i].mean())
 
 
-def answered(port: int, name: str, limit: int | None, scans: bool) -> list[dict]:
+def answered(
+    port: int, name: str, limit: int | None, scans: bool, model: str | None, tolerance: dict
+) -> list[dict]:
     ask = scans_post if scans else post
+    named = {"model": model} if model else {}
     rows = []
     for body, rotation, translation, inlier_ratio in requests(name, limit, scans):
-        first = ask(port, {**body, "second_pass": False})
-        forced = ask(port, {**body, "min_confidence": 1.0})
+        first = ask(port, {**body, **named, "second_pass": False})
+        forced = ask(port, {**body, **named, "min_confidence": 1.0})
         rows.append(
             {
-                "first": scored(first, rotation, translation),
-                "forced": scored(forced, rotation, translation),
+                "first": scored(first, rotation, translation, tolerance),
+                "forced": scored(forced, rotation, translation, tolerance),
                 "inlier_ratio": inlier_ratio,
             }
         )
@@ -183,9 +189,11 @@ def summary(final: list[dict], second: np.ndarray) -> dict:
     }
 
 
-def served(names: list[str], limit: int | None, section: str) -> tuple[dict[str, list[dict]], float]:
-    """Every pair of `names` answered by the release server (`answered`), and the default card's
-    operating point. The server runs on a copy of model/ whose cards have a second-pass point
+def served(
+    names: list[str], limit: int | None, section: str, model: str | None
+) -> tuple[dict[str, list[dict]], float]:
+    """Every pair of `names` answered by the release server (`answered`) with `model` (None: the
+    default), and its card's operating point. The server runs on a copy of model/ whose cards have a second-pass point
     (their own operating point where they have none): a card without one has no second search."""
     with tempfile.TemporaryDirectory() as root:
         # Cards name their golden pairs relative to the model directory's parent.
@@ -200,10 +208,11 @@ def served(names: list[str], limit: int | None, section: str) -> tuple[dict[str,
         with Server(model_dir=models) as server:
             with urllib.request.urlopen(f"http://127.0.0.1:{server.http}/info") as r:
                 info = json.load(r)
-            default = next(m for m in info["models"] if m["name"] == info["default_model"])
-            c = default["card"][section]["min_confidence"]
+            asked = next(m for m in info["models"] if m["name"] == (model or info["default_model"]))
+            c = asked["card"][section]["min_confidence"]
+            tolerance = tolerance_of(asked["card"])
             scans = section == "scans_verifier"
-            return {name: answered(server.http, name, limit, scans) for name in names}, c
+            return {n: answered(server.http, n, limit, scans, model, tolerance) for n in names}, c
 
 
 def report(rows: list[dict], c: float, second_point: float) -> dict:
@@ -227,9 +236,10 @@ def main() -> None:
         type=Path,
         nargs="*",
         default=[],
-        help=f"earlier answers to reuse (as in {ROWS['verifier']})",
+        help=f"earlier answers to reuse (as in {rows_path('verifier', None)})",
     )
     ap.add_argument("--scans", action="store_true", help="the sets are raw scan pairs: /register/clouds")
+    ap.add_argument("--model", help="the model to ask for (a card in model/); absent: the default")
     ap.add_argument("--card", type=Path, help="write the second pass's point into this model card")
     ap.add_argument("--out", type=Path, default=Path("bench/results/second_pass.json"))
     args = ap.parse_args()
@@ -243,7 +253,7 @@ def main() -> None:
         rows.update({k: v for k, v in old["rows"].items() if k in val + held_out})
     missing = [n for n in val + held_out if n not in rows]
     if missing:
-        answers, c = served(missing, args.limit, section)
+        answers, c = served(missing, args.limit, section, args.model)
         rows.update(answers)
     pooled_val = [r for n in val for r in rows[n]]
     second_point = second_operating_point(pooled_val, c, args.gross_target) if pooled_val else c
@@ -262,8 +272,9 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
     # The answers themselves, for --reuse: too many to keep beside the results.
-    ROWS[section].parent.mkdir(parents=True, exist_ok=True)
-    ROWS[section].write_text(json.dumps({"min_confidence": c, "rows": rows}))
+    kept = rows_path(section, args.model)
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    kept.write_text(json.dumps({"min_confidence": c, "rows": rows}))
     print(
         f"min_confidence {c}, second pass valid at {second_point} (chosen on {len(pooled_val)} validation pairs)"
     )
