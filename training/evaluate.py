@@ -39,7 +39,9 @@ LOW_INLIER_RATIO = 0.05
 
 
 def write_real_sets(min_overlap: float = 0.3) -> list[str]:
-    """The shared real scans as indoor-scale evaluation sets `real-bunny` and `real-lidar`.
+    """The shared real scans as indoor-scale evaluation sets `real-bunny` (the pairs of at least
+    `min_overlap`), `real-bunny-all` (all 45, the verdict's real pairs: most wrong answers come
+    from the pairs that barely overlap) and `real-lidar`.
 
     FPFH and labels come from the scans at their own scale (bunny 3 mm voxels, LiDAR 30 cm, with
     2-voxel inlier labels); the coordinates are then scaled by 0.05 / voxel, so the indoor model
@@ -47,7 +49,10 @@ def write_real_sets(min_overlap: float = 0.3) -> list[str]:
     RANSAC's 0.1 m) means the same number of voxels. Rotation errors are scale-free.
     """
     made = []
-    scans = [("real-bunny", 0.003, realscans.load_bunny_pairs(min_overlap=min_overlap))]
+    scans = [
+        ("real-bunny", 0.003, realscans.load_bunny_pairs(min_overlap=min_overlap)),
+        ("real-bunny-all", 0.003, realscans.load_bunny_pairs(min_overlap=0.0)),
+    ]
     src, tgt, t_tgt_src = realscans.load_lidar_pair()
     scans.append(("real-lidar", 0.3, [("lidar", src, tgt, t_tgt_src, None)]))
     for name, voxel, pairs in scans:
@@ -327,7 +332,7 @@ def main() -> None:
     ap.add_argument(
         "--make-real-sets",
         action="store_true",
-        help="write real-bunny / real-lidar / real-lidar-outdoor first",
+        help="write real-bunny, real-bunny-all, real-lidar and real-lidar-outdoor first",
     )
     ap.add_argument(
         "--pool",
