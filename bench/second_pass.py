@@ -52,12 +52,9 @@ def rows_path(section: str, model: str | None) -> Path:
     return ROWS / f"second_pass-{route}{f'{model}-' if model else ''}rows.json"
 
 
-# The reasons that say no answer was judged by the regression (a gate's, or the solver's): such an
+# The reasons that say no motion was judged (the solver's, or a card without a verifier): such an
 # answer is valid at no operating point.
 UNJUDGED = {
-    "planar_inliers",
-    "ambiguous",
-    "scene_smaller_than_threshold",
     "too_few_correspondences",
     "zero_weight",
     "degenerate_geometry",
@@ -67,6 +64,19 @@ UNJUDGED = {
     "network_non_finite",
     "unverified",
 }
+# The gates' reasons, which the regression also gives where that feature weighs most against an
+# answer it judged (`verdict::Verifier::judge`): a gate's answer has the card's gate confidence
+# for its reason, as the service reports it, bit for bit.
+GATES = ("scene_smaller_than_threshold", "planar_inliers", "ambiguous")
+
+
+def judged(answer: dict, gate_confidence: dict) -> bool:
+    """Whether the verifier's regression judged `answer` (no gate stopped it): only such an
+    answer is valid at any operating point."""
+    reason = answer["reason"]
+    if reason in UNJUDGED:
+        return False
+    return not (reason in GATES and answer["confidence"] == gate_confidence[reason])
 
 
 def post(port: int, body: dict) -> dict:
@@ -95,13 +105,13 @@ def scans_post(port: int, body: dict) -> dict:
     }
 
 
-def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray, tolerance: dict) -> dict:
+def scored(answer: dict, rotation: np.ndarray, translation: np.ndarray, card: dict) -> dict:
     re = float(metrics.rotation_error_deg(rotation.astype(np.float64), np.array(answer["rotation"])))
     te = float(metrics.translation_error(translation, np.array(answer["translation"])))
-    (right,), (gross,) = outcome([{"re": re, "te": te}], tolerance)
+    (right,), (gross,) = outcome([{"re": re, "te": te}], card["tolerance"])
     return {
         "confidence": answer["confidence"],
-        "judged": answer["reason"] not in UNJUDGED,
+        "judged": judged(answer, card["gate_confidence"]),
         "right": bool(right),
         "gross": bool(gross),
         "pass": answer["search_pass"],
@@ -126,8 +136,10 @@ def requests(name: str, limit: int | None, scans: bool):
 
 
 def answered(
-    port: int, name: str, limit: int | None, scans: bool, model: str | None, tolerance: dict
+    port: int, name: str, limit: int | None, scans: bool, model: str | None, card: dict
 ) -> list[dict]:
+    """Each pair of `name` asked twice, with the second pass off and forced, scored by `card` (the
+    verifier section's gate confidences, and the tolerance of a right answer)."""
     ask = scans_post if scans else post
     named = {"model": model} if model else {}
     rows = []
@@ -136,8 +148,8 @@ def answered(
         forced = ask(port, {**body, **named, "min_confidence": 1.0})
         rows.append(
             {
-                "first": scored(first, rotation, translation, tolerance),
-                "forced": scored(forced, rotation, translation, tolerance),
+                "first": scored(first, rotation, translation, card),
+                "forced": scored(forced, rotation, translation, card),
                 "inlier_ratio": inlier_ratio,
             }
         )
@@ -209,10 +221,11 @@ def served(
             with urllib.request.urlopen(f"http://127.0.0.1:{server.http}/info") as r:
                 info = json.load(r)
             asked = next(m for m in info["models"] if m["name"] == (model or info["default_model"]))
-            c = asked["card"][section]["min_confidence"]
-            tolerance = tolerance_of(asked["card"])
+            verifier = asked["card"][section]
+            card = {"gate_confidence": verifier["gate_confidence"], "tolerance": tolerance_of(asked["card"])}
             scans = section == "scans_verifier"
-            return {n: answered(server.http, n, limit, scans, model, tolerance) for n in names}, c
+            answers = {n: answered(server.http, n, limit, scans, model, card) for n in names}
+            return answers, verifier["min_confidence"]
 
 
 def report(rows: list[dict], c: float, second_point: float) -> dict:
@@ -241,6 +254,13 @@ def main() -> None:
     ap.add_argument("--scans", action="store_true", help="the sets are raw scan pairs: /register/clouds")
     ap.add_argument("--model", help="the model to ask for (a card in model/); absent: the default")
     ap.add_argument("--card", type=Path, help="write the second pass's point into this model card")
+    ap.add_argument(
+        "--also-card",
+        type=Path,
+        action="append",
+        default=[],
+        help="write it into this card too: a variant that carries this model's verifier (its int8 copy)",
+    )
     ap.add_argument("--out", type=Path, default=Path("bench/results/second_pass.json"))
     args = ap.parse_args()
     val, held_out = list(filter(None, args.val.split(","))), list(filter(None, args.sets.split(",")))
@@ -290,11 +310,11 @@ def main() -> None:
             print(
                 f"{'':33s} wide search {per['wide_search_ms_median']:.1f} ms median, p90 {per['wide_search_ms_p90']:.1f}"
             )
-    if args.card:
-        card = json.loads(args.card.read_text())
+    for path in filter(None, [args.card, *args.also_card]):
+        card = json.loads(path.read_text())
         card[section]["second_pass_min_confidence"] = second_point
-        args.card.write_text(json.dumps(card, indent=2) + "\n")
-        print("wrote second_pass_min_confidence into", args.card)
+        path.write_text(json.dumps(card, indent=2) + "\n")
+        print("wrote second_pass_min_confidence into", path)
 
 
 if __name__ == "__main__":
