@@ -62,6 +62,6 @@ bench/models_paired.sh  # every shipped model as the default, in turn
 "$py" bench/peers.py --scans clouds-outdoor-test --lidar-pair --model detarnet-outdoor --out bench/results/peers-outdoor.json
 "$py" bench/peers.py --scans clouds-outdoor --model detarnet-outdoor --out bench/results/peers-outdoor-dense.json
 "$py" bench/peers.py --scans clouds-outdoor-far --model detarnet-outdoor --out bench/results/peers-outdoor-far.json
-"$py" bench/second_pass.py --sets hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test \
-  --val verify-val-fragments,verify-val-gaps,verify-val-adjacent
+"$py" bench/second_pass.py --sets hard-fragments,hard-gap25,hard-gap50,hard-gap100,paper-test,hard-sparse \
+  --val verify-val-sparse,verify-val-fragments,verify-val-fragments-b,verify-val-fragments-c,verify-val-fragments-d,verify-val-gaps,verify-val-adjacent
 "$py" bench/plots.py

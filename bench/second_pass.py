@@ -205,8 +205,9 @@ def served(
     names: list[str], limit: int | None, section: str, model: str | None
 ) -> tuple[dict[str, list[dict]], float]:
     """Every pair of `names` answered by the release server (`answered`) with `model` (None: the
-    default), and its card's operating point. The server runs on a copy of model/ whose cards have a second-pass point
-    (their own operating point where they have none): a card without one has no second search."""
+    default), and its card's operating point. The server runs on a copy of model/ whose cards
+    have a second-pass point (their own operating point where they have none): a card without
+    one has no second search."""
     with tempfile.TemporaryDirectory() as root:
         # Cards name their golden pairs relative to the model directory's parent.
         models = Path(root) / "model"

@@ -49,9 +49,10 @@ def write_real_sets(min_overlap: float = 0.3) -> list[str]:
     RANSAC's 0.1 m) means the same number of voxels. Rotation errors are scale-free.
     """
     made = []
+    bunny = realscans.load_bunny_pairs(min_overlap=0.0)
     scans = [
-        ("real-bunny", 0.003, realscans.load_bunny_pairs(min_overlap=min_overlap)),
-        ("real-bunny-all", 0.003, realscans.load_bunny_pairs(min_overlap=0.0)),
+        ("real-bunny", 0.003, [pair for pair in bunny if pair[4] >= min_overlap]),
+        ("real-bunny-all", 0.003, bunny),
     ]
     src, tgt, t_tgt_src = realscans.load_lidar_pair()
     scans.append(("real-lidar", 0.3, [("lidar", src, tgt, t_tgt_src, None)]))
