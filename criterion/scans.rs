@@ -56,7 +56,7 @@ fn benches(c: &mut Criterion) {
         if threads == 1 {
             group.bench_function("free-space", |bench| {
                 bench.iter(|| {
-                    let scene = Scene::new(sa.points(), sb.points(), [0.0; 3], [0.0; 3]);
+                    let scene = Scene::new(sa.points(), sb.points(), [0.0; 3], [0.0; 3], p.voxel);
                     scene.contradicted(&Matrix3::identity(), &Vector3::zeros(), 0.1)
                 })
             });

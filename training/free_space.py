@@ -2,7 +2,8 @@
 twin of `src/core/clouds/free_space.rs`, whose module docs say what it measures and why.
 
 Each scan's voxels, seen from its sensor (`viewpoint`, in the scan's own frame), fill a range
-image of BIN_DEG bins of azimuth and elevation: the nearest range in each bin. A voxel of the other
+image of BIN_DEG bins of azimuth and elevation: the nearest range in each bin, a voxel filling
+every bin its cube covers (at most SPLAT_BINS either side of its centre's). A voxel of the other
 scan, moved by the answer, contradicts it where its own bin holds a voxel and it lies more than
 `margin` nearer the sensor than the nearest voxel of that bin and of its eight neighbours.
 """
@@ -13,64 +14,85 @@ import numpy as np
 
 BIN_DEG = 0.5
 AZIMUTH_BINS = 720  # 360 / BIN_DEG: azimuth wraps round
+SPLAT_BINS = 4
 
 
-def _bins(points: np.ndarray, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(azimuth bin, elevation bin, range) of each point not at the viewpoint."""
+def _directions(points: np.ndarray, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(azimuth, elevation, range) of each point not at the viewpoint, the angles in radians."""
     d = points - viewpoint
     r = np.linalg.norm(d, axis=1)
-    d, r = d[r > 0], r[r > 0]
-    bin_rad = np.radians(BIN_DEG)
-    azimuth = np.floor(np.arctan2(d[:, 1], d[:, 0]) / bin_rad).astype(np.int64) % AZIMUTH_BINS
-    elevation = np.floor(np.arcsin(np.clip(d[:, 2] / r, -1.0, 1.0)) / bin_rad).astype(np.int64)
-    return azimuth, elevation, r
+    keep = np.isfinite(r) & (r > 0)
+    d, r = d[keep], r[keep]
+    return np.arctan2(d[:, 1], d[:, 0]), np.arcsin(np.clip(d[:, 2] / r, -1.0, 1.0)), r
 
 
-def _key(azimuth: np.ndarray, elevation: np.ndarray) -> np.ndarray:
-    return elevation * AZIMUTH_BINS + azimuth
+def _bin(angle: np.ndarray) -> np.ndarray:
+    """The bin of each angle, unwrapped."""
+    return np.floor(angle / np.radians(BIN_DEG)).astype(np.int64)
+
+
+def _covered(angle: np.ndarray, half_width: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The centre's bin and the first and last bins a voxel covers along one angle."""
+    own = _bin(angle)
+    return (
+        own,
+        np.maximum(_bin(angle - half_width), own - SPLAT_BINS),
+        np.minimum(_bin(angle + half_width), own + SPLAT_BINS),
+    )
 
 
 class RangeImage:
-    """The nearest range of a scan's voxels in each bin, seen from its viewpoint."""
+    """The nearest range of a scan's voxels (of side `voxel`; 0: points, each filling only its own
+    bin) in each bin, seen from its viewpoint: every azimuth over the rows of elevation they
+    cover and one row more each side."""
 
-    def __init__(self, points: np.ndarray, viewpoint: np.ndarray):
+    def __init__(self, points: np.ndarray, viewpoint: np.ndarray, voxel: float):
         self.viewpoint = np.asarray(viewpoint, dtype=np.float64)
-        azimuth, elevation, r = _bins(np.asarray(points, dtype=np.float64), self.viewpoint)
-        keys = _key(azimuth, elevation)
-        order = np.argsort(keys, kind="stable")
-        keys, r = keys[order], r[order]
-        self.keys, start = np.unique(keys, return_index=True)
-        self.nearest = np.minimum.reduceat(r, start) if len(r) else np.zeros(0)
-
-    def _lookup(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if not len(self.keys):
-            return np.zeros(len(keys), dtype=bool), np.zeros(len(keys))
-        i = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-        found = self.keys[i] == keys
-        return found, np.where(found, self.nearest[i], np.inf)
+        azimuth, elevation, r = _directions(np.asarray(points, dtype=np.float64), self.viewpoint)
+        half_width = np.arctan(0.5 * voxel / r)
+        a, a_first, a_last = _covered(azimuth, half_width)
+        e, e_first, e_last = _covered(elevation, half_width)
+        self.lowest = int(e_first.min()) - 1 if len(r) else 0
+        rows = int(e_last.max()) - self.lowest + 2 if len(r) else 0
+        self.nearest = np.full((rows, AZIMUTH_BINS), np.inf)
+        for da in range(-SPLAT_BINS, SPLAT_BINS + 1):
+            for de in range(-SPLAT_BINS, SPLAT_BINS + 1):
+                m = (a + da >= a_first) & (a + da <= a_last) & (e + de >= e_first) & (e + de <= e_last)
+                at = (e[m] + de - self.lowest, (a[m] + da) % AZIMUTH_BINS)
+                np.minimum.at(self.nearest, at, r[m])
 
     def contradicted(self, points: np.ndarray, margin: float) -> float:
         """The share of `points` (in this image's frame) whose own bin holds a voxel that lie more
         than `margin` nearer than every voxel of that bin and its neighbours; 0 where none does."""
-        azimuth, elevation, r = _bins(np.asarray(points, dtype=np.float64), self.viewpoint)
-        seen, nearest = self._lookup(_key(azimuth, elevation))
+        azimuth, elevation, r = _directions(np.asarray(points, dtype=np.float64), self.viewpoint)
+        a, row = _bin(azimuth) % AZIMUTH_BINS, _bin(elevation) - self.lowest
+        inside = (row >= 0) & (row < len(self.nearest))
+        a, row, r = a[inside], row[inside], r[inside]
+        seen = np.isfinite(self.nearest[row, a])
+        # A bin that holds a voxel is never in the first or last row: its neighbours are inside.
+        a, row, r = a[seen], row[seen], r[seen]
+        nearest = np.full(len(r), np.inf)
         for da in (-1, 0, 1):
             for de in (-1, 0, 1):
-                _, there = self._lookup(_key((azimuth + da) % AZIMUTH_BINS, elevation + de))
-                nearest = np.minimum(nearest, there)
-        n_seen = int(seen.sum())
-        return float((seen & (r < nearest - margin)).sum() / n_seen) if n_seen else 0.0
+                nearest = np.minimum(nearest, self.nearest[row + de, (a + da) % AZIMUTH_BINS])
+        return float((r < nearest - margin).sum() / len(r)) if len(r) else 0.0
 
 
 class Scene:
-    """Two scans' voxels and range images: what an answer for them is checked against."""
+    """Two scans' voxels (of side `voxel`) and range images: what an answer for them is checked
+    against."""
 
     def __init__(
-        self, source: np.ndarray, target: np.ndarray, source_viewpoint=(0, 0, 0), target_viewpoint=(0, 0, 0)
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        voxel: float,
+        source_viewpoint=(0, 0, 0),
+        target_viewpoint=(0, 0, 0),
     ):
         self.source, self.target = np.asarray(source, np.float64), np.asarray(target, np.float64)
-        self.source_image = RangeImage(self.source, source_viewpoint)
-        self.target_image = RangeImage(self.target, target_viewpoint)
+        self.source_image = RangeImage(self.source, source_viewpoint, voxel)
+        self.target_image = RangeImage(self.target, target_viewpoint, voxel)
 
     def contradicted(self, rotation: np.ndarray, translation: np.ndarray, margin: float) -> float:
         """The larger of the two shares under `y = R x + t`: the source's voxels moved into the

@@ -245,8 +245,8 @@ def free_space_case() -> dict:
     its own frame: a viewpoint other than the origin."""
     r, t = _rotz(np.radians(10.0)), np.array([0.3, -0.2, 0.05])
     room = corner_room()
-    source = room[room[:, 1] < 1.0]  # the first view misses the far left; the second, the box's right
-    target = (room @ r.T + t)[room[:, 1] > -0.7]
+    source = room[room[:, 1] < 1.0]  # the first view misses the far left; the second, the far right
+    target = (room @ r.T + t)[room[:, 1] > -1.0]
     motions = {
         "true": (r, t),
         "slide": (r, t + r @ [0.0, 0.5, 0.0]),
@@ -254,10 +254,12 @@ def free_space_case() -> dict:
         "nearer": (r, t - r @ [0.5, 0.0, 0.0]),
     }
     viewpoints = ([0.0, 0.0, 0.0], t.tolist())
-    scene = Scene(source, target, *viewpoints)
+    voxel = 0.1  # corner_room's grid
+    scene = Scene(source, target, voxel, *viewpoints)
     return {
         "source": source.tolist(),
         "target": target.tolist(),
+        "voxel": voxel,
         "source_viewpoint": viewpoints[0],
         "target_viewpoint": viewpoints[1],
         "margin": INLIER_THRESHOLD_M,

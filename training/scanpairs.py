@@ -37,12 +37,14 @@ BINARY = Path(os.environ.get("DETARNET_BIN", Path(__file__).resolve().parents[1]
 # The service's default cap on a scan pair's correspondences (`--max-candidates`: 4 x the
 # network's N).
 MAX_CANDIDATES = 4 * N_CORR
-# name -> extra arguments of `detarnet register`, from what /register sees to the full path
+# name -> extra arguments of `detarnet register`, from what /register sees to the full path;
+# each the first search alone, since the second pass (a wide search wherever the first answer is
+# not valid) would give every setting the full path's matching and blur what the inputs buy.
 SETTINGS = {
-    "correspondences-only": ["--matching", "sampled", "--no-icp"],
-    "both-no-icp": ["--matching", "both", "--no-icp"],
-    "sampled-icp": ["--matching", "sampled"],
-    "clouds-in": ["--matching", "both"],
+    "correspondences-only": ["--matching", "sampled", "--no-icp", "--no-second-pass"],
+    "both-no-icp": ["--matching", "both", "--no-icp", "--no-second-pass"],
+    "sampled-icp": ["--matching", "sampled", "--no-second-pass"],
+    "clouds-in": ["--matching", "both", "--no-second-pass"],
 }
 
 

@@ -41,7 +41,7 @@ from training import datasets, metrics, scanpairs
 from training.consensus import consensus, evidence
 from training.evaluate import LOW_INLIER_RATIO, network_outputs, replaced_logits
 from training.features import N_CORR
-from training.free_space import Scene
+from training.free_space import SPLAT_BINS, Scene
 from training.graph import OnnxNetwork
 from training.model import centre, inlier_weights, weighted_rotation
 
@@ -160,8 +160,8 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
     cache = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{onnx.stem}-{logits_from}.json"
     if cache.exists():
         found = json.loads(cache.read_text())
-        # Answers cached before the free space was evidence are answered again.
-        if all(r["evidence"] is None or "free_space" in r["evidence"] for r in found["rows"]):
+        # Answers cached under another measure of the free space (or none) are answered again.
+        if found.get("free_space_splat_bins") == SPLAT_BINS:
             return found
     net = OnnxNetwork(onnx, threads=2)
     voxel, threshold = card["voxel_size_m"], card["inlier_threshold_m"]
@@ -177,7 +177,7 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
             np.savez(grids, **{k: scanpairs.voxels(z[k], voxel) for k in ("source", "target")})
         pair = np.load(saved).astype(np.float32)
         g = np.load(grids)
-        scene = Scene(g["source"], g["target"])
+        scene = Scene(g["source"], g["target"], voxel)
         motion = z["transform"].astype(np.float64)
         r_true, t_true = motion[:3, :3], motion[:3, 3]
         labels = (np.linalg.norm(pair[:, :3] @ r_true.T + t_true - pair[:, 3:], axis=1) < threshold).astype(
@@ -194,7 +194,15 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
             row["re"], row["te"] = scanpairs.errors(motion, refined)
         rows.append({**row, "kind": int(z["kind"]), "inlier_ratio": float(labels.mean())})
     return cached(
-        cache, {"set": set_name, "model": onnx.stem, "logits": logits_from, "route": "scans", "rows": rows}
+        cache,
+        {
+            "set": set_name,
+            "model": onnx.stem,
+            "logits": logits_from,
+            "route": "scans",
+            "free_space_splat_bins": SPLAT_BINS,
+            "rows": rows,
+        },
     )
 
 

@@ -18,7 +18,7 @@ def wall(x: float) -> np.ndarray:
 
 
 def test_only_a_surface_moved_into_space_the_sensor_saw_through_contradicts_it():
-    scene = Scene(wall(3.0), wall(3.0))
+    scene = Scene(wall(3.0), wall(3.0), 0.05)
     identity = np.eye(3)
     assert scene.contradicted(identity, np.zeros(3), 0.1) == 0.0
     assert scene.contradicted(identity, np.array([-0.5, 0.0, 0.0]), 0.1) > 0.9  # nearer
@@ -34,10 +34,27 @@ def test_azimuth_wraps_round_and_a_neighbouring_bins_nearer_surface_counts():
         a, e = np.radians(azimuth_deg), np.radians(0.25)
         return r * np.array([[np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]])
 
-    image = RangeImage(np.concatenate([at(-0.25, 2.0), at(0.25, 4.0)]), np.zeros(3))
+    image = RangeImage(np.concatenate([at(-0.25, 2.0), at(0.25, 4.0)]), np.zeros(3), 0.0)
     assert image.contradicted(at(0.25, 3.0), 0.1) == 0.0
     assert image.contradicted(at(0.25, 1.5), 0.1) == 1.0
     assert image.contradicted(at(90.0, 1.0), 0.1) == 0.0
+
+
+def square(x: float, side: float, voxel: float, shift: float) -> np.ndarray:
+    """A square of `side` metres at `x` ahead, on a grid of `voxel` offset by `shift` in y and z."""
+    n = round(side / voxel)
+    g = shift + voxel * (np.arange(n + 1) - n // 2)
+    return np.stack(np.meshgrid([x], g, g), -1).reshape(-1, 3)
+
+
+def test_a_near_surface_of_coarse_voxels_hides_what_lies_behind_it_between_their_centres():
+    # As core::clouds::free_space's test of the name: 30 cm voxels of a wall 5 m ahead of a far
+    # wall at 30 m, the other scan's voxels of the near wall half a voxel along.
+    voxel, identity = 0.3, np.eye(3)
+    target = np.concatenate([square(5.0, 3.0, voxel, 0.0), square(30.0, 24.0, voxel, 0.0)])
+    source = square(5.0, 3.0, voxel, 0.5 * voxel)
+    assert Scene(source, target, voxel).contradicted(identity, np.zeros(3), 2 * voxel) == 0.0
+    assert Scene(source, target, 0.0).contradicted(identity, np.zeros(3), 2 * voxel) > 0.5
 
 
 def test_the_committed_free_space_golden_file_is_what_this_twin_answers():

@@ -7,7 +7,11 @@
 //! space, however little the scans overlap; a wrong motion that the correspondences support
 //! (a slide along a floor and a wall, a room turned onto its twin) moves some surface in front
 //! of what the sensor saw. Each scan's voxels, seen from its viewpoint, fill a range image of
-//! `BIN_DEG` bins of azimuth and elevation holding the nearest range there. A voxel of the other
+//! `BIN_DEG` bins of azimuth and elevation holding the nearest range there; a voxel fills every
+//! bin its cube covers as seen from the sensor (up to `SPLAT_BINS` either side of its own), not
+//! only the bin of its centre: a near surface of coarse voxels spans many bins, and the bins
+//! between its centres would otherwise hold only what lies behind it, which the other scan's
+//! voxels of the same surface would then contradict under the true motion. A voxel of the other
 //! scan, moved by the answer, contradicts it where its own bin holds a voxel (the sensor looked
 //! there) and it lies more than the margin (the inlier threshold) nearer the sensor than every
 //! voxel of that bin and its eight neighbours (so that the edge of a surface, where a bin's
@@ -21,10 +25,14 @@ use nalgebra::{Matrix3, Vector3};
 pub const BIN_DEG: f64 = 0.5;
 /// 360 / BIN_DEG: azimuth wraps round.
 const AZIMUTH_BINS: i64 = 720;
+/// A voxel fills at most this many bins either side of its own, each way (2 degrees): only a
+/// voxel nearer the sensor than about 14 voxel sides covers more, and the bound keeps a scan's
+/// image at most (2 x SPLAT_BINS + 1)^2 writes a voxel.
+pub const SPLAT_BINS: i64 = 4;
 
 /// The nearest range of a scan's voxels in each bin, seen from its viewpoint: a dense image of
-/// every azimuth over the rows of elevation its voxels reach, and one row more each side, so
-/// that the neighbours of a bin that holds a voxel are inside it. At most 363 x 720 bins
+/// every azimuth over the rows of elevation its voxels cover, and one row more each side, so
+/// that the neighbours of a bin that holds a voxel are inside it. At most 371 x 720 bins
 /// whatever the scan, and a lookup is one index instead of a search.
 #[derive(Debug, Clone)]
 struct RangeImage {
@@ -36,17 +44,38 @@ struct RangeImage {
     nearest: Vec<f64>,
 }
 
-/// A direction's bins and the range; `None` at the viewpoint itself (or a point not finite).
-fn bin(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(i64, i64, f64)> {
+/// A direction's azimuth and elevation (radians) and the range; `None` at the viewpoint itself
+/// (or a point not finite).
+fn direction(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(f64, f64, f64)> {
     let d = point - viewpoint;
     let r = d.norm();
     if !r.is_finite() || r <= 0.0 {
         return None;
     }
-    let step = BIN_DEG.to_radians();
-    let azimuth = floor(d.y.atan2(d.x) / step).rem_euclid(AZIMUTH_BINS);
-    let elevation = floor((d.z / r).clamp(-1.0, 1.0).asin() / step);
-    Some((azimuth, elevation, r))
+    Some((d.y.atan2(d.x), (d.z / r).clamp(-1.0, 1.0).asin(), r))
+}
+
+/// The bin of an angle, unwrapped.
+fn bin_of(angle: f64) -> i64 {
+    floor(angle / BIN_DEG.to_radians())
+}
+
+/// A direction's bins (the azimuth's in 0..AZIMUTH_BINS) and the range.
+fn bin(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(i64, i64, f64)> {
+    let (azimuth, elevation, r) = direction(point, viewpoint)?;
+    Some((
+        bin_of(azimuth).rem_euclid(AZIMUTH_BINS),
+        bin_of(elevation),
+        r,
+    ))
+}
+
+/// The bins, along one angle, of a voxel whose centre lies at `angle` and whose half side
+/// subtends `half_width`: those it reaches, at most `SPLAT_BINS` either side of its centre's.
+fn covered(angle: f64, half_width: f64) -> std::ops::RangeInclusive<i64> {
+    let own = bin_of(angle);
+    bin_of(angle - half_width).max(own - SPLAT_BINS)
+        ..=bin_of(angle + half_width).min(own + SPLAT_BINS)
 }
 
 /// `x.floor()` for the few hundred bins either side of 0: the same number, without the library
@@ -57,18 +86,25 @@ fn floor(x: f64) -> i64 {
 }
 
 impl RangeImage {
-    fn new(points: &[[f64; 3]], viewpoint: [f64; 3]) -> Self {
+    /// `points` are voxels of side `voxel` (0: points, each filling only its own bin).
+    fn new(points: &[[f64; 3]], viewpoint: [f64; 3], voxel: f64) -> Self {
         let viewpoint = Vector3::from(viewpoint);
-        let binned: Vec<(i64, i64, f64)> = points
+        // Each voxel's bins of azimuth and of elevation, and its range.
+        let splats: Vec<_> = points
             .iter()
-            .filter_map(|p| bin(&Vector3::from(*p), &viewpoint))
+            .filter_map(|p| direction(&Vector3::from(*p), &viewpoint))
+            .map(|(azimuth, elevation, r)| {
+                let half_width = (0.5 * voxel / r).atan();
+                let azimuths = covered(azimuth, half_width);
+                (azimuths, covered(elevation, half_width), r)
+            })
             .collect();
-        let (low, high) = binned
+        let (low, high) = splats
             .iter()
-            .fold((i64::MAX, i64::MIN), |(l, h), &(_, e, _)| {
-                (l.min(e), h.max(e))
+            .fold((i64::MAX, i64::MIN), |(l, h), (_, e, _)| {
+                (l.min(*e.start()), h.max(*e.end()))
             });
-        let (lowest, rows) = if binned.is_empty() {
+        let (lowest, rows) = if splats.is_empty() {
             (0, 0)
         } else {
             (low - 1, high - low + 3)
@@ -79,9 +115,20 @@ impl RangeImage {
             rows,
             nearest: vec![f64::INFINITY; (rows * AZIMUTH_BINS) as usize],
         };
-        for (a, e, r) in binned {
-            let i = image.index(a, e).expect("inside its own rows");
-            image.nearest[i] = image.nearest[i].min(r);
+        let width = AZIMUTH_BINS as usize;
+        for (azimuths, elevations, r) in splats {
+            // At most 2 x SPLAT_BINS + 1 azimuths: one run of a row, or two where they wrap round.
+            let first = azimuths.start().rem_euclid(AZIMUTH_BINS) as usize;
+            let end = first + (azimuths.end() - azimuths.start() + 1) as usize;
+            let runs = [first..end.min(width), 0..end.saturating_sub(width)];
+            for e in elevations {
+                let row = image.index(0, e).expect("inside its own rows");
+                for run in runs.clone() {
+                    for bin in &mut image.nearest[row + run.start..row + run.end] {
+                        *bin = bin.min(r);
+                    }
+                }
+            }
         }
         image
     }
@@ -138,19 +185,20 @@ pub struct Scene<'a> {
 }
 
 impl<'a> Scene<'a> {
-    /// `source` and `target` are each scan's voxels, in its own frame; each viewpoint is where
-    /// its sensor was, in that frame.
+    /// `source` and `target` are each scan's voxels (of side `voxel`), in its own frame; each
+    /// viewpoint is where its sensor was, in that frame.
     pub fn new(
         source: &'a [[f64; 3]],
         target: &'a [[f64; 3]],
         source_viewpoint: [f64; 3],
         target_viewpoint: [f64; 3],
+        voxel: f64,
     ) -> Self {
         Scene {
             source,
             target,
-            source_image: RangeImage::new(source, source_viewpoint),
-            target_image: RangeImage::new(target, target_viewpoint),
+            source_image: RangeImage::new(source, source_viewpoint, voxel),
+            target_image: RangeImage::new(target, target_viewpoint, voxel),
         }
     }
 
@@ -194,7 +242,7 @@ mod tests {
     #[test]
     fn the_true_motion_contradicts_nothing_and_a_surface_moved_into_seen_space_does() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05);
         assert_eq!(share(&scene, [0.0; 3], 0.1), 0.0);
         // Half a metre towards the target's sensor: every source voxel floats in space it saw
         // through (the outermost ring's bins are the edge's, looked at only by neighbours).
@@ -206,7 +254,7 @@ mod tests {
     #[test]
     fn behind_a_surface_or_outside_the_view_is_no_contradiction() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05);
         // Half a metre behind the target's wall, where its sensor could not see; but then the
         // target's wall lies in front of the source's, as the source's sensor saw it, and the
         // larger share counts.
@@ -218,12 +266,43 @@ mod tests {
     #[test]
     fn a_slide_along_the_seen_surface_contradicts_nothing_and_the_viewpoint_counts() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3]);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05);
         assert_eq!(share(&scene, [0.0, 0.3, 0.0], 0.1), 0.0);
         // The same scans seen from 2.5 m behind their frames' origins: the wall 5.5 m away.
-        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0]);
+        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0], 0.05);
         assert!(share(&far, [-0.5, 0.0, 0.0], 0.1) > 0.9);
         assert_eq!(share(&far, [-0.5, 0.0, 0.0], 1.0), 0.0);
+    }
+
+    /// A square of `side` metres at `x` ahead, on a grid of `voxel` offset by `shift` in y and z.
+    fn square(x: f64, side: f64, voxel: f64, shift: f64) -> Vec<[f64; 3]> {
+        let n = (side / voxel).round() as i32;
+        let at = |i: i32| shift + voxel * f64::from(i - n / 2);
+        (0..=n)
+            .flat_map(|i| (0..=n).map(move |j| [x, at(i), at(j)]))
+            .collect()
+    }
+
+    #[test]
+    fn a_near_surface_of_coarse_voxels_hides_what_lies_behind_it_between_their_centres() {
+        // 30 cm voxels of a wall 5 m ahead (3.4 degrees apart, seven bins) before a far wall at
+        // 30 m; the other scan sampled the near wall half a voxel along. Under the true motion
+        // its voxels land between the target's centres, in bins whose centres are the far wall's.
+        let voxel = 0.3;
+        let mut target = square(5.0, 3.0, voxel, 0.0);
+        target.extend(square(30.0, 24.0, voxel, 0.0));
+        let source = square(5.0, 3.0, voxel, 0.5 * voxel);
+        assert_eq!(
+            Scene::new(&source, &target, [0.0; 3], [0.0; 3], voxel).contradicted(
+                &Matrix3::identity(),
+                &Vector3::zeros(),
+                2.0 * voxel
+            ),
+            0.0
+        );
+        // Read as points, each filling only its centre's bin, most of the source contradicts.
+        let points = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.0);
+        assert!(points.contradicted(&Matrix3::identity(), &Vector3::zeros(), 2.0 * voxel) > 0.5);
     }
 
     #[test]
@@ -250,6 +329,7 @@ mod tests {
             &target,
             viewpoint(&golden["source_viewpoint"]),
             viewpoint(&golden["target_viewpoint"]),
+            golden["voxel"].as_f64().unwrap(),
         );
         let margin = golden["margin"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
@@ -283,7 +363,7 @@ mod tests {
         // 4 m just left of it (the first bin): a point at 3 m in the first bin is behind the
         // nearer surface of a neighbouring bin, one at 1.5 m in front of both.
         let target = [at(-0.25, 2.0).into(), at(0.25, 4.0).into()];
-        let image = RangeImage::new(&target, [0.0; 3]);
+        let image = RangeImage::new(&target, [0.0; 3], 0.0);
         assert_eq!(image.contradicted([at(0.25, 3.0)].into_iter(), 0.1), 0.0);
         assert_eq!(image.contradicted([at(0.25, 1.5)].into_iter(), 0.1), 1.0);
         // A direction it did not look in is not counted at all.
