@@ -53,9 +53,13 @@ impl<'t> Neighbourhoods<'t> {
         self.tree
     }
 
-    /// Point `i`'s neighbourhood (`scratch` holds it when it was not kept).
+    /// Point `i`'s neighbourhood (`scratch` holds it when it was not kept): a kept one whole,
+    /// since the search kept exactly that, with no cut to look for.
     pub fn of<'a>(&'a self, i: usize, scratch: &'a mut Vec<Neighbour>) -> &'a [Neighbour] {
-        self.within(i, self.radius, self.max_nn, scratch)
+        match &self.kept {
+            Some(kept) => &kept[i],
+            None => self.within(i, self.radius, self.max_nn, scratch),
+        }
     }
 
     /// Point `i`'s at most `max_nn` nearest strictly within `radius`, exactly as
@@ -113,6 +117,8 @@ mod tests {
                 tree.hybrid(&points[i], radius, max_nn, &mut expected);
                 assert_eq!(hoods.within(i, radius, max_nn, &mut scratch), &expected[..]);
             }
+            tree.hybrid(&points[i], 0.25, 100, &mut expected);
+            assert_eq!(hoods.of(i, &mut scratch), &expected[..]);
         }
     }
 }
