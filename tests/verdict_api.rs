@@ -241,5 +241,15 @@ async fn two_equally_supported_motions_are_ambiguous() {
         .collect();
     let answer = register(&url, json!({"correspondences": pair})).await;
     assert_invalid(&answer, "ambiguous", "40 degrees");
+    // Stopped by the ambiguity gate, which the explanation says: no operating point makes the
+    // answer valid.
+    let gate = "(a gate: invalid at any min_confidence)";
+    assert!(answer["explanation"].as_str().unwrap().ends_with(gate));
+    let lenient = register(
+        &url,
+        json!({"correspondences": pair, "min_confidence": 0.0}),
+    )
+    .await;
+    assert_invalid(&lenient, "ambiguous", gate);
     server.shutdown().await.unwrap();
 }

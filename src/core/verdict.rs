@@ -184,7 +184,11 @@ impl Verifier {
         }
         if self.reads_free_space() && evidence.free_space.is_none() {
             // Never on the service's routes: a card's pair section reads no free space.
-            return Verdict::stopped(Invalid::Unverified, 0.0, evidence);
+            return Verdict {
+                confidence: 0.0,
+                invalid: Some(Invalid::Unverified),
+                explanation: Some(explain_unanswered(Invalid::Unverified)),
+            };
         }
         let n = self.features.len();
         let x = features(evidence);
@@ -267,15 +271,20 @@ impl Verdict {
         }
     }
 
-    /// Stopped by a gate: never valid, whatever the operating point.
+    /// Stopped by a gate: never valid, whatever the operating point, which the explanation
+    /// says ([`GATE_WORDS`]): the regression may name the same reason, for an answer that a
+    /// lower `min_confidence` would make valid.
     fn stopped(reason: Invalid, confidence: f64, evidence: &Evidence) -> Self {
         Verdict {
             confidence,
             invalid: Some(reason),
-            explanation: Some(explain(reason, evidence)),
+            explanation: Some(format!("{} {GATE_WORDS}", explain(reason, evidence))),
         }
     }
 }
+
+/// The end of a gate's explanation: no operating point makes such an answer valid.
+pub const GATE_WORDS: &str = "(a gate: invalid at any min_confidence)";
 
 /// A reason that comes with no evidence (the solver's, or a card without a verifier), in words.
 pub fn explain_unanswered(reason: Invalid) -> String {
@@ -440,6 +449,8 @@ mod tests {
         let verdict = verifier.judge(&small, Some(0.0));
         assert_eq!(verdict.invalid, Some(Invalid::SceneSmallerThanThreshold));
         assert_eq!(verdict.confidence, 0.0);
+        // Said to be a gate's, which the regression's same reason is not (the test above).
+        assert!(verdict.explanation.unwrap().ends_with(GATE_WORDS));
         let mut flat = evidence();
         flat.flatness = 0.001;
         assert_eq!(
@@ -455,6 +466,12 @@ mod tests {
         let verdict = verifier.judge(&tie, Some(0.0));
         assert_eq!(verdict.invalid, Some(Invalid::Ambiguous));
         assert_eq!(verdict.confidence, 0.25);
+        assert_eq!(
+            verdict.explanation.as_deref(),
+            Some(
+                "ambiguous: a distinct motion 40 degrees and 0.80 m away has 100% of this one's support (a gate: invalid at any min_confidence)"
+            )
+        );
     }
 
     #[test]
