@@ -184,11 +184,7 @@ impl Verifier {
         }
         if self.reads_free_space() && evidence.free_space.is_none() {
             // Never on the service's routes: a card's pair section reads no free space.
-            return Verdict {
-                confidence: 0.0,
-                invalid: Some(Invalid::Unverified),
-                explanation: Some(explain_unanswered(Invalid::Unverified)),
-            };
+            return Verdict::unanswered(Invalid::Unverified);
         }
         let n = self.features.len();
         let x = features(evidence);
@@ -258,16 +254,18 @@ impl Verdict {
     ) -> Self {
         match (solution.invalid, &solution.evidence, verifier) {
             (None, Some(evidence), Some(verifier)) => verifier.judge(evidence, min_confidence),
-            (None, _, _) => Verdict {
-                confidence: 0.0,
-                invalid: Some(Invalid::Unverified),
-                explanation: Some(explain_unanswered(Invalid::Unverified)),
-            },
-            (Some(reason), ..) => Verdict {
-                confidence: 0.0,
-                invalid: Some(reason),
-                explanation: Some(explain_unanswered(reason)),
-            },
+            (None, _, _) => Verdict::unanswered(Invalid::Unverified),
+            (Some(reason), ..) => Verdict::unanswered(reason),
+        }
+    }
+
+    /// Invalid with confidence 0 for a reason that reads no evidence: no motion was determined,
+    /// or nothing can judge it.
+    fn unanswered(reason: Invalid) -> Self {
+        Verdict {
+            confidence: 0.0,
+            invalid: Some(reason),
+            explanation: Some(explain_unanswered(reason)),
         }
     }
 
