@@ -53,14 +53,19 @@ fn benches(c: &mut Criterion) {
             Scan::new(&a, [0.0; 3], &p, threads, &never_abandoned).unwrap(),
             Scan::new(&b, [0.0; 3], &p, threads, &never_abandoned).unwrap(),
         );
-        if threads == 1 {
-            group.bench_function("free-space", |bench| {
-                bench.iter(|| {
-                    let scene = Scene::new(sa.points(), sb.points(), [0.0; 3], [0.0; 3], p.voxel);
-                    scene.contradicted(&Matrix3::identity(), &Vector3::zeros(), 0.1)
-                })
-            });
-        }
+        group.bench_function(BenchmarkId::new("free-space", threads), |bench| {
+            bench.iter(|| {
+                let scene = Scene::new(
+                    sa.points(),
+                    sb.points(),
+                    [0.0; 3],
+                    [0.0; 3],
+                    p.voxel,
+                    threads,
+                );
+                scene.contradicted(&Matrix3::identity(), &Vector3::zeros(), 0.1)
+            })
+        });
         for matching in [Matching::Sampled, Matching::Both] {
             let name = format!("correspondences-{}", matching.as_str());
             group.bench_function(BenchmarkId::new(name, threads), |bench| {

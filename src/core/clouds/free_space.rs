@@ -20,6 +20,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use crate::core::dispatch::in_threads;
+
 /// Bins of this many degrees of azimuth and of elevation: finer than a voxel at the ranges of
 /// the regimes (5 cm at 3 m is about 1 degree, 30 cm at 30 m about 0.6).
 pub const BIN_DEG: f64 = 0.5;
@@ -182,6 +184,9 @@ pub struct Scene<'a> {
     target: &'a [[f64; 3]],
     source_image: RangeImage,
     target_image: RangeImage,
+    /// Two or more: each scan's half of the work (its image, then the other scan moved into
+    /// it) on a thread of its own; the halves share nothing, so the bits are the same.
+    threads: usize,
 }
 
 impl<'a> Scene<'a> {
@@ -193,30 +198,48 @@ impl<'a> Scene<'a> {
         source_viewpoint: [f64; 3],
         target_viewpoint: [f64; 3],
         voxel: f64,
+        threads: usize,
     ) -> Self {
+        let (source_image, target_image) = halves(threads, |half| match half {
+            0 => RangeImage::new(source, source_viewpoint, voxel),
+            _ => RangeImage::new(target, target_viewpoint, voxel),
+        });
         Scene {
             source,
             target,
-            source_image: RangeImage::new(source, source_viewpoint, voxel),
-            target_image: RangeImage::new(target, target_viewpoint, voxel),
+            source_image,
+            target_image,
+            threads,
         }
     }
 
     /// The larger of the two shares under `y = R x + t` (see the module docs), in [0, 1].
     pub fn contradicted(&self, r: &Matrix3<f64>, t: &Vector3<f64>, margin: f64) -> f64 {
-        let forward = self.target_image.contradicted(
-            self.source.iter().map(|x| r * Vector3::from(*x) + t),
-            margin,
-        );
         let inverse = r.transpose();
-        let backward = self.source_image.contradicted(
-            self.target
-                .iter()
-                .map(|y| inverse * (Vector3::from(*y) - t)),
-            margin,
-        );
+        let (forward, backward) = halves(self.threads, |half| match half {
+            0 => self.target_image.contradicted(
+                self.source.iter().map(|x| r * Vector3::from(*x) + t),
+                margin,
+            ),
+            _ => self.source_image.contradicted(
+                self.target
+                    .iter()
+                    .map(|y| inverse * (Vector3::from(*y) - t)),
+                margin,
+            ),
+        });
         forward.max(backward)
     }
+}
+
+/// `work(0)` and `work(1)`, side by side where there are two threads.
+fn halves<T: Send>(threads: usize, work: impl Fn(usize) -> T + Sync) -> (T, T) {
+    if threads < 2 {
+        return (work(0), work(1));
+    }
+    let mut both = in_threads(2, work);
+    let second = both.pop().expect("two halves");
+    (both.pop().expect("two halves"), second)
 }
 
 #[cfg(test)]
@@ -242,7 +265,7 @@ mod tests {
     #[test]
     fn the_true_motion_contradicts_nothing_and_a_surface_moved_into_seen_space_does() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05, 1);
         assert_eq!(share(&scene, [0.0; 3], 0.1), 0.0);
         // Half a metre towards the target's sensor: every source voxel floats in space it saw
         // through (the outermost ring's bins are the edge's, looked at only by neighbours).
@@ -254,7 +277,7 @@ mod tests {
     #[test]
     fn behind_a_surface_or_outside_the_view_is_no_contradiction() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05, 1);
         // Half a metre behind the target's wall, where its sensor could not see; but then the
         // target's wall lies in front of the source's, as the source's sensor saw it, and the
         // larger share counts.
@@ -266,10 +289,17 @@ mod tests {
     #[test]
     fn a_slide_along_the_seen_surface_contradicts_nothing_and_the_viewpoint_counts() {
         let (source, target) = (wall(3.0), wall(3.0));
-        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05);
+        let scene = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.05, 1);
         assert_eq!(share(&scene, [0.0, 0.3, 0.0], 0.1), 0.0);
         // The same scans seen from 2.5 m behind their frames' origins: the wall 5.5 m away.
-        let far = Scene::new(&source, &target, [-2.5, 0.0, 0.0], [-2.5, 0.0, 0.0], 0.05);
+        let far = Scene::new(
+            &source,
+            &target,
+            [-2.5, 0.0, 0.0],
+            [-2.5, 0.0, 0.0],
+            0.05,
+            2,
+        );
         assert!(share(&far, [-0.5, 0.0, 0.0], 0.1) > 0.9);
         assert_eq!(share(&far, [-0.5, 0.0, 0.0], 1.0), 0.0);
     }
@@ -293,7 +323,7 @@ mod tests {
         target.extend(square(30.0, 24.0, voxel, 0.0));
         let source = square(5.0, 3.0, voxel, 0.5 * voxel);
         assert_eq!(
-            Scene::new(&source, &target, [0.0; 3], [0.0; 3], voxel).contradicted(
+            Scene::new(&source, &target, [0.0; 3], [0.0; 3], voxel, 2).contradicted(
                 &Matrix3::identity(),
                 &Vector3::zeros(),
                 2.0 * voxel
@@ -301,7 +331,7 @@ mod tests {
             0.0
         );
         // Read as points, each filling only its centre's bin, most of the source contradicts.
-        let points = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.0);
+        let points = Scene::new(&source, &target, [0.0; 3], [0.0; 3], 0.0, 1);
         assert!(points.contradicted(&Matrix3::identity(), &Vector3::zeros(), 2.0 * voxel) > 0.5);
     }
 
@@ -330,6 +360,16 @@ mod tests {
             viewpoint(&golden["source_viewpoint"]),
             viewpoint(&golden["target_viewpoint"]),
             golden["voxel"].as_f64().unwrap(),
+            1,
+        );
+        // The same scene with each scan's half on a thread of its own.
+        let halves = Scene::new(
+            &source,
+            &target,
+            viewpoint(&golden["source_viewpoint"]),
+            viewpoint(&golden["target_viewpoint"]),
+            golden["voxel"].as_f64().unwrap(),
+            2,
         );
         let margin = golden["margin"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
@@ -338,6 +378,10 @@ mod tests {
             let r = Matrix3::from_row_slice(&numbers(&case["rotation"]));
             let t = Vector3::from_column_slice(&numbers(&case["translation"]));
             let share = scene.contradicted(&r, &t, margin);
+            assert_eq!(
+                share.to_bits(),
+                halves.contradicted(&r, &t, margin).to_bits()
+            );
             // A voxel on a bin's edge may fall either side of it in another libm's last bit.
             let voxel = 1.0 / source.len().min(target.len()) as f64;
             let twin = case["free_space"].as_f64().unwrap();

@@ -136,7 +136,7 @@ pub fn register_clouds(
         .filter(|v| v.reads_free_space())
         .map(|_| {
             let (s, t) = (request.source_viewpoint, request.target_viewpoint);
-            Scene::new(source.points(), target.points(), s, t, p.voxel)
+            Scene::new(source.points(), target.points(), s, t, p.voxel, threads)
         });
     let mut result = answer(
         &pair,
