@@ -2,7 +2,8 @@
 twin of `src/core/clouds/free_space.rs`, whose module docs say what it measures and why.
 
 Each scan's voxels, seen from its sensor (`viewpoint`, in the scan's own frame), fill a range
-image of BIN_DEG bins of azimuth and elevation: the nearest range in each bin, a voxel filling
+image of BIN_DEG bins of azimuth and elevation about its own pole (the frame's axis along which
+their directions spread least, `_pole`): the nearest range in each bin, a voxel filling
 every bin its cube covers (at most SPLAT_BINS either side of its centre's). A voxel of the other
 scan, moved by the answer, contradicts it where its own bin holds a voxel and it lies more than
 `margin` nearer the sensor than the nearest voxel of that bin and of its eight neighbours.
@@ -15,15 +16,30 @@ import numpy as np
 BIN_DEG = 0.5
 AZIMUTH_BINS = 720  # 360 / BIN_DEG: azimuth wraps round
 SPLAT_BINS = 4
+# Names this measure in the caches of answers measured with it (`training.verifier`): a change
+# to what it measures changes the name, and cached answers are measured again.
+MEASURE = f"splat {SPLAT_BINS}, poles of least spread"
 
 
-def _directions(points: np.ndarray, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(azimuth, elevation, range) of each point not at the viewpoint, the angles in radians."""
+def _offsets(points: np.ndarray, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's offset from the viewpoint and its range, for the points not at it."""
     d = points - viewpoint
     r = np.linalg.norm(d, axis=1)
     keep = np.isfinite(r) & (r > 0)
-    d, r = d[keep], r[keep]
-    return np.arctan2(d[:, 1], d[:, 0]), np.arcsin(np.clip(d[:, 2] / r, -1.0, 1.0)), r
+    return d[keep], r[keep]
+
+
+def _pole(d: np.ndarray, r: np.ndarray) -> int:
+    """The axis along which the directions spread least: the least sum of squares of that
+    component of the unit directions (the first of equals)."""
+    u = d / r[:, None]
+    return int(np.argmin((u * u).sum(0)))
+
+
+def _angles(d: np.ndarray, r: np.ndarray, pole: int) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth, elevation) about `pole`, radians: azimuth turns from the next axis along."""
+    first, second = d[:, (pole + 1) % 3], d[:, (pole + 2) % 3]
+    return np.arctan2(second, first), np.arcsin(np.clip(d[:, pole] / r, -1.0, 1.0))
 
 
 def _bin(angle: np.ndarray) -> np.ndarray:
@@ -48,7 +64,9 @@ class RangeImage:
 
     def __init__(self, points: np.ndarray, viewpoint: np.ndarray, voxel: float):
         self.viewpoint = np.asarray(viewpoint, dtype=np.float64)
-        azimuth, elevation, r = _directions(np.asarray(points, dtype=np.float64), self.viewpoint)
+        d, r = _offsets(np.asarray(points, dtype=np.float64), self.viewpoint)
+        self.pole = _pole(d, r)
+        azimuth, elevation = _angles(d, r, self.pole)
         half_width = np.arctan(0.5 * voxel / r)
         a, a_first, a_last = _covered(azimuth, half_width)
         e, e_first, e_last = _covered(elevation, half_width)
@@ -64,7 +82,8 @@ class RangeImage:
     def contradicted(self, points: np.ndarray, margin: float) -> float:
         """The share of `points` (in this image's frame) whose own bin holds a voxel that lie more
         than `margin` nearer than every voxel of that bin and its neighbours; 0 where none does."""
-        azimuth, elevation, r = _directions(np.asarray(points, dtype=np.float64), self.viewpoint)
+        d, r = _offsets(np.asarray(points, dtype=np.float64), self.viewpoint)
+        azimuth, elevation = _angles(d, r, self.pole)
         a, row = _bin(azimuth) % AZIMUTH_BINS, _bin(elevation) - self.lowest
         inside = (row >= 0) & (row < len(self.nearest))
         a, row, r = a[inside], row[inside], r[inside]

@@ -41,7 +41,7 @@ from training import datasets, metrics, scanpairs
 from training.consensus import consensus, evidence
 from training.evaluate import LOW_INLIER_RATIO, network_outputs, replaced_logits
 from training.features import N_CORR
-from training.free_space import SPLAT_BINS, Scene
+from training.free_space import MEASURE, Scene
 from training.graph import OnnxNetwork
 from training.model import centre, inlier_weights, weighted_rotation
 
@@ -158,14 +158,25 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
     answer (`scanpairs.served`), the same consensus answer refined on the scans. Cached, the
     correspondences too."""
     cache = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{onnx.stem}-{logits_from}.json"
-    if cache.exists():
-        found = json.loads(cache.read_text())
-        # Answers cached under another measure of the free space (or none) are answered again.
-        if found.get("free_space_splat_bins") == SPLAT_BINS:
-            return found
-    net = OnnxNetwork(onnx, threads=2)
     voxel, threshold = card["voxel_size_m"], card["inlier_threshold_m"]
     kept = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{voxel}"
+    if cache.exists():
+        found = json.loads(cache.read_text())
+        if found.get("free_space_measure") == MEASURE:
+            return found
+        # Answers cached under another measure of the free space are measured again under the
+        # motion each kept; answers that kept none, answered again.
+        if all("rotation" in r for r in found["rows"] if r["evidence"] is not None):
+            paths = sorted(datasets.set_dir(set_name).glob("pair-*.npz"))
+            for path, row in zip(paths, found["rows"], strict=True):
+                if row["evidence"] is not None:
+                    g = np.load(kept / f"{path.stem}-voxels.npz")
+                    motion = np.array(row["rotation"]), np.array(row["translation"])
+                    row["evidence"]["free_space"] = Scene(g["source"], g["target"], voxel).contradicted(
+                        *motion, threshold
+                    )
+            return cached(cache, {**found, "free_space_measure": MEASURE})
+    net = OnnxNetwork(onnx, threads=2)
     kept.mkdir(parents=True, exist_ok=True)
     rows = []
     for i, path in enumerate(sorted(datasets.set_dir(set_name).glob("pair-*.npz"))):
@@ -200,7 +211,7 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
             "model": onnx.stem,
             "logits": logits_from,
             "route": "scans",
-            "free_space_splat_bins": SPLAT_BINS,
+            "free_space_measure": MEASURE,
             "rows": rows,
         },
     )
@@ -244,6 +255,9 @@ def answered(
         e["free_space"] = scene.contradicted(found.rotation, found.translation, threshold)
     return {
         "evidence": e,
+        # Kept, so that a new measure of the free space needs no answer again.
+        "rotation": found.rotation.tolist(),
+        "translation": found.translation.tolist(),
         "re": float(metrics.rotation_error_deg(truth[0], found.rotation)),
         "te": float(metrics.translation_error(truth[1], found.translation)),
     }

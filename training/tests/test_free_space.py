@@ -34,10 +34,28 @@ def test_azimuth_wraps_round_and_a_neighbouring_bins_nearer_surface_counts():
         a, e = np.radians(azimuth_deg), np.radians(0.25)
         return r * np.array([[np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]])
 
-    image = RangeImage(np.concatenate([at(-0.25, 2.0), at(0.25, 4.0)]), np.zeros(3), 0.0)
+    # Two surfaces more, to either side: the image looked round the horizon, its pole is z.
+    image = RangeImage(
+        np.concatenate([at(-0.25, 2.0), at(0.25, 4.0), at(90.0, 4.0), at(-90.0, 2.0)]), np.zeros(3), 0.0
+    )
+    assert image.pole == 2
     assert image.contradicted(at(0.25, 3.0), 0.1) == 0.0
     assert image.contradicted(at(0.25, 1.5), 0.1) == 1.0
-    assert image.contradicted(at(90.0, 1.0), 0.1) == 0.0
+    assert image.contradicted(at(180.0, 1.0), 0.1) == 0.0
+
+
+def test_each_image_turns_about_the_axis_its_directions_spread_least_along():
+    # As core::clouds::free_space's test of the name: a depth camera's wall along +z, wider
+    # than tall, is binned about y, and behaves there as the sideways wall does about z.
+    g = np.arange(-20, 21) * 0.05
+    camera_wall = np.stack(np.meshgrid(g, g[8:-8], [3.0]), -1).reshape(-1, 3)
+    assert RangeImage(camera_wall, np.zeros(3), 0.05).pole == 1
+    a = np.radians(np.arange(360.0))
+    band = (10.0 + np.arange(360) % 7)[:, None] * np.stack([np.cos(a), np.sin(a), np.full(360, 0.004)], 1)
+    assert RangeImage(band, np.zeros(3), 0.3).pole == 2
+    scene, identity = Scene(camera_wall, camera_wall, 0.05), np.eye(3)
+    assert scene.contradicted(identity, np.zeros(3), 0.1) == 0.0
+    assert scene.contradicted(identity, np.array([0.0, 0.0, -0.5]), 0.1) > 0.9
 
 
 def square(x: float, side: float, voxel: float, shift: float) -> np.ndarray:

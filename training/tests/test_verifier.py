@@ -222,3 +222,26 @@ def test_a_scan_pairs_correspondences_are_scored_in_chunks_as_the_scans_route_sc
     np.testing.assert_allclose(logits[N_CORR:], second, atol=1e-5)
     assert rotation_error_deg(rotation, r) < 0.05  # float32 throughout
     np.testing.assert_allclose(t, translation, atol=1e-3)
+
+
+def test_cached_scan_answers_are_measured_again_under_a_new_measure_of_the_free_space(tmp_path, monkeypatch):
+    # A cache written under another measure, whose rows kept the motion they were answered
+    # with: the free space is measured again from it, with no network and no consensus.
+    from training.free_space import MEASURE, Scene
+    from training.tests.test_free_space import wall
+
+    monkeypatch.setenv("DETARNET_CACHE", str(tmp_path))
+    card, onnx = {"voxel_size_m": 0.05, "inlier_threshold_m": 0.1}, Path("no-such-model.onnx")
+    (tmp_path / "data" / "walls").mkdir(parents=True)
+    np.savez(tmp_path / "data" / "walls" / "pair-00000.npz", transform=np.eye(4))
+    kept = tmp_path / "verifier" / "scans-walls-0.05"
+    kept.mkdir(parents=True)
+    np.savez(kept / "pair-00000-voxels.npz", source=wall(3.0), target=wall(3.0))
+    nearer = [-0.5, 0.0, 0.0]
+    row = {"evidence": {"free_space": -1.0}, "rotation": np.eye(3).tolist(), "translation": nearer}
+    cache = tmp_path / "verifier" / "scans-walls-no-such-model-net.json"
+    cache.write_text(json.dumps({"free_space_measure": "another", "rows": [row]}))
+    found = V.scan_answers("walls", onnx, card, "net")
+    expected = Scene(wall(3.0), wall(3.0), 0.05).contradicted(np.eye(3), np.array(nearer), 0.1)
+    assert found["rows"][0]["evidence"]["free_space"] == expected > 0.9
+    assert json.loads(cache.read_text())["free_space_measure"] == MEASURE

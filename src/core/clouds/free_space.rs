@@ -7,7 +7,13 @@
 //! space, however little the scans overlap; a wrong motion that the correspondences support
 //! (a slide along a floor and a wall, a room turned onto its twin) moves some surface in front
 //! of what the sensor saw. Each scan's voxels, seen from its viewpoint, fill a range image of
-//! `BIN_DEG` bins of azimuth and elevation holding the nearest range there; a voxel fills every
+//! `BIN_DEG` bins of azimuth and elevation holding the nearest range there, about a pole of its
+//! own: of the frame's three axes, the one along which the voxels' directions spread least
+//! (the least sum of squares of that component of the unit directions). That is z for a LiDAR,
+//! whose view is a band about the horizon, and the image's vertical or horizontal axis for a
+//! depth camera in its own frame, which looks along +z: about z, the middle of a camera's view
+//! would lie near the pole, where a bin of azimuth is a sliver, few bins hold a voxel and the
+//! measure would rest on the edges of the view. A voxel fills every
 //! bin its cube covers as seen from the sensor (up to `SPLAT_BINS` either side of its own), not
 //! only the bin of its centre: a near surface of coarse voxels spans many bins, and the bins
 //! between its centres would otherwise hold only what lies behind it, which the other scan's
@@ -39,6 +45,9 @@ pub const SPLAT_BINS: i64 = 4;
 #[derive(Debug, Clone)]
 struct RangeImage {
     viewpoint: Vector3<f64>,
+    /// The axis (0, 1, 2: x, y, z) that elevation is measured from; azimuth turns about it from
+    /// the next axis along (x, y, z cyclically).
+    pole: usize,
     /// The elevation bin of row 0.
     lowest: i64,
     rows: i64,
@@ -46,30 +55,41 @@ struct RangeImage {
     nearest: Vec<f64>,
 }
 
-/// A direction's azimuth and elevation (radians) and the range; `None` at the viewpoint itself
-/// (or a point not finite).
-fn direction(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(f64, f64, f64)> {
+/// A point's offset from the viewpoint and its range; `None` at the viewpoint itself (or a
+/// point not finite).
+fn offset(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
     let d = point - viewpoint;
     let r = d.norm();
-    if !r.is_finite() || r <= 0.0 {
-        return None;
+    (r.is_finite() && r > 0.0).then_some((d, r))
+}
+
+/// The azimuth and elevation (radians) of an offset `d` of range `r` about `pole`.
+fn angles(d: &Vector3<f64>, r: f64, pole: usize) -> (f64, f64) {
+    let (first, second) = (d[(pole + 1) % 3], d[(pole + 2) % 3]);
+    (second.atan2(first), (d[pole] / r).clamp(-1.0, 1.0).asin())
+}
+
+/// The axis along which the directions of `offsets` spread least (the first of equals).
+fn least_spread(offsets: &[(Vector3<f64>, f64)]) -> usize {
+    let mut squares = [0.0; 3];
+    for (d, r) in offsets {
+        for (axis, sum) in squares.iter_mut().enumerate() {
+            let u = d[axis] / r;
+            *sum += u * u;
+        }
     }
-    Some((d.y.atan2(d.x), (d.z / r).clamp(-1.0, 1.0).asin(), r))
+    (0..3).fold(0, |least, axis| {
+        if squares[axis] < squares[least] {
+            axis
+        } else {
+            least
+        }
+    })
 }
 
 /// The bin of an angle, unwrapped.
 fn bin_of(angle: f64) -> i64 {
     floor(angle / BIN_DEG.to_radians())
-}
-
-/// A direction's bins (the azimuth's in 0..AZIMUTH_BINS) and the range.
-fn bin(point: &Vector3<f64>, viewpoint: &Vector3<f64>) -> Option<(i64, i64, f64)> {
-    let (azimuth, elevation, r) = direction(point, viewpoint)?;
-    Some((
-        bin_of(azimuth).rem_euclid(AZIMUTH_BINS),
-        bin_of(elevation),
-        r,
-    ))
 }
 
 /// The bins, along one angle, of a voxel whose centre lies at `angle` and whose half side
@@ -91,11 +111,16 @@ impl RangeImage {
     /// `points` are voxels of side `voxel` (0: points, each filling only its own bin).
     fn new(points: &[[f64; 3]], viewpoint: [f64; 3], voxel: f64) -> Self {
         let viewpoint = Vector3::from(viewpoint);
-        // Each voxel's bins of azimuth and of elevation, and its range.
-        let splats: Vec<_> = points
+        let offsets: Vec<_> = points
             .iter()
-            .filter_map(|p| direction(&Vector3::from(*p), &viewpoint))
-            .map(|(azimuth, elevation, r)| {
+            .filter_map(|p| offset(&Vector3::from(*p), &viewpoint))
+            .collect();
+        let pole = least_spread(&offsets);
+        // Each voxel's bins of azimuth and of elevation, and its range.
+        let splats: Vec<_> = offsets
+            .iter()
+            .map(|&(d, r)| {
+                let (azimuth, elevation) = angles(&d, r, pole);
                 let half_width = (0.5 * voxel / r).atan();
                 let azimuths = covered(azimuth, half_width);
                 (azimuths, covered(elevation, half_width), r)
@@ -113,6 +138,7 @@ impl RangeImage {
         };
         let mut image = RangeImage {
             viewpoint,
+            pole,
             lowest,
             rows,
             nearest: vec![f64::INFINITY; (rows * AZIMUTH_BINS) as usize],
@@ -149,10 +175,15 @@ impl RangeImage {
         let (mut seen, mut contradicting) = (0usize, 0usize);
         let width = AZIMUTH_BINS as usize;
         for p in points {
-            let Some((a, e, r)) = bin(&p, &self.viewpoint) else {
+            let Some((d, r)) = offset(&p, &self.viewpoint) else {
                 continue;
             };
-            let Some(own) = self.index(a, e).filter(|&i| self.nearest[i].is_finite()) else {
+            let (azimuth, elevation) = angles(&d, r, self.pole);
+            let a = bin_of(azimuth).rem_euclid(AZIMUTH_BINS);
+            let Some(own) = self
+                .index(a, bin_of(elevation))
+                .filter(|&i| self.nearest[i].is_finite())
+            else {
                 continue;
             };
             seen += 1;
@@ -354,23 +385,18 @@ mod tests {
         };
         let viewpoint = |v: &serde_json::Value| -> [f64; 3] { points(v)[0] };
         let (source, target) = (points(&golden["source"]), points(&golden["target"]));
-        let scene = Scene::new(
-            &source,
-            &target,
-            viewpoint(&golden["source_viewpoint"]),
-            viewpoint(&golden["target_viewpoint"]),
-            golden["voxel"].as_f64().unwrap(),
-            1,
-        );
-        // The same scene with each scan's half on a thread of its own.
-        let halves = Scene::new(
-            &source,
-            &target,
-            viewpoint(&golden["source_viewpoint"]),
-            viewpoint(&golden["target_viewpoint"]),
-            golden["voxel"].as_f64().unwrap(),
-            2,
-        );
+        let on_threads = |threads| {
+            Scene::new(
+                &source,
+                &target,
+                viewpoint(&golden["source_viewpoint"]),
+                viewpoint(&golden["target_viewpoint"]),
+                golden["voxel"].as_f64().unwrap(),
+                threads,
+            )
+        };
+        // The same scene with each scan's half on a thread of its own too.
+        let (scene, halves) = (on_threads(1), on_threads(2));
         let margin = golden["margin"].as_f64().unwrap();
         let cases = golden["cases"].as_array().unwrap();
         assert_eq!(cases.len(), 4);
@@ -404,13 +430,35 @@ mod tests {
     #[test]
     fn azimuth_wraps_round_where_its_bins_start() {
         // The target saw a surface at 2 m just right of +x (the last azimuth bin) and one at
-        // 4 m just left of it (the first bin): a point at 3 m in the first bin is behind the
+        // 4 m just left of it (the first bin), and two more to either side, so that it looked
+        // round the horizon and its pole is z: a point at 3 m in the first bin is behind the
         // nearer surface of a neighbouring bin, one at 1.5 m in front of both.
-        let target = [at(-0.25, 2.0).into(), at(0.25, 4.0).into()];
+        let target =
+            [-0.25, 0.25, 90.0, -90.0].map(|a| at(a, if a < 0.0 { 2.0 } else { 4.0 }).into());
         let image = RangeImage::new(&target, [0.0; 3], 0.0);
+        assert_eq!(image.pole, 2);
         assert_eq!(image.contradicted([at(0.25, 3.0)].into_iter(), 0.1), 0.0);
         assert_eq!(image.contradicted([at(0.25, 1.5)].into_iter(), 0.1), 1.0);
         // A direction it did not look in is not counted at all.
-        assert_eq!(image.contradicted([at(90.0, 1.0)].into_iter(), 0.1), 0.0);
+        assert_eq!(image.contradicted([at(180.0, 1.0)].into_iter(), 0.1), 0.0);
+    }
+
+    #[test]
+    fn each_image_turns_about_the_axis_its_directions_spread_least_along() {
+        // A depth camera in its own frame looks along +z: a wall 3 m ahead, wider (x) than
+        // tall (y), is binned about y; a LiDAR's band about the horizon, about z.
+        let wall: Vec<[f64; 3]> = (-20..=20)
+            .flat_map(|i| (-12..=12).map(move |j| [0.05 * f64::from(i), 0.05 * f64::from(j), 3.0]))
+            .collect();
+        assert_eq!(RangeImage::new(&wall, [0.0; 3], 0.05).pole, 1);
+        let band: Vec<[f64; 3]> = (0..360)
+            .map(|a| at(f64::from(a), 10.0 + f64::from(a % 7)).into())
+            .collect();
+        assert_eq!(RangeImage::new(&band, [0.0; 3], 0.3).pole, 2);
+        // About y the camera's wall behaves as the sideways wall about z does: nothing under the
+        // true motion, nearly all of it moved half a metre towards the sensor.
+        let scene = Scene::new(&wall, &wall, [0.0; 3], [0.0; 3], 0.05, 1);
+        assert_eq!(share(&scene, [0.0; 3], 0.1), 0.0);
+        assert!(share(&scene, [0.0, 0.0, -0.5], 0.1) > 0.9);
     }
 }
