@@ -160,6 +160,7 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
     cache = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{onnx.stem}-{logits_from}.json"
     voxel, threshold = card["voxel_size_m"], card["inlier_threshold_m"]
     kept = datasets.cache_dir() / "verifier" / f"scans-{set_name}-{voxel}"
+    paths = sorted(datasets.set_dir(set_name).glob("pair-*.npz"))
     if cache.exists():
         found = json.loads(cache.read_text())
         if found.get("free_space_measure") == MEASURE:
@@ -167,28 +168,24 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
         # Answers cached under another measure of the free space are measured again under the
         # motion each kept; answers that kept none, answered again.
         if all("rotation" in r for r in found["rows"] if r["evidence"] is not None):
-            paths = sorted(datasets.set_dir(set_name).glob("pair-*.npz"))
             for path, row in zip(paths, found["rows"], strict=True):
                 if row["evidence"] is not None:
-                    g = np.load(kept / f"{path.stem}-voxels.npz")
                     motion = np.array(row["rotation"]), np.array(row["translation"])
-                    row["evidence"]["free_space"] = Scene(g["source"], g["target"], voxel).contradicted(
-                        *motion, threshold
-                    )
+                    scene = voxel_scene(voxel_grids(kept, path), voxel)
+                    row["evidence"]["free_space"] = scene.contradicted(*motion, threshold)
             return cached(cache, {**found, "free_space_measure": MEASURE})
     net = OnnxNetwork(onnx, threads=2)
     kept.mkdir(parents=True, exist_ok=True)
     rows = []
-    for i, path in enumerate(sorted(datasets.set_dir(set_name).glob("pair-*.npz"))):
+    for i, path in enumerate(paths):
         z = np.load(path)
-        saved, grids = kept / f"{path.stem}.npy", kept / f"{path.stem}-voxels.npz"
+        saved, grids = kept / f"{path.stem}.npy", voxel_grids(kept, path)
         if not saved.exists():
             np.save(saved, scanpairs.correspondences(z["source"], z["target"], voxel))
         if not grids.exists():
             np.savez(grids, **{k: scanpairs.voxels(z[k], voxel) for k in ("source", "target")})
         pair = np.load(saved).astype(np.float32)
-        g = np.load(grids)
-        scene = Scene(g["source"], g["target"], voxel)
+        scene = voxel_scene(grids, voxel)
         motion = z["transform"].astype(np.float64)
         r_true, t_true = motion[:3, :3], motion[:3, 3]
         labels = (np.linalg.norm(pair[:, :3] @ r_true.T + t_true - pair[:, 3:], axis=1) < threshold).astype(
@@ -215,6 +212,17 @@ def scan_answers(set_name: str, onnx: Path, card: dict, logits_from: str) -> dic
             "rows": rows,
         },
     )
+
+
+def voxel_grids(kept: Path, pair: Path) -> Path:
+    """Where `scan_answers` keeps a scan pair's two voxel grids, the free space's input."""
+    return kept / f"{pair.stem}-voxels.npz"
+
+
+def voxel_scene(grids: Path, voxel: float) -> Scene:
+    """The free space's scene of two kept voxel grids (`voxel_grids`)."""
+    g = np.load(grids)
+    return Scene(g["source"], g["target"], voxel)
 
 
 def scan_network(net: OnnxNetwork, pair: np.ndarray, centering: str) -> tuple[np.ndarray, tuple]:
@@ -251,16 +259,16 @@ def answered(
     if found is None:
         return {"evidence": None, "re": 180.0, "te": 1e9}
     e = evidence(pair, logits, threshold, found, network)
-    if scene is not None:
-        e["free_space"] = scene.contradicted(found.rotation, found.translation, threshold)
-    return {
+    row = {
         "evidence": e,
-        # Kept, so that a new measure of the free space needs no answer again.
-        "rotation": found.rotation.tolist(),
-        "translation": found.translation.tolist(),
         "re": float(metrics.rotation_error_deg(truth[0], found.rotation)),
         "te": float(metrics.translation_error(truth[1], found.translation)),
     }
+    if scene is not None:
+        e["free_space"] = scene.contradicted(found.rotation, found.translation, threshold)
+        # The motion is kept, so that a new measure of the free space needs no answer again.
+        row["rotation"], row["translation"] = found.rotation.tolist(), found.translation.tolist()
+    return row
 
 
 def cached(path: Path, result: dict) -> dict:
